@@ -1,0 +1,67 @@
+"""The ``handuq`` command line: a thin dispatcher over one module per command.
+
+Each command module in :mod:`handuq.commands` defines ``HELP`` (one line),
+``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when their
+command runs, so ``handuq --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from handuq import __version__
+from handuq.errors import HandUQError
+
+# command name -> (module under handuq.commands, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "params": ("params", "print the paper's Table 1: parameters of each uncertainty head"),
+    "evaluate": ("evaluate", "pose and uncertainty metrics, calibration, report and figures"),
+    "convert-mano": ("convert_mano", "convert a MANO pickle into a pickle-free .npz"),
+    "synth": ("synth", "generate a synthetic dataset in FreiHAND's layout"),
+    "import-checkpoint": ("import_checkpoint", "import a HaMeR or paper-release checkpoint"),
+    "train": ("train", "train a model with Lightning"),
+    "demo": ("demo", "reproduce the paper's study end to end on the embedded defaults"),
+    "predict": ("predict", "3-D hands with uncertainty for images: JSON and overlays"),
+    "export-onnx": ("export_onnx", "export a checkpoint with its uncertainty head to ONNX"),
+}
+
+
+def _load(name: str):  # noqa: ANN202 - returns a module
+    return importlib.import_module(f"handuq.commands.{COMMANDS[name][0]}")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """Build the parser; only ``command``'s module is imported to add its arguments."""
+    parser = argparse.ArgumentParser(prog="handuq", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"handuq {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_, help_text) in COMMANDS.items():
+        command_parser = sub.add_parser(name, help=help_text, description=help_text)
+        if name == command:
+            _load(name).add_arguments(command_parser)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``handuq`` console script; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if a in COMMANDS), None)
+    args = build_parser(command).parse_args(argv)
+    if args.command is None:
+        build_parser().print_help()
+        return 2
+    try:
+        return int(_load(args.command).run(args) or 0)
+    except HandUQError as error:
+        print(f"handuq {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"handuq {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
