@@ -1,0 +1,437 @@
+"""Gaussian distributions over the hand joints: the paper's uncertainty parameterisations.
+
+Convention:
+    A distribution describes ``B`` hands of ``K`` joints in 3-D (``K = 21`` by default, see
+    :mod:`handuq.topology`; any ``K`` works, e.g. 778 vertices). The flattened vector is
+    joint-major, ``d = 3 K``: ``[x0, y0, z0, x1, y1, z1, ...]``. Units are those of ``mean``
+    (metres in handuq), so covariances are in m^2.
+
+Every class derives all quantities lazily from one canonical factor and shares one interface
+(:class:`JointGaussian`): ``mean (B, K, 3)``, ``covariance (B, d, d)``, ``variance (B, d)``,
+``joint_covariance (B, K, 3, 3)``, ``uncertainty (B, K)`` (trace of each joint's 3x3 block,
+the paper's per-joint uncertainty), ``log_prob(y (B, K, 3)) -> (B,)``,
+``rsample(sample_shape) -> (*sample_shape, B, K, 3)`` and ``to_torch()``.
+
+========================  ==============================  =================================
+class                     canonical factor                covariance
+========================  ==============================  =================================
+DiagonalGaussian          log-variance ``l (B, d)``       ``diag(exp(l))``
+FullGaussian              precision Cholesky ``L``        ``(L L^T)^-1``
+SharedLinearGaussian      ``l (B, d)`` and ``W (d, d)``   ``W diag(exp(l)) W^T`` (W shared)
+========================  ==============================  =================================
+
+Numerics: parameters in float16/bfloat16 are promoted to float32 on construction and every
+computation runs with autocast disabled, so a distribution built inside a bfloat16 autocast
+region does its exponentials, solves and factorisations in float32.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Sequence
+from typing import TypeVar
+
+import torch
+from torch import Tensor
+
+from handuq.topology import JOINT_DIM
+
+__all__ = [
+    "JointGaussian",
+    "DiagonalGaussian",
+    "FullGaussian",
+    "SharedLinearGaussian",
+    "DEFAULT_NUM_SAMPLES",
+]
+
+DEFAULT_NUM_SAMPLES = 25  # the paper's N, Monte Carlo samples per hand in the sample MSE
+_LOG_2PI = math.log(2.0 * math.pi)
+
+_T = TypeVar("_T")
+
+
+def _full_precision(method: Callable[..., _T]) -> Callable[..., _T]:
+    """Run ``method`` with autocast disabled on the distribution's device."""
+
+    @functools.wraps(method)
+    def wrapper(self: JointGaussian, *args, **kwargs) -> _T:
+        with torch.autocast(device_type=self.device.type, enabled=False):
+            return method(self, *args, **kwargs)
+
+    return wrapper
+
+
+def _promote(tensor: Tensor) -> Tensor:
+    """Promote 16-bit floating tensors to float32; leave float32/float64 untouched."""
+    if tensor.dtype in (torch.float16, torch.bfloat16):
+        return tensor.float()
+    return tensor
+
+
+def _check_shape(name: str, tensor: Tensor, expected: Sequence[int | None]) -> None:
+    """Raise ``ValueError`` naming ``name``, the expected and the received shape."""
+    ok = tensor.dim() == len(expected) and all(
+        e is None or e == s for e, s in zip(expected, tensor.shape, strict=True)
+    )
+    if not ok:
+        wanted = "(" + ", ".join("*" if e is None else str(e) for e in expected) + ")"
+        raise ValueError(f"{name}: expected shape {wanted}, got {tuple(tensor.shape)}")
+
+
+class JointGaussian:
+    """Base class and contract: a Gaussian over ``K`` 3-D points per hand, batch ``B``.
+
+    Args:
+        mean: ``(B, K, 3)``, the predicted joints (m).
+        num_samples: Monte Carlo samples per hand used by the sample MSE
+            (:func:`handuq.losses.sample_mse_mc`); carried from the head that built it.
+
+    Subclasses implement ``covariance``, ``variance``, ``log_prob``, ``_noise`` (zero-mean
+    reparameterised draws, flat) and ``to_torch``; ``joint_covariance`` and ``uncertainty``
+    are derived here and may be overridden where the structure gives them cheaper.
+    """
+
+    def __init__(self, mean: Tensor, num_samples: int = DEFAULT_NUM_SAMPLES) -> None:
+        if mean.dim() != 3 or mean.shape[-1] != JOINT_DIM:
+            raise ValueError(f"mean: expected shape (B, K, {JOINT_DIM}), got {tuple(mean.shape)}")
+        if num_samples < 1:
+            raise ValueError(f"num_samples: expected a positive integer, got {num_samples}")
+        self._mean = _promote(mean)
+        self.num_samples = int(num_samples)
+
+    # --- shape -------------------------------------------------------------------------
+    @property
+    def mean(self) -> Tensor:
+        """``(B, K, 3)`` mean joints."""
+        return self._mean
+
+    @property
+    def batch_size(self) -> int:
+        return self._mean.shape[0]
+
+    @property
+    def num_joints(self) -> int:
+        """``K``, the number of 3-D points."""
+        return self._mean.shape[1]
+
+    @property
+    def dim(self) -> int:
+        """``d = 3 K``, the event dimension."""
+        return self.num_joints * JOINT_DIM
+
+    @property
+    def device(self) -> torch.device:
+        return self._mean.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self._mean.dtype
+
+    @property
+    def flat_mean(self) -> Tensor:
+        """``(B, d)`` joint-major flattened mean."""
+        return self._mean.reshape(self.batch_size, self.dim)
+
+    # --- derived statistics ----------------------------------------------------------
+    @property
+    def covariance(self) -> Tensor:
+        """``(B, d, d)`` covariance (m^2)."""
+        raise NotImplementedError
+
+    @property
+    def variance(self) -> Tensor:
+        """``(B, d)`` marginal variances, the diagonal of ``covariance``."""
+        return torch.diagonal(self.covariance, dim1=-2, dim2=-1)
+
+    @functools.cached_property
+    @_full_precision
+    def joint_covariance(self) -> Tensor:
+        """``(B, K, 3, 3)``: the 3x3 diagonal block of ``covariance`` for each joint."""
+        b, k = self.batch_size, self.num_joints
+        blocks = self.covariance.reshape(b, k, JOINT_DIM, k, JOINT_DIM)
+        index = torch.arange(k, device=self.device)
+        return blocks[:, index, :, index, :].permute(1, 0, 2, 3)
+
+    @functools.cached_property
+    def uncertainty(self) -> Tensor:
+        """``(B, K)``: trace of each joint's 3x3 block (m^2), the per-joint uncertainty."""
+        return self.variance.reshape(self.batch_size, self.num_joints, JOINT_DIM).sum(-1)
+
+    # --- density and sampling -------------------------------------------------------
+    def log_prob(self, value: Tensor) -> Tensor:
+        """Exact Gaussian log density of ``value (B, K, 3)``; returns ``(B,)``."""
+        raise NotImplementedError
+
+    def _noise(self, eps: Tensor) -> Tensor:
+        """Map standard normal ``eps (S, B, d)`` to zero-mean draws ``(S, B, d)``."""
+        raise NotImplementedError
+
+    @_full_precision
+    def rsample(
+        self,
+        sample_shape: Sequence[int] = (),
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """Reparameterised draws ``(*sample_shape, B, K, 3)``: ``mean + A eps``, eps ~ N(0, I).
+
+        Gradients flow into every parameter; ``generator`` makes the draws reproducible.
+        """
+        shape = torch.Size(sample_shape)
+        count = math.prod(shape)
+        eps = torch.randn(
+            (count, self.batch_size, self.dim),
+            generator=generator,
+            device=self.device,
+            dtype=self.dtype,
+        )
+        draws = self.flat_mean + self._noise(eps)
+        return draws.reshape(*shape, self.batch_size, self.num_joints, JOINT_DIM)
+
+    def to_torch(self) -> torch.distributions.MultivariateNormal:
+        """The equivalent ``torch.distributions.MultivariateNormal`` over the flat ``(B, d)``."""
+        raise NotImplementedError
+
+    def _flat_residual(self, value: Tensor) -> Tensor:
+        """``(B, d)``: ``value - mean`` flattened, after checking ``value (B, K, 3)``."""
+        _check_shape("value", value, tuple(self._mean.shape))
+        return (value.to(self.dtype) - self._mean).reshape(self.batch_size, self.dim)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(batch_size={self.batch_size}, num_joints={self.num_joints},"
+            f" dtype={self.dtype}, num_samples={self.num_samples})"
+        )
+
+
+class DiagonalGaussian(JointGaussian):
+    """Independent coordinates: ``Sigma = diag(exp(log_var))`` (paper Eq. 1, Fig. 1b).
+
+    Args:
+        mean: ``(B, K, 3)`` (m).
+        log_var: ``(B, 3K)`` log-variances (log m^2), joint-major.
+        num_samples: see :class:`JointGaussian`.
+
+    Maths, with ``v = exp(l)`` and ``r = y - mu``::
+
+        log p(y) = -1/2 [ sum_i r_i^2 / v_i + sum_i l_i + d log(2 pi) ]
+        y = mu + sqrt(v) * eps
+    """
+
+    def __init__(
+        self, mean: Tensor, log_var: Tensor, num_samples: int = DEFAULT_NUM_SAMPLES
+    ) -> None:
+        super().__init__(mean, num_samples)
+        _check_shape("log_var", log_var, (self.batch_size, self.dim))
+        self.log_var = _promote(log_var).to(self.dtype)
+
+    @functools.cached_property
+    def variance(self) -> Tensor:
+        return self.log_var.exp()
+
+    @functools.cached_property
+    def covariance(self) -> Tensor:
+        return torch.diag_embed(self.variance)
+
+    @functools.cached_property
+    def joint_covariance(self) -> Tensor:
+        return torch.diag_embed(self.variance.reshape(self.batch_size, self.num_joints, 3))
+
+    @_full_precision
+    def log_prob(self, value: Tensor) -> Tensor:
+        r = self._flat_residual(value)
+        maha = (r.square() * torch.exp(-self.log_var)).sum(-1)
+        return -0.5 * (maha + self.log_var.sum(-1) + self.dim * _LOG_2PI)
+
+    def _noise(self, eps: Tensor) -> Tensor:
+        return eps * torch.exp(0.5 * self.log_var)
+
+    @_full_precision
+    def to_torch(self) -> torch.distributions.MultivariateNormal:
+        scale = torch.diag_embed(torch.exp(0.5 * self.log_var))
+        return torch.distributions.MultivariateNormal(self.flat_mean, scale_tril=scale)
+
+
+class FullGaussian(JointGaussian):
+    """Full covariance through its precision: ``Psi = Sigma^-1 = L L^T`` (paper Eq. 4).
+
+    The paper's Full baseline regresses the precision directly because inverting a
+    regressed covariance is unstable (Sec. 3.1).
+
+    Args:
+        mean: ``(B, K, 3)`` (m).
+        precision_tril: ``(B, d, d)`` lower-triangular ``L`` with a positive diagonal
+            (1/m). Only the lower triangle is read; positivity is the caller's contract
+            (:class:`handuq.heads.FullHead` builds the diagonal as ``exp(-a)``).
+        num_samples: see :class:`JointGaussian`.
+
+    Maths, with ``r = y - mu``::
+
+        log p(y) = -1/2 ||L^T r||^2 + sum_i log L_ii - d/2 log(2 pi)      O(d^2) per hand
+        Sigma    = L^-T L^-1                 (one triangular inverse per hand, O(d^3))
+        y        = mu + L^-T eps             (a triangular solve; Cov = L^-T L^-1)
+    """
+
+    def __init__(
+        self, mean: Tensor, precision_tril: Tensor, num_samples: int = DEFAULT_NUM_SAMPLES
+    ) -> None:
+        super().__init__(mean, num_samples)
+        _check_shape("precision_tril", precision_tril, (self.batch_size, self.dim, self.dim))
+        self.precision_tril = torch.tril(_promote(precision_tril).to(self.dtype))
+
+    @functools.cached_property
+    def precision(self) -> Tensor:
+        """``(B, d, d)`` precision ``L L^T`` (1/m^2), symmetrised against round-off."""
+        precision = self.precision_tril @ self.precision_tril.mT
+        return 0.5 * (precision + precision.mT)
+
+    @functools.cached_property
+    @_full_precision
+    def _inverse_tril(self) -> Tensor:
+        """``L^-1 (B, d, d)``, lower triangular."""
+        eye = torch.eye(self.dim, device=self.device, dtype=self.dtype)
+        return torch.linalg.solve_triangular(self.precision_tril, eye, upper=False)
+
+    @functools.cached_property
+    @_full_precision
+    def covariance(self) -> Tensor:
+        inv = self._inverse_tril
+        covariance = inv.mT @ inv
+        return 0.5 * (covariance + covariance.mT)
+
+    @functools.cached_property
+    @_full_precision
+    def variance(self) -> Tensor:
+        # diag(L^-T L^-1)_i = sum_k (L^-1)_{ki}^2: column norms of L^-1
+        return self._inverse_tril.square().sum(-2)
+
+    @_full_precision
+    def log_prob(self, value: Tensor) -> Tensor:
+        r = self._flat_residual(value)
+        z = (r.unsqueeze(-2) @ self.precision_tril).squeeze(-2)  # r^T L = (L^T r)^T
+        log_det_l = torch.diagonal(self.precision_tril, dim1=-2, dim2=-1).log().sum(-1)
+        return -0.5 * z.square().sum(-1) + log_det_l - 0.5 * self.dim * _LOG_2PI
+
+    def _noise(self, eps: Tensor) -> Tensor:
+        # solve L^T x = eps for every draw: x = L^-T eps
+        upper = self.precision_tril.mT.expand(eps.shape[0], -1, -1, -1)
+        return torch.linalg.solve_triangular(upper, eps.unsqueeze(-1), upper=True).squeeze(-1)
+
+    @_full_precision
+    def to_torch(self) -> torch.distributions.MultivariateNormal:
+        return torch.distributions.MultivariateNormal(
+            self.flat_mean, precision_matrix=self.precision
+        )
+
+
+class SharedLinearGaussian(JointGaussian):
+    """The paper's method: ``y = mu + W z``, ``z ~ N(0, diag(exp(l)))`` (Sec. 3.2, Eq. 5).
+
+    Hence ``Sigma = W diag(v) W^T`` with ``v = exp(l)`` per hand and one ``W`` shared by
+    the whole batch. ``weight=None`` is the ablation without the linear layer (``W = I``,
+    identical to :class:`DiagonalGaussian`).
+
+    Args:
+        mean: ``(B, K, 3)`` (m).
+        log_var: ``(B, d)`` log-variances of the latent ``z`` (log m^2).
+        weight: ``(d, d)`` shared ``W`` (the paper release's ``out_layer_keypoints_3d.weight``,
+            applied as ``W z``), or ``None``.
+        num_samples: see :class:`JointGaussian`.
+
+    Maths (``r = y - mu``, ``u = W^-1 r``)::
+
+        Sigma_ii           = sum_k W_ik^2 v_k                      O(d^2) per hand
+        joint block j      = W_j diag(v) W_j^T,  W_j = rows 3j..3j+2 of W
+        log det Sigma      = 2 log|det W| + sum_k l_k
+        r^T Sigma^-1 r     = sum_k u_k^2 / v_k
+        y                  = mu + W (sqrt(v) * eps)                O(d^2) per draw
+
+    ``W`` is factorised once per batch (LU, O(d^3)); each hand then costs one O(d^2) solve.
+
+    Singular ``W``: if ``W`` is singular, or numerically so in the working dtype (smallest
+    singular value at most ``d * eps * largest``), ``Sigma`` is rank deficient and has no
+    density with respect to Lebesgue measure on R^d. ``log_prob`` then returns ``-inf`` for
+    every hand (almost every ``y`` lies off the support) instead of a meaningless finite
+    number or NaN; ``covariance``, ``uncertainty`` and ``rsample`` stay exact and finite.
+    """
+
+    def __init__(
+        self,
+        mean: Tensor,
+        log_var: Tensor,
+        weight: Tensor | None,
+        num_samples: int = DEFAULT_NUM_SAMPLES,
+    ) -> None:
+        super().__init__(mean, num_samples)
+        _check_shape("log_var", log_var, (self.batch_size, self.dim))
+        self.log_var = _promote(log_var).to(self.dtype)
+        if weight is not None:
+            _check_shape("weight", weight, (self.dim, self.dim))
+            weight = _promote(weight).to(self.dtype)
+        self.weight = weight
+
+    @functools.cached_property
+    def latent_variance(self) -> Tensor:
+        """``(B, d)``: ``v = exp(log_var)``, the variance of ``z`` before ``W``."""
+        return self.log_var.exp()
+
+    @functools.cached_property
+    @_full_precision
+    def covariance(self) -> Tensor:
+        v = self.latent_variance
+        if self.weight is None:
+            return torch.diag_embed(v)
+        w = self.weight
+        covariance = (w * v.unsqueeze(-2)) @ w.mT  # W diag(v) W^T
+        return 0.5 * (covariance + covariance.mT)
+
+    @functools.cached_property
+    @_full_precision
+    def variance(self) -> Tensor:
+        if self.weight is None:
+            return self.latent_variance
+        return self.latent_variance @ self.weight.square().mT
+
+    @functools.cached_property
+    @_full_precision
+    def joint_covariance(self) -> Tensor:
+        v = self.latent_variance
+        if self.weight is None:
+            return torch.diag_embed(v.reshape(self.batch_size, self.num_joints, JOINT_DIM))
+        w = self.weight.reshape(self.num_joints, JOINT_DIM, self.dim)
+        return torch.einsum("kad,bd,kcd->bkac", w, v, w)
+
+    @functools.cached_property
+    @_full_precision
+    def _weight_lu(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """LU of ``W`` once per batch: ``(lu, pivots, log|det W|, is_singular)``."""
+        w = self.weight
+        lu, pivots = torch.linalg.lu_factor(w)
+        log_abs_det = torch.diagonal(lu).abs().log().sum()
+        singular_values = torch.linalg.svdvals(w)
+        tol = self.dim * torch.finfo(w.dtype).eps * singular_values[0]
+        is_singular = ~(singular_values[-1] > tol)  # also catches NaN
+        return lu, pivots, log_abs_det, is_singular
+
+    @_full_precision
+    def log_prob(self, value: Tensor) -> Tensor:
+        r = self._flat_residual(value)
+        const = self.dim * _LOG_2PI
+        if self.weight is None:
+            maha = (r.square() * torch.exp(-self.log_var)).sum(-1)
+            return -0.5 * (maha + self.log_var.sum(-1) + const)
+        lu, pivots, log_abs_det, is_singular = self._weight_lu
+        u = torch.linalg.lu_solve(lu, pivots, r.mT).mT  # (B, d): W^-1 r for every hand
+        maha = (u.square() * torch.exp(-self.log_var)).sum(-1)
+        result = -0.5 * (maha + 2.0 * log_abs_det + self.log_var.sum(-1) + const)
+        return torch.where(is_singular, torch.full_like(result, -math.inf), result)
+
+    def _noise(self, eps: Tensor) -> Tensor:
+        z = eps * torch.exp(0.5 * self.log_var)
+        return z if self.weight is None else z @ self.weight.mT
+
+    @_full_precision
+    def to_torch(self) -> torch.distributions.MultivariateNormal:
+        return torch.distributions.MultivariateNormal(
+            self.flat_mean, covariance_matrix=self.covariance
+        )

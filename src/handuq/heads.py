@@ -1,0 +1,259 @@
+"""Uncertainty heads: linear readouts from features to a :class:`JointGaussian`.
+
+One base class, :class:`UncertaintyHead`, and one subclass per parameterisation, in the
+registry :data:`HEAD_KINDS` / :func:`make_head`. A head is called as
+``head(features (B, F), mean (B, K, 3) | None) -> (mean (B, K, 3), JointGaussian | None)``.
+With ``regress_mean=True`` the head also regresses the mean (``mean_readout``, the layout the
+paper's Table 1 counts); with ``regress_mean=False`` the pose model supplies it (HaMeR does,
+through MANO) and the head adds only the uncertainty.
+
+Readouts are named after the paper's public release so its checkpoints map one to one
+(``uncertainty_head.*`` in the release):
+
+==================  =========================  ==========================================
+kind                handuq readout             release key
+==================  =========================  ==========================================
+diagonal            ``log_var``  (F -> d)      ``dec3dkeypoint.0``
+full                ``precision_diag`` (F->d)  ``dec3dkeypoint_diag``
+full                ``precision_offdiag``      ``dec3dkeypoint_cov`` (F -> d(d-1)/2 = 1953)
+ours                ``log_var``  (F -> d)      ``dec3dkeypoint``
+ours                ``weight`` (d, d)          ``out_layer_keypoints_3d.weight`` (no bias)
+ours_wo_linear      ``log_var``  (F -> d)      ``dec3dkeypoint``
+==================  =========================  ==========================================
+
+Full head, as in the release: the precision Cholesky factor ``L`` has diagonal
+``L_ii = exp(-a_i)`` with ``a = precision_diag(features)`` (so ``a_i`` is a log standard
+deviation and ``log det Sigma = 2 sum a``) and strictly-lower entries
+``precision_offdiag(features)`` in row-major order (``torch.tril_indices(d, d, -1)``, the same
+order as numpy's ``tril_indices(63, -1)`` that the release uses).
+
+Ours, as in the release: ``W`` is initialised like ``nn.Linear(d, d, bias=False)`` (uniform in
+``+-1/sqrt(d)``, so at initialisation ``Sigma_ii ~ v/3``) and applied to the latent draws as
+``W z``. All linear readouts keep PyTorch's default initialisation, as the release does.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Iterable
+
+import torch
+from torch import Tensor, nn
+
+from handuq.distributions import (
+    DEFAULT_NUM_SAMPLES,
+    DiagonalGaussian,
+    FullGaussian,
+    JointGaussian,
+    SharedLinearGaussian,
+)
+from handuq.topology import JOINT_DIM, OUT_DIM
+
+__all__ = [
+    "HEAD_KINDS",
+    "UncertaintyHead",
+    "DeterministicHead",
+    "DiagonalHead",
+    "FullHead",
+    "SharedLinearHead",
+    "make_head",
+    "trainable_parameters",
+    "parameter_count",
+]
+
+HEAD_KINDS: tuple[str, ...] = ("deterministic", "diagonal", "full", "ours", "ours_wo_linear")
+
+
+class UncertaintyHead(nn.Module):
+    """Base head: checks inputs, supplies or regresses the mean, builds the distribution.
+
+    Args:
+        in_features: ``F``, the feature size.
+        num_samples: Monte Carlo samples per hand carried by the returned distribution.
+        regress_mean: regress the mean with ``mean_readout`` (``F -> d``); otherwise the
+            caller passes ``mean`` to ``forward``.
+        out_dim: ``d = 3 K`` (63 joints by default; 2334 for the 778 MANO vertices).
+    """
+
+    kind: str = ""
+
+    def __init__(
+        self,
+        in_features: int,
+        num_samples: int = DEFAULT_NUM_SAMPLES,
+        regress_mean: bool = True,
+        out_dim: int = OUT_DIM,
+    ) -> None:
+        super().__init__()
+        if in_features < 1:
+            raise ValueError(f"in_features: expected a positive integer, got {in_features}")
+        if out_dim < JOINT_DIM or out_dim % JOINT_DIM:
+            raise ValueError(f"out_dim: expected a positive multiple of 3, got {out_dim}")
+        if num_samples < 1:
+            raise ValueError(f"num_samples: expected a positive integer, got {num_samples}")
+        self.in_features = in_features
+        self.out_dim = out_dim
+        self.num_samples = num_samples
+        self.regress_mean = regress_mean
+        self.mean_readout = nn.Linear(in_features, out_dim) if regress_mean else None
+
+    @property
+    def num_joints(self) -> int:
+        return self.out_dim // JOINT_DIM
+
+    def forward(
+        self, features: Tensor, mean: Tensor | None = None
+    ) -> tuple[Tensor, JointGaussian | None]:
+        """``features (B, F)``, ``mean (B, K, 3) | None`` -> ``(mean (B, K, 3), distribution)``."""
+        if features.dim() != 2 or features.shape[1] != self.in_features:
+            raise ValueError(
+                f"features: expected shape (B, {self.in_features}), got {tuple(features.shape)}"
+            )
+        batch = features.shape[0]
+        if self.mean_readout is not None:
+            if mean is not None:
+                raise ValueError("mean: this head regresses the mean (regress_mean=True)")
+            mean = self.mean_readout(features).reshape(batch, self.num_joints, JOINT_DIM)
+        elif mean is None:
+            raise ValueError("mean: required when regress_mean=False")
+        elif tuple(mean.shape) != (batch, self.num_joints, JOINT_DIM):
+            raise ValueError(
+                f"mean: expected shape ({batch}, {self.num_joints}, {JOINT_DIM}),"
+                f" got {tuple(mean.shape)}"
+            )
+        return mean, self.distribution(features, mean)
+
+    def distribution(self, features: Tensor, mean: Tensor) -> JointGaussian | None:
+        """The predicted distribution for ``features (B, F)`` around ``mean (B, K, 3)``."""
+        raise NotImplementedError
+
+    def extra_repr(self) -> str:
+        return (
+            f"kind={self.kind!r}, in_features={self.in_features}, out_dim={self.out_dim},"
+            f" num_samples={self.num_samples}, regress_mean={self.regress_mean}"
+        )
+
+
+class DeterministicHead(UncertaintyHead):
+    """No uncertainty: returns ``(mean, None)`` (Table 1's ``d_f d_o`` row)."""
+
+    kind = "deterministic"
+
+    def distribution(self, features: Tensor, mean: Tensor) -> None:
+        return None
+
+
+class DiagonalHead(UncertaintyHead):
+    """Independent coordinates: ``log_var = Linear(F, d)`` -> :class:`DiagonalGaussian`."""
+
+    kind = "diagonal"
+
+    def __init__(self, in_features: int, **kwargs) -> None:
+        super().__init__(in_features, **kwargs)
+        self.log_var = nn.Linear(in_features, self.out_dim)
+
+    def distribution(self, features: Tensor, mean: Tensor) -> DiagonalGaussian:
+        return DiagonalGaussian(mean, self.log_var(features), num_samples=self.num_samples)
+
+
+class FullHead(UncertaintyHead):
+    """Full precision Cholesky factor (release layout, see the module docstring).
+
+    ``precision_diag = Linear(F, d)`` gives ``L_ii = exp(-a_i)``; ``precision_offdiag =
+    Linear(F, d(d-1)/2)`` fills the strictly-lower triangle row by row.
+    """
+
+    kind = "full"
+
+    def __init__(self, in_features: int, **kwargs) -> None:
+        super().__init__(in_features, **kwargs)
+        d = self.out_dim
+        self.precision_diag = nn.Linear(in_features, d)
+        self.precision_offdiag = nn.Linear(in_features, d * (d - 1) // 2)
+        rows, cols = torch.tril_indices(d, d, offset=-1)
+        self.register_buffer("_tril_rows", rows, persistent=False)
+        self.register_buffer("_tril_cols", cols, persistent=False)
+
+    def precision_tril(self, features: Tensor) -> Tensor:
+        """``(B, d, d)`` lower-triangular ``L`` with ``precision = L L^T``."""
+        log_std = self.precision_diag(features)
+        offdiag = self.precision_offdiag(features)
+        d = self.out_dim
+        tril = offdiag.new_zeros(features.shape[0], d, d)
+        tril[:, self._tril_rows, self._tril_cols] = offdiag
+        return tril + torch.diag_embed(torch.exp(-log_std.to(offdiag.dtype)))
+
+    def distribution(self, features: Tensor, mean: Tensor) -> FullGaussian:
+        return FullGaussian(mean, self.precision_tril(features), num_samples=self.num_samples)
+
+
+class SharedLinearHead(UncertaintyHead):
+    """The paper's method: ``log_var = Linear(F, d)`` and one shared ``weight`` ``W (d, d)``.
+
+    Args:
+        use_linear: ``False`` is the ablation without the linear layer (``ours_wo_linear``,
+            ``W = I``, no ``weight`` parameter).
+        Other arguments as :class:`UncertaintyHead`.
+    """
+
+    kind = "ours"
+
+    def __init__(self, in_features: int, use_linear: bool = True, **kwargs) -> None:
+        super().__init__(in_features, **kwargs)
+        self.log_var = nn.Linear(in_features, self.out_dim)
+        if use_linear:
+            bound = 1.0 / math.sqrt(self.out_dim)  # nn.Linear's default init, as the release
+            self.weight = nn.Parameter(torch.empty(self.out_dim, self.out_dim))
+            nn.init.uniform_(self.weight, -bound, bound)
+        else:
+            self.register_parameter("weight", None)
+            self.kind = "ours_wo_linear"
+
+    def distribution(self, features: Tensor, mean: Tensor) -> SharedLinearGaussian:
+        return SharedLinearGaussian(
+            mean, self.log_var(features), self.weight, num_samples=self.num_samples
+        )
+
+
+_REGISTRY: dict[str, Callable[..., UncertaintyHead]] = {
+    "deterministic": DeterministicHead,
+    "diagonal": DiagonalHead,
+    "full": FullHead,
+    "ours": functools.partial(SharedLinearHead, use_linear=True),
+    "ours_wo_linear": functools.partial(SharedLinearHead, use_linear=False),
+}
+
+
+def make_head(
+    kind: str,
+    in_features: int,
+    num_samples: int = DEFAULT_NUM_SAMPLES,
+    regress_mean: bool = True,
+    out_dim: int = OUT_DIM,
+) -> UncertaintyHead:
+    """Build the head registered as ``kind`` (one of :data:`HEAD_KINDS`).
+
+    Raises:
+        ValueError: unknown ``kind``; the message lists the valid ones.
+    """
+    if kind not in _REGISTRY:
+        raise ValueError(f"unknown head kind {kind!r}; valid kinds: {', '.join(HEAD_KINDS)}")
+    return _REGISTRY[kind](
+        in_features, num_samples=num_samples, regress_mean=regress_mean, out_dim=out_dim
+    )
+
+
+def trainable_parameters(module: nn.Module) -> list[nn.Parameter]:
+    """Every parameter of ``module`` that requires a gradient, for building the optimiser.
+
+    Build the optimiser from the whole model (backbone, pose head *and* uncertainty head):
+    the paper's public release builds it from the backbone and pose head only, so its
+    uncertainty readouts and ``W`` never train.
+    """
+    return [p for p in module.parameters() if p.requires_grad]
+
+
+def parameter_count(parameters: Iterable[nn.Parameter]) -> int:
+    """Total number of scalars in ``parameters``."""
+    return sum(p.numel() for p in parameters)

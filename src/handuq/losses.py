@@ -1,0 +1,265 @@
+"""The paper's uncertainty losses (Sec. 3), as functions and one :class:`UncertaintyLoss` module.
+
+Convention:
+    ``target (B, K, 3)`` joints (m), ``joint_mask (B, K)`` per-joint confidence in [0, 1]
+    (HaMeR's 3-D keypoint confidence; ``None`` means all ones). Every function returns a
+    per-hand ``(B,)`` tensor, summed over joints and coordinates; :class:`UncertaintyLoss`
+    sums it over the batch, as HaMeR and the paper's release do (``loss.sum()``).
+
+Terms (``r = y - mu``, ``v = exp(l)``):
+
+- :func:`diagonal_nll`, paper Eq. 2: ``sum_i m_j(i) [r_i^2 / (2 v_i) + l_i / 2]`` (the
+  constant ``log 2 pi / 2`` is dropped). The release adds 1e-6 to ``v``; we use
+  ``exp(-l)`` exactly, which is finite for any finite ``l``.
+- :func:`full_nll`, paper Eq. 4 from the precision Cholesky ``L``:
+  ``1/2 ||L^T r||^2 - sum_i log L_ii``. A joint mask cannot be applied per joint to a
+  correlated density; as in the release, a hand counts (weight ``min_j m_j``) only when all
+  its joints are annotated. The release's Full loss is twice Eq. 4 (``2 sum a + ||L^T r||^2``);
+  we follow the paper, i.e. the release's lambda corresponds to ``2 lambda`` here.
+- :func:`sample_mse_mc`, paper Eq. 6 by Monte Carlo:
+  ``1/N sum_n sum_j m_j ||y_j - (mu + W z_n)_j||^2`` with ``N`` reparameterised draws.
+- :func:`sample_mse_closed_form`, its expectation: ``sum_j m_j (||r_j||^2 + tr Sigma_jj)``,
+  since ``E||r - W z||^2 = ||r||^2 + tr(W diag(v) W^T)``. Same value and same gradient in
+  expectation, without sampling noise; equal to ``||r||^2 + tr(Sigma)`` without masks.
+- :func:`exact_nll`: ``-log p(y)`` of the full distribution (for ours,
+  ``N(mu, W diag(v) W^T)``), an option beyond the paper; masked like :func:`full_nll`.
+
+Which NLL the paper uses ("paper"): Diagonal Eq. 2; Full Eq. 4; ours and its ablation Eq. 2
+on ``(mu, l)``, i.e. on the latent variances before ``W`` (the release's ``HAMER_OURS`` feeds
+``keypoint_3d_log_var`` to its diagonal NLL), so ``W`` is trained by the sample MSE alone.
+The sample MSE applies to :class:`~handuq.distributions.SharedLinearGaussian` only (ours and
+ours_wo_linear); for the other kinds ``mse`` is zero.
+
+What the MSE term does to ``W`` (and to ``v``): ``z`` is zero-mean and drawn independently
+of the data, so ``E||r - W z||^2 = ||r||^2 + tr(W D W^T)`` with ``D = diag(v)``: the only
+data-dependent part, ``||r||^2``, trains the mean, not ``W``. The rest has gradients
+``d/dW tr(W D W^T) = 2 W D`` and ``d/dv_k = ||W_:k||^2``, both positive-definite pulls toward
+zero: in expectation the sample MSE is a pure shrinkage of ``W`` (and a small downward push on
+``v``, which the NLL on ``l`` holds near the squared error). Nothing in the paper's expected
+objective fits ``W`` to the error correlations; with Adam, whose step size does not scale with
+the gradient's magnitude, ``W`` decays toward zero at roughly the learning rate per step, and
+``Sigma = W D W^T`` shrinks with it. Consequence: the absolute scale of the paper's predicted
+covariance is not calibrated and tends to fall with training time (over-confidence); only
+scale-invariant uses (ranking joints or hands by uncertainty: sparsification, AUSE, Pearson)
+are meaningful unless the covariance is recalibrated. The evaluation issue measures
+calibration. ``nll="exact"`` fits ``Sigma`` itself, with ``log det Sigma`` as the
+counter-force, and does not shrink.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from handuq.distributions import (
+    DiagonalGaussian,
+    FullGaussian,
+    JointGaussian,
+    SharedLinearGaussian,
+)
+from handuq.topology import JOINT_DIM
+
+__all__ = [
+    "diagonal_nll",
+    "full_nll",
+    "exact_nll",
+    "sample_mse_mc",
+    "sample_mse_closed_form",
+    "paper_nll",
+    "UncertaintyLoss",
+    "LAMBDA_NLL",
+    "LAMBDA_MSE",
+]
+
+LAMBDA_NLL = 5e-4  # paper Sec. 4.1
+LAMBDA_MSE = 5e-4
+
+
+def _check_target(target: Tensor, mean: Tensor, joint_mask: Tensor | None) -> Tensor:
+    """Check ``target`` against ``mean (B, K, 3)``; return the mask ``(B, K)`` (ones if None)."""
+    if tuple(target.shape) != tuple(mean.shape):
+        raise ValueError(f"target: expected shape {tuple(mean.shape)}, got {tuple(target.shape)}")
+    if joint_mask is None:
+        return torch.ones(mean.shape[:2], device=mean.device, dtype=mean.dtype)
+    if tuple(joint_mask.shape) != tuple(mean.shape[:2]):
+        raise ValueError(
+            f"joint_mask: expected shape {tuple(mean.shape[:2])}, got {tuple(joint_mask.shape)}"
+        )
+    return joint_mask.to(device=mean.device, dtype=mean.dtype)
+
+
+def _hand_weight(mask: Tensor) -> Tensor:
+    """``(B,)``: a correlated term counts a hand only if all joints are annotated (min)."""
+    return mask.min(dim=-1).values
+
+
+def diagonal_nll(
+    mean: Tensor, log_var: Tensor, target: Tensor, joint_mask: Tensor | None = None
+) -> Tensor:
+    """Paper Eq. 2 per hand ``(B,)``: ``sum m [(y - mu)^2 / (2 exp(l)) + l / 2]``.
+
+    Args:
+        mean: ``(B, K, 3)`` (m). log_var: ``(B, 3K)`` (log m^2). target: ``(B, K, 3)``.
+        joint_mask: ``(B, K)`` per-joint confidence or ``None``.
+    """
+    mask = _check_target(target, mean, joint_mask)
+    b, k = mask.shape
+    if tuple(log_var.shape) != (b, k * JOINT_DIM):
+        raise ValueError(
+            f"log_var: expected shape ({b}, {k * JOINT_DIM}), got {tuple(log_var.shape)}"
+        )
+    log_var = log_var.reshape(b, k, JOINT_DIM).to(mean.dtype)
+    per_coord = 0.5 * ((target - mean).square() * torch.exp(-log_var) + log_var)
+    return (mask.unsqueeze(-1) * per_coord).sum(dim=(1, 2))
+
+
+def full_nll(
+    mean: Tensor, precision_tril: Tensor, target: Tensor, joint_mask: Tensor | None = None
+) -> Tensor:
+    """Paper Eq. 4 per hand ``(B,)``: ``1/2 ||L^T (y - mu)||^2 - sum_i log L_ii``.
+
+    Args:
+        mean: ``(B, K, 3)``. precision_tril: ``(B, 3K, 3K)`` lower-triangular ``L``,
+            precision ``L L^T``. target: ``(B, K, 3)``. joint_mask: ``(B, K)`` or ``None``;
+            a hand counts with weight ``min_j m_j``.
+    """
+    mask = _check_target(target, mean, joint_mask)
+    b, k = mask.shape
+    d = k * JOINT_DIM
+    if tuple(precision_tril.shape) != (b, d, d):
+        raise ValueError(
+            f"precision_tril: expected shape ({b}, {d}, {d}), got {tuple(precision_tril.shape)}"
+        )
+    tril = torch.tril(precision_tril.to(mean.dtype))
+    r = (target - mean).reshape(b, 1, d)
+    z = (r @ tril).squeeze(1)
+    log_det = torch.diagonal(tril, dim1=-2, dim2=-1).log().sum(-1)
+    return _hand_weight(mask) * (0.5 * z.square().sum(-1) - log_det)
+
+
+def exact_nll(
+    distribution: JointGaussian, target: Tensor, joint_mask: Tensor | None = None
+) -> Tensor:
+    """``-log p(target)`` per hand ``(B,)`` under the full distribution (beyond the paper).
+
+    Includes the ``d/2 log 2 pi`` constant; a hand counts with weight ``min_j m_j``.
+    """
+    mask = _check_target(target, distribution.mean, joint_mask)
+    return -_hand_weight(mask) * distribution.log_prob(target)
+
+
+def sample_mse_mc(
+    distribution: JointGaussian,
+    target: Tensor,
+    joint_mask: Tensor | None = None,
+    num_samples: int | None = None,
+    generator: torch.Generator | None = None,
+) -> Tensor:
+    """Paper Eq. 6 by Monte Carlo, per hand ``(B,)``.
+
+    ``1/N sum_n sum_j m_j ||y_j - s_nj||^2`` with ``s_n = distribution.rsample()``,
+    ``N = num_samples`` (default: the distribution's ``num_samples``, the head's N).
+    """
+    mask = _check_target(target, distribution.mean, joint_mask)
+    n = distribution.num_samples if num_samples is None else num_samples
+    draws = distribution.rsample((n,), generator=generator)  # (N, B, K, 3)
+    squared = (draws - target.to(draws.dtype)).square().sum(-1).mean(0)  # (B, K)
+    return (mask * squared).sum(-1)
+
+
+def sample_mse_closed_form(
+    distribution: JointGaussian, target: Tensor, joint_mask: Tensor | None = None
+) -> Tensor:
+    """The expectation of :func:`sample_mse_mc`, per hand ``(B,)``.
+
+    ``sum_j m_j (||y_j - mu_j||^2 + tr Sigma_jj)``; for ours ``tr Sigma_jj`` is the
+    ``j``-th block of ``tr(W diag(v) W^T)``.
+    """
+    mask = _check_target(target, distribution.mean, joint_mask)
+    squared = (target.to(distribution.dtype) - distribution.mean).square().sum(-1)
+    return (mask * (squared + distribution.uncertainty)).sum(-1)
+
+
+def paper_nll(
+    distribution: JointGaussian, target: Tensor, joint_mask: Tensor | None = None
+) -> Tensor:
+    """The NLL the paper trains each parameterisation with, per hand ``(B,)``.
+
+    Diagonal and ours (with its ablation): Eq. 2 on ``(mean, log_var)``; Full: Eq. 4.
+    """
+    if isinstance(distribution, (DiagonalGaussian, SharedLinearGaussian)):
+        return diagonal_nll(distribution.mean, distribution.log_var, target, joint_mask)
+    if isinstance(distribution, FullGaussian):
+        return full_nll(distribution.mean, distribution.precision_tril, target, joint_mask)
+    raise TypeError(f"no paper NLL for {type(distribution).__name__}; use nll='exact'")
+
+
+class UncertaintyLoss(nn.Module):
+    """``lambda_nll L_NLL + lambda_mse L_MSE``, the uncertainty part of the paper's Eq. 7.
+
+    ``L_DETER`` (HaMeR's keypoint and MANO losses) belongs to the training module.
+
+    Args:
+        lambda_nll, lambda_mse: the paper's weights (5e-4 each).
+        mse: ``"mc"`` (paper, N draws from the distribution, N = its ``num_samples``) or
+            ``"closed_form"`` (same expectation and expected gradient, no sampling).
+        nll: ``"paper"`` (see :func:`paper_nll`) or ``"exact"`` (:func:`exact_nll`).
+
+    Called as ``loss(distribution, target_joints_m (B, K, 3), joint_mask (B, K) | None,
+    generator=None)``; returns scalar ``nll``, ``mse`` and ``loss`` (weighted sum), each
+    summed over the batch. ``distribution=None`` (deterministic head) gives zeros. The MSE
+    applies to :class:`SharedLinearGaussian` only (ours, ours_wo_linear); zero otherwise.
+    """
+
+    def __init__(
+        self,
+        lambda_nll: float = LAMBDA_NLL,
+        lambda_mse: float = LAMBDA_MSE,
+        mse: Literal["mc", "closed_form"] = "mc",
+        nll: Literal["paper", "exact"] = "paper",
+    ) -> None:
+        super().__init__()
+        if mse not in ("mc", "closed_form"):
+            raise ValueError(f"mse: expected 'mc' or 'closed_form', got {mse!r}")
+        if nll not in ("paper", "exact"):
+            raise ValueError(f"nll: expected 'paper' or 'exact', got {nll!r}")
+        if not (math.isfinite(lambda_nll) and math.isfinite(lambda_mse)):
+            raise ValueError("lambda_nll, lambda_mse: expected finite weights")
+        self.lambda_nll = lambda_nll
+        self.lambda_mse = lambda_mse
+        self.mse = mse
+        self.nll = nll
+
+    def forward(
+        self,
+        distribution: JointGaussian | None,
+        target_joints_m: Tensor,
+        joint_mask: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Tensor]:
+        if distribution is None:
+            zero = target_joints_m.new_zeros(())
+            return {"nll": zero, "mse": zero, "loss": zero}
+        with torch.autocast(device_type=distribution.device.type, enabled=False):
+            target = target_joints_m.to(distribution.dtype)
+            if self.nll == "paper":
+                nll = paper_nll(distribution, target, joint_mask).sum()
+            else:
+                nll = exact_nll(distribution, target, joint_mask).sum()
+            if not isinstance(distribution, SharedLinearGaussian):
+                mse = nll.new_zeros(())
+            elif self.mse == "mc":
+                mse = sample_mse_mc(distribution, target, joint_mask, generator=generator).sum()
+            else:
+                mse = sample_mse_closed_form(distribution, target, joint_mask).sum()
+            loss = self.lambda_nll * nll + self.lambda_mse * mse
+        return {"nll": nll, "mse": mse, "loss": loss}
+
+    def extra_repr(self) -> str:
+        return (
+            f"lambda_nll={self.lambda_nll}, lambda_mse={self.lambda_mse},"
+            f" mse={self.mse!r}, nll={self.nll!r}"
+        )
