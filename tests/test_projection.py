@@ -167,7 +167,7 @@ def test_ellipse_coverage_of_samples():
 def test_default_intrinsics_hand_computed():
     K = default_intrinsics(torch.tensor([640.0, 480.0]))
     focal = HAMER_FOCAL_PX / HAMER_IMAGE_SIZE_PX * 640
-    expected = torch.tensor([[focal, 0, 320.0], [0, focal, 240.0], [0, 0, 1.0]])
+    expected = torch.tensor([[focal, 0, 319.5], [0, focal, 239.5], [0, 0, 1.0]])
     torch.testing.assert_close(K, expected)
 
 
@@ -187,7 +187,9 @@ def _hamer_cam_crop_to_full(cam_bbox, box_center, box_size, img_size, focal_leng
 def test_cam_crop_to_full_matches_hamer_for_its_camera():
     rng = np.random.default_rng(7)
     image_size = np.array([640.0, 480.0])
-    K = default_intrinsics(torch.from_numpy(image_size))
+    focal = HAMER_FOCAL_PX / HAMER_IMAGE_SIZE_PX * image_size.max()
+    # HaMeR's demo camera: principal point at (w / 2, h / 2).
+    K = torch.tensor([[focal, 0, 320.0], [0, focal, 240.0], [0, 0, 1]], dtype=torch.float64)
     for _ in range(10):
         cam = np.array([rng.uniform(0.5, 1.5), *rng.uniform(-0.05, 0.05, 2)])
         center = rng.uniform(50, 400, 2)
@@ -224,7 +226,7 @@ def test_whole_image_crop_projects_exactly_like_the_crop_camera():
     focal_crop = HAMER_FOCAL_PX / HAMER_IMAGE_SIZE_PX
     image_size = np.array([300.0, 200.0])
     K = default_intrinsics(torch.from_numpy(image_size)).numpy()
-    center, size = image_size / 2, image_size.max()
+    center, size = (image_size - 1) / 2, image_size.max()
     cam = np.array([1.1, 0.01, 0.02])
     t_crop = np.array([cam[1], cam[2], 2 * focal_crop / cam[0]])
     t_full = cam_crop_to_full(

@@ -2,8 +2,10 @@
 
 Convention:
     Camera frame: OpenCV (x right, y down, z forward), metres. Pixels: x right, y down, the
-    image's top-left corner at (0, 0) and pixel ``(i, j)`` covering ``[j, j+1) x [i, i+1)``.
-    ``K (*, 3, 3)`` maps camera coordinates to homogeneous pixels, ``pi(X) = (K X)[:2] / (K X)[2]``.
+    centre of pixel ``(row, col)`` at ``(x, y) = (col, row)`` (``cv2.warpAffine``'s convention,
+    as in :mod:`handuq.data`), so a ``W x H`` image spans ``[-0.5, W - 0.5] x [-0.5, H - 0.5]``
+    and its centre is ``((W - 1) / 2, (H - 1) / 2)``. ``K (*, 3, 3)`` maps camera coordinates
+    to homogeneous pixels, ``pi(X) = (K X)[:2] / (K X)[2]``.
 
 The projection of a Gaussian ``N(mu, Sigma_3d)`` is linearised at its mean (first-order, the
 "delta method"): with ``J = d pi / d X (mu)`` (2 x 3), the 2-D Gaussian is
@@ -152,13 +154,18 @@ def default_intrinsics(
 ) -> Tensor:
     """HaMeR's camera for an image of unknown intrinsics: scaled focal, principal point centred.
 
+    The principal point is the image centre ``((W - 1) / 2, (H - 1) / 2)`` in the pixel
+    convention above; HaMeR's demo uses ``(W / 2, H / 2)``, half a pixel away. The exact centre
+    keeps a mirrored image's prediction the exact mirror of the original's.
+
     Args:
         image_size_px: ``(*, 2)`` image ``(width, height)``.
         focal_px, crop_size_px: the model's focal length for its crop size; the full image's
             focal is ``focal_px / crop_size_px * max(width, height)``.
 
     Returns:
-        ``(*, 3, 3)`` intrinsics with ``fx = fy`` that scaled focal and ``(cx, cy) = (w/2, h/2)``.
+        ``(*, 3, 3)`` intrinsics with ``fx = fy`` that scaled focal and the centred principal
+        point.
     """
     if image_size_px.shape[-1] != 2:
         raise ValueError(f"image_size_px must have shape (*, 2), got {tuple(image_size_px.shape)}")
@@ -166,8 +173,8 @@ def default_intrinsics(
     K = torch.zeros((*image_size_px.shape[:-1], 3, 3), dtype=focal.dtype, device=focal.device)
     K[..., 0, 0] = focal
     K[..., 1, 1] = focal
-    K[..., 0, 2] = 0.5 * image_size_px[..., 0]
-    K[..., 1, 2] = 0.5 * image_size_px[..., 1]
+    K[..., 0, 2] = 0.5 * (image_size_px[..., 0] - 1.0)
+    K[..., 1, 2] = 0.5 * (image_size_px[..., 1] - 1.0)
     K[..., 2, 2] = 1.0
     return K
 
