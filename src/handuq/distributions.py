@@ -406,7 +406,7 @@ class SharedLinearGaussian(JointGaussian):
     def _weight_lu(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """LU of ``W`` once per batch: ``(lu, pivots, log|det W|, is_singular)``."""
         w = self.weight
-        lu, pivots = torch.linalg.lu_factor(w)
+        lu, pivots, _ = torch.linalg.lu_factor_ex(w)
         log_abs_det = torch.diagonal(lu).abs().log().sum()
         singular_values = torch.linalg.svdvals(w)
         tol = self.dim * torch.finfo(w.dtype).eps * singular_values[0]

@@ -1,0 +1,273 @@
+"""Distributions against independent float64 references (torch.distributions, naive loops)."""
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch.distributions import MultivariateNormal
+
+from handuq.distributions import (
+    DiagonalGaussian,
+    FullGaussian,
+    JointGaussian,
+    SharedLinearGaussian,
+)
+
+F64 = torch.float64
+
+
+def _random_tril(gen, b, d, dtype=F64):
+    """A well-conditioned precision Cholesky factor: positive diagonal, small off-diagonal."""
+    tril = 0.3 * torch.randn(b, d, d, generator=gen, dtype=dtype) / math.sqrt(d)
+    tril = torch.tril(tril, diagonal=-1)
+    diag = torch.exp(0.3 * torch.randn(b, d, generator=gen, dtype=dtype)) * 10.0
+    return tril + torch.diag_embed(diag)
+
+
+def _make(kind, b, k, gen, dtype=F64):
+    """A distribution of ``kind`` and its reference covariance built by a per-hand loop."""
+    d = 3 * k
+    mean = 0.1 * torch.randn(b, k, 3, generator=gen, dtype=dtype)
+    log_var = -4.0 + torch.randn(b, d, generator=gen, dtype=dtype)
+    if kind == "diagonal":
+        dist = DiagonalGaussian(mean, log_var)
+        cov = torch.stack([torch.diag(log_var[i].exp()) for i in range(b)])
+    elif kind == "full":
+        tril = _random_tril(gen, b, d, dtype)
+        dist = FullGaussian(mean, tril)
+        cov = torch.stack([torch.linalg.inv(tril[i] @ tril[i].T) for i in range(b)])
+    elif kind == "ours":
+        weight = torch.randn(d, d, generator=gen, dtype=dtype) / math.sqrt(d) + torch.eye(d)
+        dist = SharedLinearGaussian(mean, log_var, weight)
+        cov = torch.stack([weight @ torch.diag(log_var[i].exp()) @ weight.T for i in range(b)])
+    elif kind == "ours_wo_linear":
+        dist = SharedLinearGaussian(mean, log_var, None)
+        cov = torch.stack([torch.diag(log_var[i].exp()) for i in range(b)])
+    else:
+        raise AssertionError(kind)
+    return dist, cov
+
+
+KINDS = ("diagonal", "full", "ours", "ours_wo_linear")
+
+
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("batch", [1, 3, 6])
+@pytest.mark.parametrize("num_joints", [21, 4])
+def test_matches_torch_multivariate_normal_float64(kind, batch, num_joints):
+    gen = torch.Generator().manual_seed(batch * 100 + num_joints)
+    dist, cov_ref = _make(kind, batch, num_joints, gen)
+    d = 3 * num_joints
+    reference = MultivariateNormal(dist.mean.reshape(batch, d), covariance_matrix=cov_ref)
+    y = dist.mean + 0.05 * torch.randn(batch, num_joints, 3, generator=gen, dtype=F64)
+
+    torch.testing.assert_close(dist.log_prob(y), reference.log_prob(y.reshape(batch, d)))
+    torch.testing.assert_close(dist.covariance, cov_ref)
+    torch.testing.assert_close(dist.variance, torch.diagonal(cov_ref, dim1=-2, dim2=-1))
+    blocks = torch.empty(batch, num_joints, 3, 3, dtype=F64)
+    for i in range(batch):
+        for j in range(num_joints):
+            blocks[i, j] = cov_ref[i, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3]
+    torch.testing.assert_close(dist.joint_covariance, blocks)
+    torch.testing.assert_close(dist.uncertainty, torch.diagonal(blocks, dim1=-2, dim2=-1).sum(-1))
+    as_torch = dist.to_torch()
+    torch.testing.assert_close(as_torch.log_prob(y.reshape(batch, d)), dist.log_prob(y))
+    torch.testing.assert_close(as_torch.covariance_matrix, cov_ref)
+
+
+def test_diagonal_log_prob_by_hand():
+    mean = torch.zeros(1, 1, 3, dtype=F64)
+    log_var = torch.log(torch.tensor([[1.0, 4.0, 0.25]], dtype=F64))
+    y = torch.tensor([[[1.0, 2.0, 0.5]]], dtype=F64)
+    # each coordinate is one standard deviation away: -1/2 (3 + log(1*4*0.25) + 3 log 2 pi)
+    expected = -0.5 * (3.0 + 0.0 + 3.0 * math.log(2 * math.pi))
+    assert DiagonalGaussian(mean, log_var).log_prob(y).item() == pytest.approx(expected)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_rsample_empirical_covariance_matches(kind):
+    gen = torch.Generator().manual_seed(7)
+    dist, cov = _make(kind, 2, 3, gen)
+    n = 40_000
+    draws = dist.rsample((n,), generator=gen).reshape(n, 2, 9)
+    centred = draws - draws.mean(0)
+    empirical = torch.einsum("nbi,nbj->bij", centred, centred) / (n - 1)
+    # standard error of a sample covariance entry: sqrt((S_ii S_jj + S_ij^2) / n)
+    var = torch.diagonal(cov, dim1=-2, dim2=-1)
+    stderr = torch.sqrt((var.unsqueeze(-1) * var.unsqueeze(-2) + cov.square()) / n)
+    assert ((empirical - cov).abs() <= 5 * stderr).all()
+    mean_err = (draws.mean(0) - dist.mean.reshape(2, 9)).abs()
+    assert (mean_err <= 5 * torch.sqrt(var / n)).all()
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_rsample_shape_generator_and_reparameterisation(kind):
+    gen = torch.Generator().manual_seed(3)
+    dist, _ = _make(kind, 2, 21, gen)
+    a = dist.rsample((4, 5), generator=torch.Generator().manual_seed(1))
+    b = dist.rsample((4, 5), generator=torch.Generator().manual_seed(1))
+    assert a.shape == (4, 5, 2, 21, 3)
+    torch.testing.assert_close(a, b)
+    assert dist.rsample().shape == (2, 21, 3)
+
+    mean = torch.zeros(2, 21, 3, requires_grad=True)
+    log_var = torch.zeros(2, 63, requires_grad=True)
+    weight = torch.eye(63, requires_grad=True)
+    SharedLinearGaussian(mean, log_var, weight).rsample((3,)).square().sum().backward()
+    for p in (mean, log_var, weight):
+        assert p.grad is not None and p.grad.abs().sum() > 0
+
+
+def test_num_samples_is_carried_and_validated():
+    mean, log_var = torch.zeros(1, 21, 3), torch.zeros(1, 63)
+    assert DiagonalGaussian(mean, log_var).num_samples == 25
+    assert DiagonalGaussian(mean, log_var, num_samples=3).num_samples == 3
+    with pytest.raises(ValueError, match="num_samples"):
+        DiagonalGaussian(mean, log_var, num_samples=0)
+
+
+def test_shared_linear_singular_weight_gives_minus_inf_log_prob():
+    gen = torch.Generator().manual_seed(0)
+    weight = torch.randn(63, 63, generator=gen, dtype=F64)
+    weight[5] = 0.0  # rank 62: the covariance has no density on R^63
+    dist = SharedLinearGaussian(
+        torch.zeros(2, 21, 3, dtype=F64), torch.zeros(2, 63, dtype=F64), weight
+    )
+    log_prob = dist.log_prob(torch.full((2, 21, 3), 0.1, dtype=F64))
+    assert torch.isneginf(log_prob).all()
+    assert torch.isfinite(dist.covariance).all() and torch.isfinite(dist.uncertainty).all()
+    assert torch.isfinite(dist.rsample((2,))).all()
+
+
+def test_shared_linear_ill_conditioned_but_regular_weight_is_exact():
+    d = 9
+    weight = torch.diag(torch.logspace(-3, 3, d, dtype=F64))  # condition number 1e6
+    mean, log_var = torch.zeros(1, 3, 3, dtype=F64), torch.zeros(1, d, dtype=F64)
+    y = torch.full((1, 3, 3), 0.01, dtype=F64)
+    dist = SharedLinearGaussian(mean, log_var, weight)
+    ref = MultivariateNormal(torch.zeros(1, d, dtype=F64), covariance_matrix=weight @ weight.T)
+    torch.testing.assert_close(dist.log_prob(y), ref.log_prob(y.reshape(1, d)))
+
+
+def test_weight_none_equals_diagonal():
+    gen = torch.Generator().manual_seed(2)
+    mean = torch.randn(3, 21, 3, generator=gen, dtype=F64)
+    log_var = torch.randn(3, 63, generator=gen, dtype=F64)
+    y = torch.randn(3, 21, 3, generator=gen, dtype=F64)
+    ours = SharedLinearGaussian(mean, log_var, None)
+    diag = DiagonalGaussian(mean, log_var)
+    torch.testing.assert_close(ours.log_prob(y), diag.log_prob(y))
+    torch.testing.assert_close(ours.covariance, diag.covariance)
+    torch.testing.assert_close(ours.joint_covariance, diag.joint_covariance)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_low_precision_parameters_are_promoted(dtype):
+    dist = SharedLinearGaussian(
+        torch.zeros(2, 21, 3, dtype=dtype),
+        torch.zeros(2, 63, dtype=dtype),
+        torch.eye(63, dtype=dtype),
+    )
+    assert dist.dtype == torch.float32 and dist.weight.dtype == torch.float32
+    assert dist.log_prob(torch.zeros(2, 21, 3, dtype=dtype)).dtype == torch.float32
+
+
+def test_extreme_log_var_float32_stays_finite():
+    log_var = torch.linspace(-30, 30, 63).repeat(2, 1)
+    mean = torch.zeros(2, 21, 3)
+    y = torch.full((2, 21, 3), 0.01)
+    for dist in (
+        DiagonalGaussian(mean, log_var),
+        SharedLinearGaussian(mean, log_var, torch.eye(63) * 10.0),
+        SharedLinearGaussian(mean, log_var, None),
+    ):
+        assert torch.isfinite(dist.log_prob(y)).all()
+        assert torch.isfinite(dist.covariance).all()
+        assert torch.isfinite(dist.rsample((3,))).all()
+
+
+def test_full_gaussian_reads_only_the_lower_triangle():
+    gen = torch.Generator().manual_seed(4)
+    tril = _random_tril(gen, 2, 9)
+    noisy = tril + torch.triu(torch.randn(2, 9, 9, generator=gen, dtype=F64), diagonal=1)
+    a = FullGaussian(torch.zeros(2, 3, 3, dtype=F64), tril)
+    b = FullGaussian(torch.zeros(2, 3, 3, dtype=F64), noisy)
+    torch.testing.assert_close(a.covariance, b.covariance)
+
+
+def _zeros(*shape):
+    return torch.zeros(*shape)
+
+
+def _diag(mean_shape, log_var_shape):
+    return DiagonalGaussian(_zeros(*mean_shape), _zeros(*log_var_shape))
+
+
+@pytest.mark.parametrize(
+    ("build", "name", "expected", "got"),
+    [
+        (lambda: _diag((2, 21, 2), (2, 42)), "mean", "(B, K, 3)", "(2, 21, 2)"),
+        (lambda: _diag((2, 21, 3), (2, 62)), "log_var", "(2, 63)", "(2, 62)"),
+        (lambda: _diag((2, 21, 3), (3, 63)), "log_var", "(2, 63)", "(3, 63)"),
+        (
+            lambda: FullGaussian(_zeros(2, 21, 3), _zeros(2, 63, 62)),
+            "precision_tril", "(2, 63, 63)", "(2, 63, 62)",
+        ),
+        (
+            lambda: SharedLinearGaussian(_zeros(2, 21, 3), _zeros(2, 63), _zeros(62, 63)),
+            "weight", "(63, 63)", "(62, 63)",
+        ),
+        (
+            lambda: _diag((2, 21, 3), (2, 63)).log_prob(_zeros(2, 20, 3)),
+            "value", "(2, 21, 3)", "(2, 20, 3)",
+        ),
+    ],
+)  # fmt: skip
+def test_wrong_shapes_raise_value_error_naming_both_shapes(build, name, expected, got):
+    with pytest.raises(ValueError) as info:
+        build()
+    message = str(info.value)
+    assert name in message and expected in message and got in message
+
+
+def _is_symmetric_psd(matrix: torch.Tensor) -> bool:
+    symmetric = torch.allclose(matrix, matrix.mT, rtol=1e-10, atol=1e-12)
+    eig = torch.linalg.eigvalsh(matrix)
+    scale = eig.abs().amax(-1, keepdim=True).clamp_min(1e-300)
+    return symmetric and bool((eig >= -1e-9 * scale).all())
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    kind=st.sampled_from(KINDS),
+    seed=st.integers(0, 2**31 - 1),
+    num_joints=st.integers(1, 6),
+    batch=st.integers(1, 3),
+    log_var_shift=st.floats(-12.0, 4.0),
+    weight_scale=st.floats(1e-3, 1e3),
+)
+def test_property_covariances_are_symmetric_psd(
+    kind, seed, num_joints, batch, log_var_shift, weight_scale
+):
+    gen = torch.Generator().manual_seed(seed)
+    d = 3 * num_joints
+    mean = torch.randn(batch, num_joints, 3, generator=gen, dtype=F64)
+    log_var = log_var_shift + torch.randn(batch, d, generator=gen, dtype=F64)
+    if kind == "full":
+        dist: JointGaussian = FullGaussian(mean, _random_tril(gen, batch, d))
+    elif kind == "diagonal":
+        dist = DiagonalGaussian(mean, log_var)
+    else:
+        # any W, including rank-deficient ones: the covariance must still be PSD
+        weight = weight_scale * torch.randn(d, d, generator=gen, dtype=F64)
+        if seed % 3 == 0:
+            weight[0] = 0.0
+        dist = SharedLinearGaussian(mean, log_var, weight if kind == "ours" else None)
+    assert _is_symmetric_psd(dist.covariance)
+    assert _is_symmetric_psd(dist.joint_covariance)
+    assert (dist.uncertainty >= 0).all()
+    torch.testing.assert_close(
+        dist.uncertainty.sum(-1), torch.diagonal(dist.covariance, dim1=-2, dim2=-1).sum(-1)
+    )

@@ -1,0 +1,217 @@
+"""Heads: the registry, release-compatible readouts, and that every parameter trains."""
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from handuq.distributions import DiagonalGaussian, FullGaussian, SharedLinearGaussian
+from handuq.heads import (
+    HEAD_KINDS,
+    FullHead,
+    UncertaintyHead,
+    make_head,
+    parameter_count,
+    trainable_parameters,
+)
+from handuq.losses import UncertaintyLoss
+
+IN_FEATURES = 32
+
+# Readout shapes of the paper's public release (uncertainty_head.* keys; dec3dkeypoint is
+# nn.Sequential(Linear) in the diagonal variant, hence its ``.0``).
+RELEASE_READOUTS = {
+    "diagonal": {"log_var": ("dec3dkeypoint.0", (63, 1024))},
+    "full": {
+        "precision_diag": ("dec3dkeypoint_diag", (63, 1024)),
+        "precision_offdiag": ("dec3dkeypoint_cov", (1953, 1024)),
+    },
+    "ours": {"log_var": ("dec3dkeypoint", (63, 1024))},
+}
+
+
+def test_registry_lists_the_five_kinds_and_rejects_unknown_ones():
+    assert HEAD_KINDS == ("deterministic", "diagonal", "full", "ours", "ours_wo_linear")
+    with pytest.raises(ValueError) as info:
+        make_head("diag", IN_FEATURES)
+    for kind in HEAD_KINDS:
+        assert kind in str(info.value)
+
+
+@pytest.mark.parametrize("kind", HEAD_KINDS)
+@pytest.mark.parametrize("out_dim", [63, 9])
+def test_forward_shapes_and_distribution_type(kind, out_dim):
+    head = make_head(kind, IN_FEATURES, num_samples=7, out_dim=out_dim)
+    assert isinstance(head, UncertaintyHead) and head.kind == kind
+    mean, dist = head(torch.randn(5, IN_FEATURES))
+    k = out_dim // 3
+    assert mean.shape == (5, k, 3)
+    expected = {
+        "deterministic": type(None),
+        "diagonal": DiagonalGaussian,
+        "full": FullGaussian,
+        "ours": SharedLinearGaussian,
+        "ours_wo_linear": SharedLinearGaussian,
+    }[kind]
+    assert isinstance(dist, expected)
+    if dist is not None:
+        assert dist.num_samples == 7
+        assert dist.covariance.shape == (5, out_dim, out_dim)
+        assert dist.uncertainty.shape == (5, k)
+        assert dist.mean is mean or torch.equal(dist.mean, mean)
+
+
+@pytest.mark.parametrize("kind", HEAD_KINDS)
+def test_supplied_mean_is_used_and_required(kind):
+    head = make_head(kind, IN_FEATURES, regress_mean=False)
+    assert head.mean_readout is None
+    supplied = torch.randn(3, 21, 3)
+    mean, dist = head(torch.randn(3, IN_FEATURES), supplied)
+    assert mean is supplied
+    if dist is not None:
+        torch.testing.assert_close(dist.mean, supplied)
+    with pytest.raises(ValueError, match="mean"):
+        head(torch.randn(3, IN_FEATURES))
+    with pytest.raises(ValueError, match=r"\(3, 21, 3\).*\(3, 20, 3\)"):
+        head(torch.randn(3, IN_FEATURES), torch.randn(3, 20, 3))
+
+
+@pytest.mark.parametrize("kind", HEAD_KINDS)
+def test_wrong_feature_shape_names_expected_and_received(kind):
+    head = make_head(kind, IN_FEATURES)
+    with pytest.raises(ValueError, match=r"\(B, 32\).*\(4, 31\)"):
+        head(torch.randn(4, IN_FEATURES - 1))
+    with pytest.raises(ValueError, match="regress_mean"):
+        head(torch.randn(4, IN_FEATURES), torch.randn(4, 21, 3))
+
+
+def test_invalid_constructor_arguments():
+    with pytest.raises(ValueError, match="out_dim"):
+        make_head("ours", IN_FEATURES, out_dim=64)
+    with pytest.raises(ValueError, match="num_samples"):
+        make_head("ours", IN_FEATURES, num_samples=0)
+
+
+@pytest.mark.parametrize("kind", ["diagonal", "full", "ours"])
+def test_readouts_map_onto_the_release_checkpoint_shapes(kind):
+    head = make_head(kind, 1024, regress_mean=False)
+    state = head.state_dict()
+    for ours, (_, shape) in RELEASE_READOUTS[kind].items():
+        assert tuple(state[f"{ours}.weight"].shape) == shape
+        assert tuple(state[f"{ours}.bias"].shape) == (shape[0],)
+    if kind == "ours":
+        assert tuple(state["weight"].shape) == (63, 63)  # out_layer_keypoints_3d.weight
+    extra = {k for k in state if k.split(".")[0] not in RELEASE_READOUTS[kind]} - {"weight"}
+    assert not extra, extra
+
+
+def test_ours_wo_linear_has_no_weight():
+    head = make_head("ours_wo_linear", IN_FEATURES)
+    assert head.weight is None and "weight" not in head.state_dict()
+    _, dist = head(torch.randn(2, IN_FEATURES))
+    assert dist.weight is None
+
+
+def test_ours_weight_initialised_like_nn_linear():
+    head = make_head("ours", IN_FEATURES)
+    bound = 1.0 / np.sqrt(63)
+    assert head.weight.abs().max() <= bound
+    assert head.weight.std() > 0.5 * bound / np.sqrt(3)
+
+
+def test_full_head_builds_the_release_precision_factor():
+    """L_ii = exp(-a), strictly-lower entries in numpy ``tril_indices(d, -1)`` order."""
+    d = 9
+    head = FullHead(IN_FEATURES, out_dim=d, regress_mean=False).double()
+    features = torch.randn(2, IN_FEATURES, dtype=torch.float64)
+    a = head.precision_diag(features).detach().numpy()
+    offdiag = head.precision_offdiag(features).detach().numpy()
+    expected = np.zeros((2, d, d))
+    rows, cols = np.tril_indices(d, -1)
+    for i in range(2):
+        expected[i][rows, cols] = offdiag[i]
+        expected[i][np.diag_indices(d)] = 1.0 / np.exp(a[i])
+    got = head.precision_tril(features).detach().numpy()
+    np.testing.assert_allclose(got, expected, rtol=1e-12)
+    _, dist = head(features, torch.zeros(2, 3, 3, dtype=torch.float64))
+    np.testing.assert_allclose(dist.precision_tril.detach().numpy(), expected, rtol=1e-12)
+
+
+class _ToyModel(nn.Module):
+    """Backbone + deterministic pose readout + uncertainty head, like the HaMeR model."""
+
+    def __init__(self, kind: str, regress_mean: bool) -> None:
+        super().__init__()
+        self.backbone = nn.Sequential(nn.Linear(8, IN_FEATURES), nn.Tanh())
+        self.pose_head = nn.Linear(IN_FEATURES, 63)
+        self.uncertainty_head = make_head(
+            kind, IN_FEATURES, num_samples=4, regress_mean=regress_mean
+        )
+
+    def forward(self, x):
+        features = self.backbone(x)
+        supplied = None
+        if not self.uncertainty_head.regress_mean:
+            supplied = self.pose_head(features).reshape(-1, 21, 3)
+        return self.uncertainty_head(features, supplied)
+
+
+def _total_loss(model, loss_fn, gen):
+    x = torch.randn(6, 8, generator=gen)
+    target = 0.1 * torch.randn(6, 21, 3, generator=gen)
+    mean, dist = model(x)
+    deter = (mean - target).abs().sum()  # stands in for L_DETER
+    unc = loss_fn(dist, target, generator=gen)
+    return deter + unc["loss"]
+
+
+@pytest.mark.parametrize("kind", HEAD_KINDS)
+@pytest.mark.parametrize("regress_mean", [True, False])
+@pytest.mark.parametrize("mse", ["mc", "closed_form"])
+@pytest.mark.parametrize("nll", ["paper", "exact"])
+def test_every_parameter_gets_a_gradient_and_is_in_the_optimiser(kind, regress_mean, mse, nll):
+    torch.manual_seed(0)
+    model = _ToyModel(kind, regress_mean)
+    gen = torch.Generator().manual_seed(1)
+    loss = _total_loss(
+        model, UncertaintyLoss(lambda_nll=1.0, lambda_mse=1.0, mse=mse, nll=nll), gen
+    )
+    loss.backward()
+    used = dict(model.named_parameters())
+    if regress_mean:  # the pose readout is used only when the head takes the mean
+        used = {n: p for n, p in used.items() if not n.startswith("pose_head")}
+    for name, p in used.items():
+        assert p.grad is not None, f"{name} got no gradient"
+        assert torch.isfinite(p.grad).all(), f"{name} has a non-finite gradient"
+        assert p.grad.abs().sum() > 0, f"{name} has a zero gradient"
+
+    optimiser = torch.optim.AdamW(trainable_parameters(model), lr=1e-3)
+    in_optimiser = {id(p) for group in optimiser.param_groups for p in group["params"]}
+    missing = [n for n, p in model.named_parameters() if id(p) not in in_optimiser]
+    assert not missing, f"optimiser misses {missing}"
+    before = {n: p.detach().clone() for n, p in used.items()}
+    optimiser.step()
+    unchanged = [n for n, p in used.items() if torch.equal(p.detach(), before[n])]
+    assert not unchanged, f"one optimiser step left {unchanged} unchanged"
+
+
+def test_trainable_parameters_skips_frozen_ones():
+    model = _ToyModel("ours", True)
+    model.backbone.requires_grad_(False)
+    params = {id(p) for p in trainable_parameters(model)}
+    assert id(model.uncertainty_head.weight) in params
+    assert all(id(p) not in params for p in model.backbone.parameters())
+
+
+@pytest.mark.parametrize("kind", HEAD_KINDS)
+def test_parameter_count(kind):
+    head = make_head(kind, 1024)
+    d_f, d_o = 1024, 63
+    expected = {
+        "deterministic": d_f * d_o + d_o,
+        "diagonal": 2 * (d_f * d_o + d_o),
+        "full": (d_f + 1) * (d_o + d_o + d_o * (d_o - 1) // 2),
+        "ours": 2 * (d_f * d_o + d_o) + d_o * d_o,
+        "ours_wo_linear": 2 * (d_f * d_o + d_o),
+    }[kind]
+    assert parameter_count(head.parameters()) == expected
