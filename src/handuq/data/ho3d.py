@@ -1,0 +1,197 @@
+"""HO3D (v2) loader and challenge submission writer.
+
+Layout (``/work/shared/PROTOCOLS.md``)::
+
+    ROOT/train.txt, ROOT/evaluation.txt              lines "SEQ/ID"
+    ROOT/{train,evaluation}/SEQ/rgb/ID.png (.jpg)
+    ROOT/{train,evaluation}/SEQ/meta/ID.pkl          handPose (48,), handTrans (3,),
+                                                     handBeta (10,), camMat (3, 3),
+                                                     handJoints3D (21, 3) train / (3,) root in
+                                                     evaluation, handBoundingBox (4,) evaluation
+
+HO3D's camera frame is OpenGL's (the hand lies along -z): coordinates are multiplied by
+``diag(1, -1, -1)`` (:data:`handuq.topology.OPENGL_TO_OPENCV`) and the global orientation is
+pre-multiplied by the same matrix; joints are reordered from HO3D's order (16 MANO joints, then
+the tips) to OpenPose's. ``handPose`` is the full pose (``flat_hand_mean=True``). Meta pickles
+are read with the restricted unpickler of :mod:`handuq.hand.mano_io` (plain numpy only; no
+code runs).
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import orjson
+from scipy.spatial.transform import Rotation
+
+from handuq.data.sample import RawSample
+from handuq.errors import InputError
+from handuq.fileio import atomic_path
+from handuq.topology import NUM_JOINTS, NUM_VERTICES, OPENGL_TO_OPENCV, OPENPOSE_TO_HO3D
+
+__all__ = [
+    "HO3D",
+    "HO3D_SPLITS",
+    "ho3d_to_openpose",
+    "openpose_to_ho3d",
+    "read_meta",
+    "write_ho3d_submission",
+]
+
+HO3D_SPLITS = ("train", "evaluation")
+_FLIP = np.asarray(OPENGL_TO_OPENCV, dtype=np.float64)
+_HO3D_TO_OPENPOSE = np.argsort(OPENPOSE_TO_HO3D)
+
+
+def ho3d_to_openpose(joints_ho3d: np.ndarray) -> np.ndarray:
+    """Reorder ``(*, 21, D)`` joints from HO3D's order to OpenPose's."""
+    return np.asarray(joints_ho3d)[..., _HO3D_TO_OPENPOSE, :]
+
+
+def openpose_to_ho3d(joints_openpose: np.ndarray) -> np.ndarray:
+    """Reorder ``(*, 21, D)`` joints from OpenPose's order to HO3D's."""
+    return np.asarray(joints_openpose)[..., list(OPENPOSE_TO_HO3D), :]
+
+
+def read_meta(path: str | os.PathLike[str]) -> dict:
+    """Read one meta ``.pkl`` with the restricted unpickler; errors name the file."""
+    from handuq.hand import mano_io
+
+    # restricted_load: the allow-list unpickler of handuq.hand (numpy arrays only run).
+    restricted_load = getattr(mano_io, "restricted_load", mano_io._load_pickle)
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "meta file not found")
+    try:
+        meta = restricted_load(path)
+    except InputError:
+        raise
+    except Exception as error:  # noqa: BLE001 - any unpickling failure is bad input
+        raise InputError(
+            path, f"cannot read meta pickle ({type(error).__name__}: {error})"
+        ) from None
+    if not isinstance(meta, dict):
+        raise InputError(path, f"expected a dict, got {type(meta).__name__}")
+    return meta
+
+
+def _meta_array(meta: dict, key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
+    value = meta.get(key)
+    if value is None:
+        raise InputError(path, f"missing key {key!r}")
+    array = np.asarray(value, dtype=np.float64)
+    if array.size != int(np.prod(shape)):
+        raise InputError(path, f"{key!r} must have shape {shape}, got {array.shape}")
+    return array.reshape(shape)
+
+
+class HO3D(Sequence[RawSample]):
+    """HO3D v2 frames of one split as :class:`RawSample` (OpenCV frame, OpenPose order).
+
+    ``subset``: ``None``, the first ``n`` frames, or frame positions in the split's list.
+    Evaluation frames carry no 3-D joints (only the root is released with the split), so
+    their ``joints_m`` is ``None`` and their box is ``handBoundingBox``.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        split: str = "train",
+        subset: int | Sequence[int] | None = None,
+    ) -> None:
+        if split not in HO3D_SPLITS:
+            raise ValueError(f"split must be one of {HO3D_SPLITS}, got {split!r}")
+        self.root = Path(root)
+        self.split = split
+        list_path = self.root / f"{split}.txt"
+        if not list_path.is_file():
+            raise InputError(list_path, "split list not found")
+        lines = [ln.strip() for ln in list_path.read_text().splitlines() if ln.strip()]
+        frames = []
+        for number, line in enumerate(lines):
+            parts = line.split("/")
+            if len(parts) != 2:
+                raise InputError(list_path, f"line {number + 1}: expected 'SEQ/ID', got {line!r}")
+            frames.append((parts[0], parts[1]))
+        if subset is not None:
+            ids = range(min(subset, len(frames))) if isinstance(subset, int) else subset
+            frames = [frames[i] for i in ids]
+        self.frames = frames
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def image_path(self, i: int) -> Path:
+        """The rgb image of frame ``i`` (``.png`` in v2, ``.jpg`` accepted)."""
+        seq, frame = self.frames[i]
+        folder = self.root / self.split / seq / "rgb"
+        png = folder / f"{frame}.png"
+        return (
+            png
+            if png.exists() or not (folder / f"{frame}.jpg").exists()
+            else folder / f"{frame}.jpg"
+        )
+
+    def __getitem__(self, i: int) -> RawSample:  # type: ignore[override]
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        i = i % len(self)
+        seq, frame = self.frames[i]
+        path = self.root / self.split / seq / "meta" / f"{frame}.pkl"
+        meta = read_meta(path)
+        K = _meta_array(meta, "camMat", (3, 3), path)
+        pose = _meta_array(meta, "handPose", (48,), path)
+        betas = _meta_array(meta, "handBeta", (10,), path)
+        orient_gl = Rotation.from_rotvec(pose[:3]).as_matrix()
+        orient = Rotation.from_matrix(np.diag(_FLIP) @ orient_gl).as_rotvec()
+        sample = RawSample(
+            image_path=self.image_path(i),
+            K=K,
+            index=i,
+            mano_global_orient=orient,
+            mano_hand_pose=pose[3:],
+            mano_betas=betas,
+            is_right=True,
+        )
+        joints = meta.get("handJoints3D")
+        if joints is not None and np.asarray(joints).size == NUM_JOINTS * 3:
+            sample.joints_m = ho3d_to_openpose(
+                _meta_array(meta, "handJoints3D", (NUM_JOINTS, 3), path) * _FLIP
+            )
+        if meta.get("handBoundingBox") is not None:
+            sample.box_xyxy = _meta_array(meta, "handBoundingBox", (4,), path)
+        elif sample.joints_m is None:
+            raise InputError(path, "frame has neither 'handJoints3D' (21, 3) nor 'handBoundingBox'")
+        return sample
+
+
+def write_ho3d_submission(
+    xyz_list: Sequence[np.ndarray],
+    verts_list: Sequence[np.ndarray],
+    path_zip: str | os.PathLike[str],
+) -> Path:
+    """Write the HO3D challenge submission: a zip holding ``pred.json = [xyz, verts]``.
+
+    Args:
+        xyz_list: per frame ``(21, 3)`` joints in handuq's convention (OpenPose order,
+            OpenCV camera frame, metres), in the order of ``evaluation.txt``.
+        verts_list: per frame ``(778, 3)`` vertices, same convention.
+        path_zip: the zip to write (atomically).
+
+    The file holds HO3D's order and OpenGL frame, as the challenge server expects.
+    """
+    if len(xyz_list) != len(verts_list):
+        raise ValueError(f"xyz_list has {len(xyz_list)} frames but verts_list {len(verts_list)}")
+    xyz = [
+        openpose_to_ho3d(np.asarray(j, dtype=np.float64).reshape(NUM_JOINTS, 3)) * _FLIP
+        for j in xyz_list
+    ]
+    verts = [np.asarray(v, dtype=np.float64).reshape(NUM_VERTICES, 3) * _FLIP for v in verts_list]
+    payload = orjson.dumps([[x.tolist() for x in xyz], [v.tolist() for v in verts]])
+    with atomic_path(path_zip) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("pred.json", payload)
+    return Path(path_zip)

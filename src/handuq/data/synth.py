@@ -1,0 +1,278 @@
+"""Synthetic hands in FreiHAND's layout: posed MANO-format meshes rendered on the CPU.
+
+Each sample draws, from its own seed ``(seed, split, index)``:
+
+* a pose from a correlated prior in the PCA space of the hand model: coefficients
+  ``c ~ N(0, diag(s_k^2))`` on the first :data:`NUM_PCA` rows of ``hands_components`` with
+  ``s_k`` decaying geometrically (:data:`PCA_STD`), so fingers move together as in MANO's
+  training scans, plus a little independent per-joint noise (:data:`POSE_NOISE_RAD`);
+  ``hand_pose = hands_mean + c @ hands_components[:NUM_PCA] + noise``;
+* shape ``betas ~ N(0, 1)`` (clipped to +-2.5); a uniformly random global rotation;
+* intrinsics ``f = size * U(1.8, 2.6)`` px, principal point near the centre, and a camera
+  distance that makes the hand span 45-80 % of the image, its centre a few pixels off-centre;
+* skin tone, light direction, a textured background and an aleatoric corruption
+  (:mod:`handuq.data.corruption`) with its severity and per-joint visibility.
+
+Output (FreiHAND v2 names, ``split`` = ``training`` / ``evaluation``)::
+
+    OUT/{split}_xyz.json     (N, 21, 3) joints, m, OpenCV camera frame, OpenPose order
+    OUT/{split}_K.json       (N, 3, 3)
+    OUT/{split}_mano.json    (N, 1, 61): 48 pose (relative to hands_mean, FreiHAND's
+                             flat_hand_mean=False convention), 10 shape, 3 translation
+    OUT/{split}_verts.json   (N, 778, 3)
+    OUT/{split}_scale.json   (N,) length of the middle finger's MCP-PIP bone, m
+    OUT/{split}_synth.json   {"visibility": (N, 21), "severity": (N,), "corruption": [...]}
+    OUT/{split}/rgb/%08d.jpg
+
+Deterministic: the same arguments give the same bytes, whatever ``workers`` (samples are
+processed in fixed chunks, each from its own seed; JPEGs by PIL at a fixed quality). Atomic:
+everything is written into a hidden sibling folder that is renamed onto ``OUT`` at the end.
+"""
+
+from __future__ import annotations
+
+import io
+import multiprocessing
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from handuq.data.corruption import apply_corruption, joint_visibility, sample_corruption
+from handuq.data.jsonio import write_json
+from handuq.data.render import SKIN_TONES_RGB, procedural_background, project_points, render_mesh
+from handuq.errors import InputError
+from handuq.fileio import atomic_open
+from handuq.topology import NUM_BETAS
+
+__all__ = ["NUM_PCA", "PCA_STD", "SynthSample", "generate_dataset", "sample_parameters"]
+
+NUM_PCA = 12
+PCA_STD = 1.0 * 0.85 ** np.arange(NUM_PCA)
+POSE_NOISE_RAD = 0.05
+CHUNK = 32
+JPEG_QUALITY = 92
+SPLIT_CODES = {"training": 0, "evaluation": 1}
+_WORKER: dict = {}
+
+
+@dataclass
+class SynthSample:
+    """The drawn scene of one sample (before posing)."""
+
+    global_orient: np.ndarray  # (3,) axis-angle
+    hand_pose: np.ndarray  # (45,) full axis-angle pose
+    betas: np.ndarray  # (10,)
+    K: np.ndarray  # (3, 3)
+    fill: float  # hand extent / image size
+    offset_px: np.ndarray  # (2,) hand centre offset from the principal point
+    tone: np.ndarray  # (3,) skin albedo
+    light_dir: np.ndarray  # (3,)
+
+
+def sample_parameters(
+    rng: np.random.Generator, hands_components: np.ndarray, hands_mean: np.ndarray, size_px: int
+) -> SynthSample:
+    """Draw one scene (see the module docstring for the distributions)."""
+    coeffs = rng.standard_normal(NUM_PCA) * PCA_STD
+    pose = hands_mean + coeffs @ hands_components[:NUM_PCA]
+    pose = pose + POSE_NOISE_RAD * rng.standard_normal(pose.shape)
+    betas = np.clip(rng.standard_normal(NUM_BETAS), -2.5, 2.5)
+    orient = Rotation.random(random_state=rng).as_rotvec()
+    focal = size_px * rng.uniform(1.8, 2.6)
+    centre = (size_px - 1) / 2.0 + rng.uniform(-0.03, 0.03, 2) * size_px
+    K = np.array([[focal, 0.0, centre[0]], [0.0, focal, centre[1]], [0.0, 0.0, 1.0]])
+    tone = SKIN_TONES_RGB[rng.integers(0, len(SKIN_TONES_RGB))] * rng.uniform(0.92, 1.08, 3)
+    light = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), -rng.uniform(0.3, 1.5)])
+    return SynthSample(
+        global_orient=orient,
+        hand_pose=pose,
+        betas=betas,
+        K=K,
+        fill=float(rng.uniform(0.45, 0.8)),
+        offset_px=rng.uniform(-0.06, 0.06, 2) * size_px,
+        tone=np.clip(tone, 0.0, 1.0),
+        light_dir=light,
+    )
+
+
+def _place(scene: SynthSample, vertices_m: np.ndarray, size_px: int) -> np.ndarray:
+    """Translation ``(3,)`` putting the mesh centre on the ray through the chosen pixel."""
+    centre = vertices_m.mean(0)
+    extent = max(np.ptp(vertices_m[:, 0]), np.ptp(vertices_m[:, 1]), 1e-3)
+    depth = scene.K[0, 0] * extent / (scene.fill * size_px)
+    pixel = np.array([scene.K[0, 2] + scene.offset_px[0], scene.K[1, 2] + scene.offset_px[1], 1.0])
+    return depth * np.linalg.solve(scene.K, pixel) - centre
+
+
+def _worker_init(mano: str | None) -> None:
+    """Load the hand model once per process (``None``: the procedural hand)."""
+    import torch
+
+    from handuq.hand import HandLayer, load_mano, procedural_mano
+
+    torch.set_num_threads(1)
+    data = procedural_mano() if mano is None else load_mano(mano)
+    _WORKER["mano"] = data
+    _WORKER["layer"] = HandLayer(data)
+
+
+def _render_chunk(task: tuple[int, str, int, int, int, str]) -> list[dict]:
+    """Render samples ``start..stop`` of ``split``; write JPEGs; return the annotations."""
+    import torch
+
+    seed, split, start, stop, size_px, image_dir = task
+    layer, mano = _WORKER["layer"], _WORKER["mano"]
+    components, mean = mano.hands_components, mano.hands_mean
+    faces = np.asarray(mano.f, dtype=np.int64)
+    rngs = [np.random.default_rng([seed, SPLIT_CODES[split], i]) for i in range(start, stop)]
+    scenes = [sample_parameters(rng, components, mean, size_px) for rng in rngs]
+    with torch.no_grad():
+        out = layer.forward_axis_angle(
+            torch.tensor(np.stack([s.global_orient for s in scenes]), dtype=torch.float32),
+            torch.tensor(np.stack([s.hand_pose for s in scenes]), dtype=torch.float32),
+            torch.tensor(np.stack([s.betas for s in scenes]), dtype=torch.float32),
+        )
+    joints0 = out.joints_m.double().numpy()
+    verts0 = out.vertices_m.double().numpy()
+    records = []
+    for k, (rng, scene) in enumerate(zip(rngs, scenes, strict=True)):
+        trans = _place(scene, verts0[k], size_px)
+        joints, verts = joints0[k] + trans, verts0[k] + trans
+        joints_2d = project_points(joints, scene.K)
+        background = procedural_background(rng, (size_px, size_px))
+        albedo = np.clip(scene.tone * (1.0 + 0.04 * rng.standard_normal((len(verts), 1))), 0, 1)
+        image, raster = render_mesh(verts, faces, scene.K, background, albedo, scene.light_dir)
+        corruption = sample_corruption(rng, size_px)
+        image, occluders = apply_corruption(image, corruption, joints_2d, rng)
+        visibility = joint_visibility(joints, joints_2d, raster.depth_m, occluders)
+        buffer = io.BytesIO()
+        Image.fromarray(np.rint(image * 255.0).astype(np.uint8)).save(
+            buffer, format="JPEG", quality=JPEG_QUALITY
+        )
+        with atomic_open(Path(image_dir) / f"{start + k:08d}.jpg", "wb") as handle:
+            handle.write(buffer.getvalue())
+        records.append(
+            {
+                "xyz": joints,
+                "K": scene.K,
+                "mano": np.concatenate(
+                    [scene.global_orient, scene.hand_pose - mean, scene.betas, trans]
+                )[None],
+                "verts": verts,
+                "visibility": visibility,
+                "corruption": corruption.summary(),
+            }
+        )
+    return records
+
+
+def _round(array: np.ndarray) -> np.ndarray:
+    return np.round(np.asarray(array, dtype=np.float64), 7)
+
+
+def _write_split(root: Path, split: str, records: list[dict]) -> None:
+    xyz = _round(np.stack([r["xyz"] for r in records]))
+    write_json(root / f"{split}_xyz.json", xyz)
+    write_json(root / f"{split}_K.json", _round(np.stack([r["K"] for r in records])))
+    write_json(root / f"{split}_mano.json", _round(np.stack([r["mano"] for r in records])))
+    write_json(root / f"{split}_verts.json", _round(np.stack([r["verts"] for r in records])))
+    write_json(root / f"{split}_scale.json", _round(np.linalg.norm(xyz[:, 10] - xyz[:, 9], axis=1)))
+    corruption = [r["corruption"] for r in records]
+    side = {
+        "visibility": np.stack([r["visibility"] for r in records]).astype(np.int64),
+        "severity": np.array([c["severity"] for c in corruption]),
+        "corruption": corruption,
+    }
+    write_json(root / f"{split}_synth.json", side)
+
+
+def generate_dataset(
+    out: str | os.PathLike[str],
+    n_train: int,
+    n_eval: int = 0,
+    seed: int = 0,
+    size_px: int = 224,
+    workers: int = 1,
+    mano: str | os.PathLike[str] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Path:
+    """Render ``n_train`` training and ``n_eval`` evaluation samples into ``out``.
+
+    ``out`` must not exist or be an empty folder. ``mano``: a MANO ``.pkl`` / ``.npz`` (``None``:
+    the embedded procedural hand). ``progress`` is called with the number of samples done
+    after each chunk. Returns ``out``.
+    """
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(out, "output folder exists and is not empty; choose a new one")
+    if n_train < 0 or n_eval < 0 or n_train + n_eval == 0:
+        raise ValueError(
+            f"need n_train, n_eval >= 0 and at least one sample, got {n_train}, {n_eval}"
+        )
+    if size_px < 32:
+        raise ValueError(f"size_px must be at least 32, got {size_px}")
+    mano_arg = None if mano is None else str(mano)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    tasks = []
+    for split, n in (("training", n_train), ("evaluation", n_eval)):
+        image_dir = tmp / split / "rgb"
+        if n:
+            image_dir.mkdir(parents=True)
+        tasks += [
+            (seed, split, s, min(s + CHUNK, n), size_px, str(image_dir)) for s in range(0, n, CHUNK)
+        ]
+    try:
+        results = _run_tasks(tasks, workers, mano_arg, progress)
+        for split in ("training", "evaluation"):
+            records = [
+                r
+                for task, chunk in zip(tasks, results, strict=True)
+                if task[1] == split
+                for r in chunk
+            ]
+            if records:
+                _write_split(tmp, split, records)
+        if out.exists():
+            out.rmdir()
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return out
+
+
+def _run_tasks(
+    tasks: list[tuple], workers: int, mano: str | None, progress: Callable[[int], None] | None
+) -> list[list[dict]]:
+    if workers <= 1:
+        import torch
+
+        threads = torch.get_num_threads()
+        try:
+            _worker_init(mano)
+            results = []
+            for task in tasks:
+                results.append(_render_chunk(task))
+                if progress is not None:
+                    progress(task[3] - task[2])
+        finally:
+            torch.set_num_threads(threads)
+            _WORKER.clear()
+        return results
+    context = multiprocessing.get_context("spawn")
+    results = []
+    with context.Pool(workers, initializer=_worker_init, initargs=(mano,)) as pool:
+        for task, chunk in zip(tasks, pool.imap(_render_chunk, tasks), strict=True):
+            results.append(chunk)
+            if progress is not None:
+                progress(task[3] - task[2])
+    return results
