@@ -1,0 +1,128 @@
+"""Run config: presets, YAML round trip, overrides and their errors."""
+
+from __future__ import annotations
+
+import pytest
+import yaml
+
+from handuq.errors import InputError
+from handuq.training.config import (
+    PRESETS,
+    DatasetConfig,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    preset_config,
+    save_config,
+)
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_yaml_round_trip_of_every_preset(tmp_path, name):
+    config = preset_config(name)
+    save_config(config, tmp_path / "config.yaml")
+    assert load_config(tmp_path / "config.yaml") == config
+    # the file is plain YAML (no python tags), readable by any tool
+    assert yaml.safe_load((tmp_path / "config.yaml").read_text())["preset"] == name
+
+
+def test_paper_preset_is_the_papers_recipe():
+    paper = preset_config("paper")
+    assert paper.optim.lr == 1e-6
+    assert paper.optim.weight_decay == 1e-4
+    assert paper.optim.betas == (0.9, 0.999)
+    assert paper.data.batch_size == 64
+    assert paper.trainer.max_steps == 550_000
+    assert paper.model.num_samples == 25
+    assert paper.model.preset == "hamer"
+    assert paper.loss.lambda_nll == 5e-4 and paper.loss.lambda_mse == 5e-4
+    weights = (
+        paper.loss.keypoints_3d,
+        paper.loss.keypoints_2d,
+        paper.loss.global_orient,
+        paper.loss.hand_pose,
+        paper.loss.betas,
+    )
+    assert weights == (0.05, 0.01, 0.001, 0.001, 0.0005)
+
+
+def test_partial_yaml_updates_its_preset(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text(
+        "preset: paper\n"
+        "model: {init_checkpoint: hamer.ckpt}\n"
+        "data:\n  train: [{kind: freihand, root: /data/frei}]\n"
+    )
+    config = load_config(path)
+    expected = preset_config("paper")
+    expected.model.init_checkpoint = "hamer.ckpt"
+    expected.data.train = [DatasetConfig(kind="freihand", root="/data/frei")]
+    assert config == expected
+
+
+def test_overrides_are_typed_and_dotted(tmp_path):
+    config = load_config(
+        None,
+        [
+            "optim.lr=1e-5",  # YAML 1.1 reads this as a string; the field type makes it a float
+            "optim.betas=[0.8, 0.95]",
+            "trainer.deterministic=true",
+            "trainer.max_steps=7",
+            "data.train.0.root=/tmp/a",
+            "data.train.1.kind=ho3d",
+            "data.train.1.root=/tmp/b",
+            "data.max_val_samples=null",
+            "model.mano=none",
+        ],
+    )
+    assert config.optim.lr == 1e-5 and isinstance(config.optim.lr, float)
+    assert config.optim.betas == (0.8, 0.95)
+    assert config.trainer.deterministic is True
+    assert config.trainer.max_steps == 7
+    assert config.data.train == [
+        DatasetConfig(root="/tmp/a"),
+        DatasetConfig(kind="ho3d", root="/tmp/b"),
+    ]
+    assert config.model.mano is None
+
+
+def test_override_beats_file_and_preset_flag_beats_file(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("preset: small\noptim: {lr: 0.5}\n")
+    assert load_config(path, ["optim.lr=0.25"]).optim.lr == 0.25
+    assert load_config(path, preset="tiny").model.preset == "tiny"
+    assert load_config(path, ["preset=tiny"]).preset == "tiny"
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("optim.learning_rate=1", "unknown key 'learning_rate'"),
+        ("trainer.max_steps=abc", "trainer.max_steps: expected int"),
+        ("trainer.deterministic=maybe", "trainer.deterministic: expected true or false"),
+        ("data.train.5.root=x", "no list item '5'"),
+        ("data.train.0.kind=coco", "unknown dataset kind 'coco'"),
+        ("trainer.devices=3", "divisible by devices x num_nodes"),
+        ("optim.lr", "key=value"),
+        ("preset=huge", "unknown preset 'huge'"),
+    ],
+)
+def test_bad_overrides_raise_input_error_naming_the_key(override, message):
+    with pytest.raises(InputError, match=message):
+        load_config(None, [override])
+
+
+def test_unknown_key_in_file_names_the_file(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("optim: {lrr: 1}\n")
+    with pytest.raises(InputError) as info:
+        load_config(path)
+    assert str(path) in str(info.value) and "optim.lrr" in str(info.value)
+
+
+def test_config_dict_is_plain_and_resolves_back():
+    config = preset_config("small")
+    values = config_to_dict(config)
+    assert values["optim"]["betas"] == [0.9, 0.999]
+    assert config_from_dict(values) == config
+    assert config_from_dict({}) == preset_config("tiny")  # the default preset
