@@ -1,0 +1,58 @@
+"""Model sizes: one frozen dataclass, the only thing a preset changes."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+__all__ = ["ModelConfig"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of a :class:`~handuq.models.hamer.HandPoseModel`.
+
+    Attributes:
+        crop_size: side of the square input crop, px; the ViT sees its centre
+            ``crop_size x crop_size * 3/4`` columns (HaMeR: 256 -> 256 x 192).
+        patch_size: ViT patch side, px.
+        embed_dim, depth, num_heads, mlp_dim: ViT width, blocks, heads and MLP width.
+        drop_path_rate: ViT stochastic depth at the last block (HaMeR's ViT-H: 0.55).
+        decoder_dim, decoder_depth, decoder_heads, decoder_dim_head, decoder_mlp_dim: the
+            pose and uncertainty decoders (same shape); their context width is ``embed_dim``.
+        decoder_dropout: dropout inside the decoders (HaMeR: 0).
+    """
+
+    crop_size: int
+    patch_size: int
+    embed_dim: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    drop_path_rate: float
+    decoder_dim: int
+    decoder_depth: int
+    decoder_heads: int
+    decoder_dim_head: int
+    decoder_mlp_dim: int
+    decoder_dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.crop_size % 8:
+            raise ValueError(f"crop_size: expected a multiple of 8, got {self.crop_size}")
+        if self.embed_dim % self.num_heads:
+            raise ValueError(
+                f"embed_dim ({self.embed_dim}) must be divisible by num_heads ({self.num_heads})"
+            )
+
+    @property
+    def image_hw(self) -> tuple[int, int]:
+        """``(height, width)`` the ViT sees: the crop's centre 3/4 of the columns."""
+        return self.crop_size, self.crop_size - 2 * self.column_margin
+
+    @property
+    def column_margin(self) -> int:
+        """Columns cut from each side of the crop (HaMeR: 32 of 256)."""
+        return self.crop_size // 8
+
+    def to_dict(self) -> dict[str, int | float]:
+        return asdict(self)

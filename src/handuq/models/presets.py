@@ -1,0 +1,94 @@
+"""Model presets and :func:`build_model`: one model class, sizes chosen by name.
+
+==========  =====  =====  ====  =====  =====  ======  ========================  ============
+preset      crop   patch  dim   depth  heads  mlp     decoder (depth/dim/heads)  purpose
+==========  =====  =====  ====  =====  =====  ======  ========================  ============
+hamer       256    16     1280  32     16     5120    6 / 1024 / 8 x 64, 1024   HaMeR, import
+small       128    8      192   6      3      768     3 / 256 / 4 x 32, 512     CPU studies
+tiny        128    16     96    3      3      384     2 / 128 / 4 x 32, 256     CPU demo, tests
+==========  =====  =====  ====  =====  =====  ======  ========================  ============
+
+Parameter counts are in ``docs/model.md``.
+"""
+
+from __future__ import annotations
+
+from os import PathLike
+
+from handuq.distributions import DEFAULT_NUM_SAMPLES
+from handuq.models.config import ModelConfig
+from handuq.models.hamer import HandPoseModel
+
+__all__ = ["PRESETS", "build_model", "get_preset"]
+
+PRESETS: dict[str, ModelConfig] = {
+    "hamer": ModelConfig(
+        crop_size=256,
+        patch_size=16,
+        embed_dim=1280,
+        depth=32,
+        num_heads=16,
+        mlp_dim=5120,
+        drop_path_rate=0.55,
+        decoder_dim=1024,
+        decoder_depth=6,
+        decoder_heads=8,
+        decoder_dim_head=64,
+        decoder_mlp_dim=1024,
+    ),
+    "small": ModelConfig(
+        crop_size=128,
+        patch_size=8,
+        embed_dim=192,
+        depth=6,
+        num_heads=3,
+        mlp_dim=768,
+        drop_path_rate=0.0,
+        decoder_dim=256,
+        decoder_depth=3,
+        decoder_heads=4,
+        decoder_dim_head=32,
+        decoder_mlp_dim=512,
+    ),
+    "tiny": ModelConfig(
+        crop_size=128,
+        patch_size=16,
+        embed_dim=96,
+        depth=3,
+        num_heads=3,
+        mlp_dim=384,
+        drop_path_rate=0.0,
+        decoder_dim=128,
+        decoder_depth=2,
+        decoder_heads=4,
+        decoder_dim_head=32,
+        decoder_mlp_dim=256,
+    ),
+}
+
+
+def get_preset(name: str) -> ModelConfig:
+    """The :class:`ModelConfig` registered as ``name``; ``ValueError`` lists the valid names."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown model preset {name!r}; valid presets: {', '.join(PRESETS)}")
+    return PRESETS[name]
+
+
+def build_model(
+    preset: str = "tiny",
+    head: str = "ours",
+    num_samples: int = DEFAULT_NUM_SAMPLES,
+    hand_layer: object | str | PathLike[str] | None = None,
+) -> HandPoseModel:
+    """Build a freshly initialised :class:`HandPoseModel` of size ``preset`` with ``head``.
+
+    Args:
+        preset: one of :data:`PRESETS`.
+        head: an uncertainty head kind (:data:`handuq.heads.HEAD_KINDS`).
+        num_samples: Monte Carlo samples the head's distribution carries (the paper's N).
+        hand_layer: a :class:`handuq.hand.HandLayer`, a path to a MANO file (recorded in saved
+            checkpoints), or ``None`` for the procedural hand.
+    """
+    return HandPoseModel(
+        get_preset(preset), head=head, num_samples=num_samples, hand_layer=hand_layer, preset=preset
+    )
