@@ -1,0 +1,167 @@
+"""The LightningDataModule: FreiHAND, HO3D and synthetic sets, alone or as a weighted mix.
+
+Training batches follow :class:`~handuq.training.sampling.StepSampler`: the order is a function
+of ``(seed, step)`` only, sharded over the ranks by slices of each global batch, and a resumed
+run starts at the restored global step. Validation shards the set over the ranks
+(:class:`~handuq.training.sampling.ShardSampler`); each sample carries its ``position`` in the
+validation set so the gathered shards can be de-duplicated.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import lightning.pytorch as pl
+import torch
+from torch import Tensor
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
+
+from handuq.data.dataset import HandDataset, MixedDataset
+from handuq.data.freihand import FreiHAND
+from handuq.data.ho3d import HO3D
+from handuq.errors import InputError
+from handuq.training.config import DatasetConfig, RunConfig
+from handuq.training.sampling import PassIndexed, ShardSampler, StepSampler
+
+__all__ = ["HandDataModule", "Positioned", "build_dataset"]
+
+
+def _hands_mean(mano: str | None) -> object:
+    if mano is None:
+        return None
+    from handuq.hand import load_mano
+
+    return load_mano(mano).hands_mean
+
+
+def build_dataset(
+    dataset: DatasetConfig, crop_size: int, train: bool, seed: int = 0, mano: str | None = None
+) -> HandDataset:
+    """One configured dataset as a :class:`HandDataset` of ``crop_size`` crops.
+
+    ``mano``: the MANO file whose ``hands_mean`` FreiHAND's stored poses are relative to
+    (``None``: the procedural hand, which ``handuq synth`` uses).
+    """
+    if not dataset.root:
+        raise InputError(None, f"the {dataset.kind} dataset needs a root folder (data...root)")
+    if dataset.kind in ("freihand", "synthetic"):
+        source: Sequence = FreiHAND(
+            dataset.root, split=dataset.split, subset=dataset.subset, hands_mean=_hands_mean(mano)
+        )
+    elif dataset.kind == "ho3d":
+        source = HO3D(dataset.root, split=dataset.split, subset=dataset.subset)
+    else:
+        raise ValueError(f"unknown dataset kind {dataset.kind!r}")
+    return HandDataset(source, crop_size=crop_size, train=train, seed=seed)
+
+
+class Positioned(Dataset):
+    """Adds ``position ()`` int64, the item's place in this dataset, to each sample."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict[str, Tensor]:
+        sample = dict(self.dataset[index])
+        sample["position"] = torch.tensor(index, dtype=torch.int64)
+        return sample
+
+
+class HandDataModule(pl.LightningDataModule):
+    """Training and validation loaders over ready datasets.
+
+    Args:
+        train_dataset: a dataset yielding the sample dict (a mix is a :class:`MixedDataset`).
+        val_dataset: the validation dataset, or None.
+        batch_size: the *global* batch (split evenly over the ranks).
+        val_batch_size: per-rank validation batch.
+        max_steps: optimiser steps of the run (the length of the training order).
+        seed: the order's seed.
+        num_workers: loader worker processes.
+    """
+
+    def __init__(
+        self,
+        train_dataset: Dataset,
+        val_dataset: Dataset | None,
+        batch_size: int,
+        val_batch_size: int,
+        max_steps: int,
+        seed: int = 0,
+        num_workers: int = 0,
+    ) -> None:
+        super().__init__()
+        self.train_dataset = train_dataset
+        self.val_dataset = None if val_dataset is None else Positioned(val_dataset)
+        self.batch_size = batch_size
+        self.val_batch_size = val_batch_size
+        self.max_steps = max_steps
+        self.seed = seed
+        self.num_workers = num_workers
+
+    @classmethod
+    def from_config(cls, config: RunConfig, crop_size: int) -> HandDataModule:
+        """Build the datasets of ``config.data`` (training ones augmented) at ``crop_size``."""
+        data, seed, mano = config.data, config.trainer.seed, config.model.mano
+        train_sets = [build_dataset(d, crop_size, True, seed, mano) for d in data.train]
+        if len(train_sets) == 1:
+            train: Dataset = train_sets[0]
+        else:
+            train = MixedDataset(train_sets, [d.weight for d in data.train], seed=seed)
+        val: Dataset | None = None
+        if data.val:
+            val_sets = [build_dataset(d, crop_size, False, seed, mano) for d in data.val]
+            val = val_sets[0] if len(val_sets) == 1 else ConcatDataset(val_sets)
+            if data.max_val_samples is not None:
+                val = Subset(val, range(min(data.max_val_samples, len(val))))
+        return cls(
+            train,
+            val,
+            batch_size=data.batch_size,
+            val_batch_size=data.val_batch_size,
+            max_steps=config.trainer.max_steps,
+            seed=seed,
+            num_workers=data.num_workers,
+        )
+
+    def _rank(self) -> tuple[int, int]:
+        trainer = self.trainer
+        return (0, 1) if trainer is None else (trainer.global_rank, trainer.world_size)
+
+    def train_dataloader(self) -> DataLoader:
+        rank, world = self._rank()
+        start = 0 if self.trainer is None else self.trainer.global_step
+        sampler = StepSampler(
+            len(self.train_dataset),
+            num_steps=self.max_steps,
+            global_batch=self.batch_size,
+            rank=rank,
+            world_size=world,
+            seed=self.seed,
+            start=start,
+        )
+        return DataLoader(
+            PassIndexed(self.train_dataset),
+            batch_size=sampler.local_batch,
+            sampler=sampler,
+            num_workers=self.num_workers,
+            drop_last=True,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def val_dataloader(self) -> DataLoader | list:
+        if self.val_dataset is None:
+            return []
+        rank, world = self._rank()
+        return DataLoader(
+            self.val_dataset,
+            batch_size=self.val_batch_size,
+            sampler=ShardSampler(len(self.val_dataset), rank, world),
+            num_workers=self.num_workers,
+        )
+
+    def test_dataloader(self) -> DataLoader | list:
+        return self.val_dataloader()

@@ -1,0 +1,247 @@
+"""The LightningModule: a thin wrapper that trains a :class:`handuq.models.HandPoseModel`.
+
+``L = L_DETER + lambda_NLL L_NLL + lambda_MSE L_MSE`` (paper Eq. 7): HaMeR's deterministic
+terms (:mod:`handuq.training.losses_deter`) plus :class:`handuq.losses.UncertaintyLoss`, all
+summed over the batch. Train, validation and test share :meth:`HandPoseLightning.step`.
+
+Distributed training: every loss is a sum over the *global* batch, so each rank's loss is
+multiplied by the world size before DDP averages the gradients; N processes then take the same
+step as one process with the whole batch.
+
+Randomness: the Monte Carlo draws of the uncertainty loss use a generator, and the global RNG
+(drop-path) is reseeded, from ``(seed, global_step, rank)`` at every step, so a resumed run
+draws exactly what the uninterrupted run drew.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from torch import Tensor
+from torch.func import functional_call
+
+from handuq.errors import HandUQError
+from handuq.heads import trainable_parameters
+from handuq.losses import UncertaintyLoss
+from handuq.models.checkpoint import handuq_metadata
+from handuq.models.rotation import axis_angle_to_rotmat
+from handuq.training import metrics
+from handuq.training.config import RunConfig, config_to_dict
+from handuq.training.losses_deter import (
+    DeterministicLossWeights,
+    PoseDiscriminator,
+    deterministic_losses,
+    discriminator_loss,
+    generator_adversarial_loss,
+)
+
+__all__ = ["HandPoseLightning", "NonFiniteLossError", "step_seed"]
+
+_MANO_POSE_JOINTS = 15
+
+
+class NonFiniteLossError(HandUQError):
+    """The training loss became NaN or infinite; the run stopped before the bad update."""
+
+
+def step_seed(seed: int, step: int, rank: int) -> int:
+    """A 63-bit seed for ``(seed, step, rank)``, decorrelated by NumPy's SeedSequence."""
+    state = np.random.SeedSequence([seed, step, rank]).generate_state(2, dtype=np.uint32)
+    return int(state[0]) << 31 | int(state[1]) >> 1
+
+
+class HandPoseLightning(pl.LightningModule):
+    """Trains ``model`` with the losses of ``config.loss`` and AdamW of ``config.optim``.
+
+    Args:
+        model: a :class:`handuq.models.HandPoseModel` (its state dict keys are saved with the
+            prefix ``model.``).
+        config: the resolved run config, saved in every checkpoint's ``handuq`` entry.
+    """
+
+    def __init__(self, model: torch.nn.Module, config: RunConfig) -> None:
+        super().__init__()
+        self.model = model
+        self.config = config
+        loss = config.loss
+        self.weights = DeterministicLossWeights(
+            keypoints_3d=loss.keypoints_3d,
+            keypoints_2d=loss.keypoints_2d,
+            global_orient=loss.global_orient,
+            hand_pose=loss.hand_pose,
+            betas=loss.betas,
+            adversarial=loss.adversarial,
+        )
+        self.uncertainty_loss = UncertaintyLoss(
+            lambda_nll=loss.lambda_nll, lambda_mse=loss.lambda_mse, mse=loss.mse, nll=loss.nll
+        )
+        self.discriminator = PoseDiscriminator() if loss.adversarial > 0 else None
+        self._generator: torch.Generator | None = None
+        self._val_outputs: list[dict[str, Tensor]] = []
+
+    # ----------------------------------------------------------------- optimisation
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        """AdamW over every trainable parameter: backbone, pose head, uncertainty head, W."""
+        optim = self.config.optim
+        return torch.optim.AdamW(
+            trainable_parameters(self),
+            lr=optim.lr,
+            weight_decay=optim.weight_decay,
+            betas=tuple(optim.betas),
+        )
+
+    def configure_gradient_clipping(
+        self,
+        optimizer: torch.optim.Optimizer,
+        gradient_clip_val: float | None = None,
+        gradient_clip_algorithm: str | None = None,
+    ) -> None:
+        if self.config.optim.grad_clip > 0:
+            self.clip_gradients(optimizer, self.config.optim.grad_clip, "norm")
+
+    # ----------------------------------------------------------------- the shared step
+    def _loss_generator(self, device: torch.device) -> torch.Generator:
+        if self._generator is None or self._generator.device != device:
+            self._generator = torch.Generator(device=device)
+        return self._generator
+
+    def _adversarial(self, output: Any, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """Generator and discriminator terms in one backward pass.
+
+        The generator's term reads the discriminator through detached parameters, and the
+        discriminator's term reads detached predictions, so one optimiser step equals HaMeR's
+        two (its discriminator uses the same AdamW settings). Real samples: the batch's
+        ground-truth MANO poses (hands with ``has_mano``).
+        """
+        assert self.discriminator is not None
+        batch_size = output.hand_pose.shape[0]
+        pose = output.hand_pose.reshape(batch_size, _MANO_POSE_JOINTS, 3, 3)
+        betas = output.betas.reshape(batch_size, -1)
+        frozen = {name: p.detach() for name, p in self.discriminator.named_parameters()}
+        generator = generator_adversarial_loss(
+            functional_call(self.discriminator, frozen, (pose, betas))
+        )
+        real = batch["has_mano"] > 0.5
+        real_pose = axis_angle_to_rotmat(
+            batch["mano_hand_pose"][real].to(pose.dtype).reshape(-1, _MANO_POSE_JOINTS, 3)
+        )
+        scores_fake = self.discriminator(pose.detach(), betas.detach())
+        if real.any():
+            scores_real = self.discriminator(real_pose, batch["mano_betas"][real].to(pose.dtype))
+            disc = discriminator_loss(scores_fake, scores_real)
+        else:
+            disc = scores_fake.pow(2).sum() / batch_size
+        return {"adversarial": generator, "discriminator": disc}
+
+    def step(self, batch: dict[str, Tensor], stage: str) -> tuple[Tensor, Any, dict[str, Tensor]]:
+        """Forward pass and every loss term; returns ``(loss, model output, terms)``."""
+        output = self.model(batch["img"])
+        terms = {
+            f"deter/{name}": value
+            for name, value in deterministic_losses(output, batch, self.weights).items()
+        }
+        generator = None
+        if stage == "train":
+            generator = self._loss_generator(batch["img"].device)
+            generator.manual_seed(
+                step_seed(self.config.trainer.seed, self.global_step, self.global_rank)
+            )
+        uncertainty = self.uncertainty_loss(
+            output.distribution, batch["joints_m"], batch["mask_joints_3d"], generator=generator
+        )
+        terms.update({f"uncertainty/{name}": value for name, value in uncertainty.items()})
+        loss = terms["deter/loss"] + terms["uncertainty/loss"]
+        if self.discriminator is not None and stage == "train":
+            adversarial = self._adversarial(output, batch)
+            terms.update({f"adv/{name}": value for name, value in adversarial.items()})
+            loss = loss + self.weights.adversarial * (
+                adversarial["adversarial"] + adversarial["discriminator"]
+            )
+        terms["loss"] = loss
+        batch_size = batch["img"].shape[0]
+        self.log_dict(
+            {f"{stage}/{name}": value.detach() / batch_size for name, value in terms.items()},
+            batch_size=batch_size,
+            sync_dist=stage != "train",
+            prog_bar=False,
+        )
+        self.log(
+            f"{stage}/loss_per_hand",
+            loss.detach() / batch_size,
+            prog_bar=True,
+            batch_size=batch_size,
+            sync_dist=stage != "train",
+        )
+        return loss, output, terms
+
+    def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
+        torch.manual_seed(step_seed(self.config.trainer.seed, self.global_step, self.global_rank))
+
+    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        loss, _, terms = self.step(batch, "train")
+        finite = bool(torch.isfinite(loss).item())
+        if not self.trainer.strategy.reduce_boolean_decision(finite, all=True):
+            bad = sorted(name for name, value in terms.items() if not torch.isfinite(value))
+            raise NonFiniteLossError(
+                f"non-finite training loss at step {self.global_step} (terms: "
+                f"{', '.join(bad) or 'on another rank'}); the run stopped before this update, "
+                "the last checkpoint in the run folder is intact"
+            )
+        return loss * self.trainer.world_size
+
+    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        _, output, _ = self.step(batch, "val")
+        self._collect(batch, output)
+
+    def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
+        _, output, _ = self.step(batch, "test")
+        self._collect(batch, output)
+
+    # ----------------------------------------------------------------- evaluation
+    def _collect(self, batch: dict[str, Tensor], output: Any) -> None:
+        record = {
+            "position": batch["position"].detach(),
+            "pred_joints_m": output.joints_m.detach().float(),
+            "gt_joints_m": batch["joints_m"].detach().float(),
+        }
+        if output.distribution is not None:
+            record["uncertainty_m2"] = output.distribution.uncertainty.detach().float()
+        self._val_outputs.append(record)
+
+    def _evaluate(self, stage: str) -> None:
+        records, self._val_outputs = self._val_outputs, []
+        if not records:
+            return
+        merged = {key: torch.cat([r[key] for r in records]) for key in records[0]}
+        gathered = self.all_gather(merged)
+        arrays = {
+            key: value.reshape(-1, *merged[key].shape[1:]).cpu().numpy()
+            for key, value in gathered.items()
+        }
+        # the validation sampler pads the last shard with repeats: keep each sample once
+        _, first = np.unique(arrays.pop("position"), return_index=True)
+        values = metrics.validation_metrics(
+            arrays["pred_joints_m"][first].astype(np.float64),
+            arrays["gt_joints_m"][first].astype(np.float64),
+            None if "uncertainty_m2" not in arrays else arrays["uncertainty_m2"][first],
+        )
+        self.log_dict(
+            {f"{stage}/{k}": float(v) for k, v in values.items()},
+            sync_dist=False,
+            rank_zero_only=False,
+            prog_bar=stage == "val",
+        )
+
+    def on_validation_epoch_end(self) -> None:
+        self._evaluate("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._evaluate("test")
+
+    # ----------------------------------------------------------------- checkpoints
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Add the ``handuq`` entry that :func:`handuq.models.load_model` reads."""
+        checkpoint["handuq"] = handuq_metadata(self.model, config_to_dict(self.config))
