@@ -1,0 +1,133 @@
+"""PNG overlays of predicted hands: skeleton, per-joint 2-D uncertainty ellipses, legend.
+
+Each joint's ellipse is the ``confidence`` region of its projected Gaussian
+(:func:`handuq.projection.project_covariance`, :func:`handuq.projection.covariance_to_ellipse`).
+Joints and ellipses are coloured by the joint's uncertainty, shown as ``sqrt(trace Sigma_j)`` in
+millimetres (the square root of the paper's per-joint uncertainty); one colour scale is shared by
+all hands in the image and explained by a colourbar. Drawing uses matplotlib's Agg canvas
+directly (no pyplot state), so it is safe to call from any thread.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
+from matplotlib.figure import Figure
+from matplotlib.patches import Polygon
+
+from handuq.fileio import atomic_path
+from handuq.projection import covariance_to_ellipse
+from handuq.topology import BONES, NUM_JOINTS
+
+__all__ = ["OverlayHand", "ellipse_polygon", "save_overlay"]
+
+_ELLIPSE_POINTS = 64
+_COLORMAP = "viridis"
+_BONE_COLOR = "white"
+_DPI = 100
+_MIN_HEIGHT_PX = 480
+
+
+@dataclass
+class OverlayHand:
+    """What the overlay draws for one hand.
+
+    ``joints_2d_px (21, 2)`` pixels; ``joint_cov_2d_px2 (21, 2, 2)`` projected covariances
+    (px^2); ``uncertainty_m2 (21,)`` per-joint trace of the 3-D covariance (m^2).
+    """
+
+    joints_2d_px: np.ndarray
+    joint_cov_2d_px2: np.ndarray
+    uncertainty_m2: np.ndarray
+
+
+def ellipse_polygon(
+    center_px: np.ndarray, cov_px2: np.ndarray, confidence: float, num_points: int = _ELLIPSE_POINTS
+) -> np.ndarray:
+    """``(num_points, 2)`` points on the boundary of a 2-D Gaussian's ``confidence`` ellipse.
+
+    The boundary is ``{x : (x - c)^T Sigma^-1 (x - c) = q}``, ``q`` the chi-square (2 dof)
+    quantile of ``confidence``.
+    """
+    semi_axes, angle = covariance_to_ellipse(
+        torch.as_tensor(cov_px2, dtype=torch.float64), confidence
+    )
+    major, minor = semi_axes.tolist()
+    c, s = math.cos(float(angle)), math.sin(float(angle))
+    t = np.linspace(0.0, 2.0 * math.pi, num_points, endpoint=False)
+    along, across = major * np.cos(t), minor * np.sin(t)
+    return np.stack(
+        [center_px[0] + c * along - s * across, center_px[1] + s * along + c * across], axis=-1
+    )
+
+
+def _uncertainty_mm(hand: OverlayHand) -> np.ndarray:
+    return 1e3 * np.sqrt(np.clip(np.asarray(hand.uncertainty_m2, dtype=np.float64), 0.0, None))
+
+
+def save_overlay(
+    path: str | os.PathLike[str],
+    image_rgb: np.ndarray,
+    hands: Sequence[OverlayHand],
+    confidence: float = 0.95,
+) -> None:
+    """Draw ``hands`` over ``image_rgb (H, W, 3) uint8`` and write a PNG to ``path`` atomically.
+
+    The image keeps its aspect (images under 480 px high are drawn enlarged); a colourbar to
+    its right maps colour to ``sqrt(trace Sigma_j)`` (mm). An image without hands is written
+    with an empty legend.
+    """
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise ValueError(f"image_rgb must have shape (H, W, 3), got {image_rgb.shape}")
+    height, width = image_rgb.shape[:2]
+    values_mm = [_uncertainty_mm(hand) for hand in hands]
+    pooled = np.concatenate(values_mm) if values_mm else np.zeros(1)
+    norm = Normalize(
+        vmin=float(pooled.min()), vmax=max(float(pooled.max()), float(pooled.min()) + 1e-6)
+    )
+    mappable = ScalarMappable(norm=norm, cmap=_COLORMAP)
+
+    scale = max(1.0, _MIN_HEIGHT_PX / height)  # small images are drawn enlarged
+    image_w, image_h = scale * width, scale * height
+    bar_px = max(100.0, image_w / 5)
+    total_w = image_w + bar_px
+    figure = Figure(figsize=(total_w / _DPI, image_h / _DPI), dpi=_DPI)
+    FigureCanvasAgg(figure)
+    axes = figure.add_axes((0.0, 0.0, image_w / total_w, 1.0))
+    axes.imshow(image_rgb, interpolation="nearest", extent=(-0.5, width - 0.5, height - 0.5, -0.5))
+    axes.set_xlim(-0.5, width - 0.5)
+    axes.set_ylim(height - 0.5, -0.5)
+    axes.set_axis_off()
+    line_width = max(1.0, min(image_w, image_h) / 250)
+    for hand, hand_mm in zip(hands, values_mm, strict=True):
+        joints = np.asarray(hand.joints_2d_px, dtype=np.float64)
+        if joints.shape != (NUM_JOINTS, 2):
+            raise ValueError(f"joints_2d_px must have shape ({NUM_JOINTS}, 2), got {joints.shape}")
+        for parent, child in BONES:
+            axes.plot(*joints[[parent, child]].T, color=_BONE_COLOR, linewidth=line_width)
+        colors = mappable.to_rgba(hand_mm)
+        for joint in range(NUM_JOINTS):
+            outline = ellipse_polygon(joints[joint], hand.joint_cov_2d_px2[joint], confidence)
+            axes.add_patch(
+                Polygon(
+                    outline, closed=True, fill=False, edgecolor=colors[joint], linewidth=line_width
+                )
+            )
+        axes.scatter(*joints.T, c=colors, s=(2.5 * line_width) ** 2, zorder=3)
+
+    bar_axes = figure.add_axes(
+        ((image_w + 0.1 * bar_px) / total_w, 0.1, 0.15 * bar_px / total_w, 0.8)
+    )
+    colorbar = figure.colorbar(mappable, cax=bar_axes)
+    colorbar.set_label(f"sqrt(trace) per joint, mm  ({confidence:.0%} ellipses)", fontsize=8)
+    colorbar.ax.tick_params(labelsize=7)
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png", dpi=_DPI)
