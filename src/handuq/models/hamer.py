@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from handuq.distributions import DEFAULT_NUM_SAMPLES, JointGaussian
-from handuq.hand import HandLayer
+from handuq.hand import HandLayer, build_hand_layer
 from handuq.heads import HEAD_KINDS, UncertaintyHead, make_head
 from handuq.models.config import ModelConfig
 from handuq.models.decoder import TransformerDecoder
@@ -166,7 +166,9 @@ class HandPoseModel(nn.Module):
         self.backbone = build_backbone(config)
         self.mano_head = build_mano_head(config)
         self.uncertainty_head = build_uncertainty_head(config, head, num_samples)
-        self.hand_layer = hand_layer if isinstance(hand_layer, HandLayer) else HandLayer(hand_layer)
+        if not isinstance(hand_layer, HandLayer):
+            hand_layer = build_hand_layer(hand_layer)
+        self.hand_layer = hand_layer.requires_grad_(False)  # MANO is fixed, never trained
 
     @property
     def crop_size(self) -> int:

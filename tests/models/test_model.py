@@ -1,0 +1,127 @@
+"""One parametrised test over the model presets x the head registry, and the model's camera."""
+
+import pytest
+import torch
+
+from handuq.distributions import JointGaussian
+from handuq.hand import HandLayer
+from handuq.heads import HEAD_KINDS
+from handuq.models import PRESETS, ModelOutput, build_model
+from handuq.models.hamer import focal_length_px
+from handuq.projection import project_points
+from handuq.topology import NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES, OUT_DIM
+
+CPU_PRESETS = [name for name in PRESETS if name != "hamer"]  # hamer: see test_checkpoint
+
+
+@pytest.fixture(scope="module")
+def hand_layer():
+    return HandLayer()
+
+
+@pytest.mark.parametrize("head", HEAD_KINDS)
+@pytest.mark.parametrize("preset", CPU_PRESETS)
+def test_forward_every_preset_and_head(preset, head, hand_layer):
+    torch.manual_seed(0)
+    model = build_model(preset, head=head, num_samples=4, hand_layer=hand_layer)
+    crop = model.crop_size
+    img = torch.randn(2, 3, crop, crop)
+    out = model(img)
+
+    assert isinstance(out, ModelOutput)
+    expected = {
+        "joints_m": (2, NUM_JOINTS, 3),
+        "vertices_m": (2, NUM_VERTICES, 3),
+        "joints_2d_crop": (2, NUM_JOINTS, 2),
+        "cam": (2, 3),
+        "cam_t": (2, 3),
+        "global_orient": (2, 1, 3, 3),
+        "hand_pose": (2, NUM_HAND_POSE_JOINTS, 3, 3),
+        "betas": (2, 10),
+    }
+    for name, shape in expected.items():
+        value = getattr(out, name)
+        assert value.shape == shape, name
+        assert value.dtype == torch.float32, name
+        assert torch.isfinite(value).all(), name
+    rotations = torch.cat([out.global_orient, out.hand_pose], dim=1)
+    eye = torch.eye(3).expand_as(rotations)
+    torch.testing.assert_close(rotations @ rotations.transpose(-1, -2), eye, atol=1e-5, rtol=0)
+
+    dist = out.distribution
+    if head == "deterministic":
+        assert dist is None
+        assert model.uncertainty_head is None
+    else:
+        assert isinstance(dist, JointGaussian)
+        assert torch.equal(dist.mean, out.joints_m)
+        cov = dist.covariance
+        assert cov.shape == (2, OUT_DIM, OUT_DIM)
+        torch.testing.assert_close(cov, cov.transpose(1, 2))
+        assert (torch.diagonal(cov, dim1=1, dim2=2) > 0).all()
+        assert dist.uncertainty.shape == (2, NUM_JOINTS) and (dist.uncertainty > 0).all()
+        assert torch.isfinite(dist.log_prob(out.joints_m + 0.01)).all()
+        assert dist.rsample((3,)).shape == (3, 2, NUM_JOINTS, 3)
+
+    # every trainable parameter is reached by the losses' inputs
+    loss = out.joints_m.sum() + out.joints_2d_crop.sum() + out.cam.sum()
+    if dist is not None:
+        loss = loss + dist.log_prob(out.joints_m.detach() + 0.01).sum()
+    loss.backward()
+    no_grad = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert no_grad == []
+
+
+def test_camera_is_hamers_perspective_projection(hand_layer):
+    torch.manual_seed(1)
+    model = build_model("tiny", head="deterministic", hand_layer=hand_layer).eval()
+    crop = model.crop_size
+    out = model(torch.randn(3, 3, crop, crop))
+    s, tx, ty = out.cam.double().unbind(-1)
+    focal = 5000.0 * crop / 256.0
+    assert focal_length_px(256) == 5000.0
+    expected_t = torch.stack([tx, ty, 2 * focal / (crop * s + 1e-9)], dim=-1)
+    torch.testing.assert_close(out.cam_t.double(), expected_t, rtol=1e-6, atol=0)
+    K = torch.tensor([[focal / crop, 0, 0], [0, focal / crop, 0], [0, 0, 1]], dtype=torch.float64)
+    expected_2d = project_points(out.joints_m.double() + out.cam_t.double()[:, None], K)
+    torch.testing.assert_close(out.joints_2d_crop.double(), expected_2d, rtol=1e-5, atol=1e-7)
+
+
+def test_only_the_centre_columns_are_seen(hand_layer):
+    torch.manual_seed(2)
+    model = build_model("tiny", head="ours", hand_layer=hand_layer).eval()
+    crop, margin = model.crop_size, model.crop_size // 8
+    img = torch.randn(1, 3, crop, crop)
+    changed = img.clone()
+    changed[..., :margin] = 5.0
+    changed[..., crop - margin :] = -5.0
+    a, b = model(img), model(changed)
+    assert torch.equal(a.joints_m, b.joints_m)
+    assert torch.equal(a.distribution.covariance, b.distribution.covariance)
+    changed[..., margin] += 1.0
+    assert not torch.equal(model(changed).joints_m, a.joints_m)
+
+
+def test_float64_and_bf16_autocast(hand_layer):
+    torch.manual_seed(3)
+    model = build_model("tiny", head="full", hand_layer=hand_layer).eval()
+    img = torch.randn(2, 3, model.crop_size, model.crop_size)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = model(img)
+    assert mixed.joints_m.dtype == torch.float32
+    assert torch.isfinite(mixed.distribution.covariance).all()
+    double = model.double()(img.double())
+    assert double.joints_m.dtype == torch.float64
+    assert double.distribution.covariance.dtype == torch.float64
+
+
+def test_bad_names_and_shapes_are_refused(hand_layer):
+    with pytest.raises(ValueError, match="valid presets: hamer, small, tiny"):
+        build_model("huge", hand_layer=hand_layer)
+    with pytest.raises(ValueError, match="valid kinds: deterministic, diagonal"):
+        build_model("tiny", head="gaussian", hand_layer=hand_layer)
+    model = build_model("tiny", hand_layer=hand_layer)
+    with pytest.raises(
+        ValueError, match=r"expected shape \(B, 3, 128, 128\), got \(1, 3, 256, 256\)"
+    ):
+        model(torch.zeros(1, 3, 256, 256))
