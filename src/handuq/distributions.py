@@ -313,9 +313,10 @@ class FullGaussian(JointGaussian):
         return -0.5 * z.square().sum(-1) + log_det_l - 0.5 * self.dim * _LOG_2PI
 
     def _noise(self, eps: Tensor) -> Tensor:
-        # solve L^T x = eps for every draw: x = L^-T eps
-        upper = self.precision_tril.mT.expand(eps.shape[0], -1, -1, -1)
-        return torch.linalg.solve_triangular(upper, eps.unsqueeze(-1), upper=True).squeeze(-1)
+        # solve L^T x = eps for all draws of a hand at once: x = L^-T eps, columns (B, d, S)
+        columns = eps.permute(1, 2, 0)
+        x = torch.linalg.solve_triangular(self.precision_tril.mT, columns, upper=True)
+        return x.permute(2, 0, 1)
 
     @_full_precision
     def to_torch(self) -> torch.distributions.MultivariateNormal:
@@ -391,6 +392,15 @@ class SharedLinearGaussian(JointGaussian):
         if self.weight is None:
             return self.latent_variance
         return self.latent_variance @ self.weight.square().mT
+
+    @functools.cached_property
+    @_full_precision
+    def uncertainty(self) -> Tensor:
+        # tr Sigma_jj = sum_k v_k ||W_jk||^2 over the 3 rows of joint j: O(B K d), no Sigma
+        if self.weight is None:
+            return super().uncertainty
+        squared = self.weight.square().reshape(self.num_joints, JOINT_DIM, self.dim).sum(1)
+        return self.latent_variance @ squared.mT
 
     @functools.cached_property
     @_full_precision
