@@ -2,10 +2,10 @@
 
 ``load_mano(path)`` reads ``MANO_RIGHT.pkl`` or a converted ``.npz``; ``procedural_mano()`` is
 the embedded stand-in (see :mod:`handuq.hand.procedural` and ``docs/hand.md``);
-``HandLayer`` poses either through smplx and returns 21 joints in the OpenPose order.
+``HandLayer`` poses either through smplx and returns 21 joints in the OpenPose order. The
+layer (torch, smplx) is imported on first use, so file conversion stays light.
 """
 
-from handuq.hand.layer import HandLayer, HandOutput, build_hand_layer, default_mano_path
 from handuq.hand.mano_io import ManoData, load_mano, restricted_load, save_mano_npz
 from handuq.hand.procedural import procedural_mano
 
@@ -20,3 +20,13 @@ __all__ = [
     "restricted_load",
     "save_mano_npz",
 ]
+
+_LAYER_NAMES = ("HandLayer", "HandOutput", "build_hand_layer", "default_mano_path")
+
+
+def __getattr__(name: str):  # noqa: ANN202 - module attribute
+    if name in _LAYER_NAMES:
+        from handuq.hand import layer
+
+        return getattr(layer, name)
+    raise AttributeError(f"module 'handuq.hand' has no attribute {name!r}")

@@ -34,7 +34,7 @@ uses (MANO's own mesh is open at the wrist instead). Fingertip apexes are the ve
 
 Rigging: ``J_regressor`` rows are non-negative convex combinations of nearby surface
 vertices that reproduce the skeleton joints exactly in the rest pose. Skinning weights are a
-smooth partition of unity along each finger's chain (logistic steps of 3.5 mm at each
+smooth partition of unity along each finger's chain (logistic steps of 5 mm at each
 joint, so they sum to 1 by construction); palm vertices follow the wrist and, near the
 knuckles and the thenar, blend into the proximal finger and thumb bones. ``posedirs`` are
 zero (no pose correctives). ``shapedirs``: ten documented displacement fields
@@ -144,7 +144,10 @@ def _hand_axes() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 _DISTAL, _DORSAL, _RADIAL = _hand_axes()
-_WRIST = _BASE_JOINT_HL["middle"][0] * HAND_LENGTH_M * -_DISTAL  # middle MCP at the origin
+# the middle-finger MCP at the origin
+_WRIST = -HAND_LENGTH_M * (
+    _BASE_JOINT_HL["middle"][0] * _DISTAL + _BASE_JOINT_HL["middle"][2] * _RADIAL
+)
 
 
 def _hand_point(distal: float, dorsal: float, radial: float) -> np.ndarray:
@@ -522,10 +525,21 @@ def _chain_arclength(points: np.ndarray, digit: str) -> tuple[np.ndarray, np.nda
     return best_s, offsets[1:4]
 
 
-def _chain_weights(points: np.ndarray, digit: str, width_m: float = 0.0035) -> np.ndarray:
+_STEP_WIDTH_M = 0.005  # logistic scale of each joint's weight transition
+# The thumb's CMC lies deep in the thenar: its transition is centred where the thumb
+# leaves the palm, and wider.
+_THUMB_CMC_STEP = (0.012, 0.007)  # (offset beyond the CMC, logistic scale), m
+
+
+def _chain_weights(points: np.ndarray, digit: str) -> np.ndarray:
     """(N, 16) weights: a partition of unity along the chain (logistic steps at joints)."""
     s, joints_s = _chain_arclength(points, digit)
-    steps = [_logistic((s - sj) / width_m) for sj in joints_s]
+    centres = list(joints_s)
+    widths = [_STEP_WIDTH_M] * 3
+    if digit == "thumb":
+        centres[0] += _THUMB_CMC_STEP[0]
+        widths[0] = _THUMB_CMC_STEP[1]
+    steps = [_logistic((s - c) / w) for c, w in zip(centres, widths, strict=True)]
     weights = np.zeros((len(points), NUM_MANO_JOINTS))
     ids = (0, *MANO_FINGER_JOINTS[digit])
     bounds = [np.ones(len(points)), *steps, np.zeros(len(points))]
@@ -544,7 +558,7 @@ def _digit_mixture(points: np.ndarray, labels: tuple[str, ...]) -> np.ndarray:
     seg = thumb[1] - thumb[0]
     t = np.clip((points - thumb[0]) @ seg / (seg @ seg), 0.0, 1.0)
     thumb_dist = np.linalg.norm(points - (thumb[0] + t[:, None] * seg), axis=1)
-    thumb_blend = np.exp(-((thumb_dist / 0.012) ** 2))
+    thumb_blend = np.exp(-((thumb_dist / 0.018) ** 2))
     for v, label in enumerate(labels):
         if label != "palm":
             mix[v, digits.index(label)] = 1.0
@@ -672,7 +686,7 @@ def flexion_axes() -> np.ndarray:
         motion = motion - (motion @ bone) * bone
         motion /= np.linalg.norm(motion)
         flex = np.cross(bone, motion)
-        abduct = np.cross(flex, bone)
+        abduct = np.cross(bone, flex)
         for joint in ids:
             axes[joint - 1] = np.stack([flex, abduct, bone])
     return axes
