@@ -178,15 +178,17 @@ def apply_corruption(
         mask = _capsule_mask(pts, occ["width_px"], size_hw)
         shade = 0.75 + 0.25 * rng.random()
         texture = np.asarray(occ["colour"], dtype=np.float32) * shade
-        out[mask] = texture + 0.08 * rng.standard_normal((int(mask.sum()), 3)).astype(np.float32)
+        grain = rng.standard_normal((int(mask.sum()), 3), dtype=np.float32)
+        out[mask] = texture + np.float32(0.08) * grain
         occ_mask |= mask
     if corruption.light_gain < 1.0:
-        out = corruption.light_gain * np.clip(out, 0.0, 1.0) ** corruption.gamma
+        gain, gamma = np.float32(corruption.light_gain), np.float32(corruption.gamma)
+        out = gain * np.clip(out, 0.0, 1.0) ** gamma
     if corruption.blur_px >= 2.0:
         out = _motion_blur(out, corruption.blur_px, corruption.blur_angle_rad)
     if corruption.noise_sigma > 0.0:
-        sigma = corruption.noise_sigma * (0.5 + np.sqrt(np.clip(out, 0.0, 1.0)))
-        out = out + sigma * rng.standard_normal(out.shape).astype(np.float32)
+        sigma = np.float32(corruption.noise_sigma) * (0.5 + np.sqrt(np.clip(out, 0.0, 1.0)))
+        out = out + sigma * rng.standard_normal(out.shape, dtype=np.float32)
     return np.clip(out, 0.0, 1.0).astype(np.float32), occ_mask
 
 

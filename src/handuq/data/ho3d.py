@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 from handuq.data.sample import RawSample
 from handuq.errors import InputError
 from handuq.fileio import atomic_path
+from handuq.hand.mano_io import restricted_load
 from handuq.topology import NUM_JOINTS, NUM_VERTICES, OPENGL_TO_OPENCV, OPENPOSE_TO_HO3D
 
 __all__ = [
@@ -59,10 +60,6 @@ def openpose_to_ho3d(joints_openpose: np.ndarray) -> np.ndarray:
 
 def read_meta(path: str | os.PathLike[str]) -> dict:
     """Read one meta ``.pkl`` with the restricted unpickler; errors name the file."""
-    from handuq.hand import mano_io
-
-    # restricted_load: the allow-list unpickler of handuq.hand (numpy arrays only run).
-    restricted_load = getattr(mano_io, "restricted_load", mano_io._load_pickle)
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "meta file not found")

@@ -17,12 +17,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from PIL import Image
 
 __all__ = [
     "Raster",
     "SKIN_TONES_RGB",
     "project_points",
     "rasterize",
+    "outward_sign",
     "rasterize_naive",
     "render_mesh",
     "vertex_normals",
@@ -79,7 +81,11 @@ def _empty_raster(height: int, width: int) -> Raster:
 
 
 def rasterize(
-    vertices_m: np.ndarray, faces: np.ndarray, K: np.ndarray, size_hw: tuple[int, int]
+    vertices_m: np.ndarray,
+    faces: np.ndarray,
+    K: np.ndarray,
+    size_hw: tuple[int, int],
+    cull_backfaces: bool = False,
 ) -> Raster:
     """Z-buffer rasterise a triangle mesh.
 
@@ -88,6 +94,9 @@ def rasterize(
         faces: ``(F, 3)`` vertex indices.
         K: ``(3, 3)`` intrinsics.
         size_hw: ``(H, W)`` image size in pixels.
+        cull_backfaces: drop faces whose outward normal points away from the camera (exact
+            for a closed mesh, half the work). Outward is decided from the mesh itself, by
+            the sign of its enclosed volume, so either winding works.
     """
     height, width = size_hw
     raster = _empty_raster(height, width)
@@ -105,43 +114,66 @@ def rasterize(
     ymin = np.maximum(np.ceil(tri_uv[..., 1].min(1)), 0)
     ymax = np.minimum(np.floor(tri_uv[..., 1].max(1)), height - 1)
     keep = (np.abs(area) > 1e-12) & (tri_z.min(1) > _NEAR_M) & (xmax >= xmin) & (ymax >= ymin)
+    if cull_backfaces:
+        keep &= _facing_camera(verts, faces)
     tri = np.nonzero(keep)[0]
     if tri.size == 0:
         return raster
     xmin, ymin = xmin[tri], ymin[tri]
-    box_w = (xmax[tri] - xmin + 1).astype(np.int64)
-    counts = box_w * (ymax[tri] - ymin + 1).astype(np.int64)
+    box_w = (xmax[tri] - xmin + 1).astype(np.int32)
+    counts = box_w * (ymax[tri] - ymin + 1).astype(np.int32)
     total = int(counts.sum())
     if total > _MAX_FRAGMENTS:
         raise ValueError(f"mesh covers {total} candidate pixels (> {_MAX_FRAGMENTS}); too close")
-    # Per triangle, the affine maps pixel -> (l1, l2, 1/z): l = a * x + b * y + c.
+    # Per triangle, affine maps from the box offset (dx, dy) to l1, l2 and 1/z:
+    # l = a * dx + b * dy + c, with the box corner folded into c.
     inv_area = 1.0 / area[tri]
-    x0, y0 = x0[tri], y0[tri]
-    e1x, e1y = (x1[tri] - x0), (y1[tri] - y0)
-    e2x, e2y = (x2[tri] - x0), (y2[tri] - y0)
+    ox, oy = x0[tri] - xmin, y0[tri] - ymin
+    e1x, e1y = (x1[tri] - x0[tri]), (y1[tri] - y0[tri])
+    e2x, e2y = (x2[tri] - x0[tri]), (y2[tri] - y0[tri])
     a1, b1 = e2y * inv_area, -e2x * inv_area
     a2, b2 = -e1y * inv_area, e1x * inv_area
-    c1 = -(a1 * x0 + b1 * y0)
-    c2 = -(a2 * x0 + b2 * y0)
+    c1 = -(a1 * ox + b1 * oy)
+    c2 = -(a2 * ox + b2 * oy)
     iz = 1.0 / tri_z[tri]
-    az = (iz[:, 1] - iz[:, 0]) * a1 + (iz[:, 2] - iz[:, 0]) * a2
-    bz = (iz[:, 1] - iz[:, 0]) * b1 + (iz[:, 2] - iz[:, 0]) * b2
-    cz = iz[:, 0] + (iz[:, 1] - iz[:, 0]) * c1 + (iz[:, 2] - iz[:, 0]) * c2
-    frag = np.repeat(np.arange(tri.size), counts)
-    offset = np.arange(total) - np.repeat(np.cumsum(counts) - counts, counts)
+    dz1, dz2 = iz[:, 1] - iz[:, 0], iz[:, 2] - iz[:, 0]
+    coef = np.stack(
+        [
+            a1,
+            b1,
+            c1,
+            a2,
+            b2,
+            c2,
+            dz1 * a1 + dz2 * a2,
+            dz1 * b1 + dz2 * b2,
+            iz[:, 0] + dz1 * c1 + dz2 * c2,
+        ],
+        axis=1,
+    )
+    frag = np.repeat(np.arange(tri.size, dtype=np.int32), counts)
+    offset = np.arange(total, dtype=np.int32) - (np.cumsum(counts) - counts)[frag]
     bw = box_w[frag]
-    dy, dx = np.divmod(offset, bw)
-    px = xmin[frag] + dx
-    py = ymin[frag] + dy
-    l1 = a1[frag] * px + b1[frag] * py + c1[frag]
-    l2 = a2[frag] * px + b2[frag] * py + c2[frag]
+    dy = offset // bw
+    dx = (offset - dy * bw).astype(np.float64)
+    dy = dy.astype(np.float64)
+    c = coef[frag]
+    l1 = c[:, 0] * dx + c[:, 1] * dy + c[:, 2]
+    l2 = c[:, 3] * dx + c[:, 4] * dy + c[:, 5]
     eps = -1e-9
     inside = (l1 >= eps) & (l2 >= eps) & (l1 + l2 <= 1.0 - eps)
     if not inside.any():
         return raster
-    frag, px, py, l1, l2 = frag[inside], px[inside], py[inside], l1[inside], l2[inside]
-    depth = 1.0 / (az[frag] * px + bz[frag] * py + cz[frag])
-    pix = py.astype(np.int64) * width + px.astype(np.int64)
+    c, frag, dx, dy, l1, l2 = (
+        c[inside],
+        frag[inside],
+        dx[inside],
+        dy[inside],
+        l1[inside],
+        l2[inside],
+    )
+    depth = 1.0 / (c[:, 6] * dx + c[:, 7] * dy + c[:, 8])
+    pix = (ymin[frag] + dy).astype(np.int64) * width + (xmin[frag] + dx).astype(np.int64)
     order = np.argsort(pix + depth / (depth.max() * 1.0001))
     pix_sorted = pix[order]
     first = np.ones(order.size, dtype=bool)
@@ -154,6 +186,22 @@ def rasterize(
     raster.depth_m.reshape(-1)[win_pix] = depth[win]
     raster.bary.reshape(-1, 3)[win_pix] = persp
     return raster
+
+
+def _facing_camera(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(F,)`` bool: faces whose outward normal points towards the camera at the origin."""
+    tri = verts[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return outward_sign(verts, faces) * (normal * tri.mean(1)).sum(1) < 0
+
+
+def outward_sign(verts: np.ndarray, faces: np.ndarray) -> float:
+    """+1 if the faces wind counter-clockwise seen from outside (right-hand normals point
+    out), else -1: the sign of the enclosed volume (divergence theorem)."""
+    verts = np.asarray(verts, dtype=np.float64)
+    tri = verts[faces] - verts[faces].mean((0, 1))  # centred: an open mesh stays close
+    volume = (np.cross(tri[:, 0], tri[:, 1]) * tri[:, 2]).sum()
+    return 1.0 if volume >= 0 else -1.0
 
 
 def rasterize_naive(
@@ -223,64 +271,66 @@ def render_mesh(
         ``image (H, W, 3)`` float32 in ``[0, 1]`` and the :class:`Raster`.
     """
     height, width = background.shape[:2]
-    raster = rasterize(vertices_m, faces, K, (height, width))
+    verts = np.asarray(vertices_m, dtype=np.float64)
+    raster = rasterize(verts, faces, K, (height, width), cull_backfaces=True)
     image = np.array(background, dtype=np.float32, copy=True)
-    rows, cols = np.nonzero(raster.mask)
-    if rows.size == 0:
+    flat = raster.face_id.reshape(-1)
+    pix = np.flatnonzero(flat >= 0)
+    if pix.size == 0:
         return image, raster
-    face_vid = np.asarray(faces)[raster.face_id[rows, cols]]  # (P, 3)
-    w = raster.bary[rows, cols]  # (P, 3)
-    normals = vertex_normals(vertices_m, faces)
-    n = (normals[face_vid] * w[..., None]).sum(1)
+    albedo = np.asarray(albedo_rgb, dtype=np.float32)
+    per_vertex = albedo.ndim == 2
+    attrs = (outward_sign(verts, faces) * vertex_normals(verts, faces)).astype(np.float32)
+    if per_vertex:
+        attrs = np.concatenate([attrs, albedo], axis=1)
+    w = raster.bary.reshape(-1, 3)[pix].astype(np.float32)
+    a = np.einsum("pk,pkc->pc", w, attrs[np.asarray(faces)[flat[pix]]])
+    n = a[:, :3]
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    # Two-sided: orient each normal towards the camera (view ray from the pixel's 3-D point).
-    point = (np.asarray(vertices_m, dtype=np.float64)[face_vid] * w[..., None]).sum(1)
-    n *= -np.sign((n * point).sum(1, keepdims=True) + 1e-12)
-    light = np.asarray(light_dir, dtype=np.float64)
+    light = np.asarray(light_dir, dtype=np.float32)
     light = light / np.linalg.norm(light)
     shade = ambient + (1.0 - ambient) * np.clip(n @ light, 0.0, None)
-    albedo = np.asarray(albedo_rgb, dtype=np.float64)
-    colour = (albedo[face_vid] * w[..., None]).sum(1) if albedo.ndim == 2 else albedo[None]
-    image[rows, cols] = np.clip(colour * shade[:, None], 0.0, 1.0).astype(np.float32)
+    colour = a[:, 3:] if per_vertex else albedo[None]
+    image.reshape(-1, 3)[pix] = np.clip(colour * shade[:, None], 0.0, 1.0)
     return image, raster
 
 
-def _smooth_noise(rng: np.random.Generator, size_hw: tuple[int, int], cells: int) -> np.ndarray:
-    """Bilinearly upsampled ``cells x cells`` uniform noise, ``(H, W)`` in ``[0, 1]``."""
-    height, width = size_hw
-    grid = rng.random((cells + 1, cells + 1))
-    gy = np.linspace(0, cells, height, endpoint=False)
-    gx = np.linspace(0, cells, width, endpoint=False)
-    iy, ix = gy.astype(int), gx.astype(int)
-    fy, fx = (gy - iy)[:, None], (gx - ix)[None, :]
-    top = grid[iy][:, ix] * (1 - fx) + grid[iy][:, ix + 1] * fx
-    bottom = grid[iy + 1][:, ix] * (1 - fx) + grid[iy + 1][:, ix + 1] * fx
-    return top * (1 - fy) + bottom * fy
+def _upsample(grid: np.ndarray, size_hw: tuple[int, int]) -> np.ndarray:
+    """Bilinear resize of a 2-D float grid to ``size_hw`` (PIL, float32)."""
+    image = Image.fromarray(np.ascontiguousarray(grid, dtype=np.float32), mode="F")
+    return np.asarray(image.resize((size_hw[1], size_hw[0]), Image.BILINEAR))
 
 
 def procedural_background(rng: np.random.Generator, size_hw: tuple[int, int]) -> np.ndarray:
-    """A textured background ``(H, W, 3)`` float32: gradient, multi-scale noise and stripes.
+    """A textured background ``(H, W, 3)`` float32: gradient, multi-scale noise and patterns.
 
     Two random colours are mixed by a texture made of a linear gradient, two octaves of value
-    noise and, half of the time, oriented stripes or a checkerboard, so that a network cannot
-    segment the hand by colour alone.
+    noise and a fine grain (drawn on coarse grids and upsampled) and, half of the time,
+    oriented stripes or a checkerboard at full resolution, so that a network cannot segment
+    the hand by colour or smoothness alone.
     """
     height, width = size_hw
-    colours = rng.random((2, 3))
-    yy, xx = np.mgrid[0:height, 0:width] / max(height, width)
+    colours = rng.random((2, 3)).astype(np.float32)
+    coarse = 16
+    gy, gx = np.mgrid[0:coarse, 0:coarse] / (coarse - 1)
     angle = rng.uniform(0, 2 * np.pi)
-    texture = 0.35 * (np.cos(angle) * xx + np.sin(angle) * yy)
-    texture += 0.4 * _smooth_noise(rng, size_hw, int(rng.integers(2, 6)))
-    texture += 0.25 * _smooth_noise(rng, size_hw, int(rng.integers(12, 32)))
+    texture = 0.35 * (np.cos(angle) * gx + np.sin(angle) * gy)
+    texture += 0.4 * _upsample(rng.random((int(rng.integers(2, 6)),) * 2), (coarse, coarse))
+    texture += 0.25 * rng.random((coarse, coarse))
+    t = _upsample(texture, size_hw)
+    t = t + 0.15 * _upsample(rng.random((max(height // 4, 2), max(width // 4, 2))), size_hw)
     pattern = rng.integers(0, 4)
-    if pattern == 1:
-        freq = rng.uniform(8, 40)
-        phi = rng.uniform(0, 2 * np.pi)
-        texture += 0.3 * np.sin(freq * (np.cos(phi) * xx + np.sin(phi) * yy) * np.pi)
-    elif pattern == 2:
-        freq = rng.uniform(4, 16)
-        texture += 0.25 * (((xx * freq).astype(int) + (yy * freq).astype(int)) % 2)
-    t = np.clip(texture - texture.min(), 0, None)
-    t /= max(t.max(), 1e-6)
-    image = colours[0] * (1 - t[..., None]) + colours[1] * t[..., None]
-    return image.astype(np.float32)
+    if pattern in (1, 2):
+        scale = 1.0 / max(height, width)
+        yy = np.arange(height, dtype=np.float32)[:, None] * scale
+        xx = np.arange(width, dtype=np.float32)[None, :] * scale
+        if pattern == 1:
+            freq = rng.uniform(8, 40)
+            phi = rng.uniform(0, 2 * np.pi)
+            t = t + 0.3 * np.sin(np.float32(freq * np.pi) * (np.cos(phi) * xx + np.sin(phi) * yy))
+        else:
+            freq = rng.uniform(4, 16)
+            t = t + 0.25 * (((xx * freq).astype(int) + (yy * freq).astype(int)) % 2)
+    t = t - t.min()
+    t /= max(float(t.max()), 1e-6)
+    return colours[0] + (colours[1] - colours[0]) * t[..., None].astype(np.float32)

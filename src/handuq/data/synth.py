@@ -3,10 +3,11 @@
 Each sample draws, from its own seed ``(seed, split, index)``:
 
 * a pose from a correlated prior in the PCA space of the hand model: coefficients
-  ``c ~ N(0, diag(s_k^2))`` on the first :data:`NUM_PCA` rows of ``hands_components`` with
-  ``s_k`` decaying geometrically (:data:`PCA_STD`), so fingers move together as in MANO's
-  training scans, plus a little independent per-joint noise (:data:`POSE_NOISE_RAD`);
-  ``hand_pose = hands_mean + c @ hands_components[:NUM_PCA] + noise``;
+  ``c_k ~ N(0, (s_k / |row_k|)^2)`` on the first :data:`NUM_PCA` rows of ``hands_components``,
+  where ``s_k = 1.2 * 0.75^k`` rad (:data:`PCA_STD`) is the size of component ``k``'s
+  contribution (dividing by the row norm makes this hold for orthonormal and for scaled
+  bases alike), so fingers move together as in MANO's scans, plus a little independent
+  per-joint noise (:data:`POSE_NOISE_RAD`): ``hand_pose = hands_mean + c @ rows + noise``;
 * shape ``betas ~ N(0, 1)`` (clipped to +-2.5); a uniformly random global rotation;
 * intrinsics ``f = size * U(1.8, 2.6)`` px, principal point near the centre, and a camera
   distance that makes the hand span 45-80 % of the image, its centre a few pixels off-centre;
@@ -47,13 +48,13 @@ from handuq.data.corruption import apply_corruption, joint_visibility, sample_co
 from handuq.data.jsonio import write_json
 from handuq.data.render import SKIN_TONES_RGB, procedural_background, project_points, render_mesh
 from handuq.errors import InputError
-from handuq.fileio import atomic_open
+from handuq.hand.mano_io import ManoData
 from handuq.topology import NUM_BETAS
 
 __all__ = ["NUM_PCA", "PCA_STD", "SynthSample", "generate_dataset", "sample_parameters"]
 
 NUM_PCA = 12
-PCA_STD = 1.0 * 0.85 ** np.arange(NUM_PCA)
+PCA_STD = 1.2 * 0.75 ** np.arange(NUM_PCA)  # rad, norm of each component's 45-d contribution
 POSE_NOISE_RAD = 0.05
 CHUNK = 32
 JPEG_QUALITY = 92
@@ -79,8 +80,9 @@ def sample_parameters(
     rng: np.random.Generator, hands_components: np.ndarray, hands_mean: np.ndarray, size_px: int
 ) -> SynthSample:
     """Draw one scene (see the module docstring for the distributions)."""
-    coeffs = rng.standard_normal(NUM_PCA) * PCA_STD
-    pose = hands_mean + coeffs @ hands_components[:NUM_PCA]
+    rows = hands_components[:NUM_PCA]
+    coeffs = rng.standard_normal(NUM_PCA) * PCA_STD / np.linalg.norm(rows, axis=1)
+    pose = hands_mean + coeffs @ rows
     pose = pose + POSE_NOISE_RAD * rng.standard_normal(pose.shape)
     betas = np.clip(rng.standard_normal(NUM_BETAS), -2.5, 2.5)
     orient = Rotation.random(random_state=rng).as_rotvec()
@@ -110,16 +112,15 @@ def _place(scene: SynthSample, vertices_m: np.ndarray, size_px: int) -> np.ndarr
     return depth * np.linalg.solve(scene.K, pixel) - centre
 
 
-def _worker_init(mano: str | None) -> None:
-    """Load the hand model once per process (``None``: the procedural hand)."""
+def _worker_init(mano: ManoData) -> None:
+    """Build the hand layer once per process."""
     import torch
 
-    from handuq.hand import HandLayer, load_mano, procedural_mano
+    from handuq.hand import HandLayer
 
     torch.set_num_threads(1)
-    data = procedural_mano() if mano is None else load_mano(mano)
-    _WORKER["mano"] = data
-    _WORKER["layer"] = HandLayer(data)
+    _WORKER["mano"] = mano
+    _WORKER["layer"] = HandLayer(mano, flat_hand_mean=True)
 
 
 def _render_chunk(task: tuple[int, str, int, int, int, str]) -> list[dict]:
@@ -155,8 +156,8 @@ def _render_chunk(task: tuple[int, str, int, int, int, str]) -> list[dict]:
         Image.fromarray(np.rint(image * 255.0).astype(np.uint8)).save(
             buffer, format="JPEG", quality=JPEG_QUALITY
         )
-        with atomic_open(Path(image_dir) / f"{start + k:08d}.jpg", "wb") as handle:
-            handle.write(buffer.getvalue())
+        # Plain write: the whole output folder is renamed into place at the end (atomic).
+        (Path(image_dir) / f"{start + k:08d}.jpg").write_bytes(buffer.getvalue())
         records.append(
             {
                 "xyz": joints,
@@ -217,7 +218,9 @@ def generate_dataset(
         )
     if size_px < 32:
         raise ValueError(f"size_px must be at least 32, got {size_px}")
-    mano_arg = None if mano is None else str(mano)
+    from handuq.hand import load_mano, procedural_mano
+
+    mano_data = procedural_mano() if mano is None else load_mano(mano)
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -231,7 +234,7 @@ def generate_dataset(
             (seed, split, s, min(s + CHUNK, n), size_px, str(image_dir)) for s in range(0, n, CHUNK)
         ]
     try:
-        results = _run_tasks(tasks, workers, mano_arg, progress)
+        results = _run_tasks(tasks, workers, mano_data, progress)
         for split in ("training", "evaluation"):
             records = [
                 r
@@ -251,7 +254,7 @@ def generate_dataset(
 
 
 def _run_tasks(
-    tasks: list[tuple], workers: int, mano: str | None, progress: Callable[[int], None] | None
+    tasks: list[tuple], workers: int, mano: ManoData, progress: Callable[[int], None] | None
 ) -> list[list[dict]]:
     if workers <= 1:
         import torch
@@ -268,7 +271,9 @@ def _run_tasks(
             torch.set_num_threads(threads)
             _WORKER.clear()
         return results
-    context = multiprocessing.get_context("spawn")
+    # fork (where available) shares the imported modules; spawn re-imports torch per worker.
+    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
+    context = multiprocessing.get_context(method)
     results = []
     with context.Pool(workers, initializer=_worker_init, initargs=(mano,)) as pool:
         for task, chunk in zip(tasks, pool.imap(_render_chunk, tasks), strict=True):

@@ -1,0 +1,150 @@
+"""Synthetic data: FreiHAND layout round trip, projections, determinism, atomic output."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from handuq.cli import main
+from handuq.data.dataset import HandDataset
+from handuq.data.freihand import FreiHAND
+from handuq.data.render import rasterize
+from handuq.data.synth import generate_dataset
+from handuq.errors import InputError
+from handuq.hand import HandLayer, procedural_mano
+from handuq.topology import FINGERTIP_VERTEX_IDS, NUM_JOINTS
+
+SIZE = 96
+
+
+@pytest.fixture(scope="module")
+def synth_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("synth") / "data"
+    generate_dataset(out, n_train=6, n_eval=3, seed=11, size_px=SIZE)
+    return out
+
+
+def _files(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_layout_matches_freihand(synth_dir):
+    names = {str(p) for p in _files(synth_dir)}
+    for split, n in (("training", 6), ("evaluation", 3)):
+        for kind in ("xyz", "K", "mano", "verts", "scale", "synth"):
+            assert f"{split}_{kind}.json" in names
+        assert {f"{split}/rgb/{i:08d}.jpg" for i in range(n)} <= names
+        mano = json.loads((synth_dir / f"{split}_mano.json").read_text())
+        assert np.shape(mano) == (n, 1, 61)
+    assert not list(synth_dir.parent.glob(".data.partial-*"))
+
+
+@pytest.mark.parametrize("split", ["training", "evaluation"])
+def test_mano_params_reproduce_joints_and_vertices(synth_dir, split):
+    """xyz and verts equal MANO(61 params) with FreiHAND's convention (mean pose added)."""
+    ds = FreiHAND(synth_dir, split)
+    mano = np.asarray(json.loads((synth_dir / f"{split}_mano.json").read_text()))[:, 0]
+    layer = HandLayer(procedural_mano(), flat_hand_mean=False)  # FreiHAND: pose + hands_mean
+    t = torch.tensor(mano, dtype=torch.float32)
+    with torch.no_grad():
+        out = layer.forward_axis_angle(t[:, :3], t[:, 3:48], t[:, 48:58], t[:, 58:61])
+    for i in range(len(ds)):
+        np.testing.assert_allclose(ds[i].joints_m, out.joints_m[i].numpy(), atol=2e-6)
+        np.testing.assert_allclose(ds[i].vertices_m, out.vertices_m[i].numpy(), atol=2e-6)
+        np.testing.assert_allclose(
+            ds[i].mano_hand_pose, mano[i, 3:48] + procedural_mano().hands_mean
+        )
+
+
+def test_loader_sample_dict_and_projection(synth_dir):
+    xyz = np.asarray(json.loads((synth_dir / "training_xyz.json").read_text()))
+    K = np.asarray(json.loads((synth_dir / "training_K.json").read_text()))
+    ds = HandDataset(FreiHAND(synth_dir, "training"), crop_size=64)
+    for i in range(len(ds)):
+        s = ds[i]
+        np.testing.assert_allclose(s["joints_m"].numpy(), xyz[i], atol=1e-6)
+        np.testing.assert_allclose(s["K"].numpy(), K[i], rtol=1e-6)
+        uv = np.array([K[i] @ p / (K[i] @ p)[2] for p in xyz[i]])[:, :2]  # per joint, float64
+        np.testing.assert_allclose(s["joints_2d_px"].numpy(), uv, atol=1e-3)
+        assert s["visibility"].shape == (NUM_JOINTS,) and 0.0 <= float(s["severity"]) <= 1.0
+        assert s["img"].shape == (3, 64, 64) and s["index"] == i
+        assert torch.all(s["joints_2d_crop"].abs() <= 0.5)  # the whole hand is in its crop
+
+
+def test_hand_is_in_the_image_where_the_joints_project(synth_dir):
+    """Fingertips are mesh vertices: their projections lie on the rendered silhouette."""
+    ds = FreiHAND(synth_dir, "training")
+    faces = procedural_mano().f
+    for i in range(len(ds)):
+        s = ds[i]
+        mask = rasterize(s.vertices_m, faces, s.K, (SIZE, SIZE)).mask
+        uv = (s.vertices_m[list(FINGERTIP_VERTEX_IDS)] @ s.K.T)[:, :2] / s.vertices_m[
+            list(FINGERTIP_VERTEX_IDS), 2:
+        ]
+        for u, v in uv:
+            r, c = int(round(v)), int(round(u))
+            if 1 <= r < SIZE - 1 and 1 <= c < SIZE - 1:
+                assert mask[r - 1 : r + 2, c - 1 : c + 2].any()
+
+
+def test_side_file_and_severity_spread(tmp_path):
+    out = generate_dataset(tmp_path / "d", n_train=40, seed=3, size_px=48)
+    side = json.loads((out / "training_synth.json").read_text())
+    severity = np.asarray(side["severity"])
+    visibility = np.asarray(side["visibility"])
+    assert visibility.shape == (40, NUM_JOINTS) and set(np.unique(visibility)) <= {0, 1}
+    assert (severity == 0).any() and (severity > 0.3).any()
+    occluded = [o for c in side["corruption"] for o in c["occluders"]]
+    assert occluded and all(o["kind"] in ("finger", "palm") for o in occluded)
+    # Occluded samples lose visible joints on average.
+    n_occ = np.array([len(c["occluders"]) for c in side["corruption"]])
+    assert visibility[n_occ > 0].mean() < visibility[n_occ == 0].mean()
+
+
+def test_same_bytes_for_a_seed_with_one_or_two_workers(tmp_path):
+    a = generate_dataset(tmp_path / "a", n_train=40, n_eval=2, seed=5, size_px=48, workers=1)
+    b = generate_dataset(tmp_path / "b", n_train=40, n_eval=2, seed=5, size_px=48, workers=2)
+    c = generate_dataset(tmp_path / "c", n_train=40, n_eval=2, seed=6, size_px=48, workers=1)
+    files_a = _files(a)
+    assert files_a == _files(b)
+    assert files_a[next(iter(files_a))] != _files(c)[next(iter(files_a))]
+
+
+def test_output_is_atomic(tmp_path):
+    def fail(_):
+        raise RuntimeError("interrupted")
+
+    with pytest.raises(RuntimeError):
+        generate_dataset(tmp_path / "out", n_train=40, seed=0, size_px=48, progress=fail)
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "full").mkdir()
+    (tmp_path / "full" / "x").write_text("")
+    with pytest.raises(InputError, match="full.*not empty"):
+        generate_dataset(tmp_path / "full", n_train=1)
+
+
+def test_cli(tmp_path, capsys):
+    assert (
+        main(
+            [
+                "synth",
+                "--out",
+                str(tmp_path / "c"),
+                "--n",
+                "2",
+                "--n-eval",
+                "1",
+                "--size",
+                "48",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert "wrote 2 training and 1 evaluation" in capsys.readouterr().out
+    assert len(FreiHAND(tmp_path / "c", "evaluation")) == 1
+    assert main(["synth", "--out", str(tmp_path / "c"), "--n", "2", "--quiet"]) == 2
+    assert "not empty" in capsys.readouterr().err
