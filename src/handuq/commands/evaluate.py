@@ -1,0 +1,211 @@
+"""``handuq evaluate``: pose and uncertainty metrics, calibration, report and figures.
+
+Examples::
+
+    handuq evaluate --dataset freihand --gt freihand/ --pred pred.json \\
+        --uncertainty cov.npz --out eval/
+    handuq evaluate --dataset ho3d --gt ho3d_gt/ --pred ours=ours.json diag=diag.json \\
+        --uncertainty ours=ours.npz diag=diag_unc.json --recalibrate-fraction 0.5 --out eval/
+
+Writes ``OUT/metrics.json`` (last, atomically: a failed run leaves none), ``OUT/report.md`` and
+PNG figures. With several ``--pred NAME=FILE``, ``metrics.json`` maps each name to its metrics.
+``--recalibrate-fraction F`` splits the hands at random (``--seed``) into a calibration share
+``F``, on which a covariance scale is fitted by maximum likelihood, and a test share on which
+the metrics are reported before and after (key ``recalibration``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from handuq.errors import HandUQError, InputError
+
+HELP = "pose and uncertainty metrics, calibration, report and figures"
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def _fraction(text: str) -> float:
+    value = float(text)
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must lie strictly between 0 and 1, got {text}")
+    return value
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--dataset",
+        choices=("freihand", "ho3d"),
+        default="freihand",
+        help="convention of every input file (HO3D: its joint order, OpenGL)",
+    )
+    parser.add_argument(
+        "--gt",
+        required=True,
+        type=Path,
+        help="folder with evaluation_xyz.json and evaluation_verts.json",
+    )
+    parser.add_argument(
+        "--pred",
+        required=True,
+        nargs="+",
+        metavar="[NAME=]FILE",
+        help="pred.json = [xyz_list, verts_list]; NAME=FILE for several methods",
+    )
+    parser.add_argument(
+        "--uncertainty",
+        nargs="*",
+        default=[],
+        metavar="[NAME=]FILE",
+        help="release JSON ([[21 numbers per sample]]) or .npz with cov "
+        "(N,63,63) or joint_cov (N,21,3,3) in m^2; names match --pred",
+    )
+    parser.add_argument(
+        "--alignment",
+        choices=("root", "none", "procrustes"),
+        default="root",
+        help="per-joint error frame of the uncertainty metrics (default root)",
+    )
+    parser.add_argument(
+        "--bootstrap",
+        type=int,
+        default=200,
+        metavar="B",
+        help="bootstrap replicates for the 95%% intervals (0: none)",
+    )
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seed of the bootstrap, the random curve and the recalibration split",
+    )
+    parser.add_argument(
+        "--recalibrate-fraction",
+        type=_fraction,
+        default=None,
+        metavar="F",
+        help="share of hands used to fit the covariance scale; the rest is "
+        "the test split reported before and after",
+    )
+    parser.add_argument("--out", required=True, type=Path, help="output folder")  # fmt: skip
+
+
+def _named(values: list[str], option: str) -> dict[str, Path]:
+    """``[NAME=]FILE`` arguments as ``{name: path}``; an unnamed single file is named by its
+    stem (``pred`` for ``pred.json``)."""
+    named: dict[str, Path] = {}
+    for value in values:
+        name, sep, path = value.partition("=")
+        if not sep:
+            if len(values) > 1:
+                raise InputError(None, f"{option}: give NAME=FILE for each of several files")
+            name, path = Path(value).stem, value
+        if not _NAME.match(name):
+            raise InputError(None, f"{option}: invalid method name {name!r} (letters, digits, _.-)")
+        if name in named:
+            raise InputError(None, f"{option}: method {name!r} given twice")
+        named[name] = Path(path)
+    return named
+
+
+def _match_uncertainty(preds: dict[str, Path], values: list[str]) -> dict[str, Path]:
+    if not values:
+        return {}
+    if len(preds) == 1 and len(values) == 1 and "=" not in values[0]:
+        return {next(iter(preds)): Path(values[0])}
+    named = _named(values, "--uncertainty")
+    for name in named:
+        if name not in preds:
+            raise InputError(named[name], f"--uncertainty name {name!r} matches no --pred")
+    return named
+
+
+def _json_ready(value: object) -> object:
+    """NaN -> None (JSON has no NaN), recursively."""
+    if isinstance(value, dict):
+        return {k: _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def run(args: argparse.Namespace) -> int:
+    from handuq.evaluation import (
+        evaluate_method,
+        load_ground_truth,
+        load_predictions,
+        load_uncertainty,
+        plots,
+    )
+    from handuq.evaluation.report import render_report
+    from handuq.fileio import atomic_open, write_json_atomic
+
+    preds = _named(args.pred, "--pred")
+    uncertainties = _match_uncertainty(preds, args.uncertainty)
+    if args.bootstrap < 0:
+        raise InputError(None, f"--bootstrap must be >= 0, got {args.bootstrap}")
+    steps = 2 + 2 * len(preds)
+    with tqdm(total=steps, desc="evaluate", unit="step", disable=None, file=sys.stderr) as bar:
+        bar.set_postfix_str("ground truth")
+        gt_joints, gt_vertices = load_ground_truth(args.gt, args.dataset)
+        bar.update()
+        results = {}
+        for name, path in preds.items():
+            bar.set_postfix_str(f"{name}: reading")
+            joints, vertices = load_predictions(path, args.dataset, len(gt_joints))
+            uncertainty = None
+            if name in uncertainties:
+                uncertainty = load_uncertainty(uncertainties[name], args.dataset, len(gt_joints))
+            bar.update()
+            bar.set_postfix_str(f"{name}: metrics")
+            results[name] = evaluate_method(
+                gt_joints, gt_vertices, joints, vertices, uncertainty,
+                dataset=args.dataset, alignment=args.alignment, bootstrap=args.bootstrap,
+                seed=args.seed, recalibrate_fraction=args.recalibrate_fraction,
+            )  # fmt: skip
+            bar.update()
+        bar.set_postfix_str("writing")
+        try:
+            _write(args, results, plots, render_report, atomic_open, write_json_atomic)
+        except OSError as error:
+            raise HandUQError(f"cannot write to {args.out}: {error.strerror or error}") from None
+        bar.update()
+    print(f"wrote {args.out / 'metrics.json'}, report.md and figures")
+    return 0
+
+
+def _write(args, results, plots, render_report, atomic_open, write_json_atomic) -> None:
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    curves = {name: result.curves for name, result in results.items()}
+    with_unc = {name: c for name, c in curves.items() if "sparsification" in c}
+    plots.plot_pck(curves, out / "pck.png")
+    if with_unc:
+        plots.plot_sparsification(with_unc, out / "sparsification.png")
+        for name, c in with_unc.items():
+            plots.plot_error_uncertainty_histogram(
+                c, out / f"error_vs_uncertainty_{name}.png", name
+            )
+    if any("calibration_observed" in c for c in curves.values()):
+        plots.plot_calibration(curves, out / "calibration.png")
+    metrics = {name: _json_ready(result.metrics) for name, result in results.items()}
+    settings = {
+        "dataset": args.dataset,
+        "alignment": args.alignment,
+        "bootstrap replicates": args.bootstrap,
+        "seed": args.seed,
+    }
+    if args.recalibrate_fraction is not None:
+        settings["recalibration fraction"] = args.recalibrate_fraction
+    with atomic_open(out / "report.md") as handle:
+        handle.write(render_report(metrics, settings) + "\n")
+    single = next(iter(metrics.values())) if len(metrics) == 1 else metrics
+    write_json_atomic(out / "metrics.json", single)

@@ -1,0 +1,80 @@
+"""Evaluation toolkit: the FreiHAND/HO3D pose protocols, the paper's uncertainty protocol,
+calibration of predicted Gaussians, bootstrap intervals, figures and the Markdown report.
+
+Plain functions on arrays (float64 inside) that print nothing; :func:`evaluate` builds the
+``metrics.json`` dict. Definitions: ``docs/evaluation.md``.
+"""
+
+from handuq.evaluation.align import (
+    ALIGNMENTS,
+    align,
+    procrustes_align,
+    root_align,
+    scale_translation_align,
+)
+from handuq.evaluation.bootstrap import bootstrap_counts, bootstrap_intervals
+from handuq.evaluation.calibration import (
+    COVERAGE_LEVELS,
+    apply_scale,
+    calibration_error,
+    coverage,
+    fit_joint_scales,
+    fit_scale,
+    gaussian_nll,
+    joint_mahalanobis_sq,
+)
+from handuq.evaluation.evaluate import MethodResult, as_uncertainty, evaluate, evaluate_method
+from handuq.evaluation.io import (
+    PredictedUncertainty,
+    load_ground_truth,
+    load_predictions,
+    load_uncertainty,
+)
+from handuq.evaluation.pose import auc, f_scores, mean_point_error, pck_curves, pose_metrics
+from handuq.evaluation.uncertainty import (
+    area_under,
+    joint_errors_mm,
+    keep_counts,
+    pearson,
+    sparsification_curve,
+    spearman,
+    uncertainty_metrics,
+)
+
+__all__ = [
+    "ALIGNMENTS",
+    "COVERAGE_LEVELS",
+    "MethodResult",
+    "PredictedUncertainty",
+    "align",
+    "apply_scale",
+    "area_under",
+    "as_uncertainty",
+    "auc",
+    "bootstrap_counts",
+    "bootstrap_intervals",
+    "calibration_error",
+    "coverage",
+    "evaluate",
+    "evaluate_method",
+    "f_scores",
+    "fit_joint_scales",
+    "fit_scale",
+    "gaussian_nll",
+    "joint_errors_mm",
+    "joint_mahalanobis_sq",
+    "keep_counts",
+    "load_ground_truth",
+    "load_predictions",
+    "load_uncertainty",
+    "mean_point_error",
+    "pck_curves",
+    "pearson",
+    "pose_metrics",
+    "procrustes_align",
+    "root_align",
+    "scale_translation_align",
+    "sparsification_curve",
+    "spearman",
+    "uncertainty_metrics",
+]

@@ -1,0 +1,163 @@
+"""Calibration of predicted Gaussians: NLL, per-joint ellipsoid coverage, ML covariance scaling.
+
+Convention:
+    ``residual (N, 21, 3)`` is prediction minus ground truth in the error frame (see
+    :func:`handuq.evaluation.align.align`), ``cov (N, 63, 63)`` a full joint-major covariance
+    or ``joint_cov (N, 21, 3, 3)`` its per-joint blocks (block-diagonal model), in the squared
+    unit of the residual. ``joints`` selects the joints evaluated (the Gaussian's marginal over
+    them is used, which for a Gaussian is the sub-block of its covariance). Everything runs in
+    float64.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats
+
+from handuq.topology import JOINT_DIM, NUM_JOINTS
+
+__all__ = [
+    "COVERAGE_LEVELS",
+    "apply_scale",
+    "calibration_error",
+    "coverage",
+    "fit_joint_scales",
+    "fit_scale",
+    "gaussian_nll",
+    "joint_blocks",
+    "joint_mahalanobis_sq",
+    "mahalanobis_sq",
+]
+
+COVERAGE_LEVELS = (0.5, 0.68, 0.9, 0.95, 0.99)
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+def _dims(joints: tuple[int, ...]) -> np.ndarray:
+    return (np.asarray(joints)[:, None] * JOINT_DIM + np.arange(JOINT_DIM)).ravel()
+
+
+def joint_blocks(cov: np.ndarray) -> np.ndarray:
+    """The 3x3 diagonal blocks ``(N, 21, 3, 3)`` of a joint-major ``cov (N, 63, 63)``."""
+    cov = np.asarray(cov, dtype=np.float64)
+    n = cov.shape[0]
+    split = cov.reshape(n, NUM_JOINTS, JOINT_DIM, NUM_JOINTS, JOINT_DIM)
+    j = np.arange(NUM_JOINTS)
+    return split[:, j, :, j, :].transpose(1, 0, 2, 3)
+
+
+def _full_terms(residual: np.ndarray, cov: np.ndarray, joints: tuple[int, ...]):
+    dims = _dims(joints)
+    r = np.asarray(residual, dtype=np.float64).reshape(len(residual), -1)[:, dims]
+    c = np.asarray(cov, dtype=np.float64)[:, dims][:, :, dims]
+    chol = np.linalg.cholesky(c)
+    z = np.linalg.solve(chol, r[..., None])[..., 0]
+    logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
+    return (z * z).sum(axis=-1), logdet, len(dims)
+
+
+def _block_terms(residual: np.ndarray, joint_cov: np.ndarray, joints: tuple[int, ...]):
+    r = np.asarray(residual, dtype=np.float64)[:, list(joints)]
+    c = np.asarray(joint_cov, dtype=np.float64)[:, list(joints)]
+    chol = np.linalg.cholesky(c)
+    z = np.linalg.solve(chol, r[..., None])[..., 0]
+    logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=(-2, -1))
+    return (z * z).sum(axis=(-2, -1)), logdet, len(joints) * JOINT_DIM
+
+
+def _terms(residual, cov, joint_cov, joints):
+    if (cov is None) == (joint_cov is None):
+        raise ValueError("give exactly one of cov (N, 63, 63) and joint_cov (N, 21, 3, 3)")
+    if cov is not None:
+        return _full_terms(residual, cov, joints)
+    return _block_terms(residual, joint_cov, joints)
+
+
+def mahalanobis_sq(
+    residual: np.ndarray,
+    cov: np.ndarray | None = None,
+    joint_cov: np.ndarray | None = None,
+    joints: tuple[int, ...] = tuple(range(NUM_JOINTS)),
+) -> np.ndarray:
+    """Squared Mahalanobis distance of each hand over ``joints``, ``(N,)``: ``r^T C^-1 r``."""
+    return _terms(residual, cov, joint_cov, joints)[0]
+
+
+def gaussian_nll(
+    residual: np.ndarray,
+    cov: np.ndarray | None = None,
+    joint_cov: np.ndarray | None = None,
+    joints: tuple[int, ...] = tuple(range(NUM_JOINTS)),
+) -> np.ndarray:
+    """Negative log-likelihood per hand, ``(N,)`` nats: ``0.5 (r^T C^-1 r + log det C +
+    d log 2 pi)`` with ``d = 3 len(joints)``, from the full covariance or its blocks."""
+    m2, logdet, d = _terms(residual, cov, joint_cov, joints)
+    return 0.5 * (m2 + logdet + d * _LOG_2PI)
+
+
+def joint_mahalanobis_sq(residual: np.ndarray, joint_cov: np.ndarray) -> np.ndarray:
+    """Per-joint squared Mahalanobis distance ``(N, 21)``: ``r_j^T C_jj^-1 r_j`` (3-D marginals)."""
+    r = np.asarray(residual, dtype=np.float64)
+    chol = np.linalg.cholesky(np.asarray(joint_cov, dtype=np.float64))
+    z = np.linalg.solve(chol, r[..., None])[..., 0]
+    return (z * z).sum(axis=-1)
+
+
+def coverage(
+    joint_m2: np.ndarray,
+    levels: tuple[float, ...] = COVERAGE_LEVELS,
+    joints: tuple[int, ...] = tuple(range(NUM_JOINTS)),
+) -> dict[float, float]:
+    """Observed coverage of each nominal level: the fraction of (hand, joint) pairs, over
+    ``joints``, whose squared Mahalanobis distance is ``<= chi2(3).ppf(level)``."""
+    m2 = np.asarray(joint_m2, dtype=np.float64)[:, list(joints)]
+    return {level: float((m2 <= stats.chi2.ppf(level, JOINT_DIM)).mean()) for level in levels}
+
+
+def calibration_error(observed: dict[float, float]) -> float:
+    """Mean over levels of ``|observed - nominal|``."""
+    return float(np.mean([abs(value - level) for level, value in observed.items()]))
+
+
+def fit_scale(
+    residual: np.ndarray,
+    cov: np.ndarray | None = None,
+    joint_cov: np.ndarray | None = None,
+    joints: tuple[int, ...] = tuple(range(NUM_JOINTS)),
+) -> float:
+    """Maximum-likelihood ``c`` for the covariances ``c C``: ``c = mean(r^T C^-1 r) / d``.
+
+    The NLL of ``c C`` is ``0.5 sum_i (d log c + m_i^2 / c) + const``, minimal at that ``c``.
+    """
+    m2, _, d = _terms(residual, cov, joint_cov, joints)
+    return float(m2.mean() / d)
+
+
+def fit_joint_scales(
+    residual: np.ndarray, joint_cov: np.ndarray, joints: tuple[int, ...], fallback: float
+) -> np.ndarray:
+    """ML scale per joint ``(21,)`` for each joint's 3-D marginal: ``c_j = mean_i(m_ij^2) / 3``.
+
+    Joints not in ``joints`` (e.g. the root-aligned wrist, whose residual is zero) get
+    ``fallback``.
+    """
+    m2 = joint_mahalanobis_sq(residual, joint_cov)
+    scales = np.full(NUM_JOINTS, float(fallback))
+    scales[list(joints)] = m2[:, list(joints)].mean(axis=0) / JOINT_DIM
+    return scales
+
+
+def apply_scale(covariance: np.ndarray, scale: float | np.ndarray) -> np.ndarray:
+    """Scale ``(N, 63, 63)`` or ``(N, 21, 3, 3)`` covariances by a scalar or per joint ``(21,)``.
+
+    Per joint, a full covariance becomes ``D C D`` with ``D = diag(sqrt(c_j))`` repeated over
+    each joint's 3 coordinates: joint ``j``'s block is multiplied by exactly ``c_j``.
+    """
+    covariance = np.asarray(covariance, dtype=np.float64)
+    scale = np.asarray(scale, dtype=np.float64)
+    if scale.ndim == 0:
+        return covariance * scale
+    if covariance.ndim == 4:
+        return covariance * scale[None, :, None, None]
+    root = np.repeat(np.sqrt(scale), JOINT_DIM)
+    return covariance * root[None, :, None] * root[None, None, :]

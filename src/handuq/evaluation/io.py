@@ -1,0 +1,302 @@
+"""Reading evaluation inputs: ground truth, ``pred.json`` and predicted uncertainty, validated.
+
+Convention:
+    Everything returned is in handuq's convention: OpenPose joint order, OpenCV camera frame,
+    metres (covariances in m^2), float64. For ``dataset="ho3d"`` every input file (ground truth,
+    predictions, uncertainty, ``.npz`` covariances included) is read in HO3D's convention
+    (its joint order, OpenGL frame) and converted. Bad input raises
+    :class:`handuq.errors.InputError` naming the file, the sample and the problem.
+
+Formats:
+    ground truth ``DIR/evaluation_xyz.json`` (list of 21 x 3) and ``DIR/evaluation_verts.json``
+    (list of 778 x 3); predictions ``pred.json`` = ``[xyz_list, verts_list]``; uncertainty as the
+    paper release's JSON (``[[u_0, u_1, ...]]``, a list holding one list with 21 numbers per
+    sample) or ``.npz`` with ``cov (N, 63, 63)`` or ``joint_cov (N, 21, 3, 3)``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import orjson
+
+from handuq.errors import InputError
+from handuq.evaluation.calibration import joint_blocks
+from handuq.topology import (
+    JOINT_DIM,
+    NUM_JOINTS,
+    NUM_VERTICES,
+    OPENGL_TO_OPENCV,
+    OPENPOSE_TO_HO3D,
+    OUT_DIM,
+)
+
+__all__ = [
+    "DATASETS",
+    "GT_JOINTS_FILE",
+    "GT_VERTICES_FILE",
+    "PredictedUncertainty",
+    "load_ground_truth",
+    "load_predictions",
+    "load_uncertainty",
+    "read_json",
+]
+
+DATASETS = ("freihand", "ho3d")
+GT_JOINTS_FILE = "evaluation_xyz.json"
+GT_VERTICES_FILE = "evaluation_verts.json"
+# HO3D_TO_OPENPOSE[k]: the HO3D slot holding OpenPose joint k.
+HO3D_TO_OPENPOSE = np.argsort(OPENPOSE_TO_HO3D)
+_FRAME_SIGN = np.asarray(OPENGL_TO_OPENCV, dtype=np.float64)
+_SYMMETRY_RTOL = 1e-6
+
+
+@dataclass(frozen=True)
+class PredictedUncertainty:
+    """One method's uncertainty. ``scalar (N, 21)`` always (the trace of each joint's block
+    for a Gaussian, m^2); ``joint_cov (N, 21, 3, 3)`` when a distribution was given (the
+    blocks of ``cov`` for a full one); ``cov (N, 63, 63)`` only for a full covariance."""
+
+    scalar: np.ndarray
+    joint_cov: np.ndarray | None = None
+    cov: np.ndarray | None = None
+
+    @property
+    def has_distribution(self) -> bool:
+        return self.joint_cov is not None
+
+
+def read_json(path: str | os.PathLike[str]) -> object:
+    """Parse a JSON file with orjson; NaN/Infinity (which Python's ``json`` writes) are read by
+    the standard parser so that the later finiteness check can name the sample."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "file not found") from None
+    except OSError as error:
+        raise InputError(path, f"cannot read: {error.strerror}") from None
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError as fast_error:
+        try:
+            return json.loads(data)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise InputError(path, f"malformed or truncated JSON ({fast_error})") from None
+
+
+def _points(items: object, path: Path, count: int, what: str) -> np.ndarray:
+    """``items`` (a list of ``count x 3`` lists) as ``(N, count, 3)`` float64, validated."""
+    if not isinstance(items, list):
+        raise InputError(path, f"expected a list of {what}, got {type(items).__name__}")
+    try:
+        array = np.array(items, dtype=np.float64)
+    except (ValueError, TypeError):
+        array = None
+    if array is None or array.shape[1:] != (count, JOINT_DIM) or array.ndim != 3:
+        if not items:
+            return np.zeros((0, count, JOINT_DIM))
+        for index, item in enumerate(items):
+            try:
+                sample = np.asarray(item, dtype=np.float64)
+            except (ValueError, TypeError):
+                raise InputError(
+                    path, f"{what}: not a {count} x 3 list of numbers", index
+                ) from None
+            if sample.shape != (count, JOINT_DIM):
+                raise InputError(
+                    path,
+                    f"{what}: expected {count} x 3 coordinates, got shape {sample.shape}",
+                    index,
+                )
+        raise InputError(path, f"{what}: not a list of {count} x 3 coordinates")
+    _check_finite(array, path, what)
+    return array
+
+
+def _check_finite(array: np.ndarray, path: Path, what: str) -> None:
+    bad = ~np.isfinite(array.reshape(len(array), -1)).all(axis=1)
+    if bad.any():
+        raise InputError(path, f"{what}: NaN or infinite value", int(np.argmax(bad)))
+
+
+def _ho3d_points(points: np.ndarray, joints: bool) -> np.ndarray:
+    """HO3D (its order, OpenGL) -> handuq (OpenPose order, OpenCV)."""
+    if joints:
+        points = points[:, HO3D_TO_OPENPOSE]
+    return points * _FRAME_SIGN
+
+
+def _convert(points: np.ndarray, dataset: str, joints: bool) -> np.ndarray:
+    return _ho3d_points(points, joints) if dataset == "ho3d" else points
+
+
+def _check_dataset(dataset: str) -> None:
+    if dataset not in DATASETS:
+        raise ValueError(f"dataset must be one of {DATASETS}, got {dataset!r}")
+
+
+def load_ground_truth(gt_dir: str | os.PathLike[str], dataset: str = "freihand"):
+    """``(joints (N, 21, 3), vertices (N, 778, 3))`` from ``gt_dir``'s two evaluation files."""
+    _check_dataset(dataset)
+    gt_dir = Path(gt_dir)
+    joints_path, vertices_path = gt_dir / GT_JOINTS_FILE, gt_dir / GT_VERTICES_FILE
+    joints = _points(read_json(joints_path), joints_path, NUM_JOINTS, "joints")
+    vertices = _points(read_json(vertices_path), vertices_path, NUM_VERTICES, "vertices")
+    if len(vertices) != len(joints):
+        raise InputError(
+            vertices_path, f"{len(vertices)} samples, but {joints_path.name} has {len(joints)}"
+        )
+    return _convert(joints, dataset, True), _convert(vertices, dataset, False)
+
+
+def load_predictions(
+    path: str | os.PathLike[str], dataset: str = "freihand", num_samples: int | None = None
+):
+    """``(joints (N, 21, 3), vertices (N, 778, 3))`` from ``pred.json`` = ``[xyz, verts]``."""
+    _check_dataset(dataset)
+    path = Path(path)
+    data = read_json(path)
+    if not isinstance(data, list) or len(data) != 2:
+        raise InputError(path, "expected [xyz_list, verts_list] (a list of two lists)")
+    joints = _points(data[0], path, NUM_JOINTS, "joints")
+    vertices = _points(data[1], path, NUM_VERTICES, "vertices")
+    if len(vertices) != len(joints):
+        raise InputError(path, f"{len(joints)} joint sets but {len(vertices)} vertex sets")
+    if num_samples is not None and len(joints) != num_samples:
+        raise InputError(path, f"{len(joints)} samples, but the ground truth has {num_samples}")
+    return _convert(joints, dataset, True), _convert(vertices, dataset, False)
+
+
+def _scalar_uncertainty(path: Path, dataset: str) -> np.ndarray:
+    data = read_json(path)
+    if not isinstance(data, list) or len(data) != 1 or not isinstance(data[0], list):
+        raise InputError(
+            path, "expected the release format: a list holding one list of 21 numbers per sample"
+        )
+    items = data[0]
+    try:
+        values = np.array(items, dtype=np.float64)
+    except (ValueError, TypeError):
+        values = None
+    if values is None or values.ndim != 2 or values.shape[1] != NUM_JOINTS:
+        for index, item in enumerate(items):
+            try:
+                row = np.asarray(item, dtype=np.float64)
+            except (ValueError, TypeError):
+                raise InputError(path, "not a list of 21 numbers", index) from None
+            if row.shape != (NUM_JOINTS,):
+                raise InputError(path, f"expected 21 numbers, got shape {row.shape}", index)
+        raise InputError(path, "expected a list of 21 numbers per sample")
+    _check_finite(values, path, "uncertainty")
+    negative = (values < 0).any(axis=1)
+    if negative.any():
+        raise InputError(path, "negative uncertainty", int(np.argmax(negative)))
+    return values[:, HO3D_TO_OPENPOSE] if dataset == "ho3d" else values
+
+
+def _ho3d_covariance(cov: np.ndarray) -> np.ndarray:
+    dims = (HO3D_TO_OPENPOSE[:, None] * JOINT_DIM + np.arange(JOINT_DIM)).ravel()
+    sign = np.tile(_FRAME_SIGN, NUM_JOINTS)
+    return cov[:, dims][:, :, dims] * sign[None, :, None] * sign[None, None, :]
+
+
+def _check_covariance(cov: np.ndarray, path: Path, key: str, group: int = 1) -> np.ndarray:
+    """Validate ``cov (M, d, d)``: finite, symmetric, non-negative variances, positive definite.
+
+    ``group`` matrices make one sample (21 for per-joint blocks); errors name sample and joint.
+    """
+
+    def fail(index: int, problem: str) -> InputError:
+        where = f" (joint {index % group})" if group > 1 else ""
+        return InputError(path, f"{key}{where}: {problem}", index // group)
+
+    bad = ~np.isfinite(cov.reshape(len(cov), -1)).all(axis=1)
+    if bad.any():
+        raise fail(int(np.argmax(bad)), "NaN or infinite value")
+    asym = np.abs(cov - np.swapaxes(cov, -1, -2)).max(axis=(1, 2))
+    scale = np.abs(cov).max(axis=(1, 2))
+    bad = asym > _SYMMETRY_RTOL * scale
+    if bad.any():
+        index = int(np.argmax(bad))
+        raise fail(index, f"covariance is not symmetric (max |C - C^T| = {asym[index]:.3g})")
+    variances = np.diagonal(cov, axis1=-2, axis2=-1)
+    negative = (variances < 0).any(axis=1)
+    if negative.any():
+        index = int(np.argmax(negative))
+        dim = int(np.argmax(variances[index] < 0))
+        raise fail(index, f"negative variance (coordinate {dim})")
+    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
+    try:
+        np.linalg.cholesky(cov)
+    except np.linalg.LinAlgError:
+        smallest = np.linalg.eigvalsh(cov)[:, 0]
+        index = int(np.argmin(smallest))
+        problem = f"covariance is not positive definite (smallest eigenvalue {smallest[index]:.3g})"
+        raise fail(index, problem) from None
+    return cov
+
+
+def _distribution_uncertainty(path: Path, dataset: str) -> PredictedUncertainty:
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = {key: archive[key] for key in ("cov", "joint_cov") if key in archive.files}
+    except FileNotFoundError:
+        raise InputError(path, "file not found") from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
+        raise InputError(path, f"not a readable .npz archive ({error})") from None
+    if "cov" in arrays:
+        key, expected = "cov", (OUT_DIM, OUT_DIM)
+    elif "joint_cov" in arrays:
+        key, expected = "joint_cov", (NUM_JOINTS, JOINT_DIM, JOINT_DIM)
+    else:
+        raise InputError(
+            path, "expected an array named 'cov' (N, 63, 63) or 'joint_cov' (N, 21, 3, 3)"
+        )
+    try:
+        values = np.asarray(arrays[key], dtype=np.float64)
+    except (ValueError, TypeError):
+        raise InputError(path, f"{key}: not a numeric array") from None
+    if values.ndim != 1 + len(expected) or values.shape[1:] != expected:
+        shape = "x".join(map(str, expected))
+        raise InputError(
+            path, f"{key}: expected shape (N, {shape.replace('x', ', ')}), got {values.shape}"
+        )
+    if key == "cov":
+        cov = _check_covariance(values, path, key)
+        if dataset == "ho3d":
+            cov = _ho3d_covariance(cov)
+        blocks = joint_blocks(cov)
+    else:
+        n = len(values)
+        flat = values.reshape(n * NUM_JOINTS, JOINT_DIM, JOINT_DIM)
+        blocks = _check_covariance(flat, path, key, group=NUM_JOINTS)
+        blocks = blocks.reshape(n, NUM_JOINTS, JOINT_DIM, JOINT_DIM)
+        if dataset == "ho3d":
+            blocks = blocks[:, HO3D_TO_OPENPOSE] * np.multiply.outer(_FRAME_SIGN, _FRAME_SIGN)
+        cov = None
+    scalar = np.trace(blocks, axis1=-2, axis2=-1)
+    return PredictedUncertainty(scalar=scalar, joint_cov=blocks, cov=cov)
+
+
+def load_uncertainty(
+    path: str | os.PathLike[str], dataset: str = "freihand", num_samples: int | None = None
+) -> PredictedUncertainty:
+    """Read a release-format ``.json`` (scalars only: sorting metrics) or an ``.npz`` with
+    covariances (full distributions: NLL and coverage too)."""
+    _check_dataset(dataset)
+    path = Path(path)
+    if path.suffix.lower() == ".npz":
+        result = _distribution_uncertainty(path, dataset)
+    else:
+        result = PredictedUncertainty(scalar=_scalar_uncertainty(path, dataset))
+    if num_samples is not None and len(result.scalar) != num_samples:
+        raise InputError(
+            path, f"{len(result.scalar)} samples, but the predictions have {num_samples}"
+        )
+    return result

@@ -1,0 +1,169 @@
+"""Pose metrics by the FreiHAND protocol: MPJPE, PA-MPJPE/MPVPE, AUC of the PCK curve, F-scores.
+
+Convention:
+    Inputs are metres, ``joints (N, 21, 3)`` and ``vertices (N, 778, 3)``; errors are returned
+    in the unit named by the function (``_m`` or ``_mm``). Points are "per-point then mean":
+    a mean over points of each point's mean over samples, as the official ``EvalUtil`` does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from handuq.evaluation.align import procrustes_align, root_align, scale_translation_align
+
+__all__ = [
+    "F_THRESHOLDS_M",
+    "PCK_THRESHOLDS_M",
+    "auc",
+    "f_scores",
+    "mean_point_error",
+    "pck_curves",
+    "point_errors",
+    "pose_metrics",
+]
+
+M_TO_MM = 1000.0
+PCK_THRESHOLDS_M = np.linspace(0.0, 0.05, 100)  # 0 to 50 mm inclusive, as the official code
+F_THRESHOLDS_M = (0.005, 0.015)
+_CHUNK_SAMPLES = 128  # samples per k-d tree in the F-score search
+_SAMPLE_GAP = 1.0  # extra coordinate separating samples; far above any F-score threshold
+
+
+def point_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """Euclidean distance per point, ``(N, P)``, in the inputs' unit."""
+    diff = np.asarray(pred, dtype=np.float64) - np.asarray(gt, dtype=np.float64)
+    return np.sqrt((diff * diff).sum(axis=-1))
+
+
+def mean_point_error(errors: np.ndarray) -> float:
+    """Mean over points of the per-point mean over samples, ``errors (N, P)``."""
+    return float(np.asarray(errors, dtype=np.float64).mean(axis=0).mean())
+
+
+def pck_curves(errors: np.ndarray, thresholds: np.ndarray = PCK_THRESHOLDS_M) -> np.ndarray:
+    """Fraction of samples with ``error <= threshold``, per point: ``(P, T)``.
+
+    ``thresholds`` must be ascending. Counting goes through the index of the first threshold
+    at or above each error, so every comparison is the exact ``<=`` of the protocol.
+    """
+    errors = np.asarray(errors, dtype=np.float64)
+    n, p = errors.shape
+    t = len(thresholds)
+    first = np.searchsorted(thresholds, errors, side="left")  # error <= thr[j] iff j >= first
+    bins = (np.arange(p)[None, :] * (t + 1) + first).ravel()
+    counts = np.bincount(bins, minlength=p * (t + 1)).reshape(p, t + 1)
+    return np.cumsum(counts, axis=1)[:, :t] / n
+
+
+def auc(errors: np.ndarray, thresholds: np.ndarray = PCK_THRESHOLDS_M) -> float:
+    """Area under each point's PCK curve (trapezoid rule, divided by the threshold range),
+    averaged over points."""
+    curves = pck_curves(errors, thresholds)
+    norm = np.trapezoid(np.ones_like(thresholds), thresholds)
+    return float((np.trapezoid(curves, thresholds, axis=1) / norm).mean())
+
+
+def _covered(
+    queries: np.ndarray, targets: np.ndarray, open_: np.ndarray, radii: tuple[float, ...]
+) -> np.ndarray:
+    """``(T, N, V)`` bool: has query point ``(n, v)`` a target of sample ``n`` closer than
+    ``radii[t]``? Only points flagged in ``open_ (T, N, V)`` are searched (False elsewhere).
+
+    Samples are searched ``_CHUNK_SAMPLES`` at a time in one k-d tree whose fourth coordinate is
+    the sample's index times ``_SAMPLE_GAP``: points of different samples are then at least that
+    far apart, and same-sample distances are exactly the 3-D ones.
+    """
+    _, n, v = open_.shape
+    found = np.zeros(open_.shape, dtype=bool)
+    for start in range(0, n, _CHUNK_SAMPLES):
+        stop = min(start + _CHUNK_SAMPLES, n)
+        masks = open_[:, start:stop].reshape(len(radii), -1)
+        if not masks.any():
+            continue
+        tag = np.repeat(np.arange(stop - start, dtype=np.float64) * _SAMPLE_GAP, v)[:, None]
+        tree = cKDTree(
+            np.hstack([targets[start:stop].reshape(-1, 3), tag]),
+            leafsize=32,
+            balanced_tree=False,
+            compact_nodes=False,
+        )
+        points = np.hstack([queries[start:stop].reshape(-1, 3), tag])
+        for t, radius in enumerate(radii):
+            if not masks[t].any():
+                continue
+            bound = float(np.nextafter(radius, np.inf))
+            distance, _ = tree.query(points[masks[t]], k=1, distance_upper_bound=bound, workers=-1)
+            chunk = np.zeros(masks.shape[1], dtype=bool)
+            chunk[masks[t]] = distance < radius
+            found[t, start:stop] = chunk.reshape(stop - start, v)
+    return found
+
+
+def f_scores(
+    pred_vertices: np.ndarray,
+    gt_vertices: np.ndarray,
+    thresholds: tuple[float, ...] = F_THRESHOLDS_M,
+) -> np.ndarray:
+    """F-score per sample and threshold, ``(N, T)``, for ``(N, V, 3)`` vertex sets.
+
+    Precision: fraction of ground-truth vertices whose nearest predicted vertex is strictly
+    closer than the threshold; recall: the same from the predicted side; ``F = 2PR / (P + R)``,
+    0 when ``P + R = 0``. Vertex ``i`` of one set is a candidate for vertex ``i`` of the other,
+    so a pair closer than the threshold settles both without a search; only the rest are looked
+    up (exactly) in k-d trees.
+    """
+    pred = np.asarray(pred_vertices, dtype=np.float64)
+    gt = np.asarray(gt_vertices, dtype=np.float64)
+    radii = tuple(float(r) for r in thresholds)
+    paired = point_errors(pred, gt)
+    close = np.stack([paired < r for r in radii])  # (T, N, V)
+    precision = (close | _covered(gt, pred, ~close, radii)).mean(axis=2)
+    recall = (close | _covered(pred, gt, ~close, radii)).mean(axis=2)
+    total = precision + recall
+    safe = np.where(total > 0, total, 1.0)
+    return np.where(total > 0, 2.0 * precision * recall / safe, 0.0).T
+
+
+def pose_metrics(
+    pred_joints_m: np.ndarray,
+    gt_joints_m: np.ndarray,
+    pred_vertices_m: np.ndarray | None = None,
+    gt_vertices_m: np.ndarray | None = None,
+    scale_translation: bool = False,
+) -> dict[str, object]:
+    """The pose block of ``metrics.json`` plus the PCK curves for the figures.
+
+    Returns ``mpjpe_mm`` (root-relative), ``pa_mpjpe_mm``, ``auc_j``, and with vertices
+    ``pa_mpvpe_mm``, ``auc_v``, ``f_at_5mm``, ``f_at_15mm``; with ``scale_translation`` also
+    HO3D's ``sc_tr_mpjpe_mm``. AUCs are computed on the Procrustes-aligned errors in metres
+    (0-50 mm, 100 thresholds). ``curves`` holds ``pck_j``/``pck_v`` ``(T,)`` averaged over
+    points, and ``thresholds_mm``.
+    """
+    joint_err = point_errors(root_align(pred_joints_m), root_align(gt_joints_m))
+    pa_joint_err = point_errors(procrustes_align(pred_joints_m, gt_joints_m), gt_joints_m)
+    metrics: dict[str, object] = {
+        "mpjpe_mm": mean_point_error(joint_err) * M_TO_MM,
+        "pa_mpjpe_mm": mean_point_error(pa_joint_err) * M_TO_MM,
+        "auc_j": auc(pa_joint_err),
+    }
+    curves = {
+        "thresholds_mm": PCK_THRESHOLDS_M * M_TO_MM,
+        "pck_j": pck_curves(pa_joint_err).mean(axis=0),
+    }
+    if scale_translation:
+        st = scale_translation_align(pred_joints_m, gt_joints_m)
+        metrics["sc_tr_mpjpe_mm"] = mean_point_error(point_errors(st, gt_joints_m)) * M_TO_MM
+    if pred_vertices_m is not None and gt_vertices_m is not None:
+        aligned = procrustes_align(pred_vertices_m, gt_vertices_m)
+        pa_vert_err = point_errors(aligned, gt_vertices_m)
+        f = f_scores(aligned, gt_vertices_m).mean(axis=0)
+        metrics.update(
+            pa_mpvpe_mm=mean_point_error(pa_vert_err) * M_TO_MM,
+            auc_v=auc(pa_vert_err),
+            f_at_5mm=float(f[0]),
+            f_at_15mm=float(f[1]),
+        )
+        curves["pck_v"] = pck_curves(pa_vert_err).mean(axis=0)
+    return {"metrics": metrics, "curves": curves}
