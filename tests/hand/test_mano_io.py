@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import struct
 import subprocess
 import sys
 import textwrap
@@ -225,6 +226,8 @@ def test_convert_mano_bad_input_is_one_line_exit_2(tmp_path, capsys):
     assert main(["convert-mano", str(corrupt), str(tmp_path / "o.npz")]) == 2
     assert str(corrupt) in capsys.readouterr().err
     assert not (tmp_path / "o.npz").exists()
+    assert main(["convert-mano", str(missing), str(tmp_path / "o.pkl")]) == 2
+    assert ".npz" in capsys.readouterr().err
 
 
 def test_wrong_shape_and_missing_key_name_the_key(tmp_path):
@@ -265,3 +268,22 @@ def test_python2_str_payload_decodes_as_latin1(tmp_path):
     path = tmp_path / "py2.pkl"
     path.write_bytes(payload)
     assert restricted_load(path) == {"bs_style": "l\xe9s"}
+
+
+def test_python2_numpy_array_pickle(tmp_path):
+    # What numpy wrote under Python 2 (protocol 2): the raw data is a py2 str (SHORT_BINSTRING)
+    # and the module is spelled numpy.core.multiarray.
+    raw = struct.pack("<3d", 1.5, -2.0, 3.25)
+    payload = (
+        b"\x80\x02}q\x00U\x01aq\x01"
+        b"cnumpy.core.multiarray\n_reconstruct\nq\x02cnumpy\nndarray\nq\x03"
+        b"K\x00\x85q\x04U\x01bq\x05\x87q\x06Rq\x07"
+        b"(K\x01K\x03\x85q\x08cnumpy\ndtype\nq\tU\x02f8q\nK\x00K\x01\x87q\x0bRq\x0c"
+        b"(K\x03U\x01<q\rNNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tq\x0eb"
+        b"\x89U\x18" + raw + b"q\x0ftq\x10bs."
+    )
+    path = tmp_path / "py2_array.pkl"
+    path.write_bytes(payload)
+    loaded = restricted_load(path)
+    assert loaded["a"].dtype == np.float64
+    np.testing.assert_array_equal(loaded["a"], [1.5, -2.0, 3.25])

@@ -17,8 +17,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from handuq.errors import InputError
     from handuq.hand import load_mano, save_mano_npz
 
+    if Path(args.output).suffix.lower() != ".npz":
+        raise InputError(args.output, "the output must be a .npz file")
     data = load_mano(args.input)
     path = save_mano_npz(data, args.output)
     print(f"wrote {path} ({len(data.v_template)} vertices, {len(data.f)} faces)")

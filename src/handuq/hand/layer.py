@@ -15,6 +15,7 @@ Convention:
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import os
 from collections.abc import Sequence
@@ -41,7 +42,6 @@ from handuq.topology import (
 __all__ = ["HandLayer", "HandOutput", "build_hand_layer", "default_mano_path"]
 
 _CACHE_ENV = "HANDUQ_CACHE"
-_PROCEDURAL_NAME = "procedural_mano_v1.npz"
 
 
 @dataclass
@@ -55,12 +55,18 @@ class HandOutput:
 def default_mano_path(cache_dir: str | os.PathLike[str] | None = None) -> Path:
     """Path of the procedural hand as ``.npz``, written once (atomically) into the cache.
 
-    The cache folder is ``cache_dir``, else ``$HANDUQ_CACHE``, else ``~/.cache/handuq``.
+    The cache folder is ``cache_dir``, else ``$HANDUQ_CACHE``, else ``~/.cache/handuq``; the
+    file name carries a digest of the arrays, so a changed generator never reads a stale file.
     """
     folder = Path(cache_dir or os.environ.get(_CACHE_ENV) or Path.home() / ".cache" / "handuq")
-    path = folder / _PROCEDURAL_NAME
+    data = procedural_mano()
+    digest = hashlib.sha256()
+    for key, value in data.as_dict().items():
+        digest.update(key.encode())
+        digest.update(np.ascontiguousarray(value).tobytes())
+    path = folder / f"procedural_mano_{digest.hexdigest()[:12]}.npz"
     if not path.is_file():
-        save_mano_npz(procedural_mano(), path)
+        save_mano_npz(data, path)
     return path
 
 
