@@ -714,7 +714,7 @@ def _finger_flexion(gains: dict[str, float], profile=_FLEX_PROFILE) -> np.ndarra
 
 
 def _synergies() -> list[tuple[float, np.ndarray]]:
-    """(standard deviation in rad, unnormalised 45-d direction) of each synergy."""
+    """(std, 45-d direction) of each synergy: the std is in rad of a joint with gain 1."""
     t1, t2, t3 = MANO_FINGER_JOINTS["thumb"]
     grasp = _finger_flexion({"index": 0.9, "middle": 1.0, "ring": 1.05, "little": 1.1})
     grasp += _pose_vector({t1: (0.4, 0.2, 0.0), t2: (0.5, 0.0, 0.0), t3: (0.6, 0.0, 0.0)})
@@ -744,8 +744,7 @@ def synergy_covariance() -> np.ndarray:
     """(45, 45) covariance (rad^2) of the 45 axis-angle values under the synergy model."""
     cov = _ISOTROPIC_STD**2 * np.eye(3 * (NUM_MANO_JOINTS - 1))
     for std, direction in _synergies():
-        unit = direction / np.linalg.norm(direction)
-        cov += std**2 * np.outer(unit, unit)
+        cov += std**2 * np.outer(direction, direction)
     return cov
 
 
