@@ -166,3 +166,10 @@ def test_build_hand_layer(tmp_path):
     with pytest.raises(InputError, match="not found") as caught:
         build_hand_layer(tmp_path / "MANO_RIGHT.pkl")
     assert str(tmp_path / "MANO_RIGHT.pkl") in str(caught.value)
+
+
+def test_layer_keeps_mano_out_of_state_dict():
+    layer = HandLayer()
+    assert layer.state_dict() == {} and list(layer.parameters()) == []
+    layer = layer.double()
+    assert layer.mano.shapedirs.dtype == torch.float64 and layer.faces.dtype == torch.long

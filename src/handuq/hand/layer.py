@@ -87,6 +87,9 @@ class HandLayer(nn.Module):
         flat_hand_mean: in :meth:`forward_axis_angle`, ``False`` adds ``hands_mean`` to the
             pose (FreiHAND), ``True`` does not (HO3D).
         tip_vertex_ids: the five fingertip vertices (thumb..little) appended to the joints.
+
+    The layer has no parameters and an empty ``state_dict``: the MANO arrays are
+    non-persistent buffers.
     """
 
     def __init__(
@@ -106,7 +109,14 @@ class HandLayer(nn.Module):
                 use_pca=False,
                 flat_hand_mean=True,
                 num_betas=NUM_BETAS,
+                create_body_pose=False,
             )
+        # The model's arrays move with .to() but stay out of state_dict: a licensed MANO
+        # never ends up in a checkpoint, and the layer is rebuilt from its file instead.
+        for module in self.mano.modules():
+            for name, buffer in list(module.named_buffers(recurse=False)):
+                delattr(module, name)
+                module.register_buffer(name, buffer, persistent=False)
         self.register_buffer(
             "hands_mean", torch.tensor(data.hands_mean, dtype=torch.float32), persistent=False
         )
