@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+
+from handuq.evaluation import as_uncertainty, evaluate, evaluate_method
+from handuq.evaluation.calibration import joint_blocks
+
+from .conftest import make_hands, random_full_cov, random_joint_cov
+from .reference import nll_reference, pose_reference, uncertainty_reference
+
+POSE_KEYS = {"n_samples", "mpjpe_mm", "pa_mpjpe_mm", "pa_mpvpe_mm", "auc_j", "auc_v",
+             "f_at_5mm", "f_at_15mm"}  # fmt: skip
+SORTING_KEYS = {"ausc", "ause", "pearson", "spearman"}
+CALIBRATION_KEYS = {"nll", "coverage", "calibration_error"}
+
+
+@pytest.fixture(scope="module")
+def data():
+    gt_j, gt_v, pred_j, pred_v = make_hands(60, seed=1)
+    return gt_j, gt_v, pred_j, pred_v, random_full_cov(60, seed=2)
+
+
+def test_keys_follow_the_inputs(data):
+    gt_j, gt_v, pred_j, pred_v, cov = data
+    assert set(evaluate(gt_j, gt_v, pred_j, pred_v)) == POSE_KEYS
+    scalar = evaluate(gt_j, gt_v, pred_j, pred_v, np.trace(joint_blocks(cov), axis1=2, axis2=3))
+    assert set(scalar) == POSE_KEYS | SORTING_KEYS | {"ci"}
+    assert set(scalar["ci"]) == {"ausc", "ause", "pearson"}
+    full = evaluate(gt_j, gt_v, pred_j, pred_v, cov)
+    assert set(full) == POSE_KEYS | SORTING_KEYS | CALIBRATION_KEYS | {"ci"}
+    assert set(full["coverage"]) == {"0.5", "0.68", "0.9", "0.95", "0.99"}
+    assert set(full["ci"]) == {"ausc", "ause", "pearson", "nll", "coverage", "calibration_error"}
+    no_ci = evaluate(gt_j, gt_v, pred_j, pred_v, cov, bootstrap=0, dataset="ho3d")
+    assert set(no_ci) == POSE_KEYS | SORTING_KEYS | CALIBRATION_KEYS | {"sc_tr_mpjpe_mm"}
+
+
+def test_matches_the_per_sample_references(data):
+    gt_j, gt_v, pred_j, pred_v, cov = data
+    m = evaluate(gt_j, gt_v, pred_j, pred_v, cov, bootstrap=0)
+    expected = pose_reference(gt_j, gt_v, pred_j, pred_v)
+    error = np.zeros((60, 21))
+    for i in range(60):
+        for j in range(21):
+            error[i, j] = np.linalg.norm((pred_j[i, j] - pred_j[i, 0]) - (gt_j[i, j] - gt_j[i, 0]))
+    unc = np.array([[np.trace(cov[i, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3]) for j in range(21)]
+                    for i in range(60)])  # fmt: skip
+    expected.update(uncertainty_reference(error * 1000, unc))
+    residual = ((pred_j - pred_j[:, :1]) - (gt_j - gt_j[:, :1])) * 1000
+    expected["nll"] = nll_reference(residual, cov * 1e6, range(1, 21)).mean()
+    for key, value in expected.items():
+        assert m[key] == pytest.approx(value, rel=1e-9), key
+
+
+def test_recalibration_changes_calibration_not_sorting(data):
+    gt_j, gt_v, pred_j, pred_v, _ = data
+    blocks = random_joint_cov(60, seed=3, scale_m2=1e-7)  # far too small: overconfident
+    m = evaluate(gt_j, gt_v, pred_j, pred_v, blocks, recalibrate_fraction=0.5, bootstrap=0)
+    r = m["recalibration"]
+    assert r["n_calibration"] + r["n_test"] == 60 and r["scale"] > 1
+    before, after = r["before"], r["after_global"]
+    for key in SORTING_KEYS:
+        assert after[key] == pytest.approx(before[key], rel=1e-12), key
+    assert after["nll"] < before["nll"]
+    assert after["calibration_error"] < before["calibration_error"]
+    assert after["coverage"]["0.9"] > before["coverage"]["0.9"]
+
+
+def test_alignment_option_and_curves(data):
+    gt_j, gt_v, pred_j, pred_v, cov = data
+    res = evaluate_method(gt_j, None, pred_j, None, cov, alignment="procrustes", bootstrap=0)
+    assert "pa_mpvpe_mm" not in res.metrics and "f_at_5mm" not in res.metrics
+    for key in ("sparsification", "oracle", "random", "calibration_observed", "pck_j"):
+        assert key in res.curves
+    assert np.all(np.diff(res.curves["calibration_observed"]) >= 0)
+    root = evaluate(gt_j, None, pred_j, None, cov, bootstrap=0)
+    assert res.metrics["ausc"] != root["ausc"]
+    with pytest.raises(ValueError, match="alignment"):
+        evaluate(gt_j, None, pred_j, None, cov, alignment="rigid")
+
+
+def test_as_uncertainty_dispatches_on_shape(data):
+    cov = data[4]
+    assert as_uncertainty(cov).cov is not None
+    assert as_uncertainty(joint_blocks(cov)).cov is None
+    assert not as_uncertainty(np.ones((60, 21))).has_distribution
+    with pytest.raises(ValueError, match="uncertainty"):
+        as_uncertainty(np.ones((60, 20)))

@@ -1,0 +1,155 @@
+import json
+
+import numpy as np
+import pytest
+
+from handuq.errors import InputError
+from handuq.evaluation.io import load_ground_truth, load_predictions, load_uncertainty
+from handuq.topology import MANO_TO_OPENPOSE
+
+from .conftest import make_hands, random_full_cov, random_joint_cov
+from .files import write_gt, write_pred, write_release_uncertainty
+
+
+@pytest.mark.parametrize("dataset", ["freihand", "ho3d"])
+def test_round_trip_in_each_convention(tmp_path, dataset):
+    gt_j, gt_v, pred_j, pred_v = make_hands(3)
+    write_gt(tmp_path / "gt", gt_j, gt_v, dataset)
+    j, v = load_ground_truth(tmp_path / "gt", dataset)
+    np.testing.assert_allclose(j, gt_j)
+    np.testing.assert_allclose(v, gt_v)
+    write_pred(tmp_path / "pred.json", pred_j, pred_v, dataset)
+    j, v = load_predictions(tmp_path / "pred.json", dataset, 3)
+    np.testing.assert_allclose(j, pred_j)
+    scalar = np.random.default_rng(0).random((3, 21))
+    write_release_uncertainty(tmp_path / "u.json", scalar, dataset)
+    u = load_uncertainty(tmp_path / "u.json", dataset, 3)
+    np.testing.assert_allclose(u.scalar, scalar)
+    assert not u.has_distribution
+
+
+def test_ho3d_order_is_mano_then_tips():
+    # HO3D's order is [16 MANO joints, 5 tips], which MANO_TO_OPENPOSE permutes into OpenPose
+    ho3d = np.arange(21.0)[None, :, None] * np.ones((1, 21, 3))
+    from handuq.evaluation.io import HO3D_TO_OPENPOSE
+
+    np.testing.assert_array_equal(HO3D_TO_OPENPOSE, MANO_TO_OPENPOSE)
+    assert ho3d[0, HO3D_TO_OPENPOSE][1, 0] == 13  # OpenPose thumb MCP = MANO joint 13
+
+
+def test_ho3d_covariances_are_reordered_and_flipped(tmp_path):
+    cov = random_full_cov(2, seed=1)
+    # the file is in HO3D's convention: its slot 1 is OpenPose joint 5; y and z flip sign
+    np.savez(tmp_path / "c.npz", cov=cov)
+    u = load_uncertainty(tmp_path / "c.npz", "ho3d", 2)
+    sign = np.array([1, -1, -1])
+    np.testing.assert_allclose(u.joint_cov[:, 5], cov[:, 3:6, 3:6] * np.outer(sign, sign))
+    np.testing.assert_allclose(u.cov[:, 15:18, 15:18], cov[:, 3:6, 3:6] * np.outer(sign, sign))
+    blocks = random_joint_cov(2, seed=2)
+    np.savez(tmp_path / "b.npz", joint_cov=blocks)
+    u = load_uncertainty(tmp_path / "b.npz", "freihand", 2)
+    np.testing.assert_allclose(u.joint_cov, blocks)
+    np.testing.assert_allclose(u.scalar, np.trace(blocks, axis1=-2, axis2=-1))
+    assert u.cov is None and u.has_distribution
+
+
+def _bad(tmp_path, name, content):
+    path = tmp_path / name
+    path.write_text(content)
+    return path
+
+
+def _expect(match, sample, call):
+    with pytest.raises(InputError, match=match) as info:
+        call()
+    assert info.value.sample == sample
+    assert "\n" not in str(info.value)
+    return info.value
+
+
+def test_bad_points(tmp_path):
+    gt_j, gt_v, pred_j, pred_v = make_hands(4)
+    j = pred_j.tolist()
+    j[2] = j[2][:20]
+    path = _bad(tmp_path, "p.json", json.dumps([j, pred_v.tolist()]))
+    err = _expect("expected 21 x 3", 2, lambda: load_predictions(path))
+    assert str(path) in str(err)
+    v = pred_v.tolist()
+    v[3] = v[3][:777]
+    path = _bad(tmp_path, "p.json", json.dumps([pred_j.tolist(), v]))
+    _expect("expected 778 x 3", 3, lambda: load_predictions(path))
+    j = pred_j.tolist()
+    j[1][4][2] = float("nan")  # Python's json writes NaN, which is not JSON
+    path = _bad(tmp_path, "p.json", json.dumps([j, pred_v.tolist()]))
+    _expect("NaN or infinite", 1, lambda: load_predictions(path))
+    j[1][4][2] = float("inf")
+    path = _bad(tmp_path, "p.json", json.dumps([j, pred_v.tolist()]))
+    _expect("NaN or infinite", 1, lambda: load_predictions(path))
+    path = _bad(tmp_path, "p.json", json.dumps([pred_j.tolist(), pred_v.tolist()]))
+    _expect("3 samples|4 samples", None, lambda: load_predictions(path, num_samples=3))
+    path = _bad(tmp_path, "p.json", json.dumps([pred_j.tolist(), pred_v[:3].tolist()]))
+    _expect("vertex sets", None, lambda: load_predictions(path))
+    path = _bad(tmp_path, "p.json", json.dumps(pred_j.tolist()))
+    _expect(r"\[xyz_list, verts_list\]", None, lambda: load_predictions(path))
+
+
+def test_bad_json_and_missing_files(tmp_path):
+    _, _, pred_j, pred_v = make_hands(2)
+    text = json.dumps([pred_j.tolist(), pred_v.tolist()])
+    path = _bad(tmp_path, "p.json", text[: len(text) // 2])
+    _expect("malformed or truncated JSON", None, lambda: load_predictions(path))
+    path = _bad(tmp_path, "p.json", "[[1, 2,, 3]]")
+    _expect("malformed or truncated JSON", None, lambda: load_predictions(path))
+    _expect("file not found", None, lambda: load_predictions(tmp_path / "none.json"))
+    _expect("file not found", None, lambda: load_ground_truth(tmp_path / "nowhere"))
+    _expect("file not found", None, lambda: load_uncertainty(tmp_path / "none.npz"))
+    gt_j, gt_v, _, _ = make_hands(3)
+    write_gt(tmp_path / "gt", gt_j, gt_v[:2])
+    _expect("2 samples", None, lambda: load_ground_truth(tmp_path / "gt"))
+
+
+def test_bad_uncertainty(tmp_path):
+    scalar = np.random.default_rng(0).random((4, 21))
+    path = _bad(tmp_path, "u.json", json.dumps(scalar.tolist()))  # missing the outer list
+    _expect("release format", None, lambda: load_uncertainty(path))
+    rows = scalar.tolist()
+    rows[2] = rows[2][:20]
+    path = _bad(tmp_path, "u.json", json.dumps([rows]))
+    _expect("expected 21 numbers", 2, lambda: load_uncertainty(path))
+    rows = scalar.copy()
+    rows[3, 7] = -1.0
+    path = _bad(tmp_path, "u.json", json.dumps([rows.tolist()]))
+    _expect("negative uncertainty", 3, lambda: load_uncertainty(path))
+    path = _bad(tmp_path, "u.json", json.dumps([scalar.tolist()]))
+    _expect("4 samples", None, lambda: load_uncertainty(path, num_samples=5))
+
+    cov = random_full_cov(3, seed=1)
+    bad = cov.copy()
+    bad[1, 0, 5] += 1e-3
+    np.savez(tmp_path / "c.npz", cov=bad)
+    _expect("not symmetric", 1, lambda: load_uncertainty(tmp_path / "c.npz"))
+    bad = cov.copy()
+    bad[2, 10, 10] = -1e-5
+    np.savez(tmp_path / "c.npz", cov=bad)
+    _expect("negative variance", 2, lambda: load_uncertainty(tmp_path / "c.npz"))
+    bad = cov.copy()
+    v = np.ones(63) / np.sqrt(63)
+    bad[0] -= 2 * np.linalg.eigvalsh(cov[0])[-1] * np.outer(v, v)  # one negative eigenvalue
+    bad[0][np.diag_indices(63)] = np.abs(np.diag(bad[0]))  # keep variances non-negative
+    np.savez(tmp_path / "c.npz", cov=bad)
+    _expect("not positive definite", 0, lambda: load_uncertainty(tmp_path / "c.npz"))
+    bad = cov.copy()
+    bad[1, 3, 4] = np.nan
+    np.savez(tmp_path / "c.npz", cov=bad)
+    _expect("NaN or infinite", 1, lambda: load_uncertainty(tmp_path / "c.npz"))
+    blocks = random_joint_cov(3, seed=2)
+    blocks[2, 6] = -blocks[2, 6]
+    np.savez(tmp_path / "b.npz", joint_cov=blocks)
+    err = _expect("negative variance", 2, lambda: load_uncertainty(tmp_path / "b.npz"))
+    assert "joint 6" in str(err)
+    np.savez(tmp_path / "w.npz", joint_cov=np.ones((3, 20, 3, 3)))
+    _expect("expected shape", None, lambda: load_uncertainty(tmp_path / "w.npz"))
+    np.savez(tmp_path / "k.npz", sigma=np.ones(3))
+    _expect("'cov'", None, lambda: load_uncertainty(tmp_path / "k.npz"))
+    (tmp_path / "z.npz").write_bytes(b"not a zip")
+    _expect("not a readable .npz", None, lambda: load_uncertainty(tmp_path / "z.npz"))
