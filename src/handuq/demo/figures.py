@@ -1,0 +1,200 @@
+"""The demo's figures: the evaluation toolkit's plots per study, and qualitative panels.
+
+A qualitative panel (paper Fig. 4) shows, for a few held-out hands, the input crop with the
+ground-truth skeleton, then for each uncertainty variant its predicted skeleton with every
+joint's 95 % ellipse (the linearised projection of its 3-D Gaussian through the crop camera)
+coloured by sigma = sqrt(trace Sigma_j), and last the per-joint error against sigma.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from matplotlib.colors import Normalize  # noqa: E402
+from matplotlib.patches import Polygon  # noqa: E402
+
+from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD  # noqa: E402
+from handuq.demo.presets import VARIANTS  # noqa: E402
+from handuq.evaluation.plots import (  # noqa: E402
+    plot_calibration,
+    plot_error_uncertainty_histogram,
+    plot_pck,
+    plot_sparsification,
+)
+from handuq.fileio import atomic_path  # noqa: E402
+from handuq.models import load_model  # noqa: E402
+from handuq.models.hamer import focal_length_px  # noqa: E402
+from handuq.overlay import ellipse_polygon  # noqa: E402
+from handuq.projection import project_covariance, project_points  # noqa: E402
+from handuq.topology import BONES, JOINT_NAMES  # noqa: E402
+
+__all__ = ["crop_intrinsics", "make_figures", "qualitative_panel"]
+
+_LABELS = {v.name: v.display for v in VARIANTS}
+QUALITATIVE_VARIANTS = ("diagonal", "full", "ours")
+
+
+def _curves(out: Path, names: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
+    from handuq.demo.run import load_curves
+
+    found = {}
+    for name in names:
+        path = out / "eval" / name / "curves.npz"
+        if path.is_file():
+            found[_LABELS.get(name, name)] = load_curves(out, name)
+    return found
+
+
+def crop_intrinsics(crop_size: int) -> torch.Tensor:
+    """The model's crop camera: HaMeR's focal scaled to the crop, centred principal point."""
+    focal = focal_length_px(crop_size)
+    centre = 0.5 * (crop_size - 1)
+    return torch.tensor(
+        [[focal, 0.0, centre], [0.0, focal, centre], [0.0, 0.0, 1.0]], dtype=torch.float64
+    )
+
+
+def _crop_rgb(img: torch.Tensor) -> np.ndarray:
+    rgb = img.permute(1, 2, 0).numpy() * IMAGE_STD + IMAGE_MEAN
+    return np.clip(rgb, 0.0, 1.0)
+
+
+def _draw_skeleton(ax, joints_px: np.ndarray, colour: str) -> None:  # noqa: ANN001
+    for parent, child in BONES:
+        ax.plot(*joints_px[[parent, child]].T, color=colour, linewidth=1.2)
+
+
+@torch.no_grad()
+def qualitative_panel(out: Path, samples: Sequence[int], path: Path) -> Path | None:
+    """Draw the panel for held-out ``samples`` with each variant in QUALITATIVE_VARIANTS."""
+    from handuq.demo.run import eval_dataset
+
+    checkpoints = [(n, out / "checkpoints" / f"{n}.ckpt") for n in QUALITATIVE_VARIANTS]
+    checkpoints = [(n, c) for n, c in checkpoints if c.is_file()]
+    if not checkpoints or not samples:
+        return None
+    models = {name: load_model(ckpt).eval() for name, ckpt in checkpoints}
+    crop = next(iter(models.values())).crop_size
+    dataset = eval_dataset(out / "data", crop)
+    K = crop_intrinsics(crop)
+    columns = 2 + len(models)
+    figure, axes = plt.subplots(
+        len(samples), columns, figsize=(2.6 * columns, 2.6 * len(samples)), squeeze=False
+    )
+    norm = Normalize(vmin=0.0, vmax=1.0)
+    for row, index in enumerate(samples):
+        sample = dataset[index]
+        image = _crop_rgb(sample["img"])
+        img = sample["img"][None]
+        ax = axes[row, 0]
+        ax.imshow(image)
+        ax.set_title(f"held-out #{index}", fontsize=8)
+        gt = sample["joints_2d_crop"].numpy()
+        _draw_skeleton(ax, (gt + 0.5) * crop - 0.5, "white")
+        sigmas, errors = {}, {}
+        predictions = {name: model(img) for name, model in models.items()}
+        sigma_max = 1e-9
+        for name, output in predictions.items():
+            cov = output.distribution.joint_covariance[0].double()
+            sigmas[name] = 1e3 * torch.sqrt(torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1)).numpy()
+            sigma_max = max(sigma_max, float(sigmas[name].max()))
+            pred = output.joints_m[0].double().numpy()
+            truth = sample["joints_m"].double().numpy()
+            errors[name] = 1e3 * np.linalg.norm((pred - pred[0]) - (truth - truth[0]), axis=-1)
+        norm = Normalize(vmin=0.0, vmax=sigma_max)
+        for column, (name, output) in enumerate(predictions.items(), start=1):
+            ax = axes[row, column]
+            ax.imshow(image)
+            points = (output.joints_m[0] + output.cam_t[0]).double()
+            joints_px = project_points(points, K).numpy()
+            cov_2d = project_covariance(points, output.distribution.joint_covariance[0].double(), K)
+            _draw_skeleton(ax, joints_px, "black")
+            colours = plt.cm.plasma(norm(sigmas[name]))
+            for joint in range(len(JOINT_NAMES)):
+                outline = ellipse_polygon(joints_px[joint], cov_2d[joint].numpy(), 0.95)
+                ax.add_patch(Polygon(outline, closed=True, fill=False, edgecolor=colours[joint]))
+            ax.set_xlim(-0.5, crop - 0.5)
+            ax.set_ylim(crop - 0.5, -0.5)
+            ax.set_title(_LABELS.get(name, name), fontsize=8)
+        ax = axes[row, -1]
+        for column, name in enumerate(predictions):
+            ax.scatter(errors[name][1:], sigmas[name][1:], s=8, color=f"C{column}", label=name)
+        ax.set_xlabel("error (mm)", fontsize=7)
+        ax.set_ylabel("sigma (mm)", fontsize=7)
+        ax.tick_params(labelsize=6)
+        if row == 0:
+            ax.legend(fontsize=6)
+        for ax in axes[row, :-1]:
+            ax.set_axis_off()
+    figure.colorbar(
+        plt.cm.ScalarMappable(norm=Normalize(0, 1), cmap="plasma"),
+        ax=axes[:, 1:-1].ravel().tolist(),
+        label="sigma / row max",
+        shrink=0.6,
+    )
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
+    plt.close(figure)
+    return path
+
+
+def _pick_samples(out: Path, count: int) -> list[int]:
+    """The most corrupted held-out hands and some clean ones (side labels of the data)."""
+    from handuq.demo.run import load_predictions
+
+    try:
+        arrays = load_predictions(out, "ours")
+    except FileNotFoundError:
+        return list(range(count))
+    severity = arrays.get("extra_severity")
+    if severity is None:
+        return list(range(count))
+    order = np.argsort(-severity, kind="stable")
+    hard = order[: (count + 1) // 2].tolist()
+    easy = order[::-1][: count // 2].tolist()
+    return [int(i) for i in hard + easy]
+
+
+def make_figures(out: Path, metrics: dict[str, dict], qualitative: int = 4) -> dict[str, str]:
+    """Write every figure under ``OUT/figures``; returns ``{title: path relative to OUT}``."""
+    folder = out / "figures"
+    folder.mkdir(parents=True, exist_ok=True)
+    made: dict[str, str] = {}
+
+    def record(title: str, path: Path) -> None:
+        made[title] = str(path.relative_to(out))
+
+    main = _curves(out, ("diagonal", "full", "ours"))
+    if main:
+        plot_sparsification(main, folder / "sparsification.png")
+        record("Sparsification curves (oracles dashed)", folder / "sparsification.png")
+    ablation = _curves(out, ("ours_wo_linear", "ours"))
+    if ablation:
+        plot_sparsification(ablation, folder / "sparsification_ablation.png")
+        record("Sparsification: with and without W", folder / "sparsification_ablation.png")
+    for name in ("diagonal", "full", "ours"):
+        curves = _curves(out, (name,))
+        if curves:
+            path = folder / f"histogram_{name}.png"
+            plot_error_uncertainty_histogram(next(iter(curves.values())), path, _LABELS[name])
+            record(f"Error against uncertainty: {_LABELS[name]}", path)
+    calibration = _curves(out, ("diagonal", "full", "ours", "ours_wo_linear", "ours_exact_nll"))
+    if calibration:
+        plot_calibration(calibration, folder / "calibration.png")
+        record("Calibration before recalibration", folder / "calibration.png")
+    pose = _curves(out, ("deterministic", "diagonal", "full", "ours"))
+    if pose:
+        plot_pck(pose, folder / "pck.png")
+        record("PCK curves", folder / "pck.png")
+    panel = qualitative_panel(out, _pick_samples(out, qualitative), folder / "qualitative.png")
+    if panel is not None:
+        record("Qualitative results: ellipses are 95 % regions", panel)
+    return made

@@ -1,0 +1,101 @@
+"""Run a model over a dataset and collect its predictions as arrays for the evaluation toolkit.
+
+Convention:
+    Predicted joints and vertices are in the model frame (MANO's output, no camera
+    translation); the ground truth is in the camera frame. Every metric handuq reports aligns
+    them first (Procrustes for the pose metrics, the wrist for the uncertainty protocol), so
+    the frames need not agree. Covariances are in m^2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+from tqdm.auto import tqdm
+
+from handuq.models import HandPoseModel
+
+__all__ = ["DatasetPredictions", "predict_dataset"]
+
+
+@dataclass
+class DatasetPredictions:
+    """Predictions and labels for ``N`` samples (float64 arrays).
+
+    Attributes:
+        joints_m: ``(N, 21, 3)`` predicted joints; vertices_m: ``(N, 778, 3)``.
+        joint_cov_m2: ``(N, 21, 3, 3)`` per-joint covariance blocks, or ``None``
+            (deterministic model).
+        cov_m2: ``(N, 63, 63)`` full covariances when asked for, else ``None``.
+        gt_joints_m: ``(N, 21, 3)``; gt_vertices_m: ``(N, 778, 3)``.
+        index: ``(N,)`` the dataset's sample indices.
+        extras: per-sample side labels the dataset provides (``visibility (N, 21)``,
+            ``severity (N,)`` for synthetic data).
+    """
+
+    joints_m: np.ndarray
+    vertices_m: np.ndarray
+    joint_cov_m2: np.ndarray | None
+    cov_m2: np.ndarray | None
+    gt_joints_m: np.ndarray
+    gt_vertices_m: np.ndarray
+    index: np.ndarray
+    extras: dict[str, np.ndarray]
+
+    @property
+    def uncertainty_m2(self) -> np.ndarray | None:
+        """``(N, 21)`` the trace of each joint's block (the paper's per-joint uncertainty)."""
+        if self.joint_cov_m2 is None:
+            return None
+        return np.trace(self.joint_cov_m2, axis1=-2, axis2=-1)
+
+
+_EXTRA_KEYS = ("visibility", "severity")
+
+
+@torch.no_grad()
+def predict_dataset(
+    model: HandPoseModel,
+    dataset: Dataset,
+    batch_size: int = 32,
+    device: str | torch.device = "cpu",
+    full_covariance: bool = False,
+    progress: bool = False,
+    description: str = "predict",
+) -> DatasetPredictions:
+    """Run ``model`` in eval mode over every sample of ``dataset`` (handuq's sample dicts)."""
+    model = model.to(device).eval()
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
+    parts: dict[str, list[np.ndarray]] = {}
+
+    def add(key: str, value: torch.Tensor) -> None:
+        parts.setdefault(key, []).append(value.detach().to("cpu", torch.float64).numpy())
+
+    for batch in tqdm(loader, desc=description, disable=not progress, leave=False):
+        output = model(batch["img"].to(device))
+        add("joints_m", output.joints_m)
+        add("vertices_m", output.vertices_m)
+        add("gt_joints_m", batch["joints_m"])
+        add("gt_vertices_m", batch["vertices_m"])
+        parts.setdefault("index", []).append(batch["index"].numpy())
+        for key in _EXTRA_KEYS:
+            if key in batch:
+                add(key, batch[key])
+        if output.distribution is not None:
+            add("joint_cov_m2", output.distribution.joint_covariance)
+            if full_covariance:
+                add("cov_m2", output.distribution.covariance)
+    arrays = {key: np.concatenate(values) for key, values in parts.items()}
+    return DatasetPredictions(
+        joints_m=arrays["joints_m"],
+        vertices_m=arrays["vertices_m"],
+        joint_cov_m2=arrays.get("joint_cov_m2"),
+        cov_m2=arrays.get("cov_m2"),
+        gt_joints_m=arrays["gt_joints_m"],
+        gt_vertices_m=arrays["gt_vertices_m"],
+        index=arrays["index"],
+        extras={key: arrays[key] for key in _EXTRA_KEYS if key in arrays},
+    )

@@ -1,0 +1,68 @@
+"""The demo end to end on its ``tiny`` preset (the CI smoke test), and its gates and claims."""
+
+import json
+import math
+
+import pytest
+
+from handuq.cli import main
+from handuq.demo.presets import VARIANTS, get_demo_preset
+from handuq.demo.report import claims
+from handuq.demo.run import check_gates
+
+
+@pytest.fixture(scope="module")
+def demo_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    assert main(["demo", "--preset", "tiny", "--out", str(out), "--no-progress"]) == 0
+    return out
+
+
+def test_demo_writes_every_artefact(demo_out):
+    for variant in VARIANTS:
+        assert (demo_out / "checkpoints" / f"{variant.name}.ckpt").is_file()
+        metrics = json.loads((demo_out / "eval" / variant.name / "metrics.json").read_text())
+        assert metrics["n_samples"] == get_demo_preset("tiny").n_eval
+        assert math.isfinite(metrics["pa_mpjpe_mm"])
+        if variant.head != "deterministic":
+            assert {"ausc", "ause", "pearson", "nll", "coverage", "recalibration"} <= set(metrics)
+    report = (demo_out / "report.md").read_text()
+    for heading in ("Table 1", "Table 2", "Table 3", "Tables 4 and 5", "Table 7", "Calibration"):
+        assert heading in report
+    for figure in ("sparsification.png", "calibration.png", "qualitative.png", "pck.png"):
+        assert (demo_out / "figures" / figure).stat().st_size > 1000
+    summary = json.loads((demo_out / "summary.json").read_text())
+    assert summary["preset"] == "tiny" and summary["gates"]
+
+
+def test_rerun_skips_finished_stages(demo_out):
+    stamps = {p: p.stat().st_mtime_ns for p in (demo_out / "checkpoints").glob("*.ckpt")}
+    metrics = demo_out / "eval" / "ours" / "metrics.json"
+    before = metrics.stat().st_mtime_ns
+    assert main(["demo", "--preset", "tiny", "--out", str(demo_out), "--no-progress"]) == 0
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    assert metrics.stat().st_mtime_ns == before
+
+
+def test_gates_follow_the_numbers():
+    metrics = {
+        "deterministic": {"pa_mpjpe_mm": 4.0},
+        "diagonal": {"pa_mpjpe_mm": 4.0, "pearson": 0.25},
+    }
+    gates = {g.name: g for g in check_gates(metrics, baseline_mm=10.0)}
+    assert gates["deterministic PA-MPJPE (mm)"].passed  # 4 <= 10 / 2
+    assert not gates["diagonal Pearson's rho"].passed  # 0.25 < 0.3
+    gates = {g.name: g for g in check_gates(metrics, baseline_mm=7.0)}
+    assert not gates["deterministic PA-MPJPE (mm)"].passed  # 4 > 3.5
+    metrics["diagonal"]["pa_mpjpe_mm"] = float("nan")
+    assert not {g.name: g for g in check_gates(metrics, 10.0)}["diagonal: finite metrics"].passed
+
+
+def test_claims_compare_our_numbers():
+    row = {"ausc": 600.0, "ause": 40.0, "pearson": 0.6, "pa_mpjpe_mm": 6.0}
+    worse = {"ausc": 650.0, "ause": 50.0, "pearson": 0.4, "pa_mpjpe_mm": 6.0}
+    metrics = {"ours": row, "diagonal": worse, "full": dict(worse, pearson=0.7)}
+    verdicts = {c: h for c, _, h in claims(metrics)}
+    table2 = next(c for c in verdicts if "Table 2" in c)
+    assert verdicts[table2] is False  # Full's Pearson is higher
+    assert next(h for c, h in verdicts.items() if "Table 4" in c) is None  # ablation not run
