@@ -61,7 +61,9 @@ class _MeshBuilder:
         for i in range(len(loop)):
             self.faces.append((loop[i], loop[(i + 1) % len(loop)], apex))
 
-    def zip(self, loop_a: list[int], loop_b: list[int], center: np.ndarray, axis: np.ndarray):
+    def zip(
+        self, loop_a: list[int], loop_b: list[int], center: np.ndarray, axis: np.ndarray
+    ) -> None:
         """Triangulate the band between two closed loops, merging them by angle about axis."""
         ref = np.cross(axis, DORSAL if abs(axis @ DORSAL) < 0.9 else RADIAL)
         ref /= np.linalg.norm(ref)
@@ -110,7 +112,7 @@ def _ring_index(column: int, dorsal: bool) -> int:
 
 
 def _palm_layout() -> tuple[np.ndarray, np.ndarray]:
-    """Column (distal, radial) at the stump and at the finger webs: (2, 13, 2) m."""
+    """Columns (distal, radial) ``(13, 2)`` m at the stump and at the finger webs."""
     chains = digit_chains()
     center = {d: chains[d][0] for d in PALM_FINGERS}
     half = {d: _DIGIT_HALF_WIDTH_M[d][0] for d in PALM_FINGERS}

@@ -80,28 +80,22 @@ PALM_FINGERS = ("index", "middle", "ring", "little")  # radial to ulnar
 _NOMINAL_SEGMENT_M = {
     digit: tuple(r * HAND_LENGTH_M for r in ratios) for digit, ratios in SEGMENT_RATIOS.items()
 }
-#: Accepted rest bone lengths (m): the nominal segment +-15 %, per (parent, child) in the
-#: 21-joint OpenPose order; the wrist-to-base bones use the base joint distance.
-BONE_LENGTH_RANGES_M: dict[str, tuple[float, float]] = {}
-
-
-def _hand_axes() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unit vectors (distal, dorsal, radial) of the hand in MANO's frame."""
-    return np.array([-1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
-
-
-DISTAL, DORSAL, RADIAL = _hand_axes()
-# the middle-finger MCP at the origin
+DISTAL = np.array([-1.0, 0.0, 0.0])  # unit vectors of the hand in MANO's frame
+DORSAL = np.array([0.0, 1.0, 0.0])
+RADIAL = np.array([0.0, 0.0, 1.0])
+# the wrist, placed so that the middle-finger MCP is at the origin
 WRIST_M = -HAND_LENGTH_M * (
     _BASE_JOINT_HL["middle"][0] * DISTAL + _BASE_JOINT_HL["middle"][2] * RADIAL
 )
 
 
 def hand_point(distal: float, dorsal: float, radial: float) -> np.ndarray:
+    """The point ``(3,)`` at these offsets (m) from the wrist along the hand's axes."""
     return WRIST_M + distal * DISTAL + dorsal * DORSAL + radial * RADIAL
 
 
 def digit_direction(digit: str) -> np.ndarray:
+    """Unit rest direction ``(3,)`` of a digit (the fingers fan out; the thumb is abducted)."""
     radial_deg, palmar_deg = _DIGIT_ANGLES_DEG[digit]
     a, b = np.deg2rad(radial_deg), np.deg2rad(palmar_deg)
     return np.cos(b) * (np.cos(a) * DISTAL + np.sin(a) * RADIAL) - np.sin(b) * DORSAL
@@ -109,12 +103,14 @@ def digit_direction(digit: str) -> np.ndarray:
 
 @cache
 def digit_chains() -> dict[str, np.ndarray]:
+    """Per digit, its rest joints ``(4, 3)``: base (MCP; thumb CMC), two joints, the tip."""
     chains = {}
     for digit in MANO_FINGER_JOINTS:
         base = hand_point(*(HAND_LENGTH_M * c for c in _BASE_JOINT_HL[digit]))
         direction = digit_direction(digit)
         lengths = np.cumsum([0.0, *_NOMINAL_SEGMENT_M[digit]])
-        chains[digit] = base + lengths[:, None] * direction  # base, j2, j3, tip
+        chains[digit] = base + lengths[:, None] * direction
+        chains[digit].setflags(write=False)
     return chains
 
 
@@ -140,4 +136,6 @@ def _bone_ranges() -> dict[str, tuple[float, float]]:
     return ranges
 
 
-BONE_LENGTH_RANGES_M.update(_bone_ranges())
+#: Accepted rest bone lengths (m) by ``f"{digit}_{segment}"``, segment ``base`` (wrist to the
+#: digit's first joint), ``1``, ``2``, ``3`` (to the tip): the nominal length +-15 %.
+BONE_LENGTH_RANGES_M: dict[str, tuple[float, float]] = _bone_ranges()
