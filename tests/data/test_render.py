@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from handuq.data.render import (
+    facing_camera,
+    outward_sign,
     procedural_background,
     project_points,
     rasterize,
@@ -107,3 +109,17 @@ def test_background_is_deterministic_and_textured():
     assert a.shape == (32, 40, 3) and a.dtype == np.float32
     np.testing.assert_array_equal(a, b)
     assert a.std() > 0.01 and 0.0 <= a.min() and a.max() <= 1.0
+
+
+@pytest.mark.parametrize("winding", [1, -1])
+def test_backface_culling_changes_nothing_on_closed_meshes(winding):
+    verts, faces = _scene()
+    faces = faces[:, ::winding].copy()
+    assert outward_sign(verts, faces) == -winding  # the test mesh winds inwards
+    full = rasterize(verts, faces, K, (48, 50))
+    front = facing_camera(verts, faces)
+    assert 0.3 < front.mean() < 0.7
+    culled = rasterize(verts, faces, K, (48, 50), face_mask=front)
+    assert (full.mask != culled.mask).mean() < 0.01
+    both = full.mask & culled.mask
+    np.testing.assert_allclose(full.depth_m[both], culled.depth_m[both], atol=1e-4)

@@ -24,6 +24,8 @@ __all__ = [
     "SKIN_TONES_RGB",
     "project_points",
     "rasterize",
+    "face_normals",
+    "facing_camera",
     "outward_sign",
     "rasterize_naive",
     "render_mesh",
@@ -85,7 +87,7 @@ def rasterize(
     faces: np.ndarray,
     K: np.ndarray,
     size_hw: tuple[int, int],
-    cull_backfaces: bool = False,
+    face_mask: np.ndarray | None = None,
 ) -> Raster:
     """Z-buffer rasterise a triangle mesh.
 
@@ -94,9 +96,9 @@ def rasterize(
         faces: ``(F, 3)`` vertex indices.
         K: ``(3, 3)`` intrinsics.
         size_hw: ``(H, W)`` image size in pixels.
-        cull_backfaces: drop faces whose outward normal points away from the camera (exact
-            for a closed mesh, half the work). Outward is decided from the mesh itself, by
-            the sign of its enclosed volume, so either winding works.
+        face_mask: ``(F,)`` bool, the faces to draw (``None``: all). Back-face culling is
+            ``face_mask=facing_camera(vertices_m, faces)``: exact for a closed mesh, half
+            the work.
     """
     height, width = size_hw
     raster = _empty_raster(height, width)
@@ -114,8 +116,8 @@ def rasterize(
     ymin = np.maximum(np.ceil(tri_uv[..., 1].min(1)), 0)
     ymax = np.minimum(np.floor(tri_uv[..., 1].max(1)), height - 1)
     keep = (np.abs(area) > 1e-12) & (tri_z.min(1) > _NEAR_M) & (xmax >= xmin) & (ymax >= ymin)
-    if cull_backfaces:
-        keep &= _facing_camera(verts, faces)
+    if face_mask is not None:
+        keep &= np.asarray(face_mask, dtype=bool)
     tri = np.nonzero(keep)[0]
     if tri.size == 0:
         return raster
@@ -188,20 +190,34 @@ def rasterize(
     return raster
 
 
-def _facing_camera(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``(F,)`` bool: faces whose outward normal points towards the camera at the origin."""
-    tri = verts[faces]
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    return outward_sign(verts, faces) * (normal * tri.mean(1)).sum(1) < 0
+def face_normals(vertices_m: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unnormalised face normals ``(F, 3)``: ``(v1 - v0) x (v2 - v0)`` (twice the area)."""
+    tri = np.asarray(vertices_m, dtype=np.float64)[faces]
+    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
 
-def outward_sign(verts: np.ndarray, faces: np.ndarray) -> float:
-    """+1 if the faces wind counter-clockwise seen from outside (right-hand normals point
-    out), else -1: the sign of the enclosed volume (divergence theorem)."""
-    verts = np.asarray(verts, dtype=np.float64)
-    tri = verts[faces] - verts[faces].mean((0, 1))  # centred: an open mesh stays close
-    volume = (np.cross(tri[:, 0], tri[:, 1]) * tri[:, 2]).sum()
+def outward_sign(
+    vertices_m: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None
+) -> float:
+    """+1 if the right-hand face normals point out of the mesh, else -1.
+
+    The sign of the enclosed volume, ``sum_f (v0_f - c) . n_f`` (divergence theorem, ``c`` the
+    vertex mean, which keeps an open mesh such as MANO's close to its closed volume).
+    """
+    verts = np.asarray(vertices_m, dtype=np.float64)
+    normals = face_normals(verts, faces) if normals is None else normals
+    volume = ((verts[faces[:, 0]] - verts.mean(0)) * normals).sum()
     return 1.0 if volume >= 0 else -1.0
+
+
+def facing_camera(
+    vertices_m: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None
+) -> np.ndarray:
+    """``(F,)`` bool: faces whose outward normal points towards the camera at the origin."""
+    verts = np.asarray(vertices_m, dtype=np.float64)
+    normals = face_normals(verts, faces) if normals is None else normals
+    sign = outward_sign(verts, faces, normals)
+    return sign * (normals * verts[faces[:, 0]]).sum(1) < 0
 
 
 def rasterize_naive(
@@ -239,16 +255,17 @@ def rasterize_naive(
     return raster
 
 
-def vertex_normals(vertices_m: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals ``(V, 3)`` of a mesh."""
+def vertex_normals(
+    vertices_m: np.ndarray, faces: np.ndarray, normals: np.ndarray | None = None
+) -> np.ndarray:
+    """Area-weighted unit vertex normals ``(V, 3)`` (right-hand rule of the face winding)."""
     verts = np.asarray(vertices_m, dtype=np.float64)
-    tri = verts[faces]
-    face_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals = np.zeros_like(verts)
-    for k in range(3):
-        for axis in range(3):
-            normals[:, axis] += np.bincount(faces[:, k], face_n[:, axis], minlength=len(verts))
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    face_n = face_normals(verts, faces) if normals is None else normals
+    out = np.zeros_like(verts)
+    for axis in range(3):
+        weights = np.repeat(face_n[:, axis], 3)
+        out[:, axis] = np.bincount(faces.reshape(-1), weights, minlength=len(verts))
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
 
 
 def render_mesh(
@@ -272,7 +289,11 @@ def render_mesh(
     """
     height, width = background.shape[:2]
     verts = np.asarray(vertices_m, dtype=np.float64)
-    raster = rasterize(verts, faces, K, (height, width), cull_backfaces=True)
+    faces = np.asarray(faces, dtype=np.int64)
+    face_n = face_normals(verts, faces)
+    sign = outward_sign(verts, faces, face_n)
+    front = facing_camera(verts, faces, face_n)
+    raster = rasterize(verts, faces, K, (height, width), face_mask=front)
     image = np.array(background, dtype=np.float32, copy=True)
     flat = raster.face_id.reshape(-1)
     pix = np.flatnonzero(flat >= 0)
@@ -280,11 +301,11 @@ def render_mesh(
         return image, raster
     albedo = np.asarray(albedo_rgb, dtype=np.float32)
     per_vertex = albedo.ndim == 2
-    attrs = (outward_sign(verts, faces) * vertex_normals(verts, faces)).astype(np.float32)
+    attrs = (sign * vertex_normals(verts, faces, face_n)).astype(np.float32)
     if per_vertex:
         attrs = np.concatenate([attrs, albedo], axis=1)
     w = raster.bary.reshape(-1, 3)[pix].astype(np.float32)
-    a = np.einsum("pk,pkc->pc", w, attrs[np.asarray(faces)[flat[pix]]])
+    a = np.einsum("pk,pkc->pc", w, attrs[faces[flat[pix]]])
     n = a[:, :3]
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     light = np.asarray(light_dir, dtype=np.float32)
