@@ -198,7 +198,9 @@ def test_pose_basis_is_orthonormal_and_from_the_synergy_model(hand):
     comps = hand.hands_components
     np.testing.assert_allclose(comps @ comps.T, np.eye(45), atol=1e-12)
     std = pose_component_std()
-    assert (np.diff(std) <= 1e-15).all() and std[-1] > 0
+    assert (np.diff(std) < 0).all() and std[-1] > 0
+    # distinct eigenvalues, separated well beyond float64 round-off: a unique basis
+    assert (-np.diff(std**2)).min() > 1e-9 * std[0] ** 2
     cov = synergy_covariance()
     np.testing.assert_allclose(comps @ cov @ comps.T, np.diag(std**2), atol=1e-12)
     # the first component is the whole-hand grasp: it flexes every finger joint one way

@@ -10,7 +10,7 @@ The model is a covariance (``synergy_covariance``) of a whole-hand grasp (all fi
 together, DIP = 2/3 PIP: Rijpkema & Girard 1991), a radial-to-ulnar flexion gradient,
 proximal versus distal flexion (hook versus flat grip), thumb opposition with a pinch of
 index and middle, coordinated spread, each finger alone, the thumb tip, and a small
-isotropic floor; each synergy's std is in radians of a joint with gain 1. Its eigenvectors,
+independent floor; each synergy's std is in radians of a joint with gain 1. Its eigenvectors,
 sorted by variance, are the orthonormal rows of ``hands_components`` (like MANO's PCA
 basis); ``pose_component_std`` are their standard deviations. ``hands_mean`` is a relaxed,
 mildly flexed hand.
@@ -95,12 +95,15 @@ def _synergies() -> list[tuple[float, np.ndarray]]:
     return synergies
 
 
-_ISOTROPIC_STD = 0.03
+# A small independent floor on every value, graded from 0.035 to 0.025 rad so that no two
+# eigenvalues coincide and the basis is unique (an exactly isotropic floor would leave the
+# eigenvectors of its 34-dimensional eigenspace to the LAPACK build).
+_FLOOR_STD = np.linspace(0.035, 0.025, 3 * (NUM_MANO_JOINTS - 1))
 
 
 def synergy_covariance() -> np.ndarray:
     """(45, 45) covariance (rad^2) of the 45 axis-angle values under the synergy model."""
-    cov = _ISOTROPIC_STD**2 * np.eye(3 * (NUM_MANO_JOINTS - 1))
+    cov = np.diag(_FLOOR_STD**2)
     for std, direction in _synergies():
         cov += std**2 * np.outer(direction, direction)
     return cov
