@@ -15,12 +15,13 @@ from handuq.data.crop import box_from_points
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.render import project_points as project_points_np
-from handuq.data.synth import generate_dataset
 from handuq.errors import InputError
 from handuq.models import build_model, save_model_checkpoint
 from handuq.overlay import OverlayHand, ellipse_polygon, save_overlay
 from handuq.predict import HandBox, Predictor, mirror_covariance
 from handuq.projection import cam_crop_to_full, project_points
+from handuq.training.config import load_config
+from handuq.training.run import train
 
 SYNTH_SIZE_PX = 96
 JSON_KEYS = {
@@ -47,23 +48,34 @@ def _tiny_model(head="ours", seed=0):
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
-    save_model_checkpoint(_tiny_model(), path)
-    return path
+def synth_root(tmp_path_factory):
+    """``handuq synth``: 16 training and 3 evaluation renders."""
+    root = tmp_path_factory.mktemp("synth") / "data"
+    args = ["synth", "--out", str(root), "--n", "16", "--n-eval", "3", "--seed", "1"]
+    assert main([*args, "--size", str(SYNTH_SIZE_PX), "--quiet"]) == 0
+    return root
+
+
+@pytest.fixture(scope="module")
+def synth(synth_root):
+    return FreiHAND(synth_root, split="evaluation")
+
+
+@pytest.fixture(scope="module")
+def checkpoint(synth_root, tmp_path_factory):
+    """The tiny preset (ours head) trained for a few steps on the synthetic training renders."""
+    torch.set_num_threads(1)
+    config = load_config(None, [
+        f"data.train.0.root={synth_root}", "data.val=[]", "data.batch_size=4",
+        "trainer.max_steps=8", "trainer.checkpoint_every_steps=8", "trainer.accelerator=cpu",
+        "trainer.progress_bar=false", "model.num_samples=4",
+    ])  # fmt: skip
+    return train(config, tmp_path_factory.mktemp("run") / "run")
 
 
 @pytest.fixture(scope="module")
 def predictor(checkpoint):
-    torch.set_num_threads(1)
     return Predictor.from_checkpoint(checkpoint)
-
-
-@pytest.fixture(scope="module")
-def synth(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth") / "data"
-    generate_dataset(root, n_train=0, n_eval=3, seed=1, size_px=SYNTH_SIZE_PX)
-    return FreiHAND(root, split="evaluation")
 
 
 @pytest.fixture(scope="module")
@@ -210,8 +222,8 @@ def test_batched_prediction_equals_one_at_a_time(predictor, synth):
     for path, hand_boxes, hands in zip(paths, boxes, batch, strict=True):
         alone = predictor.predict([path], boxes=[hand_boxes])[0]
         for a, b in zip(alone, hands, strict=True):
-            np.testing.assert_allclose(a.joints_m, b.joints_m, atol=1e-6)
-            np.testing.assert_allclose(a.joint_cov_m2, b.joint_cov_m2, rtol=1e-4, atol=1e-12)
+            _assert_close(a.joints_m, b.joints_m)
+            _assert_close(a.joint_cov_m2, b.joint_cov_m2)
             assert a.is_right == b.is_right
 
 
