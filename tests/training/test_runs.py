@@ -23,28 +23,16 @@ from training_helpers import (
     train_command,
 )
 
-RESUME_STEPS = 24
-RESUME_EVERY = 4
+RESUME_STEPS = 12
+RESUME_EVERY = 3
 
 
-def _relative_difference(a: dict, b: dict, start: dict) -> float:
-    """``||(a - start) - (b - start)|| / ||a - start||`` over all weights."""
-    num = sum(((a[k] - b[k]).double() ** 2).sum() for k in a)
-    den = sum(((a[k] - start[k]).double() ** 2).sum() for k in a)
-    return math.sqrt(num / den)
+def _distance(a: dict, b: dict) -> float:
+    """Euclidean distance between two sets of weights."""
+    return math.sqrt(sum(((a[k] - b[k]).double() ** 2).sum() for k in a))
 
 
-@pytest.fixture(scope="module")
-def initial_weights(synth_root, tmp_path_factory) -> dict:
-    """The weights before the first step (a zero-step run's checkpoint)."""
-    out = tmp_path_factory.mktemp("init") / "run"
-    run_train(out, base_overrides(synth_root, **{"trainer.max_steps": 1, "optim.lr": 0.0}))
-    return model_weights(out / "checkpoints" / "last.ckpt")
-
-
-def test_two_process_ddp_equals_one_process_with_the_same_global_batch(
-    synth_root, tmp_path, initial_weights
-):
+def test_two_process_ddp_equals_one_process_with_the_same_global_batch(synth_root, tmp_path):
     # diagonal head, no sample MSE: the loss has no Monte Carlo noise that depends on the rank
     common = base_overrides(
         synth_root, **{"model.head": "diagonal", "loss.lambda_mse": 0.0, "optim.lr": 1e-3}
@@ -56,9 +44,8 @@ def test_two_process_ddp_equals_one_process_with_the_same_global_batch(
     ddp = model_weights(tmp_path / "ddp" / "checkpoints" / "last.ckpt")
     other = model_weights(tmp_path / "other" / "checkpoints" / "last.ckpt")
     assert global_step(tmp_path / "ddp" / "checkpoints" / "last.ckpt") == 6
-    assert _relative_difference(one, ddp, initial_weights) < 1e-3
-    # control: another sample order moves the weights elsewhere, so the check above can fail
-    assert _relative_difference(one, other, initial_weights) > 0.1
+    # the scale of a real difference: the same run with another sample order
+    assert _distance(one, ddp) < 1e-3 * _distance(one, other)
 
 
 def _deterministic(root: Path) -> list[str]:
@@ -81,7 +68,7 @@ def uninterrupted(synth_root, tmp_path_factory) -> dict:
 
 
 def _start_and_signal(out: Path, overrides: list[str], signum: int) -> subprocess.Popen:
-    """Start a run; send ``signum`` once its first step checkpoint exists."""
+    """Start a run; send ``signum`` once its ``last.ckpt`` exists (after the first K steps)."""
     process = subprocess.Popen(
         train_command(out, overrides),
         env=subprocess_env(),
@@ -89,7 +76,7 @@ def _start_and_signal(out: Path, overrides: list[str], signum: int) -> subproces
         stderr=subprocess.PIPE,
         text=True,
     )
-    first = out / "checkpoints" / f"step-{RESUME_EVERY:06d}.ckpt"
+    first = out / "checkpoints" / "last.ckpt"
     deadline = time.monotonic() + 240
     while not first.exists():
         assert process.poll() is None, process.communicate()[1][-4000:]

@@ -86,6 +86,7 @@ class DataConfig:
     val_batch_size: int = 16
     num_workers: int = 0
     max_val_samples: int | None = None
+    augment: bool = True  # HaMeR's augmentation of the training crops
 
 
 @dataclass

@@ -39,6 +39,7 @@ def build_dataset(
 ) -> HandDataset:
     """One configured dataset as a :class:`HandDataset` of ``crop_size`` crops.
 
+    ``train``: draw HaMeR's augmentation for each item.
     ``mano``: the MANO file whose ``hands_mean`` FreiHAND's stored poses are relative to
     (``None``: the procedural hand, which ``handuq synth`` uses).
     """
@@ -106,7 +107,7 @@ class HandDataModule(pl.LightningDataModule):
     def from_config(cls, config: RunConfig, crop_size: int) -> HandDataModule:
         """Build the datasets of ``config.data`` (training ones augmented) at ``crop_size``."""
         data, seed, mano = config.data, config.trainer.seed, config.model.mano
-        train_sets = [build_dataset(d, crop_size, True, seed, mano) for d in data.train]
+        train_sets = [build_dataset(d, crop_size, data.augment, seed, mano) for d in data.train]
         if len(train_sets) == 1:
             train: Dataset = train_sets[0]
         else:

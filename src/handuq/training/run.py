@@ -40,7 +40,14 @@ from handuq.training.config import RunConfig, save_config
 from handuq.training.datamodule import HandDataModule
 from handuq.training.module import HandPoseLightning
 
-__all__ = ["CONFIG_FILE", "build_trainer", "checkpoint_folder", "init_from_checkpoint", "train"]
+__all__ = [
+    "CONFIG_FILE",
+    "build_trainer",
+    "checkpoint_folder",
+    "init_from_checkpoint",
+    "resume_checkpoint",
+    "train",
+]
 
 CONFIG_FILE = "config.yaml"
 
@@ -56,6 +63,20 @@ def _precision(config: RunConfig) -> str:
         return precision
     on_gpu = config.trainer.accelerator in ("auto", "gpu", "cuda") and torch.cuda.is_available()
     return "bf16-mixed" if on_gpu else "32-true"
+
+
+def resume_checkpoint(out_dir: str | os.PathLike[str]) -> Path:
+    """The checkpoint ``--resume`` continues from: ``last.ckpt``, else the latest ``step-*``.
+
+    (A crash between writing ``step-K.ckpt`` and ``last.ckpt`` leaves only the former.)
+    """
+    folder = checkpoint_folder(out_dir)
+    if (folder / LAST_CHECKPOINT).is_file():
+        return folder / LAST_CHECKPOINT
+    steps = sorted(folder.glob("step-*.ckpt"))
+    if not steps:
+        raise InputError(folder, "no checkpoint to resume from")
+    return steps[-1]
 
 
 def init_from_checkpoint(model: torch.nn.Module, path: str | os.PathLike[str]) -> list[str]:
@@ -144,9 +165,8 @@ def train(
     """
     out = Path(out_dir)
     last = checkpoint_folder(out) / LAST_CHECKPOINT
-    if resume and not last.is_file():
-        raise InputError(last, "no checkpoint to resume from")
-    if not resume and last.exists():
+    start = resume_checkpoint(out) if resume else None
+    if not resume and checkpoint_folder(out).is_dir() and any(checkpoint_folder(out).iterdir()):
         raise InputError(out, "already holds a run; pass --resume to continue it")
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     model = build_model(
@@ -166,6 +186,6 @@ def train(
     with warnings.catch_warnings():
         # The sampler resumes from the global step, so a mid-epoch resume is exact.
         warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended")
-        trainer.fit(module, datamodule=datamodule, ckpt_path=last if resume else None)
+        trainer.fit(module, datamodule=datamodule, ckpt_path=start)
     trainer.save_checkpoint(last)
     return last

@@ -1,0 +1,167 @@
+"""The LightningModule in-process: optimiser coverage, the NaN stop, checkpoints, learning."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader, Dataset
+from training_helpers import global_step, model_weights
+
+from handuq.data.dataset import HandDataset
+from handuq.data.freihand import FreiHAND
+from handuq.evaluation.pose import pose_metrics
+from handuq.heads import HEAD_KINDS
+from handuq.models import build_model, load_model
+from handuq.training.config import config_to_dict, load_config
+from handuq.training.datamodule import HandDataModule
+from handuq.training.module import HandPoseLightning, NonFiniteLossError
+from handuq.training.run import train
+
+
+def _optimised(module: HandPoseLightning) -> set[int]:
+    optimiser = module.configure_optimizers()
+    return {id(p) for group in optimiser.param_groups for p in group["params"]}
+
+
+@pytest.mark.parametrize("head", HEAD_KINDS)
+def test_optimiser_holds_every_trainable_parameter(head):
+    config = load_config(None, [f"model.head={head}"])
+    model = build_model("tiny", head=head, num_samples=4)
+    module = HandPoseLightning(model, config)
+    trainable = {id(p) for p in module.parameters() if p.requires_grad}
+    assert _optimised(module) == trainable
+    # the paper's release left these out: the uncertainty readouts and the shared W
+    head_params = {
+        id(p) for n, p in module.named_parameters() if n.startswith("model.uncertainty_head.")
+    }
+    if head != "deterministic":
+        assert head_params and head_params <= _optimised(module)
+    if head == "ours":
+        weights = [
+            p for n, p in module.named_parameters() if n.endswith(".weight") and p.shape == (63, 63)
+        ]
+        assert weights and all(id(p) in _optimised(module) for p in weights)
+
+
+def test_optimiser_includes_the_discriminator_when_adversarial():
+    config = load_config(None, ["loss.adversarial=0.0005"])
+    module = HandPoseLightning(build_model("tiny", head="diagonal", num_samples=4), config)
+    disc = {id(p) for p in module.discriminator.parameters()}
+    assert disc and disc <= _optimised(module)
+    optimiser = module.configure_optimizers()
+    group = optimiser.param_groups[0]
+    assert (group["lr"], group["weight_decay"], group["betas"]) == (
+        config.optim.lr,
+        config.optim.weight_decay,
+        config.optim.betas,
+    )
+
+
+class _NaNFromSecondPass(Dataset):
+    """The wrapped set, with NaN images from the second pass over it on."""
+
+    def __init__(self, dataset: HandDataset) -> None:
+        self.dataset = dataset
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        self.dataset.set_epoch(epoch)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        sample = self.dataset[i]
+        if self.epoch >= 1:
+            sample["img"] = torch.full_like(sample["img"], float("nan"))
+        return sample
+
+
+def _tiny_config(root, *extra: str):
+    return load_config(
+        None,
+        [
+            f"data.train.0.root={root}",
+            "data.batch_size=4",
+            "trainer.accelerator=cpu",
+            "trainer.progress_bar=false",
+            "model.num_samples=4",
+            *extra,
+        ],
+    )
+
+
+def test_non_finite_loss_stops_with_a_message_and_keeps_the_last_good_checkpoint(
+    synth_root, tmp_path
+):
+    config = _tiny_config(synth_root, "trainer.max_steps=6", "trainer.checkpoint_every_steps=1")
+    train_set = _NaNFromSecondPass(
+        HandDataset(FreiHAND(synth_root, subset=8), crop_size=128, train=True)
+    )
+    data = HandDataModule(train_set, None, batch_size=4, val_batch_size=4, max_steps=6)
+    # 8 items, 4 per step: steps 0 and 1 are the first pass, step 2 reads NaN images
+    with pytest.raises(NonFiniteLossError, match="non-finite training loss at step 2") as info:
+        train(config, tmp_path / "run", datamodule=data)
+    assert "last checkpoint" in str(info.value)
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    assert global_step(last) == 2
+    weights = model_weights(last)
+    assert all(torch.isfinite(v).all() for v in weights.values())
+    step_2 = model_weights(tmp_path / "run" / "checkpoints" / "step-000002.ckpt")
+    assert all(torch.equal(weights[k], step_2[k]) for k in weights)
+
+
+def test_checkpoint_loads_as_a_model_and_carries_the_resolved_config(synth_root, tmp_path):
+    config = _tiny_config(
+        synth_root,
+        "data.train.0.subset=8",
+        "trainer.max_steps=2",
+        "trainer.log_every_steps=1",
+        "model.head=full",
+    )
+    last = train(config, tmp_path / "run")
+    checkpoint = torch.load(last, map_location="cpu", weights_only=False)
+    assert checkpoint["handuq"]["config"] == config_to_dict(config)
+    assert checkpoint["handuq"]["model"]["head"] == "full"
+    model = load_model(last)
+    assert model.head_kind == "full" and model.preset == "tiny"
+    saved = model_weights(last)
+    for name, value in model.state_dict().items():
+        if f"model.{name}" in saved:
+            assert torch.equal(value, saved[f"model.{name}"])
+    assert load_config(tmp_path / "run" / "config.yaml") == config
+    assert (tmp_path / "run" / "csv" / "version_0" / "metrics.csv").is_file()
+    assert list((tmp_path / "run" / "tensorboard" / "version_0").glob("events.out.tfevents.*"))
+
+
+def _predict(model, dataset) -> np.ndarray:
+    model.eval()
+    with torch.no_grad():
+        return np.concatenate(
+            [model(b["img"]).joints_m.double().numpy() for b in DataLoader(dataset, batch_size=16)]
+        )
+
+
+def test_tiny_preset_learns_on_synthetic_data(synth_root, tmp_path):
+    """PA-MPJPE on its 16 training renders after 250 steps (about a minute on one core) is at
+    most half that of always predicting the mean training pose."""
+    torch.set_num_threads(1)
+    config = _tiny_config(
+        synth_root,
+        "data.train.0.subset=16",
+        "data.batch_size=8",
+        "data.augment=false",
+        "optim.lr=3e-4",
+        "trainer.max_steps=250",
+        "trainer.checkpoint_every_steps=250",
+    )
+    model = load_model(train(config, tmp_path / "run"))
+    source = FreiHAND(synth_root, subset=16)
+    gt = np.stack([s.joints_m for s in source])
+    mean_pose = (gt - gt[:, :1]).mean(axis=0)
+    baseline = pose_metrics(np.broadcast_to(mean_pose, gt.shape), gt)["metrics"]
+    predicted = _predict(model, HandDataset(source, crop_size=model.crop_size))
+    learned = pose_metrics(predicted, gt)["metrics"]
+    assert learned["pa_mpjpe_mm"] <= 0.5 * baseline["pa_mpjpe_mm"], (learned, baseline)
