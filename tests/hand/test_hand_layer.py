@@ -110,6 +110,8 @@ def test_tip_ids_faces_and_shape_errors():
     np.testing.assert_array_equal(layer.faces.numpy(), data.f)
     with pytest.raises(ValueError, match=r"hand_pose: expected shape \(2, 15, 3, 3\)"):
         layer(eye[:, :1], eye[:, 2:], torch.zeros(2, 10))
+    with pytest.raises(ValueError, match=r"transl: expected shape \(2, 3\)"):
+        layer(eye[:, :1], eye[:, 1:], torch.zeros(2, 10), torch.zeros(3))
     with pytest.raises(ValueError, match="betas"):
         layer.forward_axis_angle(torch.zeros(2, 3), torch.zeros(2, 45), torch.zeros(2, 9))
 

@@ -151,6 +151,8 @@ class HandLayer(nn.Module):
         _check_shape("global_orient", global_orient, (batch, 1, 3, 3))
         _check_shape("hand_pose", hand_pose, (batch, NUM_HAND_POSE_JOINTS, 3, 3))
         _check_shape("betas", betas, (batch, NUM_BETAS))
+        if transl is not None:
+            _check_shape("transl", transl, (batch, 3))
         dtype = self.mano.shapedirs.dtype
         out = self.mano(
             betas=betas.to(dtype),
