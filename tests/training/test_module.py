@@ -2,21 +2,24 @@
 
 from __future__ import annotations
 
+import lightning.pytorch as pl
 import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader, Dataset
 from training_helpers import global_step, model_weights
 
+from handuq.cli import main
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
+from handuq.errors import InputError
 from handuq.evaluation.pose import pose_metrics
 from handuq.heads import HEAD_KINDS
-from handuq.models import build_model, load_model
+from handuq.models import build_model, load_model, save_model_checkpoint
 from handuq.training.config import config_to_dict, load_config
 from handuq.training.datamodule import HandDataModule
 from handuq.training.module import HandPoseLightning, NonFiniteLossError
-from handuq.training.run import train
+from handuq.training.run import init_from_checkpoint, train
 
 
 def _optimised(module: HandPoseLightning) -> set[int]:
@@ -165,3 +168,46 @@ def test_tiny_preset_learns_on_synthetic_data(synth_root, tmp_path):
     predicted = _predict(model, HandDataset(source, crop_size=model.crop_size))
     learned = pose_metrics(predicted, gt)["metrics"]
     assert learned["pa_mpjpe_mm"] <= 0.5 * baseline["pa_mpjpe_mm"], (learned, baseline)
+
+
+def test_adversarial_training_updates_the_discriminator(synth_root, tmp_path):
+    config = _tiny_config(
+        synth_root,
+        "data.train.0.subset=8",
+        "trainer.max_steps=2",
+        "loss.adversarial=0.0005",
+        "model.head=diagonal",
+    )
+    last = train(config, tmp_path / "run")
+    state = torch.load(last, map_location="cpu", weights_only=False)["state_dict"]
+    # train() seeds, builds the model, then the module (and its discriminator): replay that
+    pl.seed_everything(config.trainer.seed, verbose=False)
+    model = build_model("tiny", head="diagonal", num_samples=4)
+    initial = HandPoseLightning(model, config).discriminator.state_dict()
+    assert {k for k in state if k.startswith("discriminator.")} == {
+        f"discriminator.{k}" for k in initial
+    }
+    changed = [k for k, v in initial.items() if not torch.equal(v, state[f"discriminator.{k}"])]
+    assert len(changed) == len(initial)  # every discriminator tensor took AdamW steps
+    assert load_model(last).head_kind == "diagonal"  # extra keys do not disturb the model
+
+
+def test_init_from_checkpoint_copies_weights_and_rejects_another_preset(tmp_path):
+    source = build_model("tiny", head="deterministic")
+    save_model_checkpoint(source, tmp_path / "init.ckpt")
+    target = build_model("tiny", head="ours")
+    missing = init_from_checkpoint(target, tmp_path / "init.ckpt")
+    assert missing and all(k.startswith("uncertainty_head.") for k in missing)
+    for name, value in source.state_dict().items():
+        if not name.startswith(("uncertainty_head.", "hand_layer.")):
+            assert torch.equal(target.state_dict()[name], value), name
+    with pytest.raises(InputError, match="does not fit the model"):
+        init_from_checkpoint(build_model("small", head="ours"), tmp_path / "init.ckpt")
+
+
+def test_cli_reports_bad_runs_in_one_line(tmp_path, capsys):
+    assert main(["train", "--out", str(tmp_path / "none"), "--resume"]) == 2
+    assert "no checkpoint to resume from" in capsys.readouterr().err
+    assert main(["train", "--out", str(tmp_path / "x"), "--set", "optim.lrr=1"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'lrr'" in err and len(err.strip().splitlines()) == 1

@@ -1,0 +1,121 @@
+"""Training throughput (images/s) of every head variant, tiny and small presets, on this machine.
+
+Each variant trains through the real Lightning loop (``handuq.training.run.build_trainer``) on a
+synthetic set; the first steps are warm-up, the rest are timed. Costs are relative to the
+deterministic head of the same preset, measured in the same run.
+
+    .venv/bin/python benchmarks/bench_training.py --steps 20 --out benchmarks/RESULTS_training.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import lightning.pytorch as pl
+import torch
+
+from handuq.data.synth import generate_dataset
+from handuq.heads import HEAD_KINDS
+from handuq.models import build_model
+from handuq.training.config import load_config
+from handuq.training.datamodule import HandDataModule
+from handuq.training.module import HandPoseLightning
+from handuq.training.run import build_trainer
+
+
+class StepTimer(pl.Callback):
+    """Wall time of each training step after ``warmup`` steps."""
+
+    def __init__(self, warmup: int) -> None:
+        self.warmup = warmup
+        self.times: list[float] = []
+        self._start = 0.0
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:  # noqa: ANN001
+        self._start = time.perf_counter()
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:  # noqa: ANN001
+        if batch_idx >= self.warmup:
+            self.times.append(time.perf_counter() - self._start)
+
+
+def images_per_second(
+    preset: str, head: str, root: Path, batch: int, steps: int, warmup: int
+) -> float:
+    overrides = [
+        f"model.preset={preset}",
+        f"model.head={head}",
+        f"data.train.0.root={root}",
+        f"data.batch_size={batch}",
+        f"trainer.max_steps={steps + warmup}",
+        f"trainer.checkpoint_every_steps={steps + warmup}",
+        "trainer.accelerator=" + ("gpu" if torch.cuda.is_available() else "cpu"),
+        "trainer.progress_bar=false",
+    ]
+    config = load_config(None, overrides, preset="tiny")
+    pl.seed_everything(0, verbose=False)
+    model = build_model(preset, head=head, num_samples=config.model.num_samples)
+    module = HandPoseLightning(model, config)
+    data = HandDataModule.from_config(config, crop_size=model.crop_size)
+    timer = StepTimer(warmup)
+    with tempfile.TemporaryDirectory() as out:
+        trainer = build_trainer(config, out)
+        trainer.callbacks.append(timer)
+        trainer.fit(module, datamodule=data)
+    times = sorted(timer.times)
+    return batch / times[len(times) // 2]  # median step
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--presets", nargs="+", default=["tiny", "small"])
+    parser.add_argument("--batch", type=int, default=8)
+    parser.add_argument("--steps", type=int, default=20, help="timed steps per variant")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--out", type=Path, help="append a Markdown table here")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = generate_dataset(Path(tmp) / "synth", n_train=64, size_px=128)
+        rows = []
+        for preset in args.presets:
+            rates = {
+                h: images_per_second(preset, h, root, args.batch, args.steps, args.warmup)
+                for h in HEAD_KINDS
+            }
+            for head in HEAD_KINDS:
+                rows.append((preset, head, rates[head], rates["deterministic"] / rates[head]))
+    device = (
+        torch.cuda.get_device_name()
+        if torch.cuda.is_available()
+        else platform.processor() or platform.machine()
+    )
+    lines = [
+        f"## Training throughput ({time.strftime('%Y-%m-%d')})",
+        "",
+        f"Machine: {platform.node()}, {device}, {torch.get_num_threads()} torch threads, "
+        f"torch {torch.__version__}, Python {platform.python_version()}. Batch {args.batch}, "
+        f"median of {args.steps} steps after {args.warmup} warm-up, float32, one process.",
+        f"Command: `{' '.join([Path(sys.executable).name, *sys.argv])}`",
+        "",
+        "| preset | head | images/s | cost vs deterministic |",
+        "|---|---|---:|---:|",
+        *[f"| {p} | {h} | {r:.1f} | {c:.2f}x |" for p, h, r, c in rows],
+        "",
+    ]
+    text = "\n".join(lines)
+    print(text)
+    if args.out is not None:
+        with args.out.open("a") as handle:
+            handle.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
