@@ -190,9 +190,10 @@ def _coerce_box(
 
 
 def _check_box(
-    box: np.ndarray, width: int, height: int, where: str | None, index: int | None
+    box: np.ndarray, image_rgb: np.ndarray, where: str | None, index: int | None
 ) -> None:
     """Boxes must be finite, non-empty and overlap the image (``[-0.5, W - 0.5] x ...``)."""
+    height, width = image_rgb.shape[:2]
     text = "[" + ", ".join(f"{v:g}" for v in box) + "]"
     if box.shape != (4,) or not np.all(np.isfinite(box)):
         raise InputError(where, f"box {text} must be 4 finite numbers x0, y0, x1, y1", sample=index)
@@ -290,7 +291,7 @@ class Predictor:
 
         Args:
             images: paths, ``(H, W, 3)`` uint8 RGB arrays or PIL images (one image alone is a
-                list of one).
+                list of one; an ``(N, H, W, 3)`` array is ``N`` images).
             boxes: per image, its hands (:class:`HandBox`, ``[x0, y0, x1, y1(, is_right)]`` or
                 ``{"box": [...], "is_right": ...}``); ``None`` (for all or one image) makes the
                 whole image one right-hand crop.
@@ -301,7 +302,9 @@ class Predictor:
         Returns:
             Per image, the list of its :class:`HandPrediction` in the order of its boxes.
         """
-        if isinstance(images, (str, os.PathLike, np.ndarray, Image.Image)):
+        if isinstance(images, np.ndarray) and images.ndim == 4:
+            images = list(images)
+        elif isinstance(images, (str, os.PathLike, np.ndarray, Image.Image)):
             images = [images]
         images = list(images)
         if boxes is not None and len(boxes) != len(images):
@@ -317,24 +320,14 @@ class Predictor:
             index = None if where else i
             rgb = load_image(image, index=index)
             loaded.append(rgb)
-            hands = (
-                None
-                if boxes is None or boxes[i] is None
-                else [_coerce_box(h, where, index) for h in boxes[i]]
-            )
-            for hand in hands if hands is not None else [None]:
+            given = None if boxes is None else boxes[i]
+            hands = [None] if given is None else [_coerce_box(h, where, index) for h in given]
+            for hand in hands:
                 if hand is not None:
-                    _check_box(
-                        np.asarray(hand.box_xyxy_px, dtype=np.float64),
-                        rgb.shape[1],
-                        rgb.shape[0],
-                        where,
-                        index,
-                    )
+                    _check_box(np.asarray(hand.box_xyxy_px, dtype=np.float64), rgb, where, index)
                 crop, center, size = self.crop(rgb, hand)
-                crops.append(
-                    _Crop(i, hand or HandBox(_whole_image_box(rgb), True), center, size, crop)
-                )
+                hand = hand or HandBox(_whole_image_box(rgb), True)
+                crops.append(_Crop(i, hand, center, size, crop))
 
         results: list[list[HandPrediction]] = [[] for _ in images]
         for start in range(0, len(crops), self.batch_size):
@@ -367,6 +360,14 @@ class Predictor:
             )
         return [None if k is None else np.asarray(k, dtype=np.float64) for k in per_image]
 
+    def _camera(self, image_rgb: np.ndarray, K: np.ndarray | None) -> torch.Tensor:
+        """``K`` as a float64 tensor, or HaMeR's default camera for the image's size."""
+        if K is not None:
+            return torch.as_tensor(K, dtype=torch.float64, device=self.device)
+        height, width = image_rgb.shape[:2]
+        size = torch.tensor([width, height], dtype=torch.float64, device=self.device)
+        return default_intrinsics(size)
+
     @torch.no_grad()
     def _predict_crops(
         self,
@@ -388,14 +389,10 @@ class Predictor:
 
         right = torch.tensor([c.hand.is_right for c in chunk], device=self.device)
         sign = torch.where(right, 1.0, -1.0).to(**f64)
-        joints = (
-            joints * torch.stack([sign, torch.ones_like(sign), torch.ones_like(sign)], -1)[:, None]
-        )
-        vertices = (
-            vertices
-            * torch.stack([sign, torch.ones_like(sign), torch.ones_like(sign)], -1)[:, None]
-        )
-        cam = torch.stack([cam[:, 0], sign * cam[:, 1], cam[:, 2]], dim=-1)
+        ones = torch.ones_like(sign)
+        mirror = torch.stack([sign, ones, ones], -1)[:, None]  # x -> -x for left hands
+        joints, vertices = joints * mirror, vertices * mirror
+        cam = cam * torch.stack([ones, sign, ones], -1)  # (s, tx, ty): tx -> -tx
         left = ~right
         joint_cov = torch.where(left[:, None, None, None], mirror_covariance(joint_cov), joint_cov)
         if cov is not None:
@@ -403,16 +400,7 @@ class Predictor:
 
         known = [intrinsics[c.image_index] is not None for c in chunk]
         K = torch.stack(
-            [
-                torch.as_tensor(intrinsics[c.image_index], **f64)
-                if k
-                else default_intrinsics(
-                    torch.tensor(
-                        [images[c.image_index].shape[1], images[c.image_index].shape[0]], **f64
-                    )
-                )
-                for c, k in zip(chunk, known, strict=True)
-            ]
+            [self._camera(images[c.image_index], intrinsics[c.image_index]) for c in chunk]
         )
         center = torch.as_tensor(np.stack([c.center_px for c in chunk]), **f64)
         size = torch.as_tensor([c.size_px for c in chunk], **f64)
