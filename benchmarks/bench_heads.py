@@ -7,9 +7,10 @@ Run from the repository root (about two minutes on 2 CPU cores)::
 Each case runs in its own subprocess: ``make_head(kind, 1024)`` (mean regressed, Table 1's
 layout) + :class:`handuq.losses.UncertaintyLoss` + ``backward()`` on a batch of 64, for
 out-dim 63 (21 joints) and 2334 (778 vertices), N in {1, 25} and MC vs closed-form MSE.
-Time is the median of ``--repeats`` timed iterations after ``--warmup`` untimed ones, on one
-thread, and the minimum of that over ``--rounds`` fresh processes (the run least disturbed by
-other load on a shared machine). Peak memory is the growth of the process's peak resident set
+Time is the CPU time (``time.process_time``) of one step on one thread, which other processes'
+load on a shared machine does not inflate the way it inflates wall-clock time: the median of
+``--repeats`` timed steps after ``--warmup`` untimed ones, and the minimum of that over
+``--rounds`` fresh processes. Peak memory is the growth of the process's peak resident set
 (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) from just before the first forward to after
 the last backward: it counts activations, gradients and workspace of one step (parameters and
 inputs are allocated before the baseline), and it is why every case needs a fresh process.
@@ -94,10 +95,10 @@ def run_case(case: Case, warmup: int, repeats: int) -> dict:
     baseline = _peak_rss_bytes()
     times = []
     for i in range(warmup + repeats):
-        start = time.perf_counter()
+        start = time.process_time()
         step()
         if i >= warmup:
-            times.append(time.perf_counter() - start)
+            times.append(time.process_time() - start)
     return {
         **asdict(case),
         "params": parameter_count(head.parameters()),
@@ -112,12 +113,14 @@ def full_head_needs(out_dim: int, batch: int = BATCH, in_features: int = IN_FEAT
     params = (in_features + 1) * outputs
     weights = 4 * params
     activations = 4 * batch * (outputs + 2 * out_dim * out_dim)  # readout, L, its gradient
+    forward = 4 * batch * (outputs + out_dim * out_dim)  # readout and L, no gradients
     return {
         "out_dim": out_dim,
         "params": params,
         "weights_gib": weights / GIB,
         "train_gib": (4 * weights + activations) / GIB,  # weights, grads, 2 AdamW moments
         "activations_gib": activations / GIB,
+        "inference_gib": (weights + forward) / GIB,
     }
 
 
@@ -139,11 +142,13 @@ def format_results(rows: list[dict], command: str) -> str:
         "",
         f"Command: `{command}`",
         "",
-        f"Machine: {_machine()} (CPU only; shared machine, so treat times as +-10%).",
+        f"Machine: {_machine()} (CPU only, shared by other jobs).",
         "",
         f"Batch {BATCH}, in_features {IN_FEATURES}, mean regressed by the head (Table 1's layout),",
         "loss = L1 on the mean (stand-in for L_DETER) + UncertaintyLoss (paper NLL, given MSE).",
-        "Time: median of the timed steps, best of the rounds. Peak: growth of the peak RSS",
+        "Time: CPU time of one step on one thread (process_time; wall clock on this shared",
+        "machine varied 2x between identical cases), median of the timed steps, best of the",
+        "rounds. Peak: growth of the peak RSS",
         "during the steps (activations, gradients, workspace; median of the rounds), one",
         "fresh process per case and round. Ratios are to Diagonal at the same out-dim,",
         "measured in the same run.",
@@ -170,12 +175,25 @@ def format_results(rows: list[dict], command: str) -> str:
         need = full_head_needs(out_dim)
         lines.append(
             f"Full head at out-dim {out_dim} (computed, float32): {need['params']:,} parameters,"
-            f" {need['weights_gib']:.2f} GiB of weights; training with AdamW needs weights +"
-            f" gradients + 2 moments + activations = {need['train_gib']:.1f} GiB"
-            f" ({need['activations_gib']:.2f} GiB activations at batch {BATCH});"
-            f" fits in 24 GB: {'yes' if need['train_gib'] * GIB < 24e9 else 'no'}."
+            f" {need['weights_gib']:.3g} GiB of weights. Training with AdamW (weights, gradients,"
+            f" 2 moments, activations at batch {BATCH}): {need['train_gib']:.3g} GiB, fits in"
+            f" 24 GB: {'yes' if need['train_gib'] * GIB < 24e9 else 'no'}. Inference (weights,"
+            f" readout, L): {need['inference_gib']:.3g} GiB, fits in 24 GB:"
+            f" {'yes' if need['inference_gib'] * GIB < 24e9 else 'no'}."
         )
         lines.append("")
+    small = {
+        r["kind"] + r["mse"] + str(r["num_samples"]): r for r in rows if r["out_dim"] == OUT_DIM
+    }
+    diag_ms = small["diagonalmc1"]["time_ms"]
+    mc, closed = small["oursmc25"]["time_ms"], small["oursclosed_form25"]["time_ms"]
+    lines.append(
+        f"Target (ours <= 1.2x Diagonal at out-dim {OUT_DIM}): the paper's default, N=25 MC,"
+        f" costs {mc / diag_ms:.2f}x ({'met' if mc <= 1.2 * diag_ms else 'not met'}); the"
+        f" closed-form MSE costs {closed / diag_ms:.2f}x"
+        f" ({'met' if closed <= 1.2 * diag_ms else 'not met'})."
+    )
+    lines.append("")
     return "\n".join(lines)
 
 

@@ -271,3 +271,26 @@ def test_property_covariances_are_symmetric_psd(
     torch.testing.assert_close(
         dist.uncertainty.sum(-1), torch.diagonal(dist.covariance, dim1=-2, dim2=-1).sum(-1)
     )
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_log_prob_gradcheck(kind):
+    gen = torch.Generator().manual_seed(21)
+    dist, _ = _make(kind, 2, 2, gen)
+    y = dist.mean + 0.05 * torch.randn(2, 2, 3, generator=gen, dtype=F64)
+    if kind == "full":
+        params = (dist.mean, dist.precision_tril)
+
+        def fn(mean, tril):
+            return FullGaussian(mean, tril).log_prob(y)
+    else:
+        weight = getattr(dist, "weight", None)
+        params = (dist.mean, dist.log_var) + (() if weight is None else (weight,))
+
+        def fn(mean, log_var, *weight):
+            if kind == "diagonal":
+                return DiagonalGaussian(mean, log_var).log_prob(y)
+            return SharedLinearGaussian(mean, log_var, weight[0] if weight else None).log_prob(y)
+
+    inputs = tuple(p.detach().clone().requires_grad_(True) for p in params)
+    assert torch.autograd.gradcheck(fn, inputs)

@@ -250,3 +250,12 @@ def test_paper_nll_dispatches_full_to_eq4():
     torch.testing.assert_close(
         paper_nll(FullGaussian(mean, tril), target, mask), full_nll(mean, tril, target, mask)
     )
+
+
+def test_exact_nll_of_an_unannotated_hand_is_zero_even_for_singular_w():
+    mean, target, log_var, weight, _ = _data(torch.Generator().manual_seed(15), b=2)
+    weight[0] = 0.0
+    mask = torch.ones(2, 21, dtype=F64)
+    mask[1, 0] = 0.0
+    nll = exact_nll(SharedLinearGaussian(mean, log_var, weight), target, mask)
+    assert torch.isposinf(nll[0]) and nll[1].item() == 0.0

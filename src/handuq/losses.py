@@ -148,7 +148,9 @@ def exact_nll(
     Includes the ``d/2 log 2 pi`` constant; a hand counts with weight ``min_j m_j``.
     """
     mask = _check_target(target, distribution.mean, joint_mask)
-    return -_hand_weight(mask) * distribution.log_prob(target)
+    weight = _hand_weight(mask)
+    nll = -distribution.log_prob(target)
+    return torch.where(weight > 0, weight * nll, torch.zeros_like(nll))  # 0 * inf -> 0
 
 
 def sample_mse_mc(
