@@ -402,3 +402,9 @@ def test_chi2_scale_used_by_overlay_is_the_2dof_quantile():
     cov = np.diag([4.0, 1.0])
     points = ellipse_polygon(np.zeros(2), cov, confidence=0.95, num_points=4)
     assert np.abs(points[:, 0]).max() == pytest.approx(2 * math.sqrt(stats.chi2.ppf(0.95, 2)))
+
+
+def test_predictor_is_exported_at_the_top_level():
+    import handuq
+
+    assert handuq.Predictor is Predictor
