@@ -1,10 +1,11 @@
 """Training throughput (images/s) of every head variant, tiny and small presets, on this machine.
 
 Each variant trains through the real Lightning loop (``handuq.training.run.build_trainer``) on a
-synthetic set; the first steps are warm-up, the rest are timed. Costs are relative to the
-deterministic head of the same preset, measured in the same run.
+synthetic set; the first steps are warm-up, the rest are timed, in rounds interleaved over the
+heads; the fastest step counts (the machine is shared, so slower steps mostly measure others).
+Costs are relative to the deterministic head of the same preset, measured in the same run.
 
-    .venv/bin/python benchmarks/bench_training.py --steps 20 --out benchmarks/RESULTS_training.md
+    .venv/bin/python benchmarks/bench_training.py --threads 1 --out benchmarks/RESULTS_training.md
 """
 
 from __future__ import annotations
@@ -44,9 +45,9 @@ class StepTimer(pl.Callback):
             self.times.append(time.perf_counter() - self._start)
 
 
-def images_per_second(
+def step_times(
     preset: str, head: str, root: Path, batch: int, steps: int, warmup: int
-) -> float:
+) -> list[float]:
     overrides = [
         f"model.preset={preset}",
         f"model.head={head}",
@@ -67,16 +68,16 @@ def images_per_second(
         trainer = build_trainer(config, out)
         trainer.callbacks.append(timer)
         trainer.fit(module, datamodule=data)
-    times = sorted(timer.times)
-    return batch / times[len(times) // 2]  # median step
+    return timer.times
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--presets", nargs="+", default=["tiny", "small"])
     parser.add_argument("--batch", type=int, default=8)
-    parser.add_argument("--steps", type=int, default=20, help="timed steps per variant")
-    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=8, help="timed steps per variant")
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved rounds over the heads")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--out", type=Path, help="append a Markdown table here")
     args = parser.parse_args()
@@ -85,10 +86,11 @@ def main() -> int:
         root = generate_dataset(Path(tmp) / "synth", n_train=64, size_px=128)
         rows = []
         for preset in args.presets:
-            rates = {
-                h: images_per_second(preset, h, root, args.batch, args.steps, args.warmup)
-                for h in HEAD_KINDS
-            }
+            times: dict[str, list[float]] = {h: [] for h in HEAD_KINDS}
+            for _ in range(args.rounds):  # interleaved, so load changes hit every head alike
+                for h in HEAD_KINDS:
+                    times[h] += step_times(preset, h, root, args.batch, args.steps, args.warmup)
+            rates = {h: args.batch / min(t) for h, t in times.items()}  # the least-disturbed step
             for head in HEAD_KINDS:
                 rows.append((preset, head, rates[head], rates["deterministic"] / rates[head]))
     device = (
@@ -101,7 +103,8 @@ def main() -> int:
         "",
         f"Machine: {platform.node()}, {device}, {torch.get_num_threads()} torch threads, "
         f"torch {torch.__version__}, Python {platform.python_version()}. Batch {args.batch}, "
-        f"median of {args.steps} steps after {args.warmup} warm-up, float32, one process.",
+        f"fastest of {args.rounds} x {args.steps} steps (rounds interleaved over the heads, "
+        f"{args.warmup} warm-up steps each), float32, one process.",
         f"Command: `{' '.join([Path(sys.executable).name, *sys.argv])}`",
         "",
         "| preset | head | images/s | cost vs deterministic |",

@@ -35,16 +35,22 @@ def _hands_mean(mano: str | None) -> object:
 
 
 def build_dataset(
-    dataset: DatasetConfig, crop_size: int, train: bool, seed: int = 0, mano: str | None = None
+    dataset: DatasetConfig,
+    crop_size: int,
+    train: bool,
+    seed: int = 0,
+    mano: str | None = None,
+    key: str = "data.train.0",
 ) -> HandDataset:
     """One configured dataset as a :class:`HandDataset` of ``crop_size`` crops.
 
     ``train``: draw HaMeR's augmentation for each item.
     ``mano``: the MANO file whose ``hands_mean`` FreiHAND's stored poses are relative to
-    (``None``: the procedural hand, which ``handuq synth`` uses).
+    (``None``: the procedural hand, which ``handuq synth`` uses). ``key`` names the dataset's
+    config entry in error messages.
     """
     if not dataset.root:
-        raise InputError(None, f"the {dataset.kind} dataset needs a root folder (data...root)")
+        raise InputError(None, f"the {dataset.kind} dataset needs a folder: set {key}.root")
     if dataset.kind in ("freihand", "synthetic"):
         source: Sequence = FreiHAND(
             dataset.root, split=dataset.split, subset=dataset.subset, hands_mean=_hands_mean(mano)
@@ -107,14 +113,20 @@ class HandDataModule(pl.LightningDataModule):
     def from_config(cls, config: RunConfig, crop_size: int) -> HandDataModule:
         """Build the datasets of ``config.data`` (training ones augmented) at ``crop_size``."""
         data, seed, mano = config.data, config.trainer.seed, config.model.mano
-        train_sets = [build_dataset(d, crop_size, data.augment, seed, mano) for d in data.train]
+        train_sets = [
+            build_dataset(d, crop_size, data.augment, seed, mano, f"data.train.{i}")
+            for i, d in enumerate(data.train)
+        ]
         if len(train_sets) == 1:
             train: Dataset = train_sets[0]
         else:
             train = MixedDataset(train_sets, [d.weight for d in data.train], seed=seed)
         val: Dataset | None = None
         if data.val:
-            val_sets = [build_dataset(d, crop_size, False, seed, mano) for d in data.val]
+            val_sets = [
+                build_dataset(d, crop_size, False, seed, mano, f"data.val.{i}")
+                for i, d in enumerate(data.val)
+            ]
             val = val_sets[0] if len(val_sets) == 1 else ConcatDataset(val_sets)
             if data.max_val_samples is not None:
                 val = Subset(val, range(min(data.max_val_samples, len(val))))
