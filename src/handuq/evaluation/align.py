@@ -41,11 +41,11 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray, fix_reflection: bool = Fa
     mean_pred = pred.mean(axis=-2, keepdims=True)
     g = gt - mean_gt
     p = pred - mean_pred
-    norm_gt = np.sqrt((g * g).sum(axis=(-2, -1)))[..., None, None] + _NORM_EPS
-    norm_pred = np.sqrt((p * p).sum(axis=(-2, -1)))[..., None, None] + _NORM_EPS
-    g = g / norm_gt
-    p = p / norm_pred
-    u, singular, vt = np.linalg.svd(np.swapaxes(g, -1, -2) @ p)  # (..., 3, 3)
+    norm_gt = np.sqrt(np.einsum("...ij,...ij->...", g, g))[..., None, None] + _NORM_EPS
+    norm_pred = np.sqrt(np.einsum("...ij,...ij->...", p, p))[..., None, None] + _NORM_EPS
+    # SVD of g^T p for the normalised sets, formed without normalising the (large) sets
+    cross = (np.swapaxes(g, -1, -2) @ p) / (norm_gt * norm_pred)
+    u, singular, vt = np.linalg.svd(cross)  # (..., 3, 3)
     if fix_reflection:
         d = np.sign(np.linalg.det(u @ vt))
         d = np.where(d == 0, 1.0, d)
@@ -54,19 +54,14 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray, fix_reflection: bool = Fa
         singular = singular.copy()
         singular[..., 2] *= d
     rotation = u @ vt
-    scale = singular.sum(axis=-1)[..., None, None]
-    return _rotate(p, rotation) * scale * norm_gt + mean_gt
+    factor = singular.sum(axis=-1)[..., None, None] * norm_gt / norm_pred
+    return _rotate(p, rotation * factor) + mean_gt
 
 
 def _rotate(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """``points (..., P, 3) @ rotation (..., 3, 3)^T`` as three broadcast products (a batched
-    ``matmul`` of many tiny matrices is several times slower)."""
-    rows = rotation[..., None, :, :]  # (..., 1, 3, 3): row i gives output coordinate i
-    return (
-        points[..., 0:1] * rows[..., :, 0]
-        + points[..., 1:2] * rows[..., :, 1]
-        + points[..., 2:3] * rows[..., :, 2]
-    )
+    """``points (..., P, 3) @ rotation (..., 3, 3)^T``, computed as ``(rotation @ points^T)^T``:
+    numpy's batched ``matmul`` is much faster with the long axis last."""
+    return np.swapaxes(rotation @ np.swapaxes(points, -1, -2), -1, -2)
 
 
 def scale_translation_align(

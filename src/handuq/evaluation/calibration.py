@@ -46,14 +46,23 @@ def joint_blocks(cov: np.ndarray) -> np.ndarray:
     return split[:, j, :, j, :].transpose(1, 0, 2, 3)
 
 
-def _full_terms(residual: np.ndarray, cov: np.ndarray, joints: tuple[int, ...]):
+def _select(joints: tuple[int, ...]) -> slice | np.ndarray:
+    """The joint-major coordinates of ``joints``: a slice when they are consecutive (a view)."""
     dims = _dims(joints)
+    if np.array_equal(dims, np.arange(dims[0], dims[-1] + 1)):
+        return slice(int(dims[0]), int(dims[-1]) + 1)
+    return dims
+
+
+def _full_terms(residual: np.ndarray, cov: np.ndarray, joints: tuple[int, ...]):
+    dims = _select(joints)
     r = np.asarray(residual, dtype=np.float64).reshape(len(residual), -1)[:, dims]
-    c = np.asarray(cov, dtype=np.float64)[:, dims][:, :, dims]
+    c = np.asarray(cov, dtype=np.float64)
+    c = c[:, dims, dims] if isinstance(dims, slice) else c[:, dims][:, :, dims]
     chol = np.linalg.cholesky(c)
     z = np.linalg.solve(chol, r[..., None])[..., 0]
     logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
-    return (z * z).sum(axis=-1), logdet, len(dims)
+    return (z * z).sum(axis=-1), logdet, r.shape[1]
 
 
 def _block_terms(residual: np.ndarray, joint_cov: np.ndarray, joints: tuple[int, ...]):

@@ -38,7 +38,6 @@ from handuq.topology import JOINT_DIM, NUM_JOINTS, OUT_DIM
 
 __all__ = ["MethodResult", "as_uncertainty", "calibration_joints", "evaluate", "evaluate_method"]
 
-MM2_PER_M2 = M_TO_MM**2
 CALIBRATION_CURVE_LEVELS = np.linspace(0.01, 0.99, 99)
 
 
@@ -88,21 +87,23 @@ def _subset(u: PredictedUncertainty, index: np.ndarray, scale=None) -> Predicted
     return PredictedUncertainty(np.trace(joint_cov, axis1=-2, axis2=-1), joint_cov, cov)
 
 
-def _calibration(residual_mm: np.ndarray, u: PredictedUncertainty, joints, levels):
-    """NLL per hand (nats), per-joint squared Mahalanobis distances, in mm / mm^2."""
-    joint_cov = u.joint_cov * MM2_PER_M2
+def _calibration(residual_m: np.ndarray, u: PredictedUncertainty, joints, levels):
+    """NLL per hand (nats, coordinates in mm), per-joint squared Mahalanobis distances (unit
+    free), observed coverage. Computed in metres: a density in mm is the density in m divided
+    by ``1000^d``, so the NLL gains ``d log 1000``."""
     if u.cov is not None:
-        nll = gaussian_nll(residual_mm, cov=u.cov * MM2_PER_M2, joints=joints)
+        nll = gaussian_nll(residual_m, cov=u.cov, joints=joints)
     else:
-        nll = gaussian_nll(residual_mm, joint_cov=joint_cov, joints=joints)
-    m2 = joint_mahalanobis_sq(residual_mm, joint_cov)
+        nll = gaussian_nll(residual_m, joint_cov=u.joint_cov, joints=joints)
+    nll = nll + JOINT_DIM * len(joints) * np.log(M_TO_MM)
+    m2 = joint_mahalanobis_sq(residual_m, u.joint_cov)
     observed = coverage(m2, levels, joints)
     return nll, m2, observed
 
 
-def _sorting_and_calibration(error_mm, residual_mm, u, joints, levels, seed):
+def _sorting_and_calibration(error_mm, residual_m, u, joints, levels, seed):
     block = uncertainty_metrics(error_mm, u.scalar, seed)["metrics"]
-    nll, _, observed = _calibration(residual_mm, u, joints, levels)
+    nll, _, observed = _calibration(residual_m, u, joints, levels)
     block.update(
         nll=float(nll.mean()),
         coverage={_level_key(k): v for k, v in observed.items()},
@@ -111,18 +112,18 @@ def _sorting_and_calibration(error_mm, residual_mm, u, joints, levels, seed):
     return block
 
 
-def _recalibration(error_mm, residual_mm, u, joints, levels, fraction, seed):
+def _recalibration(error_mm, residual_m, u, joints, levels, fraction, seed):
     n = len(error_mm)
     order = np.random.default_rng(seed).permutation(n)
     n_cal = int(round(n * fraction))
     if not 0 < n_cal < n:
         raise ValueError(f"recalibration fraction {fraction} leaves an empty split of {n} hands")
     cal, test = np.sort(order[:n_cal]), np.sort(order[n_cal:])
-    cal_cov = u.cov[cal] * MM2_PER_M2 if u.cov is not None else None
-    cal_blocks = None if cal_cov is not None else u.joint_cov[cal] * MM2_PER_M2
-    scale = fit_scale(residual_mm[cal], cov=cal_cov, joint_cov=cal_blocks, joints=joints)
-    joint_scale = fit_joint_scales(residual_mm[cal], u.joint_cov[cal] * MM2_PER_M2, joints, scale)
-    args = (error_mm[test], residual_mm[test])
+    cal_cov = u.cov[cal] if u.cov is not None else None
+    cal_blocks = None if cal_cov is not None else u.joint_cov[cal]
+    scale = fit_scale(residual_m[cal], cov=cal_cov, joint_cov=cal_blocks, joints=joints)
+    joint_scale = fit_joint_scales(residual_m[cal], u.joint_cov[cal], joints, scale)
+    args = (error_mm[test], residual_m[test])
     return {
         "fraction": fraction,
         "seed": seed,
@@ -183,8 +184,8 @@ def evaluate_method(
     if u.has_distribution:
         joints = calibration_joints(alignment)
         pred, gt = align(pred_joints_m, gt_joints_m, alignment)
-        residual_mm = (pred - gt) * M_TO_MM
-        nll, m2, observed = _calibration(residual_mm, u, joints, levels)
+        residual_m = pred - gt
+        nll, m2, observed = _calibration(residual_m, u, joints, levels)
         metrics.update(
             nll=float(nll.mean()),
             coverage={_level_key(k): v for k, v in observed.items()},
@@ -199,7 +200,7 @@ def evaluate_method(
         }
         if recalibrate_fraction is not None:
             metrics["recalibration"] = _recalibration(
-                error_mm, residual_mm, u, joints, levels, recalibrate_fraction, seed
+                error_mm, residual_m, u, joints, levels, recalibrate_fraction, seed
             )
     if bootstrap > 0:
         counts = bootstrap_counts(len(error_mm), bootstrap, seed)

@@ -67,16 +67,19 @@ def auc(errors: np.ndarray, thresholds: np.ndarray = PCK_THRESHOLDS_M) -> float:
 
 def _covered(
     queries: np.ndarray, targets: np.ndarray, open_: np.ndarray, radii: tuple[float, ...]
-) -> np.ndarray:
-    """``(T, N, V)`` bool: has query point ``(n, v)`` a target of sample ``n`` closer than
-    ``radii[t]``? Only points flagged in ``open_ (T, N, V)`` are searched (False elsewhere).
+) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-target search for the query points flagged in ``open_ (T, N, V)``.
 
-    Samples are searched ``_CHUNK_SAMPLES`` at a time in one k-d tree whose fourth coordinate is
-    the sample's index times ``_SAMPLE_GAP``: points of different samples are then at least that
-    far apart, and same-sample distances are exactly the 3-D ones.
+    Returns ``found (T, N, V)``: has query ``(n, v)`` a target of sample ``n`` closer than
+    ``radii[t]`` (False where not searched), and ``hit (T, N, V)``: that target's index within
+    its sample (-1 where none). Samples are searched ``_CHUNK_SAMPLES`` at a time in one k-d
+    tree whose fourth coordinate is the sample's index times ``_SAMPLE_GAP``: points of
+    different samples are then at least that far apart, and same-sample distances are exactly
+    the 3-D ones.
     """
     _, n, v = open_.shape
     found = np.zeros(open_.shape, dtype=bool)
+    hit = np.full(open_.shape, -1, dtype=np.int64)
     for start in range(0, n, _CHUNK_SAMPLES):
         stop = min(start + _CHUNK_SAMPLES, n)
         masks = open_[:, start:stop].reshape(len(radii), -1)
@@ -94,11 +97,17 @@ def _covered(
             if not masks[t].any():
                 continue
             bound = float(np.nextafter(radius, np.inf))
-            distance, _ = tree.query(points[masks[t]], k=1, distance_upper_bound=bound, workers=-1)
-            chunk = np.zeros(masks.shape[1], dtype=bool)
-            chunk[masks[t]] = distance < radius
-            found[t, start:stop] = chunk.reshape(stop - start, v)
-    return found
+            distance, index = tree.query(
+                points[masks[t]], k=1, distance_upper_bound=bound, workers=-1
+            )
+            within = distance < radius
+            chunk_found = np.zeros(masks.shape[1], dtype=bool)
+            chunk_hit = np.full(masks.shape[1], -1, dtype=np.int64)
+            chunk_found[masks[t]] = within
+            chunk_hit[np.flatnonzero(masks[t])[within]] = index[within] % v
+            found[t, start:stop] = chunk_found.reshape(stop - start, v)
+            hit[t, start:stop] = chunk_hit.reshape(stop - start, v)
+    return found, hit
 
 
 def f_scores(
@@ -110,17 +119,23 @@ def f_scores(
 
     Precision: fraction of ground-truth vertices whose nearest predicted vertex is strictly
     closer than the threshold; recall: the same from the predicted side; ``F = 2PR / (P + R)``,
-    0 when ``P + R = 0``. Vertex ``i`` of one set is a candidate for vertex ``i`` of the other,
-    so a pair closer than the threshold settles both without a search; only the rest are looked
-    up (exactly) in k-d trees.
+    0 when ``P + R = 0``. Only undecided points are searched (exactly, in k-d trees): vertex
+    ``i`` of one set closer than the threshold to vertex ``i`` of the other settles both, and a
+    predicted vertex found within the threshold of a ground-truth vertex settles that one too.
     """
     pred = np.asarray(pred_vertices, dtype=np.float64)
     gt = np.asarray(gt_vertices, dtype=np.float64)
     radii = tuple(float(r) for r in thresholds)
+    n, v, _ = gt.shape
     paired = point_errors(pred, gt)
     close = np.stack([paired < r for r in radii])  # (T, N, V)
-    precision = (close | _covered(gt, pred, ~close, radii)).mean(axis=2)
-    recall = (close | _covered(pred, gt, ~close, radii)).mean(axis=2)
+    pred_found, hit = _covered(pred, gt, ~close, radii)
+    gt_found = np.zeros_like(close)
+    t_idx, n_idx, _ = np.nonzero(hit >= 0)
+    gt_found[t_idx, n_idx, hit[hit >= 0]] = True
+    gt_found |= _covered(gt, pred, ~(close | gt_found), radii)[0]
+    recall = (close | pred_found).mean(axis=2)
+    precision = (close | gt_found).mean(axis=2)
     total = precision + recall
     safe = np.where(total > 0, total, 1.0)
     return np.where(total > 0, 2.0 * precision * recall / safe, 0.0).T

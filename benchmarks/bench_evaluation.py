@@ -1,0 +1,290 @@
+"""Benchmark of the evaluation toolkit against a per-sample loop written from the protocols.
+
+1. The full metric set on FreiHAND's evaluation size (3,960 hands, 21 joints, 778 vertices,
+   full 63 x 63 covariances) on arrays in memory: ``handuq.evaluation.evaluate`` against the
+   FreiHAND/release-style loop (one sample at a time: scipy Procrustes, per-point lists, a k-d
+   tree per sample for the F-scores as the official open3d call, the release's sparsification
+   loop, one Cholesky per hand).
+2. The whole ``handuq evaluate`` command on challenge-size JSON files against a per-sample
+   script (``json.load`` + the same loop) reading the same files.
+
+Hands come from the procedural MANO hand (``handuq.hand.HandLayer``). Files go to a temporary
+folder (``--workdir``, default under /tmp) and are deleted afterwards.
+
+    .venv/bin/python benchmarks/bench_evaluation.py [--part memory|files|both]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+from scipy.integrate import simpson
+from scipy.linalg import orthogonal_procrustes
+from scipy.spatial import cKDTree
+
+N_HANDS = 3960
+PERCENT = list(range(2, 101, 2))
+LEVELS = (0.5, 0.68, 0.9, 0.95, 0.99)
+
+
+def make_data(n: int = N_HANDS, seed: int = 0):
+    """Ground truth and predictions (metres) from the procedural hand, and full covariances."""
+    import torch
+
+    from handuq.hand import HandLayer
+
+    torch.manual_seed(seed)
+    layer = HandLayer()
+    orient = torch.randn(n, 3) * 0.8
+    pose = torch.randn(n, 45) * 0.3
+    betas = torch.randn(n, 10) * 0.5
+    transl = torch.randn(n, 3) * 0.05 + torch.tensor([0.0, 0.0, 0.6])
+    with torch.no_grad():
+        gt = layer.forward_axis_angle(orient, pose, betas, transl)
+        noise = 0.05 + 0.1 * torch.rand(n, 1)  # per-hand difficulty
+        pred = layer.forward_axis_angle(
+            orient + torch.randn(n, 3) * 0.05,
+            pose + torch.randn(n, 45) * noise,
+            betas + torch.randn(n, 10) * 0.2,
+            transl + torch.randn(n, 3) * 0.01,
+        )
+    rng = np.random.default_rng(seed)
+    factor = rng.normal(size=(n, 63, 63)) / np.sqrt(63)
+    scale = (noise.numpy()[:, :, None] * 1e-2) ** 2
+    cov = (factor @ np.swapaxes(factor, 1, 2) + 0.3 * np.eye(63)) * scale
+    return (
+        gt.joints_m.double().numpy(),
+        gt.vertices_m.double().numpy(),
+        pred.joints_m.double().numpy(),
+        pred.vertices_m.double().numpy(),
+        cov,
+    )
+
+
+# ---- the per-sample loop, written from PROTOCOLS.md -------------------------------------
+
+
+def _align_one(gt, pred):
+    t1, t2 = gt.mean(0), pred.mean(0)
+    g, p = gt - t1, pred - t2
+    s1, s2 = np.linalg.norm(g) + 1e-8, np.linalg.norm(p) + 1e-8
+    rotation, s = orthogonal_procrustes(g / s1, p / s2)
+    return np.dot(p / s2, rotation.T) * s * s1 + t1
+
+
+def _fscore_one(gt, pred, threshold):
+    d_gt, _ = cKDTree(pred).query(gt)
+    d_pred, _ = cKDTree(gt).query(pred)
+    precision, recall = np.mean(d_gt < threshold), np.mean(d_pred < threshold)
+    return 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+
+
+def _auc(lists):
+    thresholds = np.linspace(0.0, 0.05, 100)
+    norm = np.trapezoid(np.ones_like(thresholds), thresholds)
+    out = []
+    for data in lists:
+        data = np.array(data)
+        out.append(np.trapezoid([np.mean(data <= t) for t in thresholds], thresholds) / norm)
+    return float(np.mean(out))
+
+
+def loop_metrics(gt_j, gt_v, pred_j, pred_v, unc, cov, bootstrap: int = 0, seed: int = 0):
+    """One sample at a time; ``cov`` may be None (scalar uncertainty only)."""
+    root, pa_j = [[] for _ in range(21)], [[] for _ in range(21)]
+    pa_v = [[] for _ in range(778)]
+    f5, f15, nll, covered = [], [], [], {level: [] for level in LEVELS}
+    quantiles = {level: stats.chi2.ppf(level, 3) for level in LEVELS}
+    for i in range(len(gt_j)):
+        gj, gv, pj, pv = (np.asarray(a[i], dtype=np.float64) for a in (gt_j, gt_v, pred_j, pred_v))
+        aj, av = _align_one(gj, pj), _align_one(gv, pv)
+        rel = (pj - pj[0]) - (gj - gj[0])
+        for k in range(21):
+            root[k].append(np.linalg.norm(rel[k]))
+            pa_j[k].append(np.linalg.norm(aj[k] - gj[k]))
+        for k in range(778):
+            pa_v[k].append(np.linalg.norm(av[k] - gv[k]))
+        f5.append(_fscore_one(gv, av, 0.005))
+        f15.append(_fscore_one(gv, av, 0.015))
+        if cov is not None:
+            r = rel[1:].reshape(-1) * 1000
+            c = cov[i][3:, 3:] * 1e6
+            chol = np.linalg.cholesky(c)
+            z = np.linalg.solve(chol, r)
+            nll.append(0.5 * (z @ z + 2 * np.log(np.diag(chol)).sum() + 60 * np.log(2 * np.pi)))
+            for k in range(1, 21):
+                block = cov[i][3 * k : 3 * k + 3, 3 * k : 3 * k + 3] * 1e6
+                m2 = rel[k] * 1000 @ np.linalg.solve(block, rel[k] * 1000)
+                for level in LEVELS:
+                    covered[level].append(m2 <= quantiles[level])
+    out = {
+        "mpjpe_mm": float(np.mean([np.mean(e) for e in root])) * 1000,
+        "pa_mpjpe_mm": float(np.mean([np.mean(e) for e in pa_j])) * 1000,
+        "auc_j": _auc(pa_j),
+        "pa_mpvpe_mm": float(np.mean([np.mean(e) for e in pa_v])) * 1000,
+        "auc_v": _auc(pa_v),
+        "f_at_5mm": float(np.mean(f5)),
+        "f_at_15mm": float(np.mean(f15)),
+    }
+    errors = np.array(root) * 1000  # (21, N): joint-major pooling
+    unc_t = np.asarray(unc, dtype=np.float64).T
+    out.update(_sorting(errors, unc_t))
+    if cov is not None:
+        out["nll"] = float(np.mean(nll))
+        out["coverage"] = {f"{level:g}": float(np.mean(v)) for level, v in covered.items()}
+    if bootstrap:
+        rng = np.random.default_rng(seed)
+        values = []
+        for _ in range(bootstrap):
+            idx = rng.integers(0, errors.shape[1], errors.shape[1])
+            values.append(_sorting(errors[:, idx], unc_t[:, idx])["ause"])
+        out["ci_ause"] = list(np.percentile(values, [2.5, 97.5]))
+    return out
+
+
+def _sorting(errors, unc_t):
+    e, u = errors.reshape(-1), unc_t.reshape(-1)
+    by_unc, by_err = e[np.argsort(u, kind="stable")], e[np.argsort(e, kind="stable")]
+    curve, diff = [], []
+    for x in PERCENT:
+        k = int(len(e) * (x / 100))
+        curve.append(by_unc[:k].mean())
+        diff.append(by_unc[:k].mean() - by_err[:k].mean())
+    e_wo, u_wo = errors[1:].reshape(-1), unc_t[1:].reshape(-1)
+    return {
+        "ausc": float(simpson(curve, x=PERCENT)),
+        "ause": float(simpson(diff, x=PERCENT)),
+        "pearson": float(stats.pearsonr(e_wo, u_wo).statistic),
+        "spearman": float(stats.spearmanr(e_wo, u_wo).statistic),
+    }
+
+
+# ---- part 1: arrays in memory ------------------------------------------------------------
+
+
+def bench_memory(repeats: int) -> list[str]:
+    from handuq.evaluation import evaluate
+
+    gt_j, gt_v, pred_j, pred_v, cov = make_data()
+    unc = np.trace(cov.reshape(N_HANDS, 21, 3, 21, 3), axis1=2, axis2=4)
+    rows = []
+    for label, bootstrap in (("without ci", 0), ("with ci (200 bootstrap replicates)", 200)):
+        fast_times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fast = evaluate(gt_j, gt_v, pred_j, pred_v, cov, bootstrap=bootstrap)
+            fast_times.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        slow = loop_metrics(gt_j, gt_v, pred_j, pred_v, unc, cov, bootstrap=bootstrap)
+        slow_time = time.perf_counter() - start
+        worst = max(
+            abs(fast[k] - slow[k]) / max(abs(slow[k]), 1e-300)
+            for k in slow
+            if not isinstance(slow[k], (dict, list))
+        )
+        best = min(fast_times)
+        rows.append(
+            f"| full metric set, {label} | {best:.2f} s (best of {repeats}) | {slow_time:.2f} s "
+            f"| {slow_time / best:.1f}x | {worst:.1e} |"
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+# ---- part 2: files ------------------------------------------------------------------------
+
+
+def _dump(path: Path, obj) -> None:
+    path.write_text(json.dumps(obj))
+
+
+def write_files(folder: Path) -> dict[str, Path]:
+    gt_j, gt_v, pred_j, pred_v, cov = make_data()
+    unc = np.trace(cov.reshape(N_HANDS, 21, 3, 21, 3), axis1=2, axis2=4)
+    (folder / "gt").mkdir(parents=True)
+    _dump(folder / "gt" / "evaluation_xyz.json", gt_j.tolist())
+    _dump(folder / "gt" / "evaluation_verts.json", gt_v.tolist())
+    _dump(folder / "pred.json", [pred_j.tolist(), pred_v.tolist()])
+    _dump(folder / "uncertainty.json", [unc.tolist()])
+    return {"gt": folder / "gt", "pred": folder / "pred.json", "unc": folder / "uncertainty.json"}
+
+
+def per_sample_script(gt: Path, pred: Path, unc: Path, out: Path) -> None:
+    """The baseline: the standard library's json, then the per-sample loop."""
+    with open(gt / "evaluation_xyz.json") as handle:
+        gt_j = json.load(handle)
+    with open(gt / "evaluation_verts.json") as handle:
+        gt_v = json.load(handle)
+    with open(pred) as handle:
+        pred_j, pred_v = json.load(handle)
+    with open(unc) as handle:
+        uncertainty = json.load(handle)[0]
+    metrics = loop_metrics(gt_j, gt_v, pred_j, pred_v, uncertainty, None)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+
+
+def _timed(command: list[str]) -> float:
+    start = time.perf_counter()
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - start
+
+
+def bench_files(workdir: Path) -> list[str]:
+    files = write_files(workdir)
+    size = sum(p.stat().st_size for p in workdir.rglob("*.json")) / 1e6
+    handuq = str(Path(sys.executable).with_name("handuq"))
+    ours = [handuq, "evaluate", "--gt", str(files["gt"]), "--pred", str(files["pred"]),
+            "--uncertainty", str(files["unc"]), "--out", str(workdir / "out")]  # fmt: skip
+    baseline = [sys.executable, __file__, "--baseline", str(files["gt"]), str(files["pred"]),
+                str(files["unc"]), str(workdir / "out_loop")]  # fmt: skip
+    t_ours = _timed(ours)
+    t_base = _timed(baseline)
+    a = json.loads((workdir / "out" / "metrics.json").read_text())
+    b = json.loads((workdir / "out_loop" / "metrics.json").read_text())
+    worst = max(abs(a[k] - b[k]) / abs(b[k]) for k in b)
+    row = (
+        f"| `handuq evaluate` on {size:.0f} MB of JSON (defaults: 200 bootstrap replicates, "
+        f"figures, report) | {t_ours:.2f} s | {t_base:.2f} s | {t_base / t_ours:.1f}x "
+        f"| {worst:.1e} |"
+    )
+    print(row, flush=True)
+    return [row]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--part", choices=("memory", "files", "both"), default="both")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--workdir", type=Path, default=None)
+    parser.add_argument("--baseline", nargs=4, type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.baseline:
+        per_sample_script(*args.baseline)
+        return
+    print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.processor()}")
+    print("| run | handuq | per-sample loop | speed-up | max rel. diff |")
+    print("|---|---|---|---|---|")
+    if args.part in ("memory", "both"):
+        bench_memory(args.repeats)
+    if args.part in ("files", "both"):
+        workdir = Path(tempfile.mkdtemp(prefix="handuq_bench_", dir=args.workdir))
+        try:
+            bench_files(workdir)
+        finally:
+            shutil.rmtree(workdir, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
