@@ -148,3 +148,9 @@ def test_cli(tmp_path, capsys):
     assert len(FreiHAND(tmp_path / "c", "evaluation")) == 1
     assert main(["synth", "--out", str(tmp_path / "c"), "--n", "2", "--quiet"]) == 2
     assert "not empty" in capsys.readouterr().err
+    missing = tmp_path / "missing.pkl"
+    assert (
+        main(["synth", "--out", str(tmp_path / "d"), "--n", "1", "--mano", str(missing), "--quiet"])
+        == 2
+    )
+    assert "missing.pkl" in capsys.readouterr().err

@@ -8,8 +8,9 @@ Convention:
 
 Rasterisation enumerates, for every triangle at once, the pixel centres of its bounding box
 (``np.repeat`` over box sizes), keeps those inside the triangle by screen-space barycentric
-coordinates, interpolates ``1/z`` (perspective correct) and resolves the z-buffer with one sort
-of the fragments by ``pixel + normalised depth``. Triangles are two-sided; no culling.
+coordinates, interpolates ``1/z`` (perspective correct) and resolves the z-buffer with one
+``np.minimum.at`` over the fragments' pixels. Triangles are two-sided unless a face mask
+culls the back faces (:func:`facing_camera`).
 """
 
 from __future__ import annotations
@@ -176,11 +177,10 @@ def rasterize(
     )
     depth = 1.0 / (c[:, 6] * dx + c[:, 7] * dy + c[:, 8])
     pix = (ymin[frag] + dy).astype(np.int64) * width + (xmin[frag] + dx).astype(np.int64)
-    order = np.argsort(pix + depth / (depth.max() * 1.0001))
-    pix_sorted = pix[order]
-    first = np.ones(order.size, dtype=bool)
-    first[1:] = pix_sorted[1:] != pix_sorted[:-1]
-    win = order[first]
+    zbuf = np.full(height * width, np.inf)
+    np.minimum.at(zbuf, pix, depth)
+    # Exact ties (shared edges and vertices): writing in reverse leaves the lowest face id.
+    win = np.flatnonzero(depth == zbuf[pix])[::-1]
     win_pix = pix[win]
     lam = np.stack([1.0 - l1[win] - l2[win], l1[win], l2[win]], axis=1)
     persp = lam * iz[frag[win]] * depth[win, None]
