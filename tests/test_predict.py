@@ -1,6 +1,7 @@
 """Predictor, overlay and ``handuq predict``: the numbers of the evaluation path, geometry,
 left hands, input types and bad input, against a real tiny checkpoint and real synthetic data."""
 
+import dataclasses
 import json
 import math
 
@@ -83,34 +84,38 @@ def image(synth):
     return np.asarray(Image.open(synth[0].image_path).convert("RGB"))
 
 
-def test_predictions_equal_the_evaluation_path(predictor, synth):
-    """Full images + the dataset's boxes and K give the model's numbers on the sample dict."""
-    dataset = HandDataset(synth, crop_size=predictor.crop_size)
-    for i in range(len(synth)):
-        raw, sample = synth[i], dataset[i]
-        box = box_from_points(project_points_np(raw.joints_m, raw.K))
-        [[hand]] = predictor.predict([raw.image_path], boxes=[[HandBox(tuple(box))]], K=raw.K)
-        crop, center, size = predictor.crop(
-            np.asarray(Image.open(raw.image_path)), HandBox(tuple(box))
-        )
+@pytest.mark.parametrize("is_right", [True, False])
+def test_predictions_equal_the_evaluation_path(predictor, synth, is_right):
+    """Full images + the dataset's boxes and K give the model's numbers on the sample dict.
+
+    As a left hand, the dataset mirrors image and labels into a right hand (its sample dict
+    describes the mirrored image); the predictor mirrors its outputs back, so they are the
+    evaluation path's outputs mirrored, and the root-relative errors are the same.
+    """
+    source = [dataclasses.replace(raw, is_right=is_right) for raw in synth]
+    dataset = HandDataset(source, crop_size=predictor.crop_size)
+    mirror = np.array([1.0 if is_right else -1.0, 1.0, 1.0])
+    for i, raw in enumerate(source):
+        sample = dataset[i]
+        box = HandBox(tuple(box_from_points(project_points_np(raw.joints_m, raw.K))), is_right)
+        [[hand]] = predictor.predict([raw.image_path], boxes=[[box]], K=raw.K)
+        crop = predictor.crop(np.asarray(Image.open(raw.image_path)), box)[0]
         np.testing.assert_array_equal(crop, sample["img"].numpy())  # the very same crop
         with torch.no_grad():
             out = predictor.model(sample["img"][None])
-            joint_cov = out.distribution.joint_covariance[0].numpy()
-            uncertainty = out.distribution.uncertainty[0].numpy()
-        np.testing.assert_allclose(center, sample["box_center_px"].numpy(), rtol=1e-6)
+            joint_cov = out.distribution.joint_covariance[0].double().numpy()
+            uncertainty = out.distribution.uncertainty[0].double().numpy()
         cam_t = cam_crop_to_full(
             out.cam.double(), sample["box_center_px"][None].double(),
             sample["box_size_px"][None].double(), sample["K"][None].double(),
         )[0]  # fmt: skip
-        assert hand.frame == "camera"
-        np.testing.assert_allclose(
-            hand.joints_m, (out.joints_m[0].double() + cam_t).numpy(), atol=1e-7
-        )
-        np.testing.assert_allclose(
-            hand.vertices_m, (out.vertices_m[0].double() + cam_t).numpy(), atol=1e-7
-        )
-        np.testing.assert_allclose(hand.joint_cov_m2, joint_cov, rtol=1e-6, atol=1e-12)
+        assert hand.frame == "camera" and hand.is_right == is_right
+        joints = (out.joints_m[0].double() + cam_t).numpy() * mirror
+        vertices = (out.vertices_m[0].double() + cam_t).numpy() * mirror
+        np.testing.assert_allclose(hand.joints_m, joints, atol=1e-7)
+        np.testing.assert_allclose(hand.vertices_m, vertices, atol=1e-7)
+        expected_cov = mirror[:, None] * joint_cov * mirror
+        np.testing.assert_allclose(hand.joint_cov_m2, expected_cov, rtol=1e-6, atol=1e-12)
         np.testing.assert_allclose(hand.uncertainty_m2, uncertainty, rtol=1e-6)
         # root-relative errors against the ground truth, as the evaluation computes them
         error_pred = np.linalg.norm(
