@@ -91,7 +91,8 @@ def stages(n: int, size: int) -> dict[str, float]:
         c = corruption.sample_corruption(g, size)
         image, occ = corruption.apply_corruption(image, c, joints_2d, g)
         t3 = time.process_time()
-        corruption.joint_visibility(joints, joints_2d, raster.depth_m, occ)
+        tol = corruption.tissue_tolerance(joints, verts)
+        corruption.joint_visibility(joints, joints_2d, raster.depth_m, occ, tol)
         t4 = time.process_time()
         Image.fromarray(np.rint(image * 255).astype(np.uint8)).save(
             io.BytesIO(), format="JPEG", quality=92

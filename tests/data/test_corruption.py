@@ -9,6 +9,7 @@ from handuq.data.corruption import (
     apply_corruption,
     joint_visibility,
     sample_corruption,
+    tissue_tolerance,
 )
 from handuq.topology import FINGER_JOINTS, NUM_JOINTS
 
@@ -34,7 +35,7 @@ def test_finger_occluder_hides_the_finger_from_its_start_to_the_tip():
     out, mask = apply_corruption(image, Corruption(0.5, [occ]), joints_2d, np.random.default_rng(0))
     joints_m = np.column_stack([joints_2d, np.full(NUM_JOINTS, 0.5)])
     depth = np.full((SIZE, SIZE), 0.49)  # the surface just in front of every joint
-    visible = joint_visibility(joints_m, joints_2d, depth, mask)
+    visible = joint_visibility(joints_m, joints_2d, depth, mask, 0.02)
     expected = np.ones(NUM_JOINTS, bool)
     expected[list(index[1:])] = False
     np.testing.assert_array_equal(visible, expected)
@@ -47,8 +48,21 @@ def test_visibility_self_occlusion_and_bounds():
     joints_m = np.column_stack([joints_2d, np.full(NUM_JOINTS, 0.5)])
     depth = np.full((50, 50), 0.49)
     depth[20, 20] = 0.45  # another part 5 cm in front of joint 1
-    visible = joint_visibility(joints_m, joints_2d, depth, np.zeros((50, 50), bool))
+    visible = joint_visibility(joints_m, joints_2d, depth, np.zeros((50, 50), bool), 0.02)
     assert visible[0] and not visible[1] and not visible[2] and visible[3:].all()
+    tolerance = np.full(NUM_JOINTS, 0.02)
+    tolerance[1] = 0.06  # a thick part: 5 cm of own tissue in front is fine
+    assert joint_visibility(joints_m, joints_2d, depth, np.zeros((50, 50), bool), tolerance)[1]
+
+
+def test_tissue_tolerance_hand_computed():
+    joints = np.zeros((NUM_JOINTS, 3))
+    joints[1] = (1.0, 0.0, 0.0)
+    ring = 0.008 * np.column_stack([np.zeros(8), np.cos(np.arange(8)), np.sin(np.arange(8))])
+    verts = np.vstack([ring, ring + joints[1] * 0.5 + [0.5, 0.0, 0.0], np.full((4, 3), 9.0)])
+    tol = tissue_tolerance(joints, verts)
+    # Joint 0 is the centre of the first ring of radius 8 mm, joint 1 of the second.
+    np.testing.assert_allclose(tol[[0, 1]], [2 * 0.008 + 0.005, 2 * 0.008 + 0.005])
 
 
 def test_clean_sample_is_unchanged():

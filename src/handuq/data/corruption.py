@@ -31,6 +31,7 @@ __all__ = [
     "Corruption",
     "apply_corruption",
     "joint_visibility",
+    "tissue_tolerance",
     "sample_corruption",
 ]
 
@@ -40,7 +41,9 @@ PALM_PARTS: tuple[tuple[int, ...], ...] = ((0, 1, 5), (5, 9, 13, 17), (0, 5, 9),
 MAX_BLUR_PX_AT_224 = 14.0
 MAX_NOISE_SIGMA = 0.08
 MIN_LIGHT_GAIN = 0.25
-SELF_OCCLUSION_TOLERANCE_M = 0.02
+TISSUE_FACTOR = 2.0
+TISSUE_MARGIN_M = 0.005
+TISSUE_NEIGHBOURS = 8
 
 
 @dataclass
@@ -192,24 +195,42 @@ def apply_corruption(
     return np.clip(out, 0.0, 1.0).astype(np.float32), occ_mask
 
 
+def tissue_tolerance(joints_m: np.ndarray, vertices_m: np.ndarray) -> np.ndarray:
+    """Per-joint self-occlusion margin ``(21,)`` m: ``2 r + 5 mm``.
+
+    ``r`` is the mean distance from the joint to its 8 nearest surface vertices, the local
+    radius of the tissue around it (a finger's radius at its joints, the cap at a tip, more
+    at the wrist): the surface over a joint lies at most about ``r`` in front of it, any
+    other part of the hand in front of it at least about its own diameter further.
+    """
+    dist = np.sqrt(((joints_m[:, None] - vertices_m[None]) ** 2).sum(-1))
+    k = min(TISSUE_NEIGHBOURS, dist.shape[1])
+    radius = np.partition(dist, k - 1, axis=1)[:, :k].mean(1)
+    return TISSUE_FACTOR * radius + TISSUE_MARGIN_M
+
+
 def joint_visibility(
     joints_m: np.ndarray,
     joints_2d_px: np.ndarray,
     depth_m: np.ndarray,
     occluder_mask: np.ndarray,
-    tolerance_m: float = SELF_OCCLUSION_TOLERANCE_M,
+    tolerance_m: float | np.ndarray,
 ) -> np.ndarray:
     """Per-joint visibility ``(21,)`` bool.
 
     A joint is visible when its pixel lies in the image, no occluder covers it, and the hand's
-    z-buffer there is not more than ``tolerance_m`` in front of it (joints lie inside the
-    surface, about a finger's radius deep, so a smaller margin would call every joint hidden).
+    z-buffer there is not more than ``tolerance_m`` (scalar or ``(21,)``, see
+    :func:`tissue_tolerance`) in front of it: joints lie inside the surface, so the surface
+    over the joint itself is always somewhat in front; a part of the hand in front of it is
+    further.
     """
     height, width = depth_m.shape
     cols = np.rint(joints_2d_px[:, 0]).astype(int)
     rows = np.rint(joints_2d_px[:, 1]).astype(int)
     inside = (cols >= 0) & (cols < width) & (rows >= 0) & (rows < height)
+    tolerance = np.broadcast_to(np.asarray(tolerance_m, dtype=np.float64), (NUM_JOINTS,))
     visible = np.zeros(NUM_JOINTS, dtype=bool)
     r, c = rows[inside], cols[inside]
-    visible[inside] = (~occluder_mask[r, c]) & (depth_m[r, c] >= joints_m[inside, 2] - tolerance_m)
+    front_ok = depth_m[r, c] >= joints_m[inside, 2] - tolerance[inside]
+    visible[inside] = (~occluder_mask[r, c]) & front_ok
     return visible

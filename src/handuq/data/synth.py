@@ -44,7 +44,12 @@ import numpy as np
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from handuq.data.corruption import apply_corruption, joint_visibility, sample_corruption
+from handuq.data.corruption import (
+    apply_corruption,
+    joint_visibility,
+    sample_corruption,
+    tissue_tolerance,
+)
 from handuq.data.jsonio import write_json
 from handuq.data.render import SKIN_TONES_RGB, procedural_background, project_points, render_mesh
 from handuq.errors import InputError
@@ -151,7 +156,8 @@ def _render_chunk(task: tuple[int, str, int, int, int, str]) -> list[dict]:
         image, raster = render_mesh(verts, faces, scene.K, background, albedo, scene.light_dir)
         corruption = sample_corruption(rng, size_px)
         image, occluders = apply_corruption(image, corruption, joints_2d, rng)
-        visibility = joint_visibility(joints, joints_2d, raster.depth_m, occluders)
+        tolerance = tissue_tolerance(joints, verts)
+        visibility = joint_visibility(joints, joints_2d, raster.depth_m, occluders, tolerance)
         buffer = io.BytesIO()
         Image.fromarray(np.rint(image * 255.0).astype(np.uint8)).save(
             buffer, format="JPEG", quality=JPEG_QUALITY
