@@ -33,6 +33,8 @@ from scipy.integrate import simpson
 from scipy.linalg import orthogonal_procrustes
 from scipy.spatial import cKDTree
 
+from handuq.evaluation.calibration import joint_blocks
+
 N_HANDS = 3960
 PERCENT = list(range(2, 101, 2))
 LEVELS = (0.5, 0.68, 0.9, 0.95, 0.99)
@@ -110,11 +112,14 @@ def loop_metrics(gt_j, gt_v, pred_j, pred_v, unc, cov, bootstrap: int = 0, seed:
         gj, gv, pj, pv = (np.asarray(a[i], dtype=np.float64) for a in (gt_j, gt_v, pred_j, pred_v))
         aj, av = _align_one(gj, pj), _align_one(gv, pv)
         rel = (pj - pj[0]) - (gj - gj[0])
+        # as FreiHAND's EvalUtil.feed: distances of one sample at once, appended per point
+        d_root, d_j = np.sqrt((rel**2).sum(1)), np.sqrt(((aj - gj) ** 2).sum(1))
+        d_v = np.sqrt(((av - gv) ** 2).sum(1))
         for k in range(21):
-            root[k].append(np.linalg.norm(rel[k]))
-            pa_j[k].append(np.linalg.norm(aj[k] - gj[k]))
+            root[k].append(d_root[k])
+            pa_j[k].append(d_j[k])
         for k in range(778):
-            pa_v[k].append(np.linalg.norm(av[k] - gv[k]))
+            pa_v[k].append(d_v[k])
         f5.append(_fscore_one(gv, av, 0.005))
         f15.append(_fscore_one(gv, av, 0.015))
         if cov is not None:
@@ -177,7 +182,7 @@ def bench_memory(repeats: int) -> list[str]:
     from handuq.evaluation import evaluate
 
     gt_j, gt_v, pred_j, pred_v, cov = make_data()
-    unc = np.trace(cov.reshape(N_HANDS, 21, 3, 21, 3), axis1=2, axis2=4)
+    unc = np.trace(joint_blocks(cov), axis1=-2, axis2=-1)
     rows = []
     for label, bootstrap in (("without ci", 0), ("with ci (200 bootstrap replicates)", 200)):
         fast_times = []
@@ -211,7 +216,7 @@ def _dump(path: Path, obj) -> None:
 
 def write_files(folder: Path) -> dict[str, Path]:
     gt_j, gt_v, pred_j, pred_v, cov = make_data()
-    unc = np.trace(cov.reshape(N_HANDS, 21, 3, 21, 3), axis1=2, axis2=4)
+    unc = np.trace(joint_blocks(cov), axis1=-2, axis2=-1)
     (folder / "gt").mkdir(parents=True)
     _dump(folder / "gt" / "evaluation_xyz.json", gt_j.tolist())
     _dump(folder / "gt" / "evaluation_verts.json", gt_v.tolist())
