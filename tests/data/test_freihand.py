@@ -41,6 +41,12 @@ def test_subset_and_single_version(tmp_path):
     assert FreiHAND(tmp_path, hands_mean=MEAN, subset=2, versions=(1,))[0].index == 4
 
 
+def test_without_vertices(tmp_path):
+    write_freihand(tmp_path, n=2)
+    (tmp_path / "training_verts.json").write_text("corrupt, but not read")
+    assert FreiHAND(tmp_path, hands_mean=MEAN, with_vertices=False)[0].vertices_m is None
+
+
 def test_split_mano_params_layout():
     theta = np.arange(61.0)
     orient, pose, betas, trans = split_mano_params(theta)

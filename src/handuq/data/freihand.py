@@ -77,6 +77,8 @@ class FreiHAND(Sequence[RawSample]):
             ``hands_mean`` for the real dataset).
         expected_count: if given, the number of annotations the files must hold (e.g.
             :data:`TRAIN_ANNOTATIONS`).
+        with_vertices: read ``{split}_verts.json`` (the real training file is about 0.5 GB of
+            JSON and takes a few GB of memory while it is parsed; ``False`` skips it).
     """
 
     def __init__(
@@ -87,6 +89,7 @@ class FreiHAND(Sequence[RawSample]):
         subset: int | Sequence[int] | None = None,
         hands_mean: np.ndarray | None = None,
         expected_count: int | None = None,
+        with_vertices: bool = True,
     ) -> None:
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -98,7 +101,9 @@ class FreiHAND(Sequence[RawSample]):
         self.K = read_array_list(self.root / f"{split}_K.json", (3, 3), n)
         verts_path = self.root / f"{split}_verts.json"
         self.vertices_m = (
-            read_array_list(verts_path, (NUM_VERTICES, 3), n) if verts_path.exists() else None
+            read_array_list(verts_path, (NUM_VERTICES, 3), n)
+            if with_vertices and verts_path.exists()
+            else None
         )
         mano_path = self.root / f"{split}_mano.json"
         self.mano = read_array_list(mano_path, (MANO_PARAMS,), n) if mano_path.exists() else None
