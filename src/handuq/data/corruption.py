@@ -21,6 +21,7 @@ errors by them. Images are ``(H, W, 3)`` float32 in ``[0, 1]``; pixel centres as
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -41,6 +42,7 @@ PALM_PARTS: tuple[tuple[int, ...], ...] = ((0, 1, 5), (5, 9, 13, 17), (0, 5, 9),
 MAX_BLUR_PX_AT_224 = 14.0
 MAX_NOISE_SIGMA = 0.08
 MIN_LIGHT_GAIN = 0.25
+NOISE_BANK_SIZE = 1 << 21
 TISSUE_FACTOR = 2.0
 TISSUE_MARGIN_M = 0.005
 TISSUE_NEIGHBOURS = 8
@@ -129,20 +131,35 @@ def _capsule_mask(points_px: np.ndarray, radius_px: float, size_hw: tuple[int, i
     mask = np.zeros((height, width), dtype=bool)
     if x1 < x0 or y1 < y0:
         return mask
-    yy, xx = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
-    pts = np.stack([xx, yy], -1).astype(np.float64)
-    dist = np.full(xx.shape, np.inf)
-    segments = (
-        zip(points_px[:-1], points_px[1:], strict=True)
-        if len(points_px) > 1
-        else [(points_px[0], points_px[0])]
-    )
-    for a, b in segments:
-        ab = b - a
-        t = np.clip(((pts - a) @ ab) / max(ab @ ab, 1e-12), 0.0, 1.0)
-        dist = np.minimum(dist, np.linalg.norm(pts - (a + t[..., None] * ab), axis=-1))
-    mask[y0 : y1 + 1, x0 : x1 + 1] = dist <= radius_px
+    yy = np.arange(y0, y1 + 1, dtype=np.float32)[:, None]
+    xx = np.arange(x0, x1 + 1, dtype=np.float32)[None, :]
+    dist2 = np.full((y1 - y0 + 1, x1 - x0 + 1), np.inf, dtype=np.float32)
+    pts = np.asarray(points_px, dtype=np.float32)
+    ends = zip(pts[:-1], pts[1:], strict=True) if len(pts) > 1 else [(pts[0], pts[0])]
+    for (ax, ay), (bx, by) in ends:
+        abx, aby = bx - ax, by - ay
+        dx, dy = xx - ax, yy - ay
+        t = np.clip((dx * abx + dy * aby) / max(abx * abx + aby * aby, 1e-12), 0.0, 1.0)
+        dist2 = np.minimum(dist2, (dx - t * abx) ** 2 + (dy - t * aby) ** 2)
+    mask[y0 : y1 + 1, x0 : x1 + 1] = dist2 <= radius_px**2
     return mask
+
+
+@functools.cache
+def _noise_bank() -> np.ndarray:
+    """A fixed bank of standard normals (float32), the same in every process."""
+    return np.random.default_rng(20_240_607).standard_normal(NOISE_BANK_SIZE, dtype=np.float32)
+
+
+def _gaussian_noise(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    """Standard normal noise of ``shape``: a slice of the bank at a random offset (the bank is
+    generated once, so each image costs a copy instead of ``prod(shape)`` normal draws)."""
+    size = int(np.prod(shape))
+    bank = _noise_bank()
+    if size > bank.size:
+        return rng.standard_normal(shape, dtype=np.float32)
+    start = int(rng.integers(0, bank.size - size + 1))
+    return bank[start : start + size].reshape(shape)
 
 
 def _motion_blur(image: np.ndarray, length_px: float, angle_rad: float) -> np.ndarray:
@@ -191,7 +208,7 @@ def apply_corruption(
         out = _motion_blur(out, corruption.blur_px, corruption.blur_angle_rad)
     if corruption.noise_sigma > 0.0:
         sigma = np.float32(corruption.noise_sigma) * (0.5 + np.sqrt(np.clip(out, 0.0, 1.0)))
-        out = out + sigma * rng.standard_normal(out.shape, dtype=np.float32)
+        out = out + sigma * _gaussian_noise(rng, out.shape)
     return np.clip(out, 0.0, 1.0).astype(np.float32), occ_mask
 
 
