@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from handuq.distributions import JointGaussian
 from handuq.hand import HandLayer
@@ -125,3 +126,19 @@ def test_bad_names_and_shapes_are_refused(hand_layer):
         ValueError, match=r"expected shape \(B, 3, 128, 128\), got \(1, 3, 256, 256\)"
     ):
         model(torch.zeros(1, 3, 256, 256))
+
+
+def test_fresh_model_starts_at_hamers_mean_parameters(hand_layer):
+    """With the readouts' weights zeroed the model outputs its initial parameters: the wrist
+    unrotated, the fingers at the hand model's ``hands_mean``, zero betas, ``s = 4``."""
+    model = build_model("tiny", head="deterministic", hand_layer=hand_layer)
+    with torch.no_grad():
+        for readout in (model.mano_head.decpose, model.mano_head.decshape, model.mano_head.deccam):
+            readout.weight.zero_()
+    out = model(torch.randn(1, 3, model.crop_size, model.crop_size))
+    hands_mean = hand_layer.hands_mean.double().reshape(-1, 3).numpy()
+    expected = torch.from_numpy(Rotation.from_rotvec(hands_mean).as_matrix())
+    torch.testing.assert_close(out.hand_pose[0].double(), expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(out.global_orient[0, 0], torch.eye(3))
+    assert torch.equal(out.betas, torch.zeros(1, 10))
+    assert out.cam.tolist() == [[4.0, 0.0, 0.0]]

@@ -32,7 +32,7 @@ from handuq.hand import HandLayer, build_hand_layer
 from handuq.heads import HEAD_KINDS, UncertaintyHead, make_head
 from handuq.models.config import ModelConfig
 from handuq.models.decoder import TransformerDecoder
-from handuq.models.mano_head import ManoHead, ManoParams
+from handuq.models.mano_head import ManoHead, ManoParams, mean_pose_rot6d
 from handuq.models.vit import ViT
 from handuq.projection import HAMER_FOCAL_PX, HAMER_IMAGE_SIZE_PX
 
@@ -121,9 +121,10 @@ def build_backbone(config: ModelConfig) -> ViT:
     )
 
 
-def build_mano_head(config: ModelConfig) -> ManoHead:
-    """The MANO regressor of ``config`` (the model's ``mano_head``)."""
-    return ManoHead(_decoder(config), config.decoder_dim)
+def build_mano_head(config: ModelConfig, hands_mean: torch.Tensor | None = None) -> ManoHead:
+    """The MANO regressor of ``config`` (the model's ``mano_head``), starting from the pose
+    ``hands_mean (45,)`` (axis-angle; ``None``: flat hand)."""
+    return ManoHead(_decoder(config), config.decoder_dim, mean_pose_rot6d(hands_mean))
 
 
 def build_uncertainty_head(
@@ -163,11 +164,11 @@ class HandPoseModel(nn.Module):
         self.head_kind = head
         self.num_samples = num_samples
         self.mano_path = None if isinstance(hand_layer, HandLayer | None) else str(hand_layer)
-        self.backbone = build_backbone(config)
-        self.mano_head = build_mano_head(config)
-        self.uncertainty_head = build_uncertainty_head(config, head, num_samples)
         if not isinstance(hand_layer, HandLayer):
             hand_layer = build_hand_layer(hand_layer)
+        self.backbone = build_backbone(config)
+        self.mano_head = build_mano_head(config, hand_layer.hands_mean)
+        self.uncertainty_head = build_uncertainty_head(config, head, num_samples)
         self.hand_layer = hand_layer.requires_grad_(False)  # MANO is fixed, never trained
 
     @property
