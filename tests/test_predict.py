@@ -413,3 +413,14 @@ def test_predictor_is_exported_at_the_top_level():
     import handuq
 
     assert handuq.Predictor is Predictor
+
+
+@pytest.mark.parametrize(
+    "device", ["foo", "cuda:x"] + ([] if torch.cuda.is_available() else ["cuda"])
+)
+def test_cli_unavailable_device_is_one_line(tmp_path, synth, checkpoint, capsys, device):
+    code = main(["predict", str(synth[0].image_path), "--checkpoint", str(checkpoint),
+                 "--out", str(tmp_path / "o"), "--device", device])  # fmt: skip
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--device" in err[0]
+    assert not (tmp_path / "o").exists()

@@ -26,6 +26,38 @@ HELP = "3-D hands with uncertainty for images: JSON and overlays"
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".gif")
 
 
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return value
+
+
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0 < value < 1:
+        raise argparse.ArgumentTypeError(f"expected a probability in (0, 1), got {text}")
+    return value
+
+
+def check_device(name: str) -> None:
+    """Refuse, in one line, a torch device that is malformed or not available here."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError as error:
+        raise HandUQError(f"--device {name!r}: {error}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise HandUQError(f"--device {name!r}: CUDA is not available on this machine")
+    if (
+        device.type == "cuda"
+        and device.index is not None
+        and device.index >= torch.cuda.device_count()
+    ):
+        raise HandUQError(f"--device {name!r}: only {torch.cuda.device_count()} CUDA device(s)")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "inputs",
@@ -48,13 +80,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     parser.add_argument(
         "--rescale-factor",
-        type=float,
+        type=_positive,
         default=2.0,
         help="HaMeR's box expansion (2.0 for tight hand boxes, 2.5 for detector boxes)",
     )
     parser.add_argument(
         "--confidence",
-        type=float,
+        type=_probability,
         default=0.95,
         help="probability mass inside each overlay ellipse (default 0.95)",
     )
@@ -133,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
     from handuq.overlay import OverlayHand, save_overlay
     from handuq.predict import Predictor, load_image
 
+    check_device(args.device)
     boxes = read_boxes(args.boxes) if args.boxes else {}
     predictor = Predictor.from_checkpoint(
         args.checkpoint, device=args.device, rescale_factor=args.rescale_factor
