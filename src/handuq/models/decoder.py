@@ -11,7 +11,8 @@ Convention:
     embedding is therefore the bias of ``to_token_embedding`` plus ``pos_embedding``. Each
     sub-layer is residual, ``x + fn(norm(x))``. Dropout sits where HaMeR has it (attention
     weights, after each output projection, after the GELU and at the end of the feed-forward);
-    HaMeR trains with all of it at 0.
+    HaMeR trains with all of it at 0. HaMeR's token-embedding dropout (``emb_dropout``, 0 in
+    HaMeR, and meaningless for a single query token) is not offered.
 """
 
 from __future__ import annotations
