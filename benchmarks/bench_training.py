@@ -2,8 +2,10 @@
 
 Each variant trains through the real Lightning loop (``handuq.training.run.build_trainer``) on a
 synthetic set; the first steps are warm-up, the rest are timed, in rounds interleaved over the
-heads; the fastest step counts (the machine is shared, so slower steps mostly measure others).
-Costs are relative to the deterministic head of the same preset, measured in the same run.
+heads. On a shared CPU the wall time mostly measures the other processes, so the main figure
+is images per CPU-second of this process (the median step's ``time.process_time``; use
+``--threads 1``); the fastest step's wall-clock rate is shown beside it. Costs are relative to
+the deterministic head of the same preset, measured in the same run.
 
     .venv/bin/python benchmarks/bench_training.py --threads 1 --out benchmarks/RESULTS_training.md
 """
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import platform
+import statistics
 import sys
 import tempfile
 import time
@@ -30,24 +33,26 @@ from handuq.training.run import build_trainer
 
 
 class StepTimer(pl.Callback):
-    """Wall time of each training step after ``warmup`` steps."""
+    """Wall time and this process's CPU time of each training step after ``warmup`` steps."""
 
     def __init__(self, warmup: int) -> None:
         self.warmup = warmup
-        self.times: list[float] = []
-        self._start = 0.0
+        self.wall: list[float] = []
+        self.cpu: list[float] = []
+        self._start = (0.0, 0.0)
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:  # noqa: ANN001
-        self._start = time.perf_counter()
+        self._start = (time.perf_counter(), time.process_time())
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:  # noqa: ANN001
         if batch_idx >= self.warmup:
-            self.times.append(time.perf_counter() - self._start)
+            self.wall.append(time.perf_counter() - self._start[0])
+            self.cpu.append(time.process_time() - self._start[1])
 
 
 def step_times(
     preset: str, head: str, root: Path, batch: int, steps: int, warmup: int
-) -> list[float]:
+) -> StepTimer:
     overrides = [
         f"model.preset={preset}",
         f"model.head={head}",
@@ -68,7 +73,7 @@ def step_times(
         trainer = build_trainer(config, out)
         trainer.callbacks.append(timer)
         trainer.fit(module, datamodule=data)
-    return timer.times
+    return timer
 
 
 def main() -> int:
@@ -86,13 +91,18 @@ def main() -> int:
         root = generate_dataset(Path(tmp) / "synth", n_train=64, size_px=128)
         rows = []
         for preset in args.presets:
-            times: dict[str, list[float]] = {h: [] for h in HEAD_KINDS}
+            wall: dict[str, list[float]] = {h: [] for h in HEAD_KINDS}
+            cpu: dict[str, list[float]] = {h: [] for h in HEAD_KINDS}
             for _ in range(args.rounds):  # interleaved, so load changes hit every head alike
                 for h in HEAD_KINDS:
-                    times[h] += step_times(preset, h, root, args.batch, args.steps, args.warmup)
-            rates = {h: args.batch / min(t) for h, t in times.items()}  # the least-disturbed step
+                    timer = step_times(preset, h, root, args.batch, args.steps, args.warmup)
+                    wall[h] += timer.wall
+                    cpu[h] += timer.cpu
+            cpu_rate = {h: args.batch / statistics.median(t) for h, t in cpu.items()}
+            wall_rate = {h: args.batch / min(t) for h, t in wall.items()}
             for head in HEAD_KINDS:
-                rows.append((preset, head, rates[head], rates["deterministic"] / rates[head]))
+                cost = cpu_rate["deterministic"] / cpu_rate[head]
+                rows.append((preset, head, cpu_rate[head], wall_rate[head], cost))
     device = (
         torch.cuda.get_device_name()
         if torch.cuda.is_available()
@@ -103,13 +113,14 @@ def main() -> int:
         "",
         f"Machine: {platform.node()}, {device}, {torch.get_num_threads()} torch threads, "
         f"torch {torch.__version__}, Python {platform.python_version()}. Batch {args.batch}, "
-        f"fastest of {args.rounds} x {args.steps} steps (rounds interleaved over the heads, "
-        f"{args.warmup} warm-up steps each), float32, one process.",
+        f"{args.rounds} x {args.steps} timed steps per head (rounds interleaved over the "
+        f"heads, {args.warmup} warm-up steps each), float32, one process.",
         f"Command: `{' '.join([Path(sys.executable).name, *sys.argv])}`",
         "",
-        "| preset | head | images/s | cost vs deterministic |",
-        "|---|---|---:|---:|",
-        *[f"| {p} | {h} | {r:.1f} | {c:.2f}x |" for p, h, r, c in rows],
+        "| preset | head | images per CPU-second | images/s (wall, best step) "
+        "| cost vs deterministic (CPU) |",
+        "|---|---|---:|---:|---:|",
+        *[f"| {p} | {h} | {r:.1f} | {w:.1f} | {c:.2f}x |" for p, h, r, w, c in rows],
         "",
     ]
     text = "\n".join(lines)

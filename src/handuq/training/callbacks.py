@@ -70,4 +70,4 @@ class SaveOnSigterm(Callback):
     ) -> None:
         if isinstance(exception, SIGTERMException):
             self.saved = self.folder / LAST_CHECKPOINT
-            trainer.save_checkpoint(self.saved)
+            trainer.save_checkpoint(self.saved, weights_only=False)

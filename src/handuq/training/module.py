@@ -11,6 +11,8 @@ step as one process with the whole batch.
 Randomness: the Monte Carlo draws of the uncertainty loss use a generator, and the global RNG
 (drop-path) is reseeded, from ``(seed, global_step, rank)`` at every step, so a resumed run
 draws exactly what the uninterrupted run drew.
+
+Run: ``handuq train --preset tiny --set data.train.0.root=DATA --out RUN`` (``docs/training.md``).
 """
 
 from __future__ import annotations
@@ -162,19 +164,14 @@ class HandPoseLightning(pl.LightningModule):
             )
         terms["loss"] = loss
         batch_size = batch["img"].shape[0]
-        self.log_dict(
-            {f"{stage}/{name}": value.detach() / batch_size for name, value in terms.items()},
-            batch_size=batch_size,
-            sync_dist=stage != "train",
-            prog_bar=False,
-        )
-        self.log(
-            f"{stage}/loss_per_hand",
-            loss.detach() / batch_size,
-            prog_bar=True,
-            batch_size=batch_size,
-            sync_dist=stage != "train",
-        )
+        for name, value in terms.items():  # per hand; the total on the progress bar
+            self.log(
+                f"{stage}/{name}",
+                value.detach() / batch_size,
+                batch_size=batch_size,
+                sync_dist=stage != "train",
+                prog_bar=name == "loss",
+            )
         return loss, output, terms
 
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:

@@ -187,5 +187,5 @@ def train(
         # The sampler resumes from the global step, so a mid-epoch resume is exact.
         warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended")
         trainer.fit(module, datamodule=datamodule, ckpt_path=start)
-    trainer.save_checkpoint(last)
+    trainer.save_checkpoint(last, weights_only=False)
     return last
