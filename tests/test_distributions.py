@@ -14,6 +14,7 @@ from handuq.distributions import (
     JointGaussian,
     SharedLinearGaussian,
 )
+from handuq.heads import make_head
 
 F64 = torch.float64
 
@@ -294,3 +295,14 @@ def test_log_prob_gradcheck(kind):
 
     inputs = tuple(p.detach().clone().requires_grad_(True) for p in params)
     assert torch.autograd.gradcheck(fn, inputs)
+
+
+@pytest.mark.parametrize("kind", ["diagonal", "full", "ours", "ours_wo_linear"])
+def test_to_float64_keeps_the_distribution(kind):
+    torch.manual_seed(3)
+    head = make_head(kind, 16, regress_mean=True)
+    _, dist = head(torch.randn(4, 16))
+    wide = dist.to(torch.float64)
+    assert type(wide) is type(dist) and wide.dtype == torch.float64
+    assert wide.num_samples == dist.num_samples
+    torch.testing.assert_close(wide.covariance.float(), dist.covariance, rtol=1e-4, atol=1e-7)

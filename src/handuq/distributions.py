@@ -203,6 +203,19 @@ class JointGaussian:
             f" dtype={self.dtype}, num_samples={self.num_samples})"
         )
 
+    def _parameters(self) -> tuple[Tensor | None, ...]:
+        """The constructor's tensor arguments, in order (subclasses)."""
+        raise NotImplementedError
+
+    def to(self, dtype: torch.dtype) -> JointGaussian:
+        """The same distribution with every parameter cast to ``dtype``.
+
+        Evaluation casts to float64 before deriving covariances: a float32 precision factor
+        of condition number ``c`` gives a covariance accurate only to about ``c^2 * 6e-8``.
+        """
+        params = (None if p is None else p.to(dtype) for p in self._parameters())
+        return type(self)(*params, num_samples=self.num_samples)
+
 
 class DiagonalGaussian(JointGaussian):
     """Independent coordinates: ``Sigma = diag(exp(log_var))`` (paper Eq. 1, Fig. 1b).
@@ -224,6 +237,9 @@ class DiagonalGaussian(JointGaussian):
         super().__init__(mean, num_samples)
         _check_shape("log_var", log_var, (self.batch_size, self.dim))
         self.log_var = _promote(log_var).to(self.dtype)
+
+    def _parameters(self) -> tuple[Tensor, Tensor]:
+        return self._mean, self.log_var
 
     @functools.cached_property
     def variance(self) -> Tensor:
@@ -278,6 +294,9 @@ class FullGaussian(JointGaussian):
         super().__init__(mean, num_samples)
         _check_shape("precision_tril", precision_tril, (self.batch_size, self.dim, self.dim))
         self.precision_tril = torch.tril(_promote(precision_tril).to(self.dtype))
+
+    def _parameters(self) -> tuple[Tensor, Tensor]:
+        return self._mean, self.precision_tril
 
     @functools.cached_property
     def precision(self) -> Tensor:
@@ -370,6 +389,9 @@ class SharedLinearGaussian(JointGaussian):
             _check_shape("weight", weight, (self.dim, self.dim))
             weight = _promote(weight).to(self.dtype)
         self.weight = weight
+
+    def _parameters(self) -> tuple[Tensor, Tensor, Tensor | None]:
+        return self._mean, self.log_var, self.weight
 
     @functools.cached_property
     def latent_variance(self) -> Tensor:

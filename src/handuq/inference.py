@@ -85,9 +85,10 @@ def predict_dataset(
             if key in batch:
                 add(key, batch[key])
         if output.distribution is not None:
-            add("joint_cov_m2", output.distribution.joint_covariance)
+            distribution = output.distribution.to(torch.float64)
+            add("joint_cov_m2", distribution.joint_covariance)
             if full_covariance:
-                add("cov_m2", output.distribution.covariance)
+                add("cov_m2", distribution.covariance)
     arrays = {key: np.concatenate(values) for key, values in parts.items()}
     return DatasetPredictions(
         joints_m=arrays["joints_m"],
