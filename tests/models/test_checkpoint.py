@@ -196,6 +196,21 @@ def test_release_import_round_trip_on_tiny(head, tmp_path, hand_layer, img):
         torch.testing.assert_close(got, expected, rtol=2e-3, atol=1e-6)
 
 
+def test_plain_hamer_import_adds_a_fresh_head_and_keeps_the_pose(tmp_path, hand_layer, img):
+    torch.manual_seed(9)
+    hamer = build_model("tiny", head="deterministic", hand_layer=hand_layer)
+    src, out = tmp_path / "hamer.ckpt", tmp_path / "model.ckpt"
+    _save_lightning(_to_release(hamer), src)
+    report = import_checkpoint(src, out, preset="tiny", head="ours")
+    assert report.ok and report.source_head == "deterministic" and report.head == "ours"
+    assert "uncertainty_head.readout.weight" in report.fresh
+    model = load_model(out).eval()
+    with torch.no_grad():
+        before, after = hamer.eval()(img), model(img)
+    assert torch.equal(before.joints_m, after.joints_m)
+    assert before.distribution is None and torch.isfinite(after.distribution.covariance).all()
+
+
 def test_save_load_round_trip_gives_identical_outputs(tmp_path, hand_layer, img):
     torch.manual_seed(6)
     model = build_model("tiny", head="ours", hand_layer=hand_layer)

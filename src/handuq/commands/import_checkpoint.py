@@ -1,11 +1,19 @@
-"""``handuq import-checkpoint FILE.ckpt --out MODEL.ckpt``: convert HaMeR / release weights."""
+"""``handuq import-checkpoint FILE.ckpt --out MODEL.ckpt``: convert HaMeR / release weights.
+
+Prints the import report (every tensor mapped, ignored for a stated reason, or listed as
+missing / unexpected / shape-mismatched); a strict import with problems prints it to stderr,
+then the one-line error, and exits with code 2.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
+from handuq.distributions import DEFAULT_NUM_SAMPLES
 from handuq.heads import HEAD_KINDS
+from handuq.models.checkpoint import CheckpointImportError, import_checkpoint
+from handuq.models.presets import PRESETS
 
 HELP = "import a HaMeR or paper-release checkpoint"
 
@@ -13,7 +21,9 @@ HELP = "import a HaMeR or paper-release checkpoint"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", metavar="FILE.ckpt", help="HaMeR or paper-release checkpoint")
     parser.add_argument("--out", required=True, metavar="MODEL.ckpt", help="handuq checkpoint")
-    parser.add_argument("--preset", default="hamer", help="target model sizes (default: hamer)")
+    parser.add_argument(
+        "--preset", choices=list(PRESETS), default="hamer", help="target model sizes"
+    )
     parser.add_argument(
         "--head",
         choices=HEAD_KINDS,
@@ -21,7 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="uncertainty head; default: the one in FILE (plain HaMeR: deterministic); "
         "a plain HaMeR checkpoint takes any head, freshly initialised",
     )
-    parser.add_argument("--num-samples", type=int, default=25, help="Monte Carlo samples N")
+    parser.add_argument(
+        "--num-samples", type=int, default=DEFAULT_NUM_SAMPLES, help="Monte Carlo samples N"
+    )
     parser.add_argument(
         "--no-strict",
         dest="strict",
@@ -31,12 +43,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handuq.models.checkpoint import CheckpointImportError, import_checkpoint
-    from handuq.models.presets import PRESETS
-
-    if args.preset not in PRESETS:
-        print(f"unknown --preset {args.preset!r}; valid: {', '.join(PRESETS)}", file=sys.stderr)
-        return 2
     try:
         report = import_checkpoint(
             args.checkpoint,
