@@ -21,3 +21,14 @@ def test_failed_first_write_leaves_nothing(tmp_path):
             handle.write("half")
             raise RuntimeError("boom")
     assert not target.exists()
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    import os
+
+    mask = os.umask(0o022)
+    try:
+        write_json_atomic(tmp_path / "a.json", [1])
+    finally:
+        os.umask(mask)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644

@@ -101,3 +101,12 @@ def test_mixed_dataset_follows_weights(tmp_path):
     assert 8 < from_a < 32
     with pytest.raises(ValueError, match="weight"):
         MixedDataset([da], [1.0, 2.0])
+
+
+
+def test_iteration_stops_at_the_end(tmp_path):
+    write_freihand(tmp_path, n=3)
+    ds = HandDataset(FreiHAND(tmp_path, hands_mean=MEAN), crop_size=32)
+    assert [int(sample["index"]) for sample in ds] == [0, 1, 2]
+    with pytest.raises(IndexError):
+        ds[3]

@@ -24,6 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 from PIL import Image, UnidentifiedImageError
+from PIL.Image import DecompressionBombError
 from torch.utils.data import Dataset
 
 from handuq.data.augment import (
@@ -63,7 +64,13 @@ def load_rgb(path, sample: int | None = None) -> np.ndarray:  # noqa: ANN001 - s
             return np.asarray(image.convert("RGB"))
     except FileNotFoundError:
         raise InputError(path, "image not found", sample=sample) from None
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
+    except (
+        UnidentifiedImageError,
+        OSError,
+        SyntaxError,
+        ValueError,
+        DecompressionBombError,
+    ) as error:
         raise InputError(path, f"cannot read image ({error})", sample=sample) from None
 
 
@@ -112,6 +119,8 @@ class HandDataset(Dataset):
         return len(self.source)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        if not 0 <= i < len(self):
+            raise IndexError(f"sample {i} out of range for {len(self)} samples")
         for attempt in range(len(self)):
             raw = self.source[(i + attempt) % len(self)]
             try:
