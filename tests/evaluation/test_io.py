@@ -153,3 +153,23 @@ def test_bad_uncertainty(tmp_path):
     _expect("'cov'", None, lambda: load_uncertainty(tmp_path / "k.npz"))
     (tmp_path / "z.npz").write_bytes(b"not a zip")
     _expect("not a readable .npz", None, lambda: load_uncertainty(tmp_path / "z.npz"))
+
+
+@pytest.mark.parametrize("processes", [1, 2])
+def test_parallel_loading_matches_and_reports_errors(tmp_path, processes):
+    from handuq.evaluation.io import load_inputs
+
+    gt_j, gt_v, pred_j, pred_v = make_hands(3)
+    write_gt(tmp_path / "gt", gt_j, gt_v)
+    write_pred(tmp_path / "a.json", pred_j, pred_v)
+    write_pred(tmp_path / "b.json", pred_j[:2], pred_v[:2])
+    (j, v), preds = load_inputs(tmp_path / "gt", [tmp_path / "a.json"], processes=processes)
+    np.testing.assert_array_equal(j, gt_j)
+    np.testing.assert_array_equal(preds[0][1], pred_v)
+    _expect("2 samples", None, lambda: load_inputs(tmp_path / "gt", [tmp_path / "b.json"]))
+    bad = tmp_path / "c.json"
+    bad.write_text("[[")
+    err = _expect(
+        "malformed", None, lambda: load_inputs(tmp_path / "gt", [bad], processes=processes)
+    )
+    assert err.path == str(bad)

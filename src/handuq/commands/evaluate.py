@@ -138,13 +138,7 @@ def _json_ready(value: object) -> object:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handuq.evaluation import (
-        evaluate_method,
-        load_ground_truth,
-        load_predictions,
-        load_uncertainty,
-        plots,
-    )
+    from handuq.evaluation import evaluate_method, load_inputs, load_uncertainty, plots
     from handuq.evaluation.report import render_report
     from handuq.fileio import atomic_open, write_json_atomic
 
@@ -154,13 +148,11 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(None, f"--bootstrap must be >= 0, got {args.bootstrap}")
     steps = 2 + 2 * len(preds)
     with tqdm(total=steps, desc="evaluate", unit="step", disable=None, file=sys.stderr) as bar:
-        bar.set_postfix_str("ground truth")
-        gt_joints, gt_vertices = load_ground_truth(args.gt, args.dataset)
+        bar.set_postfix_str("reading")
+        (gt_joints, gt_vertices), loaded = load_inputs(args.gt, list(preds.values()), args.dataset)
         bar.update()
         results = {}
-        for name, path in preds.items():
-            bar.set_postfix_str(f"{name}: reading")
-            joints, vertices = load_predictions(path, args.dataset, len(gt_joints))
+        for (name, _), (joints, vertices) in zip(preds.items(), loaded, strict=True):
             uncertainty = None
             if name in uncertainties:
                 uncertainty = load_uncertainty(uncertainties[name], args.dataset, len(gt_joints))

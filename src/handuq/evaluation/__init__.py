@@ -27,6 +27,7 @@ from handuq.evaluation.evaluate import MethodResult, as_uncertainty, evaluate, e
 from handuq.evaluation.io import (
     PredictedUncertainty,
     load_ground_truth,
+    load_inputs,
     load_predictions,
     load_uncertainty,
 )
@@ -65,6 +66,7 @@ __all__ = [
     "joint_mahalanobis_sq",
     "keep_counts",
     "load_ground_truth",
+    "load_inputs",
     "load_predictions",
     "load_uncertainty",
     "mean_point_error",

@@ -26,7 +26,6 @@ __all__ = [
     "gaussian_nll",
     "joint_blocks",
     "joint_mahalanobis_sq",
-    "mahalanobis_sq",
 ]
 
 COVERAGE_LEVELS = (0.5, 0.68, 0.9, 0.95, 0.99)
@@ -80,16 +79,6 @@ def _terms(residual, cov, joint_cov, joints):
     if cov is not None:
         return _full_terms(residual, cov, joints)
     return _block_terms(residual, joint_cov, joints)
-
-
-def mahalanobis_sq(
-    residual: np.ndarray,
-    cov: np.ndarray | None = None,
-    joint_cov: np.ndarray | None = None,
-    joints: tuple[int, ...] = tuple(range(NUM_JOINTS)),
-) -> np.ndarray:
-    """Squared Mahalanobis distance of each hand over ``joints``, ``(N,)``: ``r^T C^-1 r``."""
-    return _terms(residual, cov, joint_cov, joints)[0]
 
 
 def gaussian_nll(

@@ -42,6 +42,7 @@ __all__ = [
     "GT_VERTICES_FILE",
     "PredictedUncertainty",
     "load_ground_truth",
+    "load_inputs",
     "load_predictions",
     "load_uncertainty",
     "read_json",
@@ -300,3 +301,50 @@ def load_uncertainty(
             path, f"{len(result.scalar)} samples, but the predictions have {num_samples}"
         )
     return result
+
+
+def _load_in_worker(job: tuple) -> tuple:
+    """Run one loader in a worker process; an :class:`InputError` comes back as data (its
+    custom constructor does not survive pickling)."""
+    loader, args = job
+    try:
+        return "ok", loader(*args)
+    except InputError as error:
+        return "error", (error.path, error.problem, error.sample)
+
+
+def load_inputs(
+    gt_dir: str | os.PathLike[str],
+    pred_paths: list[str | os.PathLike[str]],
+    dataset: str = "freihand",
+    processes: int | None = None,
+) -> tuple[tuple[np.ndarray, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
+    """Ground truth and every prediction file, parsed in parallel worker processes.
+
+    Parsing JSON into Python objects dominates the run time on challenge-size files and holds
+    the interpreter lock, so each file set goes to its own process (``processes`` defaults to
+    the CPU count, at most one per file set). Same results and errors as
+    :func:`load_ground_truth` and :func:`load_predictions` (sample counts checked against the
+    ground truth).
+    """
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    _check_dataset(dataset)
+    jobs = [(load_ground_truth, (gt_dir, dataset))]
+    jobs += [(load_predictions, (path, dataset)) for path in pred_paths]
+    workers = min(len(jobs), processes or os.cpu_count() or 1)
+    if workers > 1:
+        with ProcessPoolExecutor(workers, mp_context=get_context("fork")) as pool:
+            results = list(pool.map(_load_in_worker, jobs))
+    else:
+        results = [_load_in_worker(job) for job in jobs]
+    for status, value in results:
+        if status == "error":
+            raise InputError(value[0], value[1], value[2])
+    gt = results[0][1]
+    preds = [value for _, value in results[1:]]
+    for path, (joints, _) in zip(pred_paths, preds, strict=True):
+        if len(joints) != len(gt[0]):
+            raise InputError(path, f"{len(joints)} samples, but the ground truth has {len(gt[0])}")
+    return gt, preds

@@ -17,6 +17,7 @@ __all__ = [
     "F_THRESHOLDS_M",
     "PCK_THRESHOLDS_M",
     "auc",
+    "auc_from_pck",
     "f_scores",
     "mean_point_error",
     "pck_curves",
@@ -57,12 +58,17 @@ def pck_curves(errors: np.ndarray, thresholds: np.ndarray = PCK_THRESHOLDS_M) ->
     return np.cumsum(counts, axis=1)[:, :t] / n
 
 
+def auc_from_pck(curves: np.ndarray, thresholds: np.ndarray = PCK_THRESHOLDS_M) -> float:
+    """Mean over points of the trapezoid area under each PCK curve ``(P, T)``, divided by the
+    area under 1 over the same thresholds."""
+    norm = np.trapezoid(np.ones_like(thresholds), thresholds)
+    return float((np.trapezoid(curves, thresholds, axis=1) / norm).mean())
+
+
 def auc(errors: np.ndarray, thresholds: np.ndarray = PCK_THRESHOLDS_M) -> float:
     """Area under each point's PCK curve (trapezoid rule, divided by the threshold range),
     averaged over points."""
-    curves = pck_curves(errors, thresholds)
-    norm = np.trapezoid(np.ones_like(thresholds), thresholds)
-    return float((np.trapezoid(curves, thresholds, axis=1) / norm).mean())
+    return auc_from_pck(pck_curves(errors, thresholds), thresholds)
 
 
 def _covered(
@@ -158,27 +164,26 @@ def pose_metrics(
     """
     joint_err = point_errors(root_align(pred_joints_m), root_align(gt_joints_m))
     pa_joint_err = point_errors(procrustes_align(pred_joints_m, gt_joints_m), gt_joints_m)
+    pck_j = pck_curves(pa_joint_err)
     metrics: dict[str, object] = {
         "mpjpe_mm": mean_point_error(joint_err) * M_TO_MM,
         "pa_mpjpe_mm": mean_point_error(pa_joint_err) * M_TO_MM,
-        "auc_j": auc(pa_joint_err),
+        "auc_j": auc_from_pck(pck_j),
     }
-    curves = {
-        "thresholds_mm": PCK_THRESHOLDS_M * M_TO_MM,
-        "pck_j": pck_curves(pa_joint_err).mean(axis=0),
-    }
+    curves = {"thresholds_mm": PCK_THRESHOLDS_M * M_TO_MM, "pck_j": pck_j.mean(axis=0)}
     if scale_translation:
         st = scale_translation_align(pred_joints_m, gt_joints_m)
         metrics["sc_tr_mpjpe_mm"] = mean_point_error(point_errors(st, gt_joints_m)) * M_TO_MM
     if pred_vertices_m is not None and gt_vertices_m is not None:
         aligned = procrustes_align(pred_vertices_m, gt_vertices_m)
         pa_vert_err = point_errors(aligned, gt_vertices_m)
+        pck_v = pck_curves(pa_vert_err)
         f = f_scores(aligned, gt_vertices_m).mean(axis=0)
         metrics.update(
             pa_mpvpe_mm=mean_point_error(pa_vert_err) * M_TO_MM,
-            auc_v=auc(pa_vert_err),
+            auc_v=auc_from_pck(pck_v),
             f_at_5mm=float(f[0]),
             f_at_15mm=float(f[1]),
         )
-        curves["pck_v"] = pck_curves(pa_vert_err).mean(axis=0)
+        curves["pck_v"] = pck_v.mean(axis=0)
     return {"metrics": metrics, "curves": curves}
