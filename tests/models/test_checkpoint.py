@@ -314,10 +314,8 @@ def test_load_model_refuses_foreign_files(tmp_path, hand_layer):
 
 
 @pytest.mark.slow
-def test_full_size_release_round_trip(tmp_path, request):
+def test_full_size_release_round_trip(tmp_path):
     """Opt-in (``-m slow``): the ``hamer`` preset from random release-shaped tensors."""
-    if "slow" not in (request.config.getoption("-m") or ""):
-        pytest.skip("opt-in: run with -m slow")
     generator = torch.Generator().manual_seed(8)
     release = {
         k: torch.randn(s, generator=generator) * 0.02 for k, s in _release_shapes("ours").items()
