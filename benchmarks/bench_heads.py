@@ -1,8 +1,8 @@
 """Forward+backward time and peak memory of each uncertainty head with its loss.
 
-Run from the repository root (about two minutes on 2 CPU cores)::
+Run from the repository root (about 1.5 minutes per round on a loaded 2-core machine)::
 
-    .venv/bin/python benchmarks/bench_heads.py --out benchmarks/RESULTS_heads.md
+    .venv/bin/python benchmarks/bench_heads.py --rounds 5 --out benchmarks/RESULTS_heads.md
 
 Each case runs in its own subprocess: ``make_head(kind, 1024)`` (mean regressed, Table 1's
 layout) + :class:`handuq.losses.UncertaintyLoss` + ``backward()`` on a batch of 64, for
@@ -10,12 +10,13 @@ out-dim 63 (21 joints) and 2334 (778 vertices), N in {1, 25} and MC vs closed-fo
 Time is the CPU time (``time.process_time``) of one step on one thread, which other processes'
 load on a shared machine does not inflate the way it inflates wall-clock time: the median of
 ``--repeats`` timed steps after ``--warmup`` untimed ones, and the minimum of that over
-``--rounds`` fresh processes. Peak memory is the growth of the process's peak resident set
-(``resource.getrusage(RUSAGE_SELF).ru_maxrss``) from just before the first forward to after
-the last backward: it counts activations, gradients and workspace of one step (parameters and
-inputs are allocated before the baseline), and it is why every case needs a fresh process.
-The Full head at out-dim 2334 is not run (2.8 G parameters, 11 GB in float32); its needs are
-computed instead.
+``--rounds`` fresh processes; the rounds run all cases in turn, so that a burst of load on the
+machine affects every case rather than one. Peak memory is the growth of the process's peak
+resident set (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) from just before the first
+forward to after the last backward: it counts activations, gradients and workspace of one
+step (parameters and inputs are allocated before the baseline), and it is why every case
+needs a fresh process. The Full head at out-dim 2334 is not run (2.8 G parameters, 11 GB in
+float32); its needs are computed instead.
 """
 
 from __future__ import annotations
@@ -208,20 +209,21 @@ def main() -> int:
     if args.case is not None:  # child process: one case, JSON on stdout
         print(json.dumps(run_case(Case(**json.loads(args.case)), args.warmup, args.repeats)))
         return 0
-    rows = []
-    for case in cases():
-        child = [sys.executable, __file__, "--case", json.dumps(asdict(case))]
-        child += ["--warmup", str(args.warmup), "--repeats", str(args.repeats)]
-        runs = []
-        for _ in range(args.rounds):
+    runs: dict[Case, list[dict]] = {case: [] for case in cases()}
+    for round_index in range(args.rounds):  # rounds interleave the cases: load hits all alike
+        for case in runs:
+            child = [sys.executable, __file__, "--case", json.dumps(asdict(case))]
+            child += ["--warmup", str(args.warmup), "--repeats", str(args.repeats)]
             result = subprocess.run(child, capture_output=True, text=True, check=True)
-            runs.append(json.loads(result.stdout.strip().splitlines()[-1]))
-        row = dict(runs[0])
-        row["time_ms"] = min(r["time_ms"] for r in runs)  # least disturbed by other load
-        row["peak_mib"] = statistics.median(r["peak_mib"] for r in runs)
+            runs[case].append(json.loads(result.stdout.strip().splitlines()[-1]))
+            print(f"round {round_index} {case.out_dim:5d} {case.label:32s}"
+                  f" {runs[case][-1]['time_ms']:9.2f} ms", flush=True)  # fmt: skip
+    rows = []
+    for case_runs in runs.values():
+        row = dict(case_runs[0])
+        row["time_ms"] = min(r["time_ms"] for r in case_runs)  # least disturbed by other load
+        row["peak_mib"] = statistics.median(r["peak_mib"] for r in case_runs)
         rows.append(row)
-        print(f"{case.out_dim:5d} {case.label:32s} {row['time_ms']:9.2f} ms"
-              f" {row['peak_mib']:8.1f} MiB", flush=True)  # fmt: skip
     command = "python benchmarks/bench_heads.py " + " ".join(sys.argv[1:])
     text = format_results(rows, command.strip())
     print(text)
