@@ -259,3 +259,28 @@ def test_exact_nll_of_an_unannotated_hand_is_zero_even_for_singular_w():
     mask[1, 0] = 0.0
     nll = exact_nll(SharedLinearGaussian(mean, log_var, weight), target, mask)
     assert torch.isposinf(nll[0]) and nll[1].item() == 0.0
+
+
+def test_mc_sample_mse_shrinks_w_even_when_errors_are_correlated():
+    """The documented shrinkage: training W by the MC sample MSE alone drives it toward 0.
+
+    The errors here are perfectly correlated (every coordinate moves together), which a
+    correlation-aware covariance should capture; W still decays, because the expected
+    gradient 2 W D does not depend on the data.
+    """
+    gen = torch.Generator().manual_seed(16)
+    b, k = 256, 2
+    mean = torch.zeros(b, k, 3, dtype=F64)
+    shared = torch.randn(b, 1, 1, generator=gen, dtype=F64)
+    target = mean + shared.expand(b, k, 3)  # error fully correlated across coordinates
+    log_var = torch.zeros(b, 3 * k, dtype=F64)
+    w = torch.eye(3 * k, dtype=F64) + 0.1 * torch.randn(6, 6, generator=gen, dtype=F64)
+    w.requires_grad_(True)
+    start = w.detach().norm().item()
+    optimiser = torch.optim.SGD([w], lr=0.05)
+    for _ in range(100):
+        optimiser.zero_grad()
+        dist = SharedLinearGaussian(mean, log_var, w, num_samples=25)
+        (sample_mse_mc(dist, target, generator=gen).mean()).backward()
+        optimiser.step()
+    assert w.detach().norm().item() < 0.01 * start
