@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import-checkpoint": ("import_checkpoint", "import a HaMeR or paper-release checkpoint"),
     "train": ("train", "train a model with Lightning"),
     "demo": ("demo", "reproduce the paper's study end to end on the embedded defaults"),
+    "infer": ("infer", "predict a whole FreiHAND / HO3D / synthetic split for handuq evaluate"),
     "predict": ("predict", "3-D hands with uncertainty for images: JSON and overlays"),
     "export-onnx": ("export_onnx", "export a checkpoint with its uncertainty head to ONNX"),
 }

@@ -1,10 +1,11 @@
 """Run a model over a dataset and collect its predictions as arrays for the evaluation toolkit.
 
 Convention:
-    Predicted joints and vertices are in the model frame (MANO's output, no camera
-    translation); the ground truth is in the camera frame. Every metric handuq reports aligns
-    them first (Procrustes for the pose metrics, the wrist for the uncertainty protocol), so
-    the frames need not agree. Covariances are in m^2.
+    Predicted joints and vertices are placed in the dataset's camera frame with HaMeR's
+    crop-to-full camera (:func:`handuq.projection.cam_crop_to_full`: the weak-perspective crop
+    camera, the crop box and the image intrinsics ``K``); the depth is HaMeR's, so only the
+    aligned metrics are meaningful, as in the FreiHAND and HO3D protocols. A translation does
+    not change a covariance. Covariances are in m^2.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
 from handuq.models import HandPoseModel
+from handuq.projection import cam_crop_to_full
 
 __all__ = ["DatasetPredictions", "predict_dataset"]
 
@@ -26,7 +28,7 @@ class DatasetPredictions:
     """Predictions and labels for ``N`` samples (float64 arrays).
 
     Attributes:
-        joints_m: ``(N, 21, 3)`` predicted joints; vertices_m: ``(N, 778, 3)``.
+        joints_m: ``(N, 21, 3)`` predicted joints, camera frame; vertices_m: ``(N, 778, 3)``.
         joint_cov_m2: ``(N, 21, 3, 3)`` per-joint covariance blocks, or ``None``
             (deterministic model).
         cov_m2: ``(N, 63, 63)`` full covariances when asked for, else ``None``.
@@ -76,8 +78,14 @@ def predict_dataset(
 
     for batch in tqdm(loader, desc=description, disable=not progress, leave=False):
         output = model(batch["img"].to(device))
-        add("joints_m", output.joints_m)
-        add("vertices_m", output.vertices_m)
+        cam_t = cam_crop_to_full(
+            output.cam.double(),
+            batch["box_center_px"].to(device, torch.float64),
+            batch["box_size_px"].to(device, torch.float64),
+            batch["K"].to(device, torch.float64),
+        )[:, None]
+        add("joints_m", output.joints_m.double() + cam_t)
+        add("vertices_m", output.vertices_m.double() + cam_t)
         add("gt_joints_m", batch["joints_m"])
         add("gt_vertices_m", batch["vertices_m"])
         parts.setdefault("index", []).append(batch["index"].numpy())

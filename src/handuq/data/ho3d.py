@@ -37,8 +37,10 @@ from handuq.topology import NUM_JOINTS, NUM_VERTICES, OPENGL_TO_OPENCV, OPENPOSE
 __all__ = [
     "HO3D",
     "HO3D_SPLITS",
+    "ho3d_prediction_lists",
     "ho3d_to_openpose",
     "openpose_to_ho3d",
+    "openpose_to_ho3d_covariance",
     "read_meta",
     "write_ho3d_submission",
 ]
@@ -166,6 +168,32 @@ class HO3D(Sequence[RawSample]):
         return sample
 
 
+def ho3d_prediction_lists(
+    xyz_list: Sequence[np.ndarray], verts_list: Sequence[np.ndarray]
+) -> list[list[list]]:
+    """``[xyz, verts]`` nested lists in HO3D's joint order and OpenGL frame (``pred.json``)."""
+    xyz = [
+        openpose_to_ho3d(np.asarray(j, dtype=np.float64).reshape(NUM_JOINTS, 3)) * _FLIP
+        for j in xyz_list
+    ]
+    verts = [np.asarray(v, dtype=np.float64).reshape(NUM_VERTICES, 3) * _FLIP for v in verts_list]
+    return [[x.tolist() for x in xyz], [v.tolist() for v in verts]]
+
+
+def openpose_to_ho3d_covariance(cov: np.ndarray) -> np.ndarray:
+    """``(N, 63, 63)`` or ``(N, 21, 3, 3)`` covariances from handuq's convention to HO3D's.
+
+    Reorders the joints as :func:`openpose_to_ho3d` and flips y and z (OpenCV -> OpenGL):
+    ``D Sigma D`` with ``D = diag(1, -1, -1)`` per joint.
+    """
+    cov = np.asarray(cov, dtype=np.float64)
+    if cov.ndim == 4:
+        return cov[:, list(OPENPOSE_TO_HO3D)] * _FLIP[:, None] * _FLIP[None, :]
+    dims = (np.asarray(OPENPOSE_TO_HO3D)[:, None] * 3 + np.arange(3)).ravel()
+    sign = np.tile(_FLIP, NUM_JOINTS)
+    return cov[:, dims][:, :, dims] * sign[None, :, None] * sign[None, None, :]
+
+
 def write_ho3d_submission(
     xyz_list: Sequence[np.ndarray],
     verts_list: Sequence[np.ndarray],
@@ -183,12 +211,7 @@ def write_ho3d_submission(
     """
     if len(xyz_list) != len(verts_list):
         raise ValueError(f"xyz_list has {len(xyz_list)} frames but verts_list {len(verts_list)}")
-    xyz = [
-        openpose_to_ho3d(np.asarray(j, dtype=np.float64).reshape(NUM_JOINTS, 3)) * _FLIP
-        for j in xyz_list
-    ]
-    verts = [np.asarray(v, dtype=np.float64).reshape(NUM_VERTICES, 3) * _FLIP for v in verts_list]
-    payload = orjson.dumps([[x.tolist() for x in xyz], [v.tolist() for v in verts]])
+    payload = orjson.dumps(ho3d_prediction_lists(xyz_list, verts_list))
     with atomic_path(path_zip) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
         archive.writestr("pred.json", payload)
     return Path(path_zip)
