@@ -215,3 +215,12 @@ def test_parameter_count(kind):
         "ours_wo_linear": 2 * (d_f * d_o + d_o),
     }[kind]
     assert parameter_count(head.parameters()) == expected
+
+
+def test_fresh_full_head_is_well_conditioned():
+    torch.manual_seed(0)
+    head = make_head("full", 64, regress_mean=True)
+    _, dist = head(torch.randn(8, 64))
+    eigenvalues = torch.linalg.eigvalsh(dist.to(torch.float64).covariance)
+    assert (eigenvalues > 0).all()
+    assert (eigenvalues.amax(-1) / eigenvalues.amin(-1)).max() < 1e3

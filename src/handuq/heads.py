@@ -162,6 +162,12 @@ class FullHead(UncertaintyHead):
 
     ``precision_diag = Linear(F, d)`` gives ``L_ii = exp(-a_i)``; ``precision_offdiag =
     Linear(F, d(d-1)/2)`` fills the strictly-lower triangle row by row.
+
+    Initialisation: ``precision_offdiag`` starts at zero (weights and bias), so a fresh head
+    predicts a diagonal precision and is as well conditioned as the Diagonal head. (The
+    release keeps PyTorch's default init, whose random factor has a condition number near
+    1e20, numerically not positive definite in float32; long fine-tunes recover from it,
+    short ones do not.) Gradients still reach every entry, since the features are non-zero.
     """
 
     kind = "full"
@@ -171,6 +177,8 @@ class FullHead(UncertaintyHead):
         d = self.out_dim
         self.precision_diag = nn.Linear(in_features, d)
         self.precision_offdiag = nn.Linear(in_features, d * (d - 1) // 2)
+        nn.init.zeros_(self.precision_offdiag.weight)
+        nn.init.zeros_(self.precision_offdiag.bias)
         rows, cols = torch.tril_indices(d, d, offset=-1)
         self.register_buffer("_tril_rows", rows, persistent=False)
         self.register_buffer("_tril_cols", cols, persistent=False)
