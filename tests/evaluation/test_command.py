@@ -119,3 +119,12 @@ def test_console_script_prints_no_traceback(inputs, tmp_path):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("handuq evaluate: error: ")
     assert not (tmp_path / "out").exists()
+
+
+def test_recalibration_split_must_leave_both_sides(inputs, tmp_path, capsys):
+    args = ["--gt", inputs / "gt", "--pred", inputs / "pred.json", "--uncertainty",
+            inputs / "cov.npz", "--recalibrate-fraction", 0.001,
+            "--out", tmp_path / "out"]  # fmt: skip
+    assert _run(*args) == 2
+    assert "empty split of 50 hands" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

@@ -126,6 +126,13 @@ def _match_uncertainty(preds: dict[str, Path], values: list[str]) -> dict[str, P
     return named
 
 
+def _check_split(fraction: float | None, n: int) -> None:
+    if fraction is not None and not 0 < round(n * fraction) < n:
+        raise InputError(
+            None, f"--recalibrate-fraction {fraction} leaves an empty split of {n} hands"
+        )
+
+
 def _json_ready(value: object) -> object:
     """NaN -> None (JSON has no NaN), recursively."""
     if isinstance(value, dict):
@@ -150,6 +157,7 @@ def run(args: argparse.Namespace) -> int:
     with tqdm(total=steps, desc="evaluate", unit="step", disable=None, file=sys.stderr) as bar:
         bar.set_postfix_str("reading")
         (gt_joints, gt_vertices), loaded = load_inputs(args.gt, list(preds.values()), args.dataset)
+        _check_split(args.recalibrate_fraction, len(gt_joints))
         bar.update()
         results = {}
         for (name, _), (joints, vertices) in zip(preds.items(), loaded, strict=True):
