@@ -20,6 +20,7 @@ import json
 import os
 import zipfile
 from dataclasses import dataclass
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -95,10 +96,7 @@ def _points(items: object, path: Path, count: int, what: str) -> np.ndarray:
     """``items`` (a list of ``count x 3`` lists) as ``(N, count, 3)`` float64, validated."""
     if not isinstance(items, list):
         raise InputError(path, f"expected a list of {what}, got {type(items).__name__}")
-    try:
-        array = np.array(items, dtype=np.float64)
-    except (ValueError, TypeError):
-        array = None
+    array = _flat_points(items, count)
     if array is None or array.shape[1:] != (count, JOINT_DIM) or array.ndim != 3:
         if not items:
             return np.zeros((0, count, JOINT_DIM))
@@ -118,6 +116,25 @@ def _points(items: object, path: Path, count: int, what: str) -> np.ndarray:
         raise InputError(path, f"{what}: not a list of {count} x 3 coordinates")
     _check_finite(array, path, what)
     return array
+
+
+def _flat_points(items: list, count: int) -> np.ndarray | None:
+    """``items`` as ``(N, count, 3)`` float64 when it is exactly a list of ``count`` lists of 3
+    numbers each, else None (the caller then finds the offending sample).
+
+    ``np.fromiter`` over the chained lists is about twice as fast as ``np.array`` on nested
+    lists (no shape discovery); the lengths are checked first, so the counts cannot mislead.
+    """
+    try:
+        if set(map(len, items)) != {count}:
+            return None
+        points = list(chain.from_iterable(items))
+        if set(map(len, points)) != {JOINT_DIM}:
+            return None
+        flat = np.fromiter(chain.from_iterable(points), dtype=np.float64, count=len(points) * 3)
+    except (ValueError, TypeError):
+        return None
+    return flat.reshape(len(items), count, JOINT_DIM)
 
 
 def _check_finite(array: np.ndarray, path: Path, what: str) -> None:

@@ -35,7 +35,8 @@ _SAMPLE_GAP = 1.0  # extra coordinate separating samples; far above any F-score 
 def point_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     """Euclidean distance per point, ``(N, P)``, in the inputs' unit."""
     diff = np.asarray(pred, dtype=np.float64) - np.asarray(gt, dtype=np.float64)
-    return np.sqrt((diff * diff).sum(axis=-1))
+    x, y, z = diff[..., 0], diff[..., 1], diff[..., 2]
+    return np.sqrt(x * x + y * y + z * z)  # per component: much faster than a sum over 3
 
 
 def mean_point_error(errors: np.ndarray) -> float:
@@ -74,45 +75,48 @@ def auc(errors: np.ndarray, thresholds: np.ndarray = PCK_THRESHOLDS_M) -> float:
 def _covered(
     queries: np.ndarray, targets: np.ndarray, open_: np.ndarray, radii: tuple[float, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest-target search for the query points flagged in ``open_ (T, N, V)``.
+    """Nearest-target search for the query points flagged in ``open_ (T, N * V)``.
 
-    Returns ``found (T, N, V)``: has query ``(n, v)`` a target of sample ``n`` closer than
-    ``radii[t]`` (False where not searched), and ``hit (T, N, V)``: that target's index within
-    its sample (-1 where none). Samples are searched ``_CHUNK_SAMPLES`` at a time in one k-d
-    tree whose fourth coordinate is the sample's index times ``_SAMPLE_GAP``: points of
-    different samples are then at least that far apart, and same-sample distances are exactly
-    the 3-D ones.
+    ``queries`` and ``targets`` are ``(N, V, 3)``; ``radii`` ascending, and a point open at a
+    radius must be open at every smaller one. Returns ``found (T, N * V)``: has query ``(n, v)``
+    a target of sample ``n`` closer than ``radii[t]`` (False where not searched), and
+    ``hit (T, N * V)``: that target's flat index ``n * V + j`` (-1 where none). Samples are
+    searched ``_CHUNK_SAMPLES`` at a time in one k-d tree whose fourth coordinate is the
+    sample's index times ``_SAMPLE_GAP``: points of different samples are then at least that
+    far apart, and same-sample distances are exactly the 3-D ones. A point found within a
+    smaller radius is not searched again.
     """
-    _, n, v = open_.shape
+    n, v, _ = queries.shape
+    flat_q, flat_t = queries.reshape(-1, 3), targets.reshape(-1, 3)
     found = np.zeros(open_.shape, dtype=bool)
     hit = np.full(open_.shape, -1, dtype=np.int64)
-    for start in range(0, n, _CHUNK_SAMPLES):
-        stop = min(start + _CHUNK_SAMPLES, n)
-        masks = open_[:, start:stop].reshape(len(radii), -1)
-        if not masks.any():
+    bounds = np.minimum(np.arange(0, n + _CHUNK_SAMPLES, _CHUNK_SAMPLES), n) * v
+    pending = [np.flatnonzero(row) for row in open_]
+    splits = [np.searchsorted(p, bounds) for p in pending]
+    tags = np.repeat(np.arange(_CHUNK_SAMPLES, dtype=np.float64) * _SAMPLE_GAP, v)[:, None]
+    for c in range(len(bounds) - 1):
+        lo, hi = int(bounds[c]), int(bounds[c + 1])
+        if lo == hi or all(s[c] == s[c + 1] for s in splits):
             continue
-        tag = np.repeat(np.arange(stop - start, dtype=np.float64) * _SAMPLE_GAP, v)[:, None]
+        tag = tags[: hi - lo]
         tree = cKDTree(
-            np.hstack([targets[start:stop].reshape(-1, 3), tag]),
-            leafsize=32,
-            balanced_tree=False,
-            compact_nodes=False,
+            np.hstack([flat_t[lo:hi], tag]), leafsize=16, balanced_tree=False, compact_nodes=False
         )
-        points = np.hstack([queries[start:stop].reshape(-1, 3), tag])
         for t, radius in enumerate(radii):
-            if not masks[t].any():
+            idx = pending[t][splits[t][c] : splits[t][c + 1]]
+            if t > 0 and len(idx):
+                before = found[t - 1, idx]
+                found[t, idx[before]] = True
+                hit[t, idx[before]] = hit[t - 1, idx[before]]
+                idx = idx[~before]
+            if len(idx) == 0:
                 continue
             bound = float(np.nextafter(radius, np.inf))
-            distance, index = tree.query(
-                points[masks[t]], k=1, distance_upper_bound=bound, workers=-1
-            )
+            points = np.hstack([flat_q[idx], tag[idx - lo]])
+            distance, index = tree.query(points, k=1, distance_upper_bound=bound, workers=-1)
             within = distance < radius
-            chunk_found = np.zeros(masks.shape[1], dtype=bool)
-            chunk_hit = np.full(masks.shape[1], -1, dtype=np.int64)
-            chunk_found[masks[t]] = within
-            chunk_hit[np.flatnonzero(masks[t])[within]] = index[within] % v
-            found[t, start:stop] = chunk_found.reshape(stop - start, v)
-            hit[t, start:stop] = chunk_hit.reshape(stop - start, v)
+            found[t, idx[within]] = True
+            hit[t, idx[within]] = index[within] + lo
     return found, hit
 
 
@@ -126,25 +130,31 @@ def f_scores(
     Precision: fraction of ground-truth vertices whose nearest predicted vertex is strictly
     closer than the threshold; recall: the same from the predicted side; ``F = 2PR / (P + R)``,
     0 when ``P + R = 0``. Only undecided points are searched (exactly, in k-d trees): vertex
-    ``i`` of one set closer than the threshold to vertex ``i`` of the other settles both, and a
-    predicted vertex found within the threshold of a ground-truth vertex settles that one too.
+    ``i`` of one set closer than the threshold to vertex ``i`` of the other settles both, a
+    predicted vertex found within the threshold of a ground-truth vertex settles that one too,
+    and a point found within a smaller threshold is within every larger one.
     """
     pred = np.asarray(pred_vertices, dtype=np.float64)
     gt = np.asarray(gt_vertices, dtype=np.float64)
-    radii = tuple(float(r) for r in thresholds)
+    given = np.asarray(thresholds, dtype=np.float64)
+    order = np.argsort(given, kind="stable")
+    radii = tuple(float(r) for r in given[order])
     n, v, _ = gt.shape
-    paired = point_errors(pred, gt)
-    close = np.stack([paired < r for r in radii])  # (T, N, V)
+    paired = point_errors(pred, gt).reshape(-1)
+    close = np.stack([paired < r for r in radii])  # (T, N * V)
     pred_found, hit = _covered(pred, gt, ~close, radii)
-    gt_found = np.zeros_like(close)
-    t_idx, n_idx, _ = np.nonzero(hit >= 0)
-    gt_found[t_idx, n_idx, hit[hit >= 0]] = True
-    gt_found |= _covered(gt, pred, ~(close | gt_found), radii)[0]
-    recall = (close | pred_found).mean(axis=2)
-    precision = (close | gt_found).mean(axis=2)
+    gt_found = close.copy()
+    for t in range(len(radii)):
+        gt_found[t, hit[t][hit[t] >= 0]] = True
+    gt_found |= _covered(gt, pred, ~gt_found, radii)[0]
+    recall = (close | pred_found).reshape(len(radii), n, v).mean(axis=2)
+    precision = gt_found.reshape(len(radii), n, v).mean(axis=2)
     total = precision + recall
     safe = np.where(total > 0, total, 1.0)
-    return np.where(total > 0, 2.0 * precision * recall / safe, 0.0).T
+    f = np.where(total > 0, 2.0 * precision * recall / safe, 0.0).T
+    out = np.empty_like(f)
+    out[:, order] = f
+    return out
 
 
 def pose_metrics(
