@@ -8,7 +8,9 @@ Each sample draws, from its own seed ``(seed, split, index)``:
   contribution (dividing by the row norm makes this hold for orthonormal and for scaled
   bases alike), so fingers move together as in MANO's scans, plus a little independent
   per-joint noise (:data:`POSE_NOISE_RAD`): ``hand_pose = hands_mean + c @ rows + noise``;
-* shape ``betas ~ N(0, 1)`` (clipped to +-2.5); a uniformly random global rotation;
+* shape ``betas ~ N(0, 1)`` (clipped to +-2.5); a FreiHAND-like global rotation
+  (:func:`sample_orientation`: fingers up and palm to the camera, tilted, turned in the
+  image plane, seen from the back in 30 % of the samples);
 * intrinsics ``f = size * U(1.8, 2.6)`` px, principal point near the centre, and a camera
   distance that makes the hand span 45-80 % of the image, its centre a few pixels off-centre;
 * skin tone, light direction, a textured background and an aleatoric corruption
@@ -56,11 +58,24 @@ from handuq.errors import InputError
 from handuq.hand.mano_io import ManoData
 from handuq.topology import NUM_BETAS
 
-__all__ = ["NUM_PCA", "PCA_STD", "SynthSample", "generate_dataset", "sample_parameters"]
+__all__ = [
+    "NUM_PCA",
+    "PCA_STD",
+    "SynthSample",
+    "generate_dataset",
+    "sample_orientation",
+    "sample_parameters",
+]
 
 NUM_PCA = 12
 PCA_STD = 1.2 * 0.75 ** np.arange(NUM_PCA)  # rad, norm of each component's 45-d contribution
 POSE_NOISE_RAD = 0.05
+# The hand model's frame (fingers along -x, palm normal -y, thumb +z) to the camera's (OpenCV):
+# fingers up (-y), palm facing the camera (-z), thumb to the image's right.
+CANONICAL_VIEW = Rotation.from_matrix([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+TILT_STD_DEG = 35.0  # about a random axis in the image plane, clipped at 2.2 std
+IN_PLANE_DEG = 90.0  # uniform in +-90 degrees about the optical axis
+BACK_VIEW_RATE = 0.3  # seen from the back of the hand
 CHUNK = 32
 JPEG_QUALITY = 92
 SPLIT_CODES = {"training": 0, "evaluation": 1}
@@ -81,6 +96,24 @@ class SynthSample:
     light_dir: np.ndarray  # (3,)
 
 
+def sample_orientation(rng: np.random.Generator) -> np.ndarray:
+    """``(3,)`` axis-angle global orientation: a FreiHAND-like view of the hand.
+
+    ``R = R_in_plane R_tilt R_back R_canonical``; uniformly random orientations (as a first
+    version had) make the view, not the articulation, the hard part of the task, which a
+    small model cannot learn on a CPU budget; capture set-ups such as FreiHAND's see the hand
+    from the front hemisphere too.
+    """
+    heading = rng.uniform(0.0, 2.0 * np.pi)
+    tilt = np.deg2rad(np.clip(rng.standard_normal(), -2.2, 2.2) * TILT_STD_DEG)
+    tilt_rot = Rotation.from_rotvec(tilt * np.array([np.cos(heading), np.sin(heading), 0.0]))
+    in_plane = Rotation.from_rotvec(
+        [0.0, 0.0, np.deg2rad(rng.uniform(-IN_PLANE_DEG, IN_PLANE_DEG))]
+    )
+    back = Rotation.from_rotvec([0.0, np.pi if rng.random() < BACK_VIEW_RATE else 0.0, 0.0])
+    return (in_plane * tilt_rot * back * CANONICAL_VIEW).as_rotvec()
+
+
 def sample_parameters(
     rng: np.random.Generator, hands_components: np.ndarray, hands_mean: np.ndarray, size_px: int
 ) -> SynthSample:
@@ -90,7 +123,7 @@ def sample_parameters(
     pose = hands_mean + coeffs @ rows
     pose = pose + POSE_NOISE_RAD * rng.standard_normal(pose.shape)
     betas = np.clip(rng.standard_normal(NUM_BETAS), -2.5, 2.5)
-    orient = Rotation.random(random_state=rng).as_rotvec()
+    orient = sample_orientation(rng)
     focal = size_px * rng.uniform(1.8, 2.6)
     centre = (size_px - 1) / 2.0 + rng.uniform(-0.03, 0.03, 2) * size_px
     K = np.array([[focal, 0.0, centre[0]], [0.0, focal, centre[1]], [0.0, 0.0, 1.0]])
