@@ -11,7 +11,10 @@
 Hands come from the procedural MANO hand (``handuq.hand.HandLayer``). Files go to a temporary
 folder (``--workdir``, default under /tmp) and are deleted afterwards.
 
-    .venv/bin/python benchmarks/bench_evaluation.py [--part memory|files|both]
+    .venv/bin/python benchmarks/bench_evaluation.py [--part memory|files|parse|both] [--repeats K]
+
+handuq and the baseline run alternately (pairs); every row carries the 1-minute load average
+before and after it (the machine is shared). ``--part parse`` times the JSON reading alone.
 """
 
 from __future__ import annotations
@@ -178,32 +181,43 @@ def _sorting(errors, unc_t):
 # ---- part 1: arrays in memory ------------------------------------------------------------
 
 
+def _load() -> float:
+    """The 1-minute load average now (what ``uptime`` prints first)."""
+    return os.getloadavg()[0]
+
+
+def _max_rel_diff(fast: dict, slow: dict) -> float:
+    return max(
+        abs(fast[k] - slow[k]) / max(abs(slow[k]), 1e-300)
+        for k in slow
+        if not isinstance(slow[k], (dict, list))
+    )
+
+
 def bench_memory(repeats: int) -> list[str]:
+    """handuq and the loop alternate (handuq, loop, handuq, loop, ...): each pair ran at about
+    the same load, so the per-pair ratio is the fair number."""
     from handuq.evaluation import evaluate
 
     gt_j, gt_v, pred_j, pred_v, cov = make_data()
     unc = np.trace(joint_blocks(cov), axis1=-2, axis2=-1)
+    evaluate(gt_j[:8], gt_v[:8], pred_j[:8], pred_v[:8], cov[:8], bootstrap=0)  # warm-up
     rows = []
     for label, bootstrap in (("without ci", 0), ("with ci (200 bootstrap replicates)", 200)):
-        fast_times = []
-        for _ in range(repeats):
+        for run in range(repeats):
+            load_before = _load()
             start = time.perf_counter()
             fast = evaluate(gt_j, gt_v, pred_j, pred_v, cov, bootstrap=bootstrap)
-            fast_times.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        slow = loop_metrics(gt_j, gt_v, pred_j, pred_v, unc, cov, bootstrap=bootstrap)
-        slow_time = time.perf_counter() - start
-        worst = max(
-            abs(fast[k] - slow[k]) / max(abs(slow[k]), 1e-300)
-            for k in slow
-            if not isinstance(slow[k], (dict, list))
-        )
-        best = min(fast_times)
-        rows.append(
-            f"| full metric set, {label} | {best:.2f} s (best of {repeats}) | {slow_time:.2f} s "
-            f"| {slow_time / best:.1f}x | {worst:.1e} |"
-        )
-        print(rows[-1], flush=True)
+            t_fast = time.perf_counter() - start
+            start = time.perf_counter()
+            slow = loop_metrics(gt_j, gt_v, pred_j, pred_v, unc, cov, bootstrap=bootstrap)
+            t_slow = time.perf_counter() - start
+            rows.append(
+                f"| full metric set, {label}, pair {run + 1} | {t_fast:.2f} s | {t_slow:.2f} s "
+                f"| {t_slow / t_fast:.1f}x | {_max_rel_diff(fast, slow):.1e} "
+                f"| {load_before:.1f} -> {_load():.1f} |"
+            )
+            print(rows[-1], flush=True)
     return rows
 
 
@@ -246,7 +260,8 @@ def _timed(command: list[str]) -> float:
     return time.perf_counter() - start
 
 
-def bench_files(workdir: Path) -> list[str]:
+def bench_files(workdir: Path, repeats: int) -> list[str]:
+    """``handuq evaluate`` and the per-sample script alternate, ``repeats`` pairs."""
     files = write_files(workdir)
     size = sum(p.stat().st_size for p in workdir.rglob("*.json")) / 1e6
     handuq = str(Path(sys.executable).with_name("handuq"))
@@ -254,24 +269,63 @@ def bench_files(workdir: Path) -> list[str]:
             "--uncertainty", str(files["unc"]), "--out", str(workdir / "out")]  # fmt: skip
     baseline = [sys.executable, __file__, "--baseline", str(files["gt"]), str(files["pred"]),
                 str(files["unc"]), str(workdir / "out_loop")]  # fmt: skip
-    t_ours = _timed(ours)
-    t_base = _timed(baseline)
-    a = json.loads((workdir / "out" / "metrics.json").read_text())
-    b = json.loads((workdir / "out_loop" / "metrics.json").read_text())
-    worst = max(abs(a[k] - b[k]) / abs(b[k]) for k in b)
-    row = (
-        f"| `handuq evaluate` on {size:.0f} MB of JSON (defaults: 200 bootstrap replicates, "
-        f"figures, report) | {t_ours:.2f} s | {t_base:.2f} s | {t_base / t_ours:.1f}x "
-        f"| {worst:.1e} |"
-    )
-    print(row, flush=True)
-    return [row]
+    rows = []
+    for run in range(repeats):
+        load_before = _load()
+        t_ours = _timed(ours)
+        t_base = _timed(baseline)
+        a = json.loads((workdir / "out" / "metrics.json").read_text())
+        b = json.loads((workdir / "out_loop" / "metrics.json").read_text())
+        worst = max(abs(a[k] - b[k]) / abs(b[k]) for k in b)
+        rows.append(
+            f"| `handuq evaluate` on {size:.0f} MB of JSON, pair {run + 1} | {t_ours:.2f} s "
+            f"| {t_base:.2f} s | {t_base / t_ours:.1f}x | {worst:.1e} "
+            f"| {load_before:.1f} -> {_load():.1f} |"
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+def bench_parse(workdir: Path, repeats: int) -> list[str]:
+    """Reading the same files: ``load_inputs`` in-process and in two worker processes, against
+    the baseline's ``json.load`` of the same files; alternating."""
+    from handuq.evaluation.io import load_inputs
+
+    files = write_files(workdir)
+    names = [files["gt"] / "evaluation_xyz.json", files["gt"] / "evaluation_verts.json"]
+    names.append(files["pred"])
+
+    def stdlib() -> None:
+        for name in names:
+            with open(name) as handle:
+                json.load(handle)
+
+    runs = {
+        "handuq load_inputs, in-process": lambda: load_inputs(
+            files["gt"], [files["pred"]], processes=1
+        ),  # fmt: skip
+        "handuq load_inputs, 2 worker processes": lambda: load_inputs(
+            files["gt"], [files["pred"]], processes=2
+        ),
+        "json.load (the per-sample script)": stdlib,
+    }
+    rows = []
+    for run in range(repeats):
+        for label, call in runs.items():
+            load_before = _load()
+            start = time.perf_counter()
+            call()
+            elapsed = time.perf_counter() - start
+            rows.append(f"| {label}, round {run + 1} | {elapsed:.2f} s "
+                        f"| {load_before:.1f} -> {_load():.1f} |")  # fmt: skip
+            print(rows[-1], flush=True)
+    return rows
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--part", choices=("memory", "files", "both"), default="both")
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--part", choices=("memory", "files", "parse", "both"), default="both")
+    parser.add_argument("--repeats", type=int, default=2, help="pairs (handuq, baseline) per run")
     parser.add_argument("--workdir", type=Path, default=None)
     parser.add_argument("--baseline", nargs=4, type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -279,14 +333,21 @@ def main() -> None:
         per_sample_script(*args.baseline)
         return
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs, {platform.processor()}")
-    print("| run | handuq | per-sample loop | speed-up | max rel. diff |")
-    print("|---|---|---|---|---|")
+    if args.part == "parse":
+        print("| run | time | load average before -> after |")
+        print("|---|---|---|")
+    else:
+        print("| run | handuq | per-sample loop | speed-up | max rel. diff | load average |")
+        print("|---|---|---|---|---|---|")
     if args.part in ("memory", "both"):
         bench_memory(args.repeats)
-    if args.part in ("files", "both"):
+    if args.part in ("files", "parse", "both"):
         workdir = Path(tempfile.mkdtemp(prefix="handuq_bench_", dir=args.workdir))
         try:
-            bench_files(workdir)
+            if args.part == "parse":
+                bench_parse(workdir, args.repeats)
+            else:
+                bench_files(workdir, args.repeats)
         finally:
             shutil.rmtree(workdir, ignore_errors=True)
 

@@ -173,3 +173,21 @@ def test_parallel_loading_matches_and_reports_errors(tmp_path, processes):
         "malformed", None, lambda: load_inputs(tmp_path / "gt", [bad], processes=processes)
     )
     assert err.path == str(bad)
+
+
+def test_points_whose_lengths_only_add_up_are_rejected(tmp_path):
+    # one coordinate moved from joint 5 to joint 6: the total count is right, the shape is not
+    gt_j, gt_v, pred_j, pred_v = make_hands(3)
+    j = pred_j.tolist()
+    j[1][6].append(j[1][5].pop())
+    path = _bad(tmp_path, "p.json", json.dumps([j, pred_v.tolist()]))
+    _expect("expected 21 x 3|not a 21 x 3", 1, lambda: load_predictions(path))
+    j = pred_j.tolist()
+    j[2][0] = [1.0, [2.0], 3.0]  # a nested list where a number belongs
+    path = _bad(tmp_path, "p.json", json.dumps([j, pred_v.tolist()]))
+    _expect("21 x 3", 2, lambda: load_predictions(path))
+    joints, vertices = load_predictions(
+        _bad(tmp_path, "ok.json", json.dumps([pred_j.tolist(), pred_v.tolist()]))
+    )
+    np.testing.assert_array_equal(joints, pred_j)
+    np.testing.assert_array_equal(vertices, pred_v)

@@ -68,3 +68,14 @@ def test_scale_translation_error_only_when_asked():
     assert "sc_tr_mpjpe_mm" not in pose_metrics(pred_j, gt_j)["metrics"]
     m = pose_metrics(gt_j * 2.0, gt_j, scale_translation=True)["metrics"]
     assert m["sc_tr_mpjpe_mm"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_fscores_thresholds_in_any_order():
+    # the search runs over ascending thresholds; the columns keep the caller's order
+    rng = np.random.default_rng(8)
+    gt = rng.normal(size=(6, 778, 3)) * [0.05, 0.03, 0.015]
+    pred = gt + rng.normal(size=gt.shape) * 0.006
+    shuffled = f_scores(pred, gt, (0.015, 0.002, 0.005))
+    for i in range(len(gt)):
+        for t, threshold in enumerate((0.015, 0.002, 0.005)):
+            assert shuffled[i, t] == fscore_one(gt[i], pred[i], threshold)

@@ -336,11 +336,13 @@ def load_inputs(
     dataset: str = "freihand",
     processes: int | None = None,
 ) -> tuple[tuple[np.ndarray, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
-    """Ground truth and every prediction file, parsed in parallel worker processes.
+    """Ground truth and every prediction file, in this process or in worker processes.
 
-    Parsing JSON into Python objects dominates the run time on challenge-size files and holds
-    the interpreter lock, so each file set goes to its own process (``processes`` defaults to
-    the CPU count, at most one per file set). Same results and errors as
+    Parsing JSON into Python objects dominates the run time on challenge-size files. With
+    ``processes > 1`` each file set goes to its own worker process (at most one per file set);
+    the default (``None`` or 1) parses in this process, which measured faster on the 2-core
+    shared machine (benchmarks/RESULTS_evaluation.md: the workers compete with the machine's
+    other load and ship the arrays back). Same results and errors as
     :func:`load_ground_truth` and :func:`load_predictions` (sample counts checked against the
     ground truth).
     """
@@ -350,7 +352,7 @@ def load_inputs(
     _check_dataset(dataset)
     jobs = [(load_ground_truth, (gt_dir, dataset))]
     jobs += [(load_predictions, (path, dataset)) for path in pred_paths]
-    workers = min(len(jobs), processes or os.cpu_count() or 1)
+    workers = min(len(jobs), processes or 1)
     if workers > 1:
         with ProcessPoolExecutor(workers, mp_context=get_context("fork")) as pool:
             results = list(pool.map(_load_in_worker, jobs))

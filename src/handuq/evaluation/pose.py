@@ -100,7 +100,7 @@ def _covered(
             continue
         tag = tags[: hi - lo]
         tree = cKDTree(
-            np.hstack([flat_t[lo:hi], tag]), leafsize=16, balanced_tree=False, compact_nodes=False
+            np.hstack([flat_t[lo:hi], tag]), leafsize=32, balanced_tree=False, compact_nodes=False
         )
         for t, radius in enumerate(radii):
             idx = pending[t][splits[t][c] : splits[t][c + 1]]
