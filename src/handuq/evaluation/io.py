@@ -16,9 +16,12 @@ Formats:
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import chain
 from pathlib import Path
@@ -74,8 +77,9 @@ class PredictedUncertainty:
 
 
 def read_json(path: str | os.PathLike[str]) -> object:
-    """Parse a JSON file with orjson; NaN/Infinity (which Python's ``json`` writes) are read by
-    the standard parser so that the later finiteness check can name the sample."""
+    """Parse a JSON file with orjson (the garbage collector paused); NaN/Infinity (which
+    Python's ``json`` writes) are read by the standard parser so that the later finiteness
+    check can name the sample."""
     path = Path(path)
     try:
         data = path.read_bytes()
@@ -83,13 +87,29 @@ def read_json(path: str | os.PathLike[str]) -> object:
         raise InputError(path, "file not found") from None
     except OSError as error:
         raise InputError(path, f"cannot read: {error.strerror}") from None
-    try:
-        return orjson.loads(data)
-    except orjson.JSONDecodeError as fast_error:
+    with _no_garbage_collection():
         try:
-            return json.loads(data)
-        except (json.JSONDecodeError, UnicodeDecodeError):
-            raise InputError(path, f"malformed or truncated JSON ({fast_error})") from None
+            return orjson.loads(data)
+        except orjson.JSONDecodeError as fast_error:
+            try:
+                return json.loads(data)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                raise InputError(path, f"malformed or truncated JSON ({fast_error})") from None
+
+
+@contextmanager
+def _no_garbage_collection() -> Iterator[None]:
+    """Pause the cyclic garbage collector: parsing a challenge-size file creates millions of
+    lists, and the collections those allocations trigger (each walking the whole growing
+    heap) took about two thirds of the parse time. JSON cannot hold reference cycles, so
+    nothing is lost; the previous state is restored."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def _points(items: object, path: Path, count: int, what: str) -> np.ndarray:
