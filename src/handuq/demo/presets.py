@@ -55,6 +55,9 @@ class DemoPreset:
         enforce_gates: fail the run when a quality gate fails (the tiny smoke preset only
             reports them: it is too short to learn).
         expected: the documented wall time on a 2-core CPU (or the GPU for ``full``).
+        workers: processes rendering the synthetic data; data_workers: loader processes
+            feeding the training (one overlaps JPEG decoding and cropping with the model).
+        qualitative: held-out hands in the qualitative panel.
     """
 
     name: str
@@ -71,6 +74,7 @@ class DemoPreset:
     enforce_gates: bool
     expected: str
     workers: int = 2
+    data_workers: int = 1
     qualitative: int = 4
 
 

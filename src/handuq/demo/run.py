@@ -126,6 +126,7 @@ def variant_config(
             train=[DatasetConfig(kind="synthetic", root=str(data_root), split="training")],
             val=[],
             batch_size=preset.batch_size,
+            num_workers=preset.data_workers,
         ),
         optim=OptimConfig(lr=preset.pretrain_lr if variant is None else preset.finetune_lr),
         loss=loss,
