@@ -124,8 +124,12 @@ def f_scores(
     pred_vertices: np.ndarray,
     gt_vertices: np.ndarray,
     thresholds: tuple[float, ...] = F_THRESHOLDS_M,
+    paired_errors: np.ndarray | None = None,
 ) -> np.ndarray:
     """F-score per sample and threshold, ``(N, T)``, for ``(N, V, 3)`` vertex sets.
+
+    ``paired_errors (N, V)``, optional: ``point_errors(pred_vertices, gt_vertices)`` when the
+    caller has it already.
 
     Precision: fraction of ground-truth vertices whose nearest predicted vertex is strictly
     closer than the threshold; recall: the same from the predicted side; ``F = 2PR / (P + R)``,
@@ -140,7 +144,7 @@ def f_scores(
     order = np.argsort(given, kind="stable")
     radii = tuple(float(r) for r in given[order])
     n, v, _ = gt.shape
-    paired = point_errors(pred, gt).reshape(-1)
+    paired = (point_errors(pred, gt) if paired_errors is None else paired_errors).reshape(-1)
     close = np.stack([paired < r for r in radii])  # (T, N * V)
     pred_found, hit = _covered(pred, gt, ~close, radii)
     gt_found = close.copy()
@@ -188,7 +192,7 @@ def pose_metrics(
         aligned = procrustes_align(pred_vertices_m, gt_vertices_m)
         pa_vert_err = point_errors(aligned, gt_vertices_m)
         pck_v = pck_curves(pa_vert_err)
-        f = f_scores(aligned, gt_vertices_m).mean(axis=0)
+        f = f_scores(aligned, gt_vertices_m, paired_errors=pa_vert_err).mean(axis=0)
         metrics.update(
             pa_mpvpe_mm=mean_point_error(pa_vert_err) * M_TO_MM,
             auc_v=auc_from_pck(pck_v),
