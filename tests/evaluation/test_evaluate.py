@@ -45,7 +45,12 @@ def test_matches_the_per_sample_references(data):
                     for i in range(60)])  # fmt: skip
     expected.update(uncertainty_reference(error * 1000, unc))
     residual = ((pred_j - pred_j[:, :1]) - (gt_j - gt_j[:, :1])) * 1000
-    expected["nll"] = nll_reference(residual, cov * 1e6, range(1, 21)).mean()
+    # the root-relative residual r_j - r_0 = A r has covariance A C A^T
+    A = np.eye(63)
+    for j in range(21):
+        A[3 * j : 3 * j + 3, 0:3] -= np.eye(3)
+    rel_cov = A @ cov @ A.T
+    expected["nll"] = nll_reference(residual, rel_cov * 1e6, range(1, 21)).mean()
     for key, value in expected.items():
         assert m[key] == pytest.approx(value, rel=1e-9), key
 
@@ -84,3 +89,32 @@ def test_as_uncertainty_dispatches_on_shape(data):
     assert not as_uncertainty(np.ones((60, 21))).has_distribution
     with pytest.raises(ValueError, match="uncertainty"):
         as_uncertainty(np.ones((60, 20)))
+
+
+@pytest.mark.parametrize("alignment", ["root", "none"])
+@pytest.mark.parametrize("full", [True, False])
+def test_samples_from_the_prediction_are_calibrated_through_evaluate(alignment, full):
+    """Ground truth drawn from the predicted Gaussians is covered at the nominal rates, with
+    the default root alignment too (the root-relative residual has its own covariance)."""
+    rng = np.random.default_rng(5)
+    n = 1500
+    pred = rng.normal(scale=0.05, size=(n, 21, 3))
+    a = rng.normal(scale=2e-3, size=(n, 63, 63)) / np.sqrt(63)
+    cov = a @ a.transpose(0, 2, 1) + 1e-6 * np.eye(63)
+    draws = np.einsum("nij,nj->ni", np.linalg.cholesky(cov), rng.standard_normal((n, 63)))
+    gt = pred - draws.reshape(n, 21, 3)
+    if full:
+        uncertainty = cov
+    else:
+        # independent joints: a block-diagonal covariance, drawn again from its blocks only
+        blocks = np.stack([cov[:, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3] for j in range(21)], 1)
+        noise = np.einsum(
+            "njab,njb->nja", np.linalg.cholesky(blocks), rng.standard_normal((n, 21, 3))
+        )
+        gt = pred - noise
+        uncertainty = blocks
+    metrics = evaluate(gt, None, pred, None, uncertainty, alignment=alignment, bootstrap=0)
+    for level, observed in metrics["coverage"].items():
+        p = float(level)
+        sigma = np.sqrt(p * (1 - p) / (n * 20))
+        assert abs(observed - p) < 5 * sigma + 0.01, (level, observed)

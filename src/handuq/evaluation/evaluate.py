@@ -67,6 +67,29 @@ def as_uncertainty(values: PredictedUncertainty | np.ndarray) -> PredictedUncert
     )
 
 
+def root_relative(u: PredictedUncertainty) -> PredictedUncertainty:
+    """The covariance of root-relative residuals ``r_j - r_0`` implied by ``u``.
+
+    With the full covariance: ``A C A^T`` with ``A`` subtracting joint 0 from every joint,
+    i.e. ``C'_jk = C_jk - C_j0 - C_0k + C_00``. With joint blocks only, the cross terms are
+    unknown and taken as zero: ``C'_jj = C_jj + C_00``. The wrist's own residual is zero by
+    construction and is never scored (:func:`calibration_joints`); its block keeps ``C_00``
+    so that every block stays invertible. The scalar uncertainty (the paper's trace of the
+    predicted block) is kept as it is for the sorting metrics.
+    """
+    if u.cov is not None:
+        n = len(u.cov)
+        split = u.cov.reshape(n, NUM_JOINTS, JOINT_DIM, NUM_JOINTS, JOINT_DIM)
+        rows = split - split[:, :1]
+        rel = rows - rows[:, :, :, :1]
+        rel[:, 0, :, 0, :] = split[:, 0, :, 0, :]
+        rel = rel.reshape(n, OUT_DIM, OUT_DIM)
+        return PredictedUncertainty(u.scalar, joint_blocks(rel), rel)
+    blocks = u.joint_cov + u.joint_cov[:, :1]
+    blocks[:, 0] = u.joint_cov[:, 0]
+    return PredictedUncertainty(u.scalar, blocks, None)
+
+
 def calibration_joints(alignment: str) -> tuple[int, ...]:
     """Joints scored by NLL and coverage: 1-20 when root-aligned (the wrist's residual is then
     zero by construction), all 21 otherwise."""
@@ -81,10 +104,12 @@ def _subset(u: PredictedUncertainty, index: np.ndarray, scale=None) -> Predicted
     """Rows ``index`` of ``u``, covariances optionally scaled (scalar or per joint)."""
     joint_cov = u.joint_cov[index]
     cov = None if u.cov is None else u.cov[index]
+    scalar = u.scalar[index]
     if scale is not None:
         joint_cov = apply_scale(joint_cov, scale)
         cov = None if cov is None else apply_scale(cov, scale)
-    return PredictedUncertainty(np.trace(joint_cov, axis1=-2, axis2=-1), joint_cov, cov)
+        scalar = scalar * np.asarray(scale, dtype=np.float64)
+    return PredictedUncertainty(scalar, joint_cov, cov)
 
 
 def _calibration(residual_m: np.ndarray, u: PredictedUncertainty, joints, levels):
@@ -185,6 +210,8 @@ def evaluate_method(
         joints = calibration_joints(alignment)
         pred, gt = align(pred_joints_m, gt_joints_m, alignment)
         residual_m = pred - gt
+        if alignment == "root":
+            u = root_relative(u)
         nll, m2, observed = _calibration(residual_m, u, joints, levels)
         metrics.update(
             nll=float(nll.mean()),
