@@ -211,3 +211,52 @@ def test_cli_reports_bad_runs_in_one_line(tmp_path, capsys):
     assert main(["train", "--out", str(tmp_path / "x"), "--set", "optim.lrr=1"]) == 2
     err = capsys.readouterr().err
     assert "unknown key 'lrr'" in err and len(err.strip().splitlines()) == 1
+
+
+def test_uncertainty_target_removes_only_the_translation():
+    from handuq.training.module import uncertainty_target
+
+    torch.manual_seed(0)
+    pred = torch.randn(4, 21, 3, requires_grad=True)
+    gt = torch.randn(4, 21, 3)
+    mask = torch.ones(4, 21)
+    mask[1, 5] = 0.0  # an unannotated joint takes no part in the shift
+    shift = torch.tensor([0.1, -0.2, 2.5])
+    target = uncertainty_target(pred, gt + shift, mask)
+    torch.testing.assert_close(target, uncertainty_target(pred, gt, mask))  # any translation
+    residual = (pred - target).detach()
+    for b in range(4):
+        kept = mask[b] > 0
+        torch.testing.assert_close(residual[b, kept].mean(0), torch.zeros(3), atol=1e-6, rtol=0)
+    # the shape of the ground truth is kept exactly
+    torch.testing.assert_close(target - target[:, :1], gt - gt[:, :1])
+    assert not target.requires_grad
+
+
+def test_uncertainty_loss_ignores_the_camera_translation(tmp_path):
+    """The step's uncertainty terms are the same when every label is moved by a translation."""
+    from handuq.models import build_model
+    from handuq.training.config import preset_config
+    from handuq.training.module import HandPoseLightning
+
+    torch.manual_seed(0)
+    module = HandPoseLightning(build_model("tiny", head="diagonal"), preset_config("tiny")).eval()
+    batch = {
+        "img": torch.randn(2, 3, 128, 128),
+        "joints_m": torch.randn(2, 21, 3) * 0.05 + torch.tensor([0.0, 0.0, 0.6]),
+        "mask_joints_3d": torch.ones(2, 21),
+    }
+    from handuq.losses import UncertaintyLoss
+    from handuq.training.module import uncertainty_target
+
+    loss = UncertaintyLoss()
+    with torch.no_grad():
+        output = module.model(batch["img"])
+        terms = [
+            loss(
+                output.distribution,
+                uncertainty_target(output.joints_m, joints, batch["mask_joints_3d"]),
+            )
+            for joints in (batch["joints_m"], batch["joints_m"] + torch.tensor([0.3, -0.1, 1.0]))
+        ]
+    torch.testing.assert_close(terms[0]["nll"], terms[1]["nll"])

@@ -40,13 +40,29 @@ from handuq.training.losses_deter import (
     generator_adversarial_loss,
 )
 
-__all__ = ["HandPoseLightning", "NonFiniteLossError", "step_seed"]
+__all__ = ["HandPoseLightning", "NonFiniteLossError", "step_seed", "uncertainty_target"]
 
 _MANO_POSE_JOINTS = 15
 
 
 class NonFiniteLossError(HandUQError):
     """The training loss became NaN or infinite; the run stopped before the bad update."""
+
+
+def uncertainty_target(pred_joints_m: Tensor, gt_joints_m: Tensor, mask: Tensor) -> Tensor:
+    """``(B, 21, 3)``: the ground truth translated onto the prediction's centroid.
+
+    The distribution's mean is the MANO output in the model frame, while the labels are in
+    the camera frame: compared as they are, every residual would hold the whole camera
+    translation. The translation is taken out (over the annotated joints, ``mask (B, 21)``,
+    without gradient), so the uncertainty models the hand's articulation and shape error, the
+    part the evaluation protocol scores. The centroid rather than the wrist: aligning the
+    wrists would make the wrist's residual zero by construction and its likelihood unbounded.
+    """
+    weight = mask.to(gt_joints_m.dtype)[..., None]
+    count = weight.sum(dim=1, keepdim=True).clamp_min(1.0)
+    shift = ((pred_joints_m.detach() - gt_joints_m) * weight).sum(dim=1, keepdim=True) / count
+    return gt_joints_m + shift
 
 
 def step_seed(seed: int, step: int, rank: int) -> int:
@@ -151,9 +167,9 @@ class HandPoseLightning(pl.LightningModule):
             generator.manual_seed(
                 step_seed(self.config.trainer.seed, self.global_step, self.global_rank)
             )
-        uncertainty = self.uncertainty_loss(
-            output.distribution, batch["joints_m"], batch["mask_joints_3d"], generator=generator
-        )
+        mask = batch["mask_joints_3d"]
+        target = uncertainty_target(output.joints_m, batch["joints_m"], mask)
+        uncertainty = self.uncertainty_loss(output.distribution, target, mask, generator=generator)
         terms.update({f"uncertainty/{name}": value for name, value in uncertainty.items()})
         loss = terms["deter/loss"] + terms["uncertainty/loss"]
         if self.discriminator is not None and stage == "train":
