@@ -66,3 +66,10 @@ def test_claims_compare_our_numbers():
     table2 = next(c for c in verdicts if "Table 2" in c)
     assert verdicts[table2] is False  # Full's Pearson is higher
     assert next(h for c, h in verdicts.items() if "Table 4" in c) is None  # ablation not run
+
+
+def test_other_settings_do_not_reuse_the_run(demo_out, capsys):
+    code = main(["demo", "--preset", "tiny", "--seed", "7", "--out", str(demo_out), "--no-progress"])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "seed" in err[0]

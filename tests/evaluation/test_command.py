@@ -103,6 +103,8 @@ def _bad_case(inputs, tmp_path, kind):
      ("non_psd", "sample 9: cov: covariance is not positive definite")],
 )  # fmt: skip
 def test_bad_input_is_one_line_exit_2_no_metrics(inputs, tmp_path, capsys, kind, message):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "metrics.json").write_text("{}")  # an earlier run's, now stale
     assert _run(*_bad_case(inputs, tmp_path, kind)) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0] and "Traceback" not in err[0]

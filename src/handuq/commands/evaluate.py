@@ -153,6 +153,9 @@ def run(args: argparse.Namespace) -> int:
     uncertainties = _match_uncertainty(preds, args.uncertainty)
     if args.bootstrap < 0:
         raise InputError(None, f"--bootstrap must be >= 0, got {args.bootstrap}")
+    stale = Path(args.out) / "metrics.json"
+    if stale.is_file():  # a failed run must not leave an earlier run's metrics looking current
+        stale.unlink()
     steps = 2 + 2 * len(preds)
     with tqdm(total=steps, desc="evaluate", unit="step", disable=None, file=sys.stderr) as bar:
         bar.set_postfix_str("reading")

@@ -89,7 +89,6 @@ def qualitative_panel(out: Path, samples: Sequence[int], path: Path) -> Path | N
     figure, axes = plt.subplots(
         len(samples), columns, figsize=(2.6 * columns, 2.6 * len(samples)), squeeze=False
     )
-    norm = Normalize(vmin=0.0, vmax=1.0)
     for row, index in enumerate(samples):
         sample = dataset[index]
         image = _crop_rgb(sample["img"])
@@ -163,7 +162,7 @@ def _pick_samples(out: Path, count: int) -> list[int]:
     return [int(i) for i in hard + easy]
 
 
-def make_figures(out: Path, metrics: dict[str, dict], qualitative: int = 4) -> dict[str, str]:
+def make_figures(out: Path, qualitative: int = 4) -> dict[str, str]:
     """Write every figure under ``OUT/figures``; returns ``{title: path relative to OUT}``."""
     folder = out / "figures"
     folder.mkdir(parents=True, exist_ok=True)

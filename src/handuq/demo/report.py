@@ -18,6 +18,7 @@ import torch
 from handuq.commands.params import table_rows
 from handuq.demo.presets import VARIANTS
 from handuq.fileio import atomic_open, write_json_atomic
+from handuq.losses import LAMBDA_MSE, LAMBDA_NLL
 from handuq.topology import OUT_DIM
 
 if TYPE_CHECKING:
@@ -203,13 +204,13 @@ def write_report(
     result: DemoResult,
     seed: int,
     command: str,
-    figures: Callable[[Path, dict[str, dict], int], dict[str, str]] | None = None,
+    figures: Callable[[Path, int], dict[str, str]] | None = None,
 ) -> Path:
     """Write ``OUT/report.md``, the figures and ``OUT/summary.json``; returns the report path."""
     from handuq.demo.figures import make_figures
 
     out, metrics, preset = result.out, result.metrics, result.preset
-    figure_paths = (figures or make_figures)(out, metrics, preset.qualitative)
+    figure_paths = (figures or make_figures)(out, preset.qualitative)
     names_unc = ("diagonal", "full", "ours", "ours_exact_nll")
     lines = [
         f"# handuq demo report (preset `{preset.name}`)",
@@ -223,7 +224,8 @@ def write_report(
         f" `{preset.model_preset}` preset, pre-trained deterministically for"
         f" {preset.pretrain_steps}"
         f" steps, then each variant fine-tuned for {preset.finetune_steps} steps from it"
-        f" (batch {preset.batch_size}, lr {preset.finetune_lr:g}; lambda_NLL = lambda_MSE = 5e-4)."
+        f" (batch {preset.batch_size}, lr {preset.finetune_lr:g}; lambda_NLL = {LAMBDA_NLL:g},"
+        f" lambda_MSE = {LAMBDA_MSE:g})."
         " Brackets are bootstrap 95 % intervals over hands. These are synthetic-data numbers:"
         " they test the method's behaviour, not the paper's FreiHAND values.",
         "",
@@ -273,12 +275,9 @@ def write_report(
         markdown_table(
             ("N", "AUSC", "AUSE", "Pearson rho", "Spearman rho"),
             [
-                [str(_BY_NAME[n].num_samples), *row[1:]]
-                for n, row in zip(
-                    ("ours_n1", "ours_n5", "ours_n10", "ours"),
-                    _uncertainty_rows(metrics, ("ours_n1", "ours_n5", "ours_n10", "ours")),
-                    strict=False,
-                )
+                [str(_BY_NAME[n].num_samples), *_uncertainty_rows(metrics, (n,))[0][1:]]
+                for n in ("ours_n1", "ours_n5", "ours_n10", "ours")
+                if n in metrics
             ],
         ),
         "",

@@ -12,12 +12,13 @@ Output folder ``OUT`` (default ``runs/demo``)::
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,7 @@ from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.synth import generate_dataset
 from handuq.demo.presets import VARIANTS, DemoPreset, Variant, get_demo_preset
+from handuq.distributions import DEFAULT_NUM_SAMPLES
 from handuq.errors import HandUQError
 from handuq.evaluation.evaluate import evaluate_method
 from handuq.evaluation.pose import pose_metrics
@@ -71,6 +73,24 @@ class DemoResult:
     baseline_pa_mpjpe_mm: float
     gates: list[GateResult]
     seconds: dict[str, float] = field(default_factory=dict)
+
+
+SETTINGS_FILE = "demo_settings.json"
+
+
+def check_settings(out: Path, settings: dict) -> None:
+    """Record the run's settings in ``OUT``; refuse to reuse stages made with other ones."""
+    path = out / SETTINGS_FILE
+    if path.is_file():
+        previous = json.loads(path.read_text())
+        if previous != settings:
+            changed = sorted(k for k in settings if previous.get(k) != settings[k])
+            raise HandUQError(
+                f"{out}: holds a demo run with other settings ({', '.join(changed)}); "
+                "choose another --out or remove it"
+            )
+        return
+    write_json_atomic(path, settings)
 
 
 def _data_complete(root: Path) -> bool:
@@ -118,7 +138,7 @@ def variant_config(
         model=ModelConfig(
             preset=preset.model_preset,
             head=head,
-            num_samples=25 if variant is None else variant.num_samples,
+            num_samples=DEFAULT_NUM_SAMPLES if variant is None else variant.num_samples,
             mano=mano,
             init_checkpoint=None if init_checkpoint is None else str(init_checkpoint),
         ),
@@ -166,8 +186,6 @@ def evaluate_stage(
     """Predict the held-out split with ``checkpoint`` and write its metrics, curves, arrays."""
     metrics_path = out_dir / "metrics.json"
     if metrics_path.is_file():
-        import json
-
         return json.loads(metrics_path.read_text())
     model = load_model(checkpoint)
     dataset = eval_dataset(data_root, model.crop_size)
@@ -256,6 +274,7 @@ def run_demo(
     preset = get_demo_preset(preset) if isinstance(preset, str) else preset
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    check_settings(out, {"preset": asdict(preset), "seed": seed, "mano": mano})
     seconds: dict[str, float] = {}
     started = time.perf_counter()
 
@@ -296,14 +315,13 @@ def run_demo(
     for gate in gates:
         verdict = "PASS" if gate.passed else "FAIL"
         log(f"[gate] {verdict} {gate.name} = {gate.value:.4g} ({gate.rule})")
-    failed = [g for g in gates if not g.passed]
+    if any(not g.passed for g in gates if g.name.endswith("finite metrics")):
+        raise QualityGateError(f"a variant produced non-finite metrics (see {out / 'report.md'})")
+    failed = [g.name for g in gates if not g.passed]
     if failed and preset.enforce_gates:
         raise QualityGateError(
-            f"{len(failed)} quality gate(s) failed: " + "; ".join(g.name for g in failed)
-            + f" (see {out / 'report.md'})"
-        )  # fmt: skip
-    if any(not g.passed for g in gates if g.name.endswith("finite metrics")):
-        raise QualityGateError("a variant produced non-finite metrics (see the report)")
+            f"{len(failed)} quality gate(s) failed: {'; '.join(failed)} (see {out / 'report.md'})"
+        )
     log(f"[demo] report: {out / 'report.md'} ({seconds['total']:.0f} s)")
     return result
 
