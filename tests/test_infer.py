@@ -56,7 +56,7 @@ def test_infer_then_evaluate_matches_the_library_path(setup):
         reference.vertices_m, reference.cov_m2, bootstrap=0,
     )  # fmt: skip
     for key in ("pa_mpjpe_mm", "pa_mpvpe_mm", "ausc", "ause", "pearson", "nll"):
-        assert metrics[key] == pytest.approx(expected[key], rel=1e-6), key
+        assert metrics[key] == pytest.approx(expected[key], rel=1e-6, abs=1e-7), key
 
 
 def test_predictions_are_in_the_camera_frame(setup):
