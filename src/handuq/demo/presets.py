@@ -87,7 +87,7 @@ DEMO_PRESETS: dict[str, DemoPreset] = {
     ),
     "quick": DemoPreset(
         name="quick", n_train=3000, n_eval=600, image_px=128, model_preset="tiny", batch_size=32,
-        pretrain_steps=600, finetune_steps=120, pretrain_lr=5e-4, finetune_lr=3e-4,
+        pretrain_steps=1400, finetune_steps=140, pretrain_lr=5e-4, finetune_lr=3e-4,
         bootstrap=500, enforce_gates=False, expected="at most 15 minutes on 2 CPU cores",
     ),
     "full": DemoPreset(
