@@ -126,13 +126,17 @@ def loop_metrics(gt_j, gt_v, pred_j, pred_v, unc, cov, bootstrap: int = 0, seed:
         f5.append(_fscore_one(gv, av, 0.005))
         f15.append(_fscore_one(gv, av, 0.015))
         if cov is not None:
+            # root-relative residuals r_j - r_0 = A r have covariance A C A^T
+            a = np.eye(63)
+            a[:, :3] -= np.tile(np.eye(3), (21, 1))
+            rel_cov = a @ cov[i] @ a.T
             r = rel[1:].reshape(-1) * 1000
-            c = cov[i][3:, 3:] * 1e6
+            c = rel_cov[3:, 3:] * 1e6
             chol = np.linalg.cholesky(c)
             z = np.linalg.solve(chol, r)
             nll.append(0.5 * (z @ z + 2 * np.log(np.diag(chol)).sum() + 60 * np.log(2 * np.pi)))
             for k in range(1, 21):
-                block = cov[i][3 * k : 3 * k + 3, 3 * k : 3 * k + 3] * 1e6
+                block = rel_cov[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] * 1e6
                 m2 = rel[k] * 1000 @ np.linalg.solve(block, rel[k] * 1000)
                 for level in LEVELS:
                     covered[level].append(m2 <= quantiles[level])
