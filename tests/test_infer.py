@@ -87,3 +87,24 @@ def test_wrong_checkpoint_is_one_line_error(tmp_path, capsys):
     assert code == 2
     err = capsys.readouterr().err.strip()
     assert "bad.ckpt" in err and len(err.splitlines()) == 1
+
+
+def test_left_hands_come_back_in_their_own_frame(setup):
+    """A left hand is mirrored into a right one by the dataset; predict_dataset mirrors every
+    output back, so it agrees with the Predictor, which sees the original image."""
+    import dataclasses
+
+    from handuq.data.crop import box_from_points
+    from handuq.data.render import project_points
+    from handuq.predict import HandBox, Predictor
+
+    _, data, ckpt, model = setup
+    source = [dataclasses.replace(raw, is_right=False) for raw in FreiHAND(data, "evaluation")]
+    ours = predict_dataset(model, HandDataset(source, crop_size=model.crop_size))
+    predictor = Predictor.from_checkpoint(ckpt)
+    for i, raw in enumerate(source[:2]):
+        box = HandBox(tuple(box_from_points(project_points(raw.joints_m, raw.K))), False)
+        [[hand]] = predictor.predict([raw.image_path], boxes=[[box]], K=raw.K)
+        np.testing.assert_allclose(ours.joints_m[i], hand.joints_m, atol=1e-6)
+        np.testing.assert_allclose(ours.joint_cov_m2[i], hand.joint_cov_m2, rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(ours.gt_joints_m[i], raw.joints_m, atol=1e-6)

@@ -18,6 +18,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
 from handuq.models import HandPoseModel
+from handuq.predict import mirror_covariance
 from handuq.projection import cam_crop_to_full
 
 __all__ = ["DatasetPredictions", "predict_dataset"]
@@ -58,6 +59,18 @@ class DatasetPredictions:
 _EXTRA_KEYS = ("visibility", "severity")
 
 
+def _unmirror_points(points: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
+    """``x -> -x`` for the hands flagged ``left (B,)``; points ``(B, N, 3)``."""
+    sign = torch.ones_like(points[:, :1])
+    sign[left, 0, 0] = -1.0
+    return points * sign
+
+
+def _unmirror_covariance(cov: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
+    """:func:`handuq.predict.mirror_covariance` for the hands flagged ``left (B,)``."""
+    return torch.where(left.view(-1, *([1] * (cov.dim() - 1))), mirror_covariance(cov), cov)
+
+
 @torch.no_grad()
 def predict_dataset(
     model: HandPoseModel,
@@ -84,19 +97,21 @@ def predict_dataset(
             batch["box_size_px"].to(device, torch.float64),
             batch["K"].to(device, torch.float64),
         )[:, None]
-        add("joints_m", output.joints_m.double() + cam_t)
-        add("vertices_m", output.vertices_m.double() + cam_t)
-        add("gt_joints_m", batch["joints_m"])
-        add("gt_vertices_m", batch["vertices_m"])
+        # the dataset mirrors left hands into right ones; mirror every output back
+        left = (batch["is_right"] < 0.5).to(device)
+        add("joints_m", _unmirror_points(output.joints_m.double() + cam_t, left))
+        add("vertices_m", _unmirror_points(output.vertices_m.double() + cam_t, left))
+        add("gt_joints_m", _unmirror_points(batch["joints_m"].to(device), left))
+        add("gt_vertices_m", _unmirror_points(batch["vertices_m"].to(device), left))
         parts.setdefault("index", []).append(batch["index"].numpy())
         for key in _EXTRA_KEYS:
             if key in batch:
                 add(key, batch[key])
         if output.distribution is not None:
             distribution = output.distribution.to(torch.float64)
-            add("joint_cov_m2", distribution.joint_covariance)
+            add("joint_cov_m2", _unmirror_covariance(distribution.joint_covariance, left))
             if full_covariance:
-                add("cov_m2", distribution.covariance)
+                add("cov_m2", _unmirror_covariance(distribution.covariance, left))
     arrays = {key: np.concatenate(values) for key, values in parts.items()}
     return DatasetPredictions(
         joints_m=arrays["joints_m"],
