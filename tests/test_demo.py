@@ -69,7 +69,9 @@ def test_claims_compare_our_numbers():
 
 
 def test_other_settings_do_not_reuse_the_run(demo_out, capsys):
-    code = main(["demo", "--preset", "tiny", "--seed", "7", "--out", str(demo_out), "--no-progress"])
+    code = main(
+        ["demo", "--preset", "tiny", "--seed", "7", "--out", str(demo_out), "--no-progress"]
+    )
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "seed" in err[0]

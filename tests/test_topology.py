@@ -15,5 +15,5 @@ def test_orderings_are_permutations():
     # Each finger's joints run base to tip and chain through their parents.
     for joints in T.FINGER_JOINTS.values():
         assert T.JOINT_PARENTS[joints[0]] == 0
-        for a, b in zip(joints, joints[1:]):
+        for a, b in zip(joints, joints[1:], strict=False):
             assert T.JOINT_PARENTS[b] == a

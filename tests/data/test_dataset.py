@@ -103,7 +103,6 @@ def test_mixed_dataset_follows_weights(tmp_path):
         MixedDataset([da], [1.0, 2.0])
 
 
-
 def test_iteration_stops_at_the_end(tmp_path):
     write_freihand(tmp_path, n=3)
     ds = HandDataset(FreiHAND(tmp_path, hands_mean=MEAN), crop_size=32)
