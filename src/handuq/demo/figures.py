@@ -31,9 +31,12 @@ from handuq.evaluation.plots import (  # noqa: E402
 )
 from handuq.fileio import atomic_path  # noqa: E402
 from handuq.models import load_model  # noqa: E402
-from handuq.models.hamer import focal_length_px  # noqa: E402
 from handuq.overlay import ellipse_polygon  # noqa: E402
-from handuq.projection import project_covariance, project_points  # noqa: E402
+from handuq.projection import (  # noqa: E402
+    default_intrinsics,
+    project_covariance,
+    project_points,
+)
 from handuq.topology import BONES, JOINT_NAMES  # noqa: E402
 
 __all__ = ["crop_intrinsics", "make_figures", "qualitative_panel"]
@@ -55,11 +58,7 @@ def _curves(out: Path, names: Sequence[str]) -> dict[str, dict[str, np.ndarray]]
 
 def crop_intrinsics(crop_size: int) -> torch.Tensor:
     """The model's crop camera: HaMeR's focal scaled to the crop, centred principal point."""
-    focal = focal_length_px(crop_size)
-    centre = 0.5 * (crop_size - 1)
-    return torch.tensor(
-        [[focal, 0.0, centre], [0.0, focal, centre], [0.0, 0.0, 1.0]], dtype=torch.float64
-    )
+    return default_intrinsics(torch.tensor([crop_size, crop_size], dtype=torch.float64))
 
 
 def _crop_rgb(img: torch.Tensor) -> np.ndarray:
