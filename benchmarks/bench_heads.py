@@ -1,34 +1,43 @@
 """Forward+backward time and peak memory of each uncertainty head with its loss.
 
-Run from the repository root (about 1.5 minutes per round on a loaded 2-core machine)::
+Run from the repository root (about 4 minutes for 3 rounds on a loaded 2-core machine)::
 
-    .venv/bin/python benchmarks/bench_heads.py --rounds 5 --out benchmarks/RESULTS_heads.md
+    .venv/bin/python benchmarks/bench_heads.py --rounds 3 --out benchmarks/RESULTS_heads.md
 
-Each case runs in its own subprocess: ``make_head(kind, 1024)`` (mean regressed, Table 1's
-layout) + :class:`handuq.losses.UncertaintyLoss` + ``backward()`` on a batch of 64, for
-out-dim 63 (21 joints) and 2334 (778 vertices), N in {1, 25} and MC vs closed-form MSE.
-Time is the CPU time (``time.process_time``) of one step on one thread, which other processes'
-load on a shared machine does not inflate the way it inflates wall-clock time: the median of
-``--repeats`` timed steps after ``--warmup`` untimed ones, and the minimum of that over
-``--rounds`` fresh processes; the rounds run all cases in turn, so that a burst of load on the
-machine affects every case rather than one. Peak memory is the growth of the process's peak
-resident set (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) from just before the first
-forward to after the last backward: it counts activations, gradients and workspace of one
-step (parameters and inputs are allocated before the baseline), and it is why every case
-needs a fresh process. The Full head at out-dim 2334 is not run (2.8 G parameters, 11 GB in
-float32); its needs are computed instead.
+A step is ``make_head(kind, 1024)`` (mean regressed, Table 1's layout, the same mean readout
+and L1 mean loss for every head) + :class:`handuq.losses.UncertaintyLoss` + ``backward()`` on
+a batch of 64, for out-dim 63 (21 joints) and 2334 (778 vertices), N in {1, 25} and MC vs
+closed-form MSE; "masked" passes a joint mask of ones, as training does (it selects the
+fused MSE's draws path instead of its Gram path).
+
+Time: CPU time (``time.process_time``) of one step on one thread, which other processes'
+load inflates less than wall-clock time. Each round is one fresh process per out-dim that
+builds every case, runs ``--warmup`` untimed steps of each, then ``--repeats`` passes over
+all cases, the order reversed on every other pass, so the cases are timed side by side and
+a burst of load hits them alike. A case's time is its median step; its ratio to Diagonal is
+taken within the round, and the table gives the medians over rounds. At out-dim 63 the same
+passes also time the pieces of ours' extra cost (the normals alone, the fused MSE with its
+normals, one matmul of the draws' shape) and ours' N=25 MC step with the MSE computed from the
+draws themselves, as it was before the fused path.
+
+Peak memory is the growth of the peak resident set (``ru_maxrss``) over ``--memory-steps``
+steps in a fresh process per case: activations, gradients and workspace of a step
+(parameters and inputs are allocated before the baseline). The Full head at out-dim 2334 is
+not run (2.8 G parameters, 11 GB in float32); its needs are computed instead.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -36,12 +45,14 @@ import torch
 
 from handuq.fileio import atomic_open
 from handuq.heads import make_head, parameter_count
-from handuq.losses import UncertaintyLoss
+from handuq.losses import LAMBDA_MSE, LAMBDA_NLL, UncertaintyLoss, _sample_mse_of_draws, paper_nll
+from handuq.sample_mse import shared_linear_sample_mse
 from handuq.topology import OUT_DIM, VERTEX_OUT_DIM
 
 BATCH = 64
 IN_FEATURES = 1024
 GIB = 1024**3
+LARGE_REPEATS_DIVISOR = 10  # out-dim 2334 steps cost 20-300x more: fewer passes
 
 
 @dataclass(frozen=True)
@@ -50,26 +61,25 @@ class Case:
     out_dim: int
     num_samples: int
     mse: str
+    masked: bool = False
 
     @property
     def label(self) -> str:
-        if self.kind.startswith("ours"):
-            return f"{self.kind} N={self.num_samples} {self.mse}"
-        return self.kind
+        if not self.kind.startswith("ours"):
+            return self.kind
+        return f"{self.kind} N={self.num_samples} {self.mse}" + (" masked" if self.masked else "")
 
 
-def cases() -> list[Case]:
-    """Every measured case; N and the MSE mode only matter for ours / ours_wo_linear."""
-    out = []
-    for out_dim in (OUT_DIM, VERTEX_OUT_DIM):
-        for kind in ("deterministic", "diagonal", "full"):
-            if kind == "full" and out_dim == VERTEX_OUT_DIM:
-                continue
-            out.append(Case(kind, out_dim, 1, "mc"))
-        for kind in ("ours", "ours_wo_linear"):
-            for num_samples in (1, 25):
-                for mse in ("mc", "closed_form"):
-                    out.append(Case(kind, out_dim, num_samples, mse))
+def cases(out_dim: int) -> list[Case]:
+    """Every measured case at ``out_dim``; N and the MSE mode only matter for ours."""
+    out = [Case(kind, out_dim, 1, "mc") for kind in ("deterministic", "diagonal", "full")]
+    if out_dim == VERTEX_OUT_DIM:
+        out = out[:2]
+    for kind in ("ours", "ours_wo_linear"):
+        for num_samples in (1, 25):
+            for mse in ("mc", "closed_form"):
+                out.append(Case(kind, out_dim, num_samples, mse))
+    out.append(Case("ours", out_dim, 25, "mc", masked=True))
     return out
 
 
@@ -77,35 +87,104 @@ def _peak_rss_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
 
 
-def run_case(case: Case, warmup: int, repeats: int) -> dict:
-    """Time and measure one case in this process."""
-    torch.set_num_threads(1)
+UncertaintyTerm = Callable[..., torch.Tensor]  # (dist, target, mask, generator) -> scalar
+
+
+def make_step(
+    case: Case, uncertainty_term: UncertaintyTerm | None = None
+) -> tuple[Callable[[], None], torch.nn.Module]:
+    """One forward+backward of ``case``'s head and loss on fixed inputs; and the head.
+
+    ``uncertainty_term`` replaces ``UncertaintyLoss(mse=case.mse)(...)["loss"]``.
+    """
     torch.manual_seed(0)
     head = make_head(case.kind, IN_FEATURES, num_samples=case.num_samples, out_dim=case.out_dim)
     loss_fn = UncertaintyLoss(mse=case.mse)
     features = torch.randn(BATCH, IN_FEATURES)
     target = 0.01 * torch.randn(BATCH, case.out_dim // 3, 3)
+    mask = torch.ones(BATCH, case.out_dim // 3) if case.masked else None
     generator = torch.Generator().manual_seed(0)
 
     def step() -> None:
         mean, dist = head(features)
-        total = (mean - target).abs().sum() + loss_fn(dist, target, generator=generator)["loss"]
-        total.backward()
+        if uncertainty_term is None:
+            uncertainty = loss_fn(dist, target, mask, generator=generator)["loss"]
+        else:
+            uncertainty = uncertainty_term(dist, target, mask, generator)
+        ((mean - target).abs().sum() + uncertainty).backward()
         head.zero_grad(set_to_none=False)
 
-    baseline = _peak_rss_bytes()
-    times = []
-    for i in range(warmup + repeats):
-        start = time.process_time()
-        step()
-        if i >= warmup:
-            times.append(time.process_time() - start)
+    return step, head
+
+
+def _loss_through_draws(dist, target, mask, generator) -> torch.Tensor:
+    """The paper's loss with the MSE computed from the draws (before the fused path)."""
+    full_mask = torch.ones(target.shape[:2]) if mask is None else mask
+    mse = _sample_mse_of_draws(dist, target, full_mask, dist.num_samples, generator)
+    return LAMBDA_NLL * paper_nll(dist, target, mask).sum() + LAMBDA_MSE * mse.sum()
+
+
+def _pieces(num_samples: int = 25, dim: int = OUT_DIM) -> dict[str, Callable[[], None]]:
+    """Parts of ours' N=25 MC step at out-dim 63 and its former path, timed beside the steps."""
+    generator = torch.Generator().manual_seed(0)
+    residual = (0.01 * torch.randn(BATCH, dim)).requires_grad_()
+    log_var = (-7.0 + torch.randn(BATCH, dim)).requires_grad_()
+    weight = (torch.randn(dim, dim) / dim**0.5).requires_grad_()
+    rows = torch.randn(num_samples * BATCH, dim)
+    frozen = weight.detach()
+
+    def fused_mse() -> None:
+        mse = shared_linear_sample_mse(residual, log_var, weight, num_samples, None, generator)
+        mse.sum().backward()
+
     return {
-        **asdict(case),
-        "params": parameter_count(head.parameters()),
-        "time_ms": 1e3 * statistics.median(times),
-        "peak_mib": (_peak_rss_bytes() - baseline) / 2**20,
+        f"normals: torch.randn({num_samples}, {BATCH}, {dim})": lambda: torch.randn(
+            (num_samples, BATCH, dim), generator=generator
+        ),
+        "fused MSE fwd+bwd, normals included": fused_mse,
+        "ours N=25 mc step, MSE from the draws (before)": make_step(
+            Case("ours", dim, num_samples, "mc"), _loss_through_draws
+        )[0],
+        f"one ({num_samples * BATCH}, {dim}) @ ({dim}, {dim}) matmul": lambda: rows @ frozen.mT,
     }
+
+
+def time_round(out_dim: int, warmup: int, repeats: int) -> dict:
+    """Median CPU time (ms) of every case (and piece) at ``out_dim``, timed side by side."""
+    torch.set_num_threads(1)
+    timed: dict[str, Callable[[], None]] = {}
+    params: dict[str, int] = {}
+    for case in cases(out_dim):
+        step, head = make_step(case)
+        timed[case.label] = step
+        params[case.label] = parameter_count(head.parameters())
+    if out_dim == OUT_DIM:
+        timed.update(_pieces())
+    order = list(timed)
+    for name in order:
+        for _ in range(warmup):
+            timed[name]()
+    times: dict[str, list[float]] = {name: [] for name in order}
+    for i in range(repeats):
+        for name in order if i % 2 == 0 else reversed(order):
+            start = time.process_time()
+            timed[name]()
+            times[name].append(time.process_time() - start)
+    return {
+        "time_ms": {name: 1e3 * statistics.median(t) for name, t in times.items()},
+        "params": params,
+        "load": os.getloadavg()[0],
+    }
+
+
+def memory_case(case: Case, steps: int) -> float:
+    """Peak-RSS growth (MiB) over ``steps`` steps of ``case`` in this (fresh) process."""
+    torch.set_num_threads(1)
+    step, _ = make_step(case)
+    baseline = _peak_rss_bytes()
+    for _ in range(steps):
+        step()
+    return (_peak_rss_bytes() - baseline) / 2**20
 
 
 def full_head_needs(out_dim: int, batch: int = BATCH, in_features: int = IN_FEATURES) -> dict:
@@ -137,42 +216,69 @@ def _machine() -> str:
     return f"{cpu}; torch {torch.__version__}; 1 thread; Python {platform.python_version()}"
 
 
-def format_results(rows: list[dict], command: str) -> str:
+def format_results(rounds: dict[int, list[dict]], memory: dict[str, float], command: str) -> str:
+    """The Markdown report: per out-dim tables, ours' cost pieces, the Full head's needs."""
+    loads = [r["load"] for out_dim_rounds in rounds.values() for r in out_dim_rounds]
     lines = [
-        "# Uncertainty heads: forward+backward cost",
-        "",
         f"Command: `{command}`",
         "",
-        f"Machine: {_machine()} (CPU only, shared by other jobs).",
+        f"Machine: {_machine()} (CPU only, shared by other jobs); 1-minute load average"
+        f" {min(loads):.2f}-{max(loads):.2f} at the end of the timing rounds.",
         "",
         f"Batch {BATCH}, in_features {IN_FEATURES}, mean regressed by the head (Table 1's layout),",
         "loss = L1 on the mean (stand-in for L_DETER) + UncertaintyLoss (paper NLL, given MSE).",
-        "Time: CPU time of one step on one thread (process_time; wall clock on this shared",
-        "machine varied 2x between identical cases), median of the timed steps, best of the",
-        "rounds. Peak: growth of the peak RSS",
-        "during the steps (activations, gradients, workspace; median of the rounds), one",
-        "fresh process per case and round. Ratios are to Diagonal at the same out-dim,",
-        "measured in the same run.",
+        "Time: CPU time of one step on one thread, median of the steps; every case of an",
+        "out-dim timed side by side in one process (order reversed every other pass),",
+        f"{len(next(iter(rounds.values())))} rounds (fresh processes); time and x Diagonal are",
+        "the medians over rounds of the per-round values, ratios taken within a round. Peak:",
+        "growth of the peak RSS over the steps of a fresh process per case.",
         "",
     ]
-    for out_dim in (OUT_DIM, VERTEX_OUT_DIM):
-        subset = [r for r in rows if r["out_dim"] == out_dim]
-        diag = next(r for r in subset if r["kind"] == "diagonal")
+    diagonal_ms = 0.0
+    for out_dim, out_dim_rounds in rounds.items():
+        labels = [case.label for case in cases(out_dim)]
+
+        def median_of(name: str, rs: list[dict] = out_dim_rounds) -> float:
+            return statistics.median(r["time_ms"][name] for r in rs)
+
+        def ratio_of(name: str, rs: list[dict] = out_dim_rounds) -> float:
+            return statistics.median(r["time_ms"][name] / r["time_ms"]["diagonal"] for r in rs)
+
+        diag_mib = memory[f"{out_dim} diagonal"]
         lines += [
-            f"## out-dim {out_dim}",
+            f"### out-dim {out_dim}",
             "",
             "| head | params | time (ms) | x Diagonal | peak (MiB) | x Diagonal |",
             "|---|---:|---:|---:|---:|---:|",
         ]
-        for r in subset:
-            label = Case(r["kind"], r["out_dim"], r["num_samples"], r["mse"]).label
+        for label in labels:
+            mib = memory[f"{out_dim} {label}"]
             lines.append(
-                f"| {label} | {r['params']:,} | {r['time_ms']:.2f} |"
-                f" {r['time_ms'] / diag['time_ms']:.2f} | {r['peak_mib']:.1f} |"
-                f" {r['peak_mib'] / max(diag['peak_mib'], 1e-9):.2f} |"
+                f"| {label} | {out_dim_rounds[0]['params'][label]:,} | {median_of(label):.2f} |"
+                f" {ratio_of(label):.2f} | {mib:.1f} | {mib / max(diag_mib, 1e-9):.2f} |"
             )
         lines.append("")
-    for out_dim in (OUT_DIM, VERTEX_OUT_DIM):
+        if out_dim != OUT_DIM:
+            continue
+        diagonal_ms = median_of("diagonal")
+        pieces = [n for n in out_dim_rounds[0]["time_ms"] if n not in labels]
+        lines += [
+            f"Pieces of ours' N=25 MC step at out-dim {out_dim}, timed in the same passes:",
+            "",
+            "| piece | time (ms) | x Diagonal's whole step |",
+            "|---|---:|---:|",
+        ]
+        lines += [f"| {n} | {median_of(n):.3f} | {ratio_of(n):.2f} |" for n in pieces]
+        lines.append("")
+        ours, closed = ratio_of("ours N=25 mc"), ratio_of("ours N=25 closed_form")
+        lines.append(
+            f"Target (ours <= 1.2x Diagonal at out-dim {out_dim}): the paper's default, N=25 MC,"
+            f" costs {ours:.2f}x ({'met' if ours <= 1.2 else 'not met'}); the closed-form MSE"
+            f" costs {closed:.2f}x ({'met' if closed <= 1.2 else 'not met'}); Diagonal's step"
+            f" {diagonal_ms:.2f} ms."
+        )
+        lines.append("")
+    for out_dim in rounds:
         need = full_head_needs(out_dim)
         lines.append(
             f"Full head at out-dim {out_dim} (computed, float32): {need['params']:,} parameters,"
@@ -183,53 +289,59 @@ def format_results(rows: list[dict], command: str) -> str:
             f" {'yes' if need['inference_gib'] * GIB < 24e9 else 'no'}."
         )
         lines.append("")
-    small = {
-        r["kind"] + r["mse"] + str(r["num_samples"]): r for r in rows if r["out_dim"] == OUT_DIM
-    }
-    diag_ms = small["diagonalmc1"]["time_ms"]
-    mc, closed = small["oursmc25"]["time_ms"], small["oursclosed_form25"]["time_ms"]
-    lines.append(
-        f"Target (ours <= 1.2x Diagonal at out-dim {OUT_DIM}): the paper's default, N=25 MC,"
-        f" costs {mc / diag_ms:.2f}x ({'met' if mc <= 1.2 * diag_ms else 'not met'}); the"
-        f" closed-form MSE costs {closed / diag_ms:.2f}x"
-        f" ({'met' if closed <= 1.2 * diag_ms else 'not met'})."
-    )
-    lines.append("")
     return "\n".join(lines)
+
+
+def _child(*args: str) -> dict:
+    result = subprocess.run(
+        [sys.executable, __file__, *args], capture_output=True, text=True, check=True
+    )
+    return json.loads(result.stdout.strip().splitlines()[-1])
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=None, help="write the Markdown table here")
-    parser.add_argument("--warmup", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--rounds", type=int, default=3, help="fresh processes per case")
-    parser.add_argument("--case", type=str, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--out", type=Path, default=None, help="prepend the report to this file")
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=200, help="passes at out-dim 63")
+    parser.add_argument("--rounds", type=int, default=3, help="fresh timing processes")
+    parser.add_argument("--memory-steps", type=int, default=3)
+    parser.add_argument("--date", type=str, default=time.strftime("%Y-%m-%d"))
+    parser.add_argument("--child", type=str, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.case is not None:  # child process: one case, JSON on stdout
-        print(json.dumps(run_case(Case(**json.loads(args.case)), args.warmup, args.repeats)))
+    if args.child is not None:  # child process: JSON on stdout
+        job = json.loads(args.child)
+        if "case" in job:
+            print(json.dumps(memory_case(Case(**job["case"]), args.memory_steps)))
+        else:
+            print(json.dumps(time_round(job["out_dim"], args.warmup, job["repeats"])))
         return 0
-    runs: dict[Case, list[dict]] = {case: [] for case in cases()}
-    for round_index in range(args.rounds):  # rounds interleave the cases: load hits all alike
-        for case in runs:
-            child = [sys.executable, __file__, "--case", json.dumps(asdict(case))]
-            child += ["--warmup", str(args.warmup), "--repeats", str(args.repeats)]
-            result = subprocess.run(child, capture_output=True, text=True, check=True)
-            runs[case].append(json.loads(result.stdout.strip().splitlines()[-1]))
-            print(f"round {round_index} {case.out_dim:5d} {case.label:32s}"
-                  f" {runs[case][-1]['time_ms']:9.2f} ms", flush=True)  # fmt: skip
-    rows = []
-    for case_runs in runs.values():
-        row = dict(case_runs[0])
-        row["time_ms"] = min(r["time_ms"] for r in case_runs)  # least disturbed by other load
-        row["peak_mib"] = statistics.median(r["peak_mib"] for r in case_runs)
-        rows.append(row)
+    rounds: dict[int, list[dict]] = {OUT_DIM: [], VERTEX_OUT_DIM: []}
+    for round_index in range(args.rounds):
+        for out_dim in rounds:
+            repeats = args.repeats
+            if out_dim != OUT_DIM:
+                repeats = max(3, repeats // LARGE_REPEATS_DIVISOR)
+            job = json.dumps({"out_dim": out_dim, "repeats": repeats})
+            rounds[out_dim].append(_child("--child", job, "--warmup", str(args.warmup)))
+            ms = rounds[out_dim][-1]["time_ms"]
+            print(f"round {round_index} out-dim {out_dim}: diagonal {ms['diagonal']:.2f} ms,"
+                  f" ours N=25 mc {ms['ours N=25 mc']:.2f} ms", flush=True)  # fmt: skip
+    memory = {}
+    for out_dim in rounds:
+        for case in cases(out_dim):
+            job = json.dumps({"case": asdict(case)})
+            steps = ["--memory-steps", str(args.memory_steps)]
+            memory[f"{out_dim} {case.label}"] = _child("--child", job, *steps)
     command = "python benchmarks/bench_heads.py " + " ".join(sys.argv[1:])
-    text = format_results(rows, command.strip())
-    print(text)
+    section = f"## {args.date}\n\n" + format_results(rounds, memory, command.strip())
+    print(section)
     if args.out is not None:
+        title = "# Uncertainty heads: forward+backward cost\n\n"
+        old = args.out.read_text() if args.out.exists() else ""
+        old = old.removeprefix(title)
         with atomic_open(args.out) as f:
-            f.write(text + "\n")
+            f.write(title + section + "\n" + old)
     return 0
 
 

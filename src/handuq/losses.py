@@ -17,7 +17,10 @@ Terms (``r = y - mu``, ``v = exp(l)``):
   its joints are annotated. The release's Full loss is twice Eq. 4 (``2 sum a + ||L^T r||^2``);
   we follow the paper, i.e. the release's lambda corresponds to ``2 lambda`` here.
 - :func:`sample_mse_mc`, paper Eq. 6 by Monte Carlo:
-  ``1/N sum_n sum_j m_j ||y_j - (mu + W z_n)_j||^2`` with ``N`` reparameterised draws.
+  ``1/N sum_n sum_j m_j ||y_j - (mu + W z_n)_j||^2`` with ``N`` reparameterised draws
+  (independent per hand). For ours the same draws go through the fused
+  :func:`handuq.sample_mse.shared_linear_sample_mse` (expanded square, Gram matrix, analytic
+  backward); :func:`_sample_mse_of_draws` is the direct computation it is tested against.
 - :func:`sample_mse_closed_form`, its expectation: ``sum_j m_j (||r_j||^2 + tr Sigma_jj)``,
   since ``E||r - W z||^2 = ||r||^2 + tr(W diag(v) W^T)``. Same value and same gradient in
   expectation, without sampling noise; equal to ``||r||^2 + tr(Sigma)`` without masks.
@@ -60,6 +63,7 @@ from handuq.distributions import (
     JointGaussian,
     SharedLinearGaussian,
 )
+from handuq.sample_mse import shared_linear_sample_mse
 from handuq.topology import JOINT_DIM
 
 __all__ = [
@@ -163,11 +167,35 @@ def sample_mse_mc(
     """Paper Eq. 6 by Monte Carlo, per hand ``(B,)``.
 
     ``1/N sum_n sum_j m_j ||y_j - s_nj||^2`` with ``s_n = distribution.rsample()``,
-    ``N = num_samples`` (default: the distribution's ``num_samples``, the head's N).
+    ``N = num_samples`` (default: the distribution's ``num_samples``, the head's N). For
+    :class:`~handuq.distributions.SharedLinearGaussian` the same standard normal draws (the
+    ones ``rsample`` would take from ``generator``) go through
+    :func:`handuq.sample_mse.shared_linear_sample_mse`, which never forms ``mu + W z_n``.
     """
     mask = _check_target(target, distribution.mean, joint_mask)
     n = distribution.num_samples if num_samples is None else num_samples
-    draws = distribution.rsample((n,), generator=generator)  # (N, B, K, 3)
+    if not isinstance(distribution, SharedLinearGaussian):
+        return _sample_mse_of_draws(distribution, target, mask, n, generator)
+    b, d = distribution.batch_size, distribution.dim
+    coord_mask = None
+    if joint_mask is not None:
+        coord_mask = mask.unsqueeze(-1).expand(-1, -1, JOINT_DIM).reshape(b, d)
+    with torch.autocast(device_type=distribution.device.type, enabled=False):
+        residual = (target.to(distribution.dtype) - distribution.mean).reshape(b, d)
+        return shared_linear_sample_mse(
+            residual, distribution.log_var, distribution.weight, n, coord_mask, generator
+        )
+
+
+def _sample_mse_of_draws(
+    distribution: JointGaussian,
+    target: Tensor,
+    mask: Tensor,
+    num_samples: int,
+    generator: torch.Generator | None,
+) -> Tensor:
+    """:func:`sample_mse_mc` from the ``(N, B, K, 3)`` draws themselves (any distribution)."""
+    draws = distribution.rsample((num_samples,), generator=generator)  # (N, B, K, 3)
     squared = (draws - target.to(draws.dtype)).square().sum(-1).mean(0)  # (B, K)
     return (mask * squared).sum(-1)
 
