@@ -15,6 +15,8 @@ folder (``--workdir``, default under /tmp) and are deleted afterwards.
 
 handuq and the baseline run alternately (pairs); every row carries the 1-minute load average
 before and after it (the machine is shared). ``--part parse`` times the JSON reading alone.
+``--part memory`` also times handuq's first call in fresh processes: with an empty numba cache
+(the kernels compile) and again with that cache filled; the pairs after it are warm.
 """
 
 from __future__ import annotations
@@ -198,15 +200,56 @@ def _max_rel_diff(fast: dict, slow: dict) -> float:
     )
 
 
+# run in a fresh process: import time and first ``evaluate`` on 8 random hands, as JSON
+_FIRST_CALL = """
+import json, time
+start = time.perf_counter()
+import numpy as np
+from handuq.evaluation import evaluate
+imported = time.perf_counter()
+rng = np.random.default_rng(0)
+gt_v = rng.normal(size=(8, 778, 3)) * 0.05
+gt_j = gt_v[:, :21]
+cov = np.eye(63) * 1e-5 + np.zeros((8, 1, 1))
+evaluate(gt_j, gt_v, gt_j + 1e-3, gt_v + 1e-3, cov, bootstrap=0)
+print(json.dumps({"import": imported - start, "first": time.perf_counter() - imported}))
+"""
+
+
+def _row(cells: list[str], load_before: float) -> str:
+    """One table row, the load average before and now appended; printed as it comes."""
+    row = "| " + " | ".join([*cells, f"{load_before:.1f} -> {_load():.1f}"]) + " |"
+    print(row, flush=True)
+    return row
+
+
+def first_call_rows() -> list[str]:
+    """handuq's cold start in two fresh processes sharing a new numba cache folder: the first
+    compiles every kernel, the second loads them from that cache."""
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="handuq_numba_") as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        for label in ("empty numba cache (compiles)", "numba cache filled"):
+            load_before = _load()
+            out = subprocess.run([sys.executable, "-c", _FIRST_CALL], env=env, check=True,
+                                 capture_output=True, text=True).stdout  # fmt: skip
+            times = json.loads(out.strip().splitlines()[-1])
+            first = f"{times['first']:.2f} s (import {times['import']:.2f} s)"
+            run = f"first call in a fresh process (8 hands), {label}"
+            rows.append(_row([run, first, "-", "-", "-"], load_before))
+    return rows
+
+
 def bench_memory(repeats: int) -> list[str]:
     """handuq and the loop alternate (handuq, loop, handuq, loop, ...): each pair ran at about
-    the same load, so the per-pair ratio is the fair number."""
+    the same load, so the per-pair ratio is the fair number. The pairs are warm (the numba
+    kernels loaded by a first call on 8 hands); :func:`first_call_rows` times the cold start."""
     from handuq.evaluation import evaluate
 
+    rows = first_call_rows()
     gt_j, gt_v, pred_j, pred_v, cov = make_data()
     unc = np.trace(joint_blocks(cov), axis1=-2, axis2=-1)
     evaluate(gt_j[:8], gt_v[:8], pred_j[:8], pred_v[:8], cov[:8], bootstrap=0)  # warm-up
-    rows = []
     for label, bootstrap in (("without ci", 0), ("with ci (200 bootstrap replicates)", 200)):
         for run in range(repeats):
             load_before = _load()
@@ -216,12 +259,10 @@ def bench_memory(repeats: int) -> list[str]:
             start = time.perf_counter()
             slow = loop_metrics(gt_j, gt_v, pred_j, pred_v, unc, cov, bootstrap=bootstrap)
             t_slow = time.perf_counter() - start
-            rows.append(
-                f"| full metric set, {label}, pair {run + 1} | {t_fast:.2f} s | {t_slow:.2f} s "
-                f"| {t_slow / t_fast:.1f}x | {_max_rel_diff(fast, slow):.1e} "
-                f"| {load_before:.1f} -> {_load():.1f} |"
-            )
-            print(rows[-1], flush=True)
+            cells = [f"full metric set, {label}, pair {run + 1}", f"{t_fast:.2f} s",
+                     f"{t_slow:.2f} s", f"{t_slow / t_fast:.1f}x",
+                     f"{_max_rel_diff(fast, slow):.1e}"]  # fmt: skip
+            rows.append(_row(cells, load_before))
     return rows
 
 

@@ -36,6 +36,13 @@ def test_full_nll_matches_torch(joints):
     np.testing.assert_allclose(fast, nll_reference(residual, cov, joints), rtol=1e-9)
 
 
+def test_full_nll_refuses_a_covariance_that_is_not_positive_definite():
+    cov = random_full_cov(4, seed=1)
+    cov[2, 10, 10] = -1.0
+    with pytest.raises(np.linalg.LinAlgError, match="hand 2"):
+        gaussian_nll(np.zeros((4, 21, 3)), cov=cov)
+
+
 def test_block_nll_is_the_full_nll_of_the_block_diagonal_matrix():
     blocks = random_joint_cov(5, seed=3)
     full = np.zeros((5, 63, 63))

@@ -3,6 +3,7 @@ import pytest
 
 from handuq.evaluation import as_uncertainty, evaluate, evaluate_method
 from handuq.evaluation.calibration import joint_blocks
+from handuq.evaluation.evaluate import root_relative
 
 from .conftest import make_hands, random_full_cov, random_joint_cov
 from .reference import nll_reference, pose_reference, uncertainty_reference
@@ -80,6 +81,18 @@ def test_alignment_option_and_curves(data):
     assert res.metrics["ausc"] != root["ausc"]
     with pytest.raises(ValueError, match="alignment"):
         evaluate(gt_j, None, pred_j, None, cov, alignment="rigid")
+
+
+def test_root_relative_covariance_is_a_c_a_transpose(data):
+    cov = data[4]
+    a = np.eye(63)
+    a[:, :3] -= np.tile(np.eye(3), (21, 1))
+    expected = a @ cov @ a.T
+    expected[:, :3, :3] = cov[:, :3, :3]  # the wrist keeps its own block (never scored)
+    rel = root_relative(as_uncertainty(cov))
+    np.testing.assert_allclose(rel.cov, expected, rtol=1e-12, atol=1e-20)
+    assert (rel.cov[:, :3, 3:] == 0).all() and (rel.cov[:, 3:, :3] == 0).all()
+    np.testing.assert_array_equal(rel.joint_cov, joint_blocks(rel.cov))
 
 
 def test_as_uncertainty_dispatches_on_shape(data):

@@ -6,6 +6,7 @@ from handuq.evaluation.pose import (
     auc,
     f_scores,
     pck_curves,
+    point_errors,
     pose_metrics,
 )
 
@@ -22,6 +23,15 @@ def test_perfect_prediction():
     # and 1 from the next one on, so the AUC is 1 - half of one of the 99 intervals
     assert m["auc_j"] == pytest.approx(1 - 0.5 / 99) and m["auc_v"] == pytest.approx(1 - 0.5 / 99)
     assert m["f_at_5mm"] == 1.0 and m["f_at_15mm"] == 1.0
+
+
+def test_point_errors_are_euclidean_and_broadcast():
+    rng = np.random.default_rng(2)
+    pred, gt = rng.normal(size=(5, 21, 3)), rng.normal(size=(21, 3))
+    np.testing.assert_array_equal(point_errors(pred, gt), np.sqrt(((pred - gt) ** 2).sum(-1)))
+    assert point_errors(gt, gt).shape == (21,)
+    with pytest.raises(ValueError, match="3"):
+        point_errors(np.zeros((4, 2)), np.zeros((4, 2)))
 
 
 def test_pck_counts_errors_equal_to_a_threshold():

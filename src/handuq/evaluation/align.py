@@ -7,6 +7,7 @@ Convention:
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from handuq.topology import FINGER_JOINTS, ROOT_JOINT
@@ -35,17 +36,15 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray, fix_reflection: bool = Fa
     metric does: ``R = U diag(1, 1, d) V^T`` and ``s = S_1 + S_2 + d S_3`` with
     ``d = sign(det(U V^T))``.
     """
-    pred = np.asarray(pred, dtype=np.float64)
-    gt = np.asarray(gt, dtype=np.float64)
-    mean_gt = gt.mean(axis=-2, keepdims=True)
-    mean_pred = pred.mean(axis=-2, keepdims=True)
-    g = gt - mean_gt
-    p = pred - mean_pred
-    norm_gt = np.sqrt(np.einsum("...ij,...ij->...", g, g))[..., None, None] + _NORM_EPS
-    norm_pred = np.sqrt(np.einsum("...ij,...ij->...", p, p))[..., None, None] + _NORM_EPS
+    pred, gt = np.broadcast_arrays(np.asarray(pred, np.float64), np.asarray(gt, np.float64))
+    if pred.ndim < 2 or pred.shape[-1] != 3:
+        raise ValueError(f"pred and gt must be (..., P, 3), got {pred.shape}")
+    flat_pred = np.ascontiguousarray(pred.reshape(-1, *pred.shape[-2:]))
+    flat_gt = np.ascontiguousarray(gt.reshape(-1, *gt.shape[-2:]))
+    mean_gt, mean_pred, norm_gt, norm_pred, cross = _centred_moments(flat_pred, flat_gt)
+    norm_gt, norm_pred = norm_gt + _NORM_EPS, norm_pred + _NORM_EPS
     # SVD of g^T p for the normalised sets, formed without normalising the (large) sets
-    cross = (np.swapaxes(g, -1, -2) @ p) / (norm_gt * norm_pred)
-    u, singular, vt = np.linalg.svd(cross)  # (..., 3, 3)
+    u, singular, vt = np.linalg.svd(cross / (norm_gt * norm_pred)[:, None, None])  # (B, 3, 3)
     if fix_reflection:
         d = np.sign(np.linalg.det(u @ vt))
         d = np.where(d == 0, 1.0, d)
@@ -53,15 +52,63 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray, fix_reflection: bool = Fa
         u[..., :, 2] *= d[..., None]
         singular = singular.copy()
         singular[..., 2] *= d
-    rotation = u @ vt
-    factor = singular.sum(axis=-1)[..., None, None] * norm_gt / norm_pred
-    return _rotate(p, rotation * factor) + mean_gt
+    factor = singular.sum(axis=-1) * norm_gt / norm_pred
+    transform = np.ascontiguousarray((u @ vt) * factor[:, None, None])
+    return _similarity(flat_pred, mean_pred, transform, mean_gt).reshape(pred.shape)
 
 
-def _rotate(points: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """``points (..., P, 3) @ rotation (..., 3, 3)^T``, computed as ``(rotation @ points^T)^T``:
-    numpy's batched ``matmul`` is much faster with the long axis last."""
-    return np.swapaxes(rotation @ np.swapaxes(points, -1, -2), -1, -2)
+@numba.njit(cache=True, parallel=True)
+def _centred_moments(pred, gt):
+    """For ``(B, P, 3)`` sets: the means ``(B, 3)`` of ``gt`` and ``pred``, the Frobenius norms
+    ``(B,)`` of the centred sets ``g`` and ``p``, and ``g^T p (B, 3, 3)``. Scalar loops only
+    (array expressions inside ``prange`` multiply the compile time)."""
+    b, n, _ = pred.shape
+    mean_gt, mean_pred = np.zeros((b, 3)), np.zeros((b, 3))
+    norm_gt, norm_pred = np.empty(b), np.empty(b)
+    cross = np.empty((b, 3, 3))
+    for s in numba.prange(b):
+        g, p, mg, mp = gt[s], pred[s], mean_gt[s], mean_pred[s]
+        for i in range(n):
+            for a in range(3):
+                mg[a] += g[i, a]
+                mp[a] += p[i, a]
+        for a in range(3):
+            mg[a] /= n
+            mp[a] /= n
+        c = np.zeros((3, 3))
+        sg = sp = 0.0
+        for i in range(n):
+            x, y, z = g[i, 0] - mg[0], g[i, 1] - mg[1], g[i, 2] - mg[2]
+            u, v, w = p[i, 0] - mp[0], p[i, 1] - mp[1], p[i, 2] - mp[2]
+            sg += x * x + y * y + z * z
+            sp += u * u + v * v + w * w
+            c[0, 0] += x * u
+            c[0, 1] += x * v
+            c[0, 2] += x * w
+            c[1, 0] += y * u
+            c[1, 1] += y * v
+            c[1, 2] += y * w
+            c[2, 0] += z * u
+            c[2, 1] += z * v
+            c[2, 2] += z * w
+        for r in range(3):
+            for q in range(3):
+                cross[s, r, q] = c[r, q]
+        norm_gt[s], norm_pred[s] = np.sqrt(sg), np.sqrt(sp)
+    return mean_gt, mean_pred, norm_gt, norm_pred, cross
+
+
+@numba.njit(cache=True, parallel=True)
+def _similarity(pred, mean_pred, transform, mean_gt):
+    """``(pred - mean_pred) @ transform^T + mean_gt`` per set of ``pred (B, P, 3)``."""
+    out = np.empty_like(pred)
+    for s in numba.prange(pred.shape[0]):
+        m, shift, target = transform[s], mean_pred[s], mean_gt[s]
+        for i in range(pred.shape[1]):
+            x, y, z = pred[s, i, 0] - shift[0], pred[s, i, 1] - shift[1], pred[s, i, 2] - shift[2]
+            for r in range(3):
+                out[s, i, r] = m[r, 0] * x + m[r, 1] * y + m[r, 2] * z + target[r]
+    return out
 
 
 def scale_translation_align(

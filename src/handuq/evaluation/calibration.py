@@ -11,6 +11,7 @@ Convention:
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from scipy import stats
 
@@ -58,10 +59,59 @@ def _full_terms(residual: np.ndarray, cov: np.ndarray, joints: tuple[int, ...]):
     r = np.asarray(residual, dtype=np.float64).reshape(len(residual), -1)[:, dims]
     c = np.asarray(cov, dtype=np.float64)
     c = c[:, dims, dims] if isinstance(dims, slice) else c[:, dims][:, :, dims]
-    chol = np.linalg.cholesky(c)
-    z = np.linalg.solve(chol, r[..., None])[..., 0]
-    logdet = 2.0 * np.log(np.diagonal(chol, axis1=-2, axis2=-1)).sum(axis=-1)
-    return (z * z).sum(axis=-1), logdet, r.shape[1]
+    m2, logdet = _cholesky_terms(c, np.ascontiguousarray(r))
+    failed = np.flatnonzero(np.isnan(logdet))
+    if len(failed):
+        raise np.linalg.LinAlgError(f"covariance of hand {failed[0]} is not positive definite")
+    return m2, logdet, r.shape[1]
+
+
+@numba.njit(cache=True, parallel=True)
+def _cholesky_terms(cov, residual):
+    """``r^T C^-1 r`` and ``log det C`` per hand for ``cov (N, d, d)``, ``residual (N, d)``,
+    through the Cholesky factor ``C = L L^T`` (``z = L^-1 r``, ``log det C = 2 sum log L_ii``),
+    one hand at a time in a small buffer. ``log det`` is NaN where ``C`` is not positive
+    definite. Dot products run in four partial sums (independent additions)."""
+    n, d = residual.shape
+    m2, logdet = np.empty(n), np.empty(n)
+    for s in numba.prange(n):
+        c, low, z = cov[s], np.zeros((d, d)), np.empty(d)
+        total, log_diag = 0.0, 0.0
+        for i in range(d):
+            for j in range(i + 1):
+                value = c[i, j] - _dot(low[i], low[j], j)
+                if i > j:
+                    low[i, j] = value / low[j, j]
+                elif value > 0:
+                    low[i, i] = np.sqrt(value)
+                else:
+                    log_diag = np.nan
+                    break
+            if np.isnan(log_diag):
+                break
+            z[i] = (residual[s, i] - _dot(low[i], z, i)) / low[i, i]
+            total += z[i] * z[i]
+            log_diag += np.log(low[i, i])
+        m2[s], logdet[s] = total, 2.0 * log_diag
+    return m2, logdet
+
+
+@numba.njit(cache=True, inline="always")
+def _dot(a, b, k):
+    """``sum(a[:k] * b[:k])`` in four interleaved partial sums (inlined: a call per dot
+    product with array views costs three times the arithmetic)."""
+    s0 = s1 = s2 = s3 = 0.0
+    j = 0
+    while j + 4 <= k:
+        s0 += a[j] * b[j]
+        s1 += a[j + 1] * b[j + 1]
+        s2 += a[j + 2] * b[j + 2]
+        s3 += a[j + 3] * b[j + 3]
+        j += 4
+    while j < k:
+        s0 += a[j] * b[j]
+        j += 1
+    return (s0 + s1) + (s2 + s3)
 
 
 def _block_terms(residual: np.ndarray, joint_cov: np.ndarray, joints: tuple[int, ...]):

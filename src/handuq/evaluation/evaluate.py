@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy import stats
 
@@ -78,16 +79,31 @@ def root_relative(u: PredictedUncertainty) -> PredictedUncertainty:
     predicted block) is kept as it is for the sorting metrics.
     """
     if u.cov is not None:
-        n = len(u.cov)
-        split = u.cov.reshape(n, NUM_JOINTS, JOINT_DIM, NUM_JOINTS, JOINT_DIM)
-        rows = split - split[:, :1]
-        rel = rows - rows[:, :, :, :1]
-        rel[:, 0, :, 0, :] = split[:, 0, :, 0, :]
-        rel = rel.reshape(n, OUT_DIM, OUT_DIM)
+        rel = _root_relative_cov(np.ascontiguousarray(u.cov, dtype=np.float64))
         return PredictedUncertainty(u.scalar, joint_blocks(rel), rel)
     blocks = u.joint_cov + u.joint_cov[:, :1]
     blocks[:, 0] = u.joint_cov[:, 0]
     return PredictedUncertainty(u.scalar, blocks, None)
+
+
+@numba.njit(cache=True, parallel=True)
+def _root_relative_cov(cov):
+    """``A C A^T`` for joint-major ``cov (N, 63, 63)`` in one pass, entry by entry
+    ``(C_ab - C_xb) - (C_ay - C_xy)`` with ``x``, ``y`` the wrist coordinates of ``a``, ``b``'s
+    axes; the wrist's own block keeps ``C_00`` (its cross terms are exactly zero)."""
+    n, d, _ = cov.shape
+    out = np.empty_like(cov)
+    for s in numba.prange(n):
+        c = cov[s]
+        for a in range(d):
+            x = a % JOINT_DIM
+            for b in range(d):
+                y = b % JOINT_DIM
+                out[s, a, b] = (c[a, b] - c[x, b]) - (c[a, y] - c[x, y])
+        for x in range(JOINT_DIM):
+            for y in range(JOINT_DIM):
+                out[s, x, y] = c[x, y]
+    return out
 
 
 def calibration_joints(alignment: str) -> tuple[int, ...]:

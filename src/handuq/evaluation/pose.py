@@ -8,10 +8,11 @@ Convention:
 
 from __future__ import annotations
 
+import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
 from handuq.evaluation.align import procrustes_align, root_align, scale_translation_align
+from handuq.evaluation.nearest import coverage_masks
 
 __all__ = [
     "F_THRESHOLDS_M",
@@ -28,15 +29,26 @@ __all__ = [
 M_TO_MM = 1000.0
 PCK_THRESHOLDS_M = np.linspace(0.0, 0.05, 100)  # 0 to 50 mm inclusive, as the official code
 F_THRESHOLDS_M = (0.005, 0.015)
-_CHUNK_SAMPLES = 128  # samples per k-d tree in the F-score search
-_SAMPLE_GAP = 1.0  # extra coordinate separating samples; far above any F-score threshold
 
 
 def point_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
-    """Euclidean distance per point, ``(N, P)``, in the inputs' unit."""
-    diff = np.asarray(pred, dtype=np.float64) - np.asarray(gt, dtype=np.float64)
-    x, y, z = diff[..., 0], diff[..., 1], diff[..., 2]
-    return np.sqrt(x * x + y * y + z * z)  # per component: much faster than a sum over 3
+    """Euclidean distance per point, ``(..., P)`` for ``(..., P, 3)`` inputs (broadcast), in the
+    inputs' unit: ``sqrt((dx*dx + dy*dy) + dz*dz)`` in float64."""
+    pred, gt = np.broadcast_arrays(np.asarray(pred, np.float64), np.asarray(gt, np.float64))
+    if pred.shape[-1:] != (3,):
+        raise ValueError(f"points must be (..., 3), got {pred.shape}")
+    flat = [np.ascontiguousarray(a).reshape(-1, 3) for a in (pred, gt)]
+    return _distances(*flat).reshape(pred.shape[:-1])
+
+
+@numba.njit(cache=True, parallel=True)
+def _distances(a, b):
+    """Row-wise distance ``(M,)`` of ``a (M, 3)`` and ``b (M, 3)``, in one pass."""
+    out = np.empty(a.shape[0])
+    for i in numba.prange(a.shape[0]):
+        dx, dy, dz = a[i, 0] - b[i, 0], a[i, 1] - b[i, 1], a[i, 2] - b[i, 2]
+        out[i] = np.sqrt(dx * dx + dy * dy + dz * dz)
+    return out
 
 
 def mean_point_error(errors: np.ndarray) -> float:
@@ -72,87 +84,22 @@ def auc(errors: np.ndarray, thresholds: np.ndarray = PCK_THRESHOLDS_M) -> float:
     return auc_from_pck(pck_curves(errors, thresholds), thresholds)
 
 
-def _covered(
-    queries: np.ndarray, targets: np.ndarray, open_: np.ndarray, radii: tuple[float, ...]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest-target search for the query points flagged in ``open_ (T, N * V)``.
-
-    ``queries`` and ``targets`` are ``(N, V, 3)``; ``radii`` ascending, and a point open at a
-    radius must be open at every smaller one. Returns ``found (T, N * V)``: has query ``(n, v)``
-    a target of sample ``n`` closer than ``radii[t]`` (False where not searched), and
-    ``hit (T, N * V)``: that target's flat index ``n * V + j`` (-1 where none). Samples are
-    searched ``_CHUNK_SAMPLES`` at a time in one k-d tree whose fourth coordinate is the
-    sample's index times ``_SAMPLE_GAP``: points of different samples are then at least that
-    far apart, and same-sample distances are exactly the 3-D ones. A point found within a
-    smaller radius is not searched again.
-    """
-    n, v, _ = queries.shape
-    flat_q, flat_t = queries.reshape(-1, 3), targets.reshape(-1, 3)
-    found = np.zeros(open_.shape, dtype=bool)
-    hit = np.full(open_.shape, -1, dtype=np.int64)
-    bounds = np.minimum(np.arange(0, n + _CHUNK_SAMPLES, _CHUNK_SAMPLES), n) * v
-    pending = [np.flatnonzero(row) for row in open_]
-    splits = [np.searchsorted(p, bounds) for p in pending]
-    tags = np.repeat(np.arange(_CHUNK_SAMPLES, dtype=np.float64) * _SAMPLE_GAP, v)[:, None]
-    for c in range(len(bounds) - 1):
-        lo, hi = int(bounds[c]), int(bounds[c + 1])
-        if lo == hi or all(s[c] == s[c + 1] for s in splits):
-            continue
-        tag = tags[: hi - lo]
-        tree = cKDTree(
-            np.hstack([flat_t[lo:hi], tag]), leafsize=32, balanced_tree=False, compact_nodes=False
-        )
-        for t, radius in enumerate(radii):
-            idx = pending[t][splits[t][c] : splits[t][c + 1]]
-            if t > 0 and len(idx):
-                before = found[t - 1, idx]
-                found[t, idx[before]] = True
-                hit[t, idx[before]] = hit[t - 1, idx[before]]
-                idx = idx[~before]
-            if len(idx) == 0:
-                continue
-            bound = float(np.nextafter(radius, np.inf))
-            points = np.hstack([flat_q[idx], tag[idx - lo]])
-            distance, index = tree.query(points, k=1, distance_upper_bound=bound, workers=-1)
-            within = distance < radius
-            found[t, idx[within]] = True
-            hit[t, idx[within]] = index[within] + lo
-    return found, hit
-
-
 def f_scores(
     pred_vertices: np.ndarray,
     gt_vertices: np.ndarray,
     thresholds: tuple[float, ...] = F_THRESHOLDS_M,
-    paired_errors: np.ndarray | None = None,
 ) -> np.ndarray:
     """F-score per sample and threshold, ``(N, T)``, for ``(N, V, 3)`` vertex sets.
 
-    ``paired_errors (N, V)``, optional: ``point_errors(pred_vertices, gt_vertices)`` when the
-    caller has it already.
-
     Precision: fraction of ground-truth vertices whose nearest predicted vertex is strictly
     closer than the threshold; recall: the same from the predicted side; ``F = 2PR / (P + R)``,
-    0 when ``P + R = 0``. Only undecided points are searched (exactly, in k-d trees): vertex
-    ``i`` of one set closer than the threshold to vertex ``i`` of the other settles both, a
-    predicted vertex found within the threshold of a ground-truth vertex settles that one too,
-    and a point found within a smaller threshold is within every larger one.
+    0 when ``P + R = 0``. The decisions are exact (:func:`handuq.evaluation.nearest.coverage_masks`,
+    the same float64 distances as a k-d tree's); ``thresholds`` positive, in any order.
     """
-    pred = np.asarray(pred_vertices, dtype=np.float64)
-    gt = np.asarray(gt_vertices, dtype=np.float64)
     given = np.asarray(thresholds, dtype=np.float64)
     order = np.argsort(given, kind="stable")
-    radii = tuple(float(r) for r in given[order])
-    n, v, _ = gt.shape
-    paired = (point_errors(pred, gt) if paired_errors is None else paired_errors).reshape(-1)
-    close = np.stack([paired < r for r in radii])  # (T, N * V)
-    pred_found, hit = _covered(pred, gt, ~close, radii)
-    gt_found = close.copy()
-    for t in range(len(radii)):
-        gt_found[t, hit[t][hit[t] >= 0]] = True
-    gt_found |= _covered(gt, pred, ~gt_found, radii)[0]
-    recall = (close | pred_found).reshape(len(radii), n, v).mean(axis=2)
-    precision = gt_found.reshape(len(radii), n, v).mean(axis=2)
+    recall_hit, precision_hit = coverage_masks(pred_vertices, gt_vertices, tuple(given[order]))
+    recall, precision = recall_hit.mean(axis=2), precision_hit.mean(axis=2)  # (T, N)
     total = precision + recall
     safe = np.where(total > 0, total, 1.0)
     f = np.where(total > 0, 2.0 * precision * recall / safe, 0.0).T
@@ -192,7 +139,7 @@ def pose_metrics(
         aligned = procrustes_align(pred_vertices_m, gt_vertices_m)
         pa_vert_err = point_errors(aligned, gt_vertices_m)
         pck_v = pck_curves(pa_vert_err)
-        f = f_scores(aligned, gt_vertices_m, paired_errors=pa_vert_err).mean(axis=0)
+        f = f_scores(aligned, gt_vertices_m).mean(axis=0)
         metrics.update(
             pa_mpvpe_mm=mean_point_error(pa_vert_err) * M_TO_MM,
             auc_v=auc_from_pck(pck_v),
