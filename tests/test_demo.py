@@ -3,12 +3,15 @@
 import json
 import math
 
+import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from handuq.cli import main
 from handuq.demo.presets import VARIANTS, get_demo_preset
 from handuq.demo.report import claims
-from handuq.demo.run import check_gates
+from handuq.demo.run import check_gates, procrustes_mean_pose
+from handuq.evaluation.pose import pose_metrics
 
 
 @pytest.fixture(scope="module")
@@ -33,6 +36,8 @@ def test_demo_writes_every_artefact(demo_out):
         assert (demo_out / "figures" / figure).stat().st_size > 1000
     summary = json.loads((demo_out / "summary.json").read_text())
     assert summary["preset"] == "tiny" and summary["gates"]
+    assert math.isfinite(summary["procrustes_baseline_pa_mpjpe_mm"])
+    assert "Procrustes mean of the training poses" in report
 
 
 def test_rerun_skips_finished_stages(demo_out):
@@ -75,3 +80,19 @@ def test_other_settings_do_not_reuse_the_run(demo_out, capsys):
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "seed" in err[0]
+
+
+def test_procrustes_mean_recovers_a_pose_seen_in_every_orientation():
+    rng = np.random.default_rng(0)
+    base = rng.normal(0.0, 0.05, (21, 3))
+    rotations = Rotation.random(400, random_state=1).as_matrix()
+    scales = rng.uniform(0.8, 1.2, (400, 1, 1))
+    poses = scales * base @ rotations.transpose(0, 2, 1) + rng.normal(0.0, 0.3, (400, 1, 3))
+    poses = poses + rng.normal(0.0, 1e-3, poses.shape)  # 1 mm of noise per coordinate
+
+    def constant_error_mm(pose):
+        return pose_metrics(np.broadcast_to(pose, (1, 21, 3)), base[None])["metrics"]["pa_mpjpe_mm"]
+
+    assert constant_error_mm(procrustes_mean_pose(poses)) < 0.2  # noise averages out
+    # the plain mean of root-relative poses blurs the hand over its orientations
+    assert constant_error_mm((poses - poses[:, :1]).mean(axis=0)) > 10.0

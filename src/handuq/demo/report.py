@@ -258,8 +258,19 @@ def write_report(
                 *_pose_rows(metrics, ("deterministic", "diagonal", "full", "ours")),
                 ["Mean training pose", _fmt(result.baseline_pa_mpjpe_mm, 2)]
                 + ["-"] * (len(_POSE_KEYS) - 1),
+                [
+                    "Procrustes mean of the training poses",
+                    _fmt(result.procrustes_baseline_pa_mpjpe_mm, 2),
+                ]
+                + ["-"] * (len(_POSE_KEYS) - 1),
             ],
         ),
+        "",
+        "The two constant predictors: the mean training pose (root-relative, in the camera frame:"
+        " the gate's reference) and the Procrustes mean (each pose rotated and scaled onto the"
+        " mean before averaging), which is what a model that reads nothing of the articulation"
+        " from the image can reach. A model at or above the second has learnt the hand's"
+        " average shape, not its pose.",
         "",
         "## Tables 4 and 5: ablation without the linear layer",
         "",
@@ -328,6 +339,7 @@ def write_report(
             "seed": seed,
             "preset": preset.name,
             "baseline_pa_mpjpe_mm": result.baseline_pa_mpjpe_mm,
+            "procrustes_baseline_pa_mpjpe_mm": result.procrustes_baseline_pa_mpjpe_mm,
             "gates": [vars(g) for g in result.gates],
             "seconds": result.seconds,
             "claims": [{"claim": c, "numbers": n, "holds": h} for c, n, h in claims(metrics)],

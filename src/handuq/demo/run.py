@@ -30,6 +30,7 @@ from handuq.data.synth import generate_dataset
 from handuq.demo.presets import VARIANTS, DemoPreset, Variant, get_demo_preset
 from handuq.distributions import DEFAULT_NUM_SAMPLES
 from handuq.errors import HandUQError
+from handuq.evaluation.align import procrustes_align
 from handuq.evaluation.evaluate import evaluate_method
 from handuq.evaluation.pose import pose_metrics
 from handuq.fileio import atomic_path, write_json_atomic
@@ -73,6 +74,7 @@ class DemoResult:
     baseline_pa_mpjpe_mm: float
     gates: list[GateResult]
     seconds: dict[str, float] = field(default_factory=dict)
+    procrustes_baseline_pa_mpjpe_mm: float = math.nan
 
 
 SETTINGS_FILE = "demo_settings.json"
@@ -219,8 +221,32 @@ def mean_pose_baseline_mm(data_root: Path) -> float:
     train_joints = FreiHAND(data_root, split="training").joints_m
     eval_joints = FreiHAND(data_root, split="evaluation").joints_m
     mean_pose = (train_joints - train_joints[:, :1]).mean(axis=0)
-    prediction = np.broadcast_to(mean_pose, eval_joints.shape)
-    return float(pose_metrics(prediction, eval_joints)["metrics"]["pa_mpjpe_mm"])
+    return _constant_pa_mpjpe_mm(mean_pose, eval_joints)
+
+
+def procrustes_mean_pose(joints_m: np.ndarray, iterations: int = 10) -> np.ndarray:
+    """Generalised Procrustes mean ``(J, 3)`` of poses ``(N, J, 3)``: every pose rotated,
+    scaled and translated onto the current mean (no reflections), then averaged; repeated
+    ``iterations`` times from the first pose. Unlike the plain mean, it does not blur the hand
+    over its global orientations."""
+    mean = joints_m[0] - joints_m[0].mean(axis=0)
+    for _ in range(iterations):
+        mean = procrustes_align(joints_m, mean, fix_reflection=True).mean(axis=0)
+        mean = mean - mean.mean(axis=0)
+    return mean
+
+
+def procrustes_mean_baseline_mm(data_root: Path) -> float:
+    """PA-MPJPE of always predicting the Procrustes mean of the training poses, in mm: what a
+    model that ignores the image's articulation can reach."""
+    train_joints = FreiHAND(data_root, split="training").joints_m
+    eval_joints = FreiHAND(data_root, split="evaluation").joints_m
+    return _constant_pa_mpjpe_mm(procrustes_mean_pose(train_joints), eval_joints)
+
+
+def _constant_pa_mpjpe_mm(pose_m: np.ndarray, eval_joints_m: np.ndarray) -> float:
+    prediction = np.broadcast_to(pose_m, eval_joints_m.shape)
+    return float(pose_metrics(prediction, eval_joints_m)["metrics"]["pa_mpjpe_mm"])
 
 
 def _finite(value: object) -> bool:
@@ -308,7 +334,9 @@ def run_demo(
     baseline = mean_pose_baseline_mm(data_root)
     gates = check_gates(metrics, baseline)
     seconds["total"] = round(time.perf_counter() - started, 1)
-    result = DemoResult(out, preset, metrics, baseline, gates, seconds)
+    result = DemoResult(
+        out, preset, metrics, baseline, gates, seconds, procrustes_mean_baseline_mm(data_root)
+    )
     done = stage("report")
     write_report(result, seed=seed, command=command)
     done()
