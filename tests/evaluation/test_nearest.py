@@ -85,3 +85,19 @@ def test_bad_inputs_name_the_problem():
         coverage_masks(points, points, (0.02, 0.01))
     with pytest.raises(ValueError, match="finite"):
         coverage_masks(points, np.full((2, 5, 3), np.nan), (0.01,))
+
+
+def test_queries_beside_the_grid_match_the_kdtree():
+    # queries within the rows of the other set's grid but beside all of its columns: a set
+    # collapsed to one point (an all-zero prediction after Procrustes) and hands moved along
+    # their widest axis, a little or by 1e6 m
+    rng = np.random.default_rng(5)
+    gt = rng.uniform(size=(4, 778, 3)) * [0.2, 0.1, 0.03]
+    collapsed = np.zeros_like(gt) + gt.mean(axis=1, keepdims=True)
+    for pred, target in (
+        (collapsed, gt),
+        (gt, collapsed),
+        (gt + [0.03, 0.0, 0.0], gt),
+        (gt + [1e6, 0.0, 0.0], gt),
+    ):
+        _assert_matches_kdtree(pred, target, (0.005, 0.015))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from handuq.evaluation.compiled import kernel
 from handuq.topology import FINGER_JOINTS, ROOT_JOINT
 
 __all__ = ["ALIGNMENTS", "align", "procrustes_align", "root_align", "scale_translation_align"]
@@ -57,7 +58,7 @@ def procrustes_align(pred: np.ndarray, gt: np.ndarray, fix_reflection: bool = Fa
     return _similarity(flat_pred, mean_pred, transform, mean_gt).reshape(pred.shape)
 
 
-@numba.njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _centred_moments(pred, gt):
     """For ``(B, P, 3)`` sets: the means ``(B, 3)`` of ``gt`` and ``pred``, the Frobenius norms
     ``(B,)`` of the centred sets ``g`` and ``p``, and ``g^T p (B, 3, 3)``. Scalar loops only
@@ -98,7 +99,7 @@ def _centred_moments(pred, gt):
     return mean_gt, mean_pred, norm_gt, norm_pred, cross
 
 
-@numba.njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _similarity(pred, mean_pred, transform, mean_gt):
     """``(pred - mean_pred) @ transform^T + mean_gt`` per set of ``pred (B, P, 3)``."""
     out = np.empty_like(pred)

@@ -15,6 +15,7 @@ import numba
 import numpy as np
 from scipy import stats
 
+from handuq.evaluation.compiled import kernel
 from handuq.topology import JOINT_DIM, NUM_JOINTS
 
 __all__ = [
@@ -66,7 +67,7 @@ def _full_terms(residual: np.ndarray, cov: np.ndarray, joints: tuple[int, ...]):
     return m2, logdet, r.shape[1]
 
 
-@numba.njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _cholesky_terms(cov, residual):
     """``r^T C^-1 r`` and ``log det C`` per hand for ``cov (N, d, d)``, ``residual (N, d)``,
     through the Cholesky factor ``C = L L^T`` (``z = L^-1 r``, ``log det C = 2 sum log L_ii``),
@@ -96,7 +97,7 @@ def _cholesky_terms(cov, residual):
     return m2, logdet
 
 
-@numba.njit(cache=True, inline="always")
+@kernel(inline="always")
 def _dot(a, b, k):
     """``sum(a[:k] * b[:k])`` in four interleaved partial sums (inlined: a call per dot
     product with array views costs three times the arithmetic)."""

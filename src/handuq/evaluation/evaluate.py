@@ -28,6 +28,7 @@ from handuq.evaluation.calibration import (
     joint_blocks,
     joint_mahalanobis_sq,
 )
+from handuq.evaluation.compiled import kernel
 from handuq.evaluation.io import DATASETS, PredictedUncertainty
 from handuq.evaluation.pose import M_TO_MM, pose_metrics
 from handuq.evaluation.uncertainty import (
@@ -86,7 +87,7 @@ def root_relative(u: PredictedUncertainty) -> PredictedUncertainty:
     return PredictedUncertainty(u.scalar, blocks, None)
 
 
-@numba.njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _root_relative_cov(cov):
     """``A C A^T`` for joint-major ``cov (N, 63, 63)`` in one pass, entry by entry
     ``(C_ab - C_xb) - (C_ay - C_xy)`` with ``x``, ``y`` the wrist coordinates of ``a``, ``b``'s

@@ -30,6 +30,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from handuq.evaluation.compiled import kernel
+
 __all__ = ["coverage_masks", "squared_bound"]
 
 _MAX_CELLS = 64  # per grid axis: bounds a grid's size whatever the sets' extent and unit
@@ -65,7 +67,7 @@ class _Grid(NamedTuple):
     z: np.ndarray
 
 
-@numba.njit(cache=True)
+@kernel()
 def _build_grid(points, width):
     v = points.shape[0]
     low = np.empty(3)
@@ -110,22 +112,26 @@ def _build_grid(points, width):
     )
 
 
-@numba.njit(cache=True)
+@kernel()
 def _cell_range(coordinate, low, inverse, reach, cells):
-    """First and last cell (clipped to ``[0, cells)``) within ``reach`` cells of a coordinate."""
+    """First and last cell (clipped to ``[0, cells)``) within ``reach`` cells of a coordinate;
+    ``first > last`` when none is. Both are clamped as floats first: ``int`` of a float beyond
+    the int64 range is undefined."""
     c = (coordinate - low) * inverse
-    first = math.floor(max(c - reach - _CELL_MARGIN, -1.0))
-    last = math.floor(min(c + reach + _CELL_MARGIN, float(cells)))
+    first = math.floor(min(max(c - reach - _CELL_MARGIN, -1.0), float(cells)))
+    last = math.floor(max(min(c + reach + _CELL_MARGIN, float(cells)), -1.0))
     return max(int(first), 0), min(int(last), cells - 1)
 
 
-@numba.njit(cache=True)
+@kernel()
 def _first_within(point, grid, radius, bound):
     """Sorted index of a grid point with squared distance ``< bound`` to ``point (3,)``
     (the radius' :func:`squared_bound`), or -1 if there is none."""
     reach = radius * grid.inverse_width
     col0, col1 = _cell_range(point[grid.axis0], grid.low0, grid.inverse_width, reach, grid.cols)
     row0, row1 = _cell_range(point[grid.axis1], grid.low1, grid.inverse_width, reach, grid.rows)
+    if col0 > col1:  # beside every column: ``start`` would be read past its end
+        return -1
     qx, qy, qz = point[0], point[1], point[2]
     for row in range(row0, row1 + 1):
         for j in range(grid.start[row * grid.cols + col0], grid.start[row * grid.cols + col1 + 1]):
@@ -135,7 +141,7 @@ def _first_within(point, grid, radius, bound):
     return -1
 
 
-@numba.njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _coverage(pred, gt, radii, bounds, pred_found, gt_found):
     n, v, _ = pred.shape
     for s in numba.prange(n):

@@ -12,6 +12,7 @@ import numba
 import numpy as np
 
 from handuq.evaluation.align import procrustes_align, root_align, scale_translation_align
+from handuq.evaluation.compiled import kernel
 from handuq.evaluation.nearest import coverage_masks
 
 __all__ = [
@@ -41,7 +42,7 @@ def point_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return _distances(*flat).reshape(pred.shape[:-1])
 
 
-@numba.njit(cache=True, parallel=True)
+@kernel(parallel=True)
 def _distances(a, b):
     """Row-wise distance ``(M,)`` of ``a (M, 3)`` and ``b (M, 3)``, in one pass."""
     out = np.empty(a.shape[0])
