@@ -101,3 +101,10 @@ def test_global_seed_gives_the_draws_rsample_takes():
     torch.manual_seed(5)
     direct = _sample_mse_of_draws(dist, target, torch.ones(8, 4, dtype=F64), 4, None)
     torch.testing.assert_close(fused, direct, rtol=1e-12, atol=1e-15)
+
+
+def test_double_backward_raises_instead_of_dropping_the_second_order_terms():
+    dist, target, _, params = _inputs(4, 8, 4, True, False)
+    loss = sample_mse_mc(dist, target, generator=torch.Generator().manual_seed(1)).sum()
+    with pytest.raises(RuntimeError, match="double backward"):
+        torch.autograd.grad(loss, params, create_graph=True)

@@ -50,7 +50,8 @@ def _masked(values: Tensor, mask: Tensor | None) -> Tensor:
 
 
 class _SharedLinearSampleMSE(torch.autograd.Function):
-    """``L (B,)`` of the module docstring; analytic backward.
+    """``L (B,)`` of the module docstring; analytic backward, itself not differentiable
+    (``create_graph=True`` raises).
 
     Saves ``r``, ``W``, the mask, ``z_sum``, ``u`` and, by path: ``dq/dl (B, d)`` (``W =
     None``), ``Z (N, B, d)`` and ``dq/dl`` (Gram), or ``Z`` and ``Y = Z W^T (N, B, d)`` (draws).
@@ -101,8 +102,12 @@ class _SharedLinearSampleMSE(torch.autograd.Function):
         return per_coord.sum(-1).div_(num_samples)
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, ...]:
+        if torch.is_grad_enabled():  # create_graph=True: the gradients would have no graph
+            raise RuntimeError(
+                "shared_linear_sample_mse has no double backward (create_graph=True): its "
+                "gradients are computed analytically and carry no graph"
+            )
         residual, weight, mask, z_sum, u, z, kept = ctx.saved_tensors
         n = ctx.num_samples
         per_hand = grad.unsqueeze(-1) / n  # (B, 1): a / N
@@ -141,7 +146,8 @@ def shared_linear_sample_mse(
     mask: Tensor | None = None,
     generator: torch.Generator | None = None,
 ) -> Tensor:
-    """``1/N sum_n ||r - W (exp(l/2) eps_n)||_m^2`` per hand ``(B,)``, ``N`` fresh draws.
+    """``1/N sum_n ||r - W (exp(l/2) eps_n)||_m^2`` per hand ``(B,)``, ``N`` fresh draws;
+    differentiable once (``create_graph=True`` raises).
 
     Args:
         residual: ``(B, d)`` target minus mean (m).
