@@ -216,12 +216,18 @@ def evaluate_stage(
     return result.metrics
 
 
-def mean_pose_baseline_mm(data_root: Path) -> float:
-    """PA-MPJPE of always predicting the mean training pose (root-relative), in mm."""
+def constant_baselines_mm(data_root: Path) -> tuple[float, float]:
+    """PA-MPJPE (mm) on the held-out split of two predictors that ignore the image: the mean
+    training pose (root-relative, in the camera frame: the gate's reference) and the
+    :func:`procrustes_mean_pose` of the training poses (what a model that reads nothing of the
+    articulation can reach)."""
     train_joints = FreiHAND(data_root, split="training").joints_m
     eval_joints = FreiHAND(data_root, split="evaluation").joints_m
     mean_pose = (train_joints - train_joints[:, :1]).mean(axis=0)
-    return _constant_pa_mpjpe_mm(mean_pose, eval_joints)
+    return (
+        _constant_pa_mpjpe_mm(mean_pose, eval_joints),
+        _constant_pa_mpjpe_mm(procrustes_mean_pose(train_joints), eval_joints),
+    )
 
 
 def procrustes_mean_pose(joints_m: np.ndarray, iterations: int = 10) -> np.ndarray:
@@ -234,14 +240,6 @@ def procrustes_mean_pose(joints_m: np.ndarray, iterations: int = 10) -> np.ndarr
         mean = procrustes_align(joints_m, mean, fix_reflection=True).mean(axis=0)
         mean = mean - mean.mean(axis=0)
     return mean
-
-
-def procrustes_mean_baseline_mm(data_root: Path) -> float:
-    """PA-MPJPE of always predicting the Procrustes mean of the training poses, in mm: what a
-    model that ignores the image's articulation can reach."""
-    train_joints = FreiHAND(data_root, split="training").joints_m
-    eval_joints = FreiHAND(data_root, split="evaluation").joints_m
-    return _constant_pa_mpjpe_mm(procrustes_mean_pose(train_joints), eval_joints)
 
 
 def _constant_pa_mpjpe_mm(pose_m: np.ndarray, eval_joints_m: np.ndarray) -> float:
@@ -331,12 +329,10 @@ def run_demo(
             checkpoint, data_root, out / "eval" / variant.name, preset, seed, progress
         )
         done()
-    baseline = mean_pose_baseline_mm(data_root)
+    baseline, procrustes_baseline = constant_baselines_mm(data_root)
     gates = check_gates(metrics, baseline)
     seconds["total"] = round(time.perf_counter() - started, 1)
-    result = DemoResult(
-        out, preset, metrics, baseline, gates, seconds, procrustes_mean_baseline_mm(data_root)
-    )
+    result = DemoResult(out, preset, metrics, baseline, gates, seconds, procrustes_baseline)
     done = stage("report")
     write_report(result, seed=seed, command=command)
     done()
