@@ -3,16 +3,24 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 
 import numpy as np
 import pytest
 import torch
+from scipy.spatial.transform import Rotation
 
 from handuq.cli import main
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.render import rasterize
-from handuq.data.synth import generate_dataset
+from handuq.data.synth import (
+    CANONICAL_VIEW,
+    SceneConfig,
+    generate_dataset,
+    sample_orientation,
+    sample_parameters,
+)
 from handuq.errors import InputError
 from handuq.hand import HandLayer, procedural_mano
 from handuq.topology import FINGERTIP_VERTEX_IDS, NUM_JOINTS
@@ -113,6 +121,14 @@ def test_same_bytes_for_a_seed_with_one_or_two_workers(tmp_path):
     assert files_a[next(iter(files_a))] != _files(c)[next(iter(files_a))]
 
 
+def test_progress_calls_add_up_to_the_samples(tmp_path):
+    calls = []
+    generate_dataset(
+        tmp_path / "p", n_train=40, n_eval=5, seed=0, size_px=32, progress=calls.append
+    )
+    assert sum(calls) == 45 and len(calls) == 3  # chunks of 32: 32 + 8 training, 5 held out
+
+
 def test_output_is_atomic(tmp_path):
     def fail(_):
         raise RuntimeError("interrupted")
@@ -154,3 +170,67 @@ def test_cli(tmp_path, capsys):
         == 2
     )
     assert "missing.pkl" in capsys.readouterr().err
+
+
+def test_scene_config_narrows_the_views_and_keeps_the_draws():
+    canonical = SceneConfig(in_plane_deg=0.0, tilt_std_deg=0.0, back_view_rate=0.0)
+    for seed in range(5):
+        rotvec = sample_orientation(np.random.default_rng(seed), canonical)
+        np.testing.assert_allclose(
+            Rotation.from_rotvec(rotvec).as_matrix(), CANONICAL_VIEW.as_matrix(), atol=1e-12
+        )
+    back = SceneConfig(back_view_rate=1.0, tilt_std_deg=0.0)
+    # Seen from the back: the palm normal (-y in the model's frame) points away from the camera.
+    for seed in range(5):
+        rotation = Rotation.from_rotvec(sample_orientation(np.random.default_rng(seed), back))
+        assert rotation.apply([0.0, -1.0, 0.0])[2] > 0.99
+        front = Rotation.from_rotvec(
+            sample_orientation(np.random.default_rng(seed), SceneConfig(tilt_std_deg=0.0))
+        )
+        assert front.apply([0.0, -1.0, 0.0])[2] in (pytest.approx(-1.0), pytest.approx(1.0))
+    mano = procedural_mano()
+    draw = [
+        sample_parameters(
+            np.random.default_rng(7), mano.hands_components, mano.hands_mean, 64,
+            SceneConfig(pose_scale=s),
+        )
+        for s in (0.0, 1.0, 2.0)
+    ]  # fmt: skip
+    # The same draws, only the prior's size changes: pose(s) = pose(0) + s * (pose(1) - pose(0)).
+    np.testing.assert_allclose(
+        draw[2].hand_pose - draw[0].hand_pose,
+        2 * (draw[1].hand_pose - draw[0].hand_pose),
+        atol=1e-12,
+    )
+    assert np.abs(draw[1].hand_pose - draw[0].hand_pose).max() > 0.05
+    assert np.abs(draw[0].hand_pose - mano.hands_mean).max() < 0.3  # the noise floor only
+    np.testing.assert_array_equal(draw[0].global_orient, draw[2].global_orient)
+
+
+def test_scene_is_recorded_and_clean_fraction_one_gives_clean_images(tmp_path):
+    scene = SceneConfig(clean_fraction=1.0, in_plane_deg=10.0)
+    out = generate_dataset(tmp_path / "d", n_train=12, seed=2, size_px=48, scene=scene)
+    side = json.loads((out / "training_synth.json").read_text())
+    assert side["scene"] == asdict(scene)
+    assert np.all(np.asarray(side["severity"]) == 0.0)
+    assert all(not c["occluders"] for c in side["corruption"])
+    with pytest.raises(ValueError, match="clean_fraction"):
+        SceneConfig(clean_fraction=1.5)
+    assert SceneConfig().describe() == "defaults"
+    assert scene.describe() == "in_plane_deg=10, clean_fraction=1"
+
+
+def test_cli_scene_options(tmp_path, capsys):
+    out = tmp_path / "e"
+    args = ["synth", "--out", str(out), "--n", "3", "--size", "48", "--quiet"]
+    assert main([*args, "--in-plane-deg", "0", "--tilt-std-deg", "0", "--back-view-rate", "0"]) == 0
+    orient = np.asarray(json.loads((out / "training_mano.json").read_text()))[:, 0, :3]
+    np.testing.assert_allclose(
+        Rotation.from_rotvec(orient).as_matrix(),
+        np.broadcast_to(CANONICAL_VIEW.as_matrix(), (3, 3, 3)),
+        atol=1e-6,
+    )
+    assert main([*args[:2], str(tmp_path / "f"), *args[3:], "--clean-fraction", "1.5"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "clean_fraction must be in [0, 1], got 1.5" in err[0]
+    assert not (tmp_path / "f").exists()

@@ -3,17 +3,29 @@
 Example::
 
     handuq synth --out data/synth --n 2000 --n-eval 400 --seed 0 --workers 2
+    handuq synth --out data/easy --n 2000 --in-plane-deg 0 --back-view-rate 0 --clean-fraction 1
+
+The scene options (defaults: :class:`handuq.data.synth.SceneConfig`) set how hard the data is.
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import fields
 
 from tqdm import tqdm
 
-from handuq.data.synth import generate_dataset
+from handuq.data.synth import SceneConfig, generate_dataset
+from handuq.errors import HandUQError
 
 HELP = "generate a synthetic dataset in FreiHAND's layout"
+SCENE_HELP = {
+    "pose_scale": "size of the pose prior",
+    "in_plane_deg": "turn about the optical axis, uniform in +- this",
+    "tilt_std_deg": "std of the tilt out of the image plane",
+    "back_view_rate": "share of hands seen from the back",
+    "clean_fraction": "share of images without aleatoric corruption",
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,10 +38,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="processes to render with")
     parser.add_argument("--mano", default=None, help="MANO .pkl/.npz (default: procedural hand)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    options = parser.add_argument_group("scene (how hard the data is)")
+    for item in fields(SceneConfig):
+        options.add_argument(
+            "--" + item.name.replace("_", "-"), type=float, default=item.default,
+            help=SCENE_HELP[item.name],
+        )  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
     """Render the dataset and print where it is."""
+    try:
+        scene = SceneConfig(**{name: getattr(args, name) for name in SCENE_HELP})
+    except ValueError as error:
+        raise HandUQError(str(error)) from None
     with tqdm(total=args.n + args.n_eval, unit="img", disable=args.quiet) as bar:
         out = generate_dataset(
             args.out,
@@ -40,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
             workers=args.workers,
             mano=args.mano,
             progress=bar.update,
+            scene=scene,
         )
     print(f"wrote {args.n} training and {args.n_eval} evaluation samples to {out}")
     return 0

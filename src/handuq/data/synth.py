@@ -4,10 +4,11 @@ Each sample draws, from its own seed ``(seed, split, index)``:
 
 * a pose from a correlated prior in the PCA space of the hand model: coefficients
   ``c_k ~ N(0, (s_k / |row_k|)^2)`` on the first :data:`NUM_PCA` rows of ``hands_components``,
-  where ``s_k = 1.2 * 0.75^k`` rad (:data:`PCA_STD`) is the size of component ``k``'s
-  contribution (dividing by the row norm makes this hold for orthonormal and for scaled
-  bases alike), so fingers move together as in MANO's scans, plus a little independent
-  per-joint noise (:data:`POSE_NOISE_RAD`): ``hand_pose = hands_mean + c @ rows + noise``;
+  where ``s_k = 1.2 * 0.75^k`` rad (:data:`PCA_STD`, times ``SceneConfig.pose_scale``) is
+  the size of component ``k``'s contribution (dividing by the row norm makes this hold for
+  orthonormal and for scaled bases alike), so fingers move together as in MANO's scans, plus
+  a little independent per-joint noise (:data:`POSE_NOISE_RAD`):
+  ``hand_pose = hands_mean + c @ rows + noise``;
 * shape ``betas ~ N(0, 1)`` (clipped to +-2.5); a FreiHAND-like global rotation
   (:func:`sample_orientation`: fingers up and palm to the camera, tilted, turned in the
   image plane, seen from the back in 30 % of the samples);
@@ -15,6 +16,10 @@ Each sample draws, from its own seed ``(seed, split, index)``:
   distance that makes the hand span 45-80 % of the image, its centre a few pixels off-centre;
 * skin tone, light direction, a textured background and an aleatoric corruption
   (:mod:`handuq.data.corruption`) with its severity and per-joint visibility.
+
+:class:`SceneConfig` sets the size of the pose prior, the range of views and the share of
+clean images; its defaults are the distributions above. Narrower settings make easier data
+(``benchmarks/probe_learnability.py`` measures how much each one costs a small learner).
 
 Output (FreiHAND v2 names, ``split`` = ``training`` / ``evaluation``)::
 
@@ -24,7 +29,8 @@ Output (FreiHAND v2 names, ``split`` = ``training`` / ``evaluation``)::
                              flat_hand_mean=False convention), 10 shape, 3 translation
     OUT/{split}_verts.json   (N, 778, 3)
     OUT/{split}_scale.json   (N,) length of the middle finger's MCP-PIP bone, m
-    OUT/{split}_synth.json   {"visibility": (N, 21), "severity": (N,), "corruption": [...]}
+    OUT/{split}_synth.json   {"visibility": (N, 21), "severity": (N,), "corruption": [...],
+                             "scene": the SceneConfig's fields}
     OUT/{split}/rgb/%08d.jpg
 
 Deterministic: the same arguments give the same bytes, whatever ``workers`` (samples are
@@ -39,7 +45,7 @@ import multiprocessing
 import os
 import shutil
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +67,7 @@ from handuq.topology import NUM_BETAS
 __all__ = [
     "NUM_PCA",
     "PCA_STD",
+    "SceneConfig",
     "SynthSample",
     "generate_dataset",
     "sample_orientation",
@@ -73,13 +80,51 @@ POSE_NOISE_RAD = 0.05
 # The hand model's frame (fingers along -x, palm normal -y, thumb +z) to the camera's (OpenCV):
 # fingers up (-y), palm facing the camera (-z), thumb to the image's right.
 CANONICAL_VIEW = Rotation.from_matrix([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-TILT_STD_DEG = 35.0  # about a random axis in the image plane, clipped at 2.2 std
-IN_PLANE_DEG = 90.0  # uniform in +-90 degrees about the optical axis
-BACK_VIEW_RATE = 0.3  # seen from the back of the hand
 CHUNK = 32
 JPEG_QUALITY = 92
 SPLIT_CODES = {"training": 0, "evaluation": 1}
 _WORKER: dict = {}
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """What the generator draws besides the hand itself (defaults: FreiHAND-like data).
+
+    ``pose_scale`` multiplies the pose prior's component sizes :data:`PCA_STD`;
+    ``in_plane_deg``: turn about the optical axis, uniform in +-this; ``tilt_std_deg``: std of
+    the tilt about a random axis in the image plane (clipped at 2.2 std); ``back_view_rate``:
+    share of hands seen from the back; ``clean_fraction``: share of images without aleatoric
+    corruption.
+    """
+
+    pose_scale: float = 1.0
+    in_plane_deg: float = 90.0
+    tilt_std_deg: float = 35.0
+    back_view_rate: float = 0.3
+    clean_fraction: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not self.pose_scale >= 0:
+            raise ValueError(f"pose_scale must be >= 0, got {self.pose_scale}")
+        if not 0 <= self.in_plane_deg <= 180:
+            raise ValueError(f"in_plane_deg must be in [0, 180], got {self.in_plane_deg}")
+        if not self.tilt_std_deg >= 0:
+            raise ValueError(f"tilt_std_deg must be >= 0, got {self.tilt_std_deg}")
+        for name in ("back_view_rate", "clean_fraction"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+
+    def describe(self) -> str:
+        """The fields that differ from the defaults, ``name=value`` (``defaults`` if none)."""
+        changed = [
+            f"{f.name}={getattr(self, f.name):g}"
+            for f in fields(self)
+            if getattr(self, f.name) != f.default
+        ]
+        return ", ".join(changed) or "defaults"
+
+
+DEFAULT_SCENE = SceneConfig()
 
 
 @dataclass
@@ -96,34 +141,39 @@ class SynthSample:
     light_dir: np.ndarray  # (3,)
 
 
-def sample_orientation(rng: np.random.Generator) -> np.ndarray:
+def sample_orientation(rng: np.random.Generator, scene: SceneConfig = DEFAULT_SCENE) -> np.ndarray:
     """``(3,)`` axis-angle global orientation: a FreiHAND-like view of the hand.
 
     ``R = R_in_plane R_tilt R_back R_canonical``; uniformly random orientations (as a first
     version had) make the view, not the articulation, the hard part of the task, which a
     small model cannot learn on a CPU budget; capture set-ups such as FreiHAND's see the hand
-    from the front hemisphere too.
+    from the front hemisphere too. The same draws are made whatever ``scene`` says.
     """
     heading = rng.uniform(0.0, 2.0 * np.pi)
-    tilt = np.deg2rad(np.clip(rng.standard_normal(), -2.2, 2.2) * TILT_STD_DEG)
+    tilt = np.deg2rad(np.clip(rng.standard_normal(), -2.2, 2.2) * scene.tilt_std_deg)
     tilt_rot = Rotation.from_rotvec(tilt * np.array([np.cos(heading), np.sin(heading), 0.0]))
     in_plane = Rotation.from_rotvec(
-        [0.0, 0.0, np.deg2rad(rng.uniform(-IN_PLANE_DEG, IN_PLANE_DEG))]
+        [0.0, 0.0, np.deg2rad(rng.uniform(-scene.in_plane_deg, scene.in_plane_deg))]
     )
-    back = Rotation.from_rotvec([0.0, np.pi if rng.random() < BACK_VIEW_RATE else 0.0, 0.0])
+    back = Rotation.from_rotvec([0.0, np.pi if rng.random() < scene.back_view_rate else 0.0, 0.0])
     return (in_plane * tilt_rot * back * CANONICAL_VIEW).as_rotvec()
 
 
 def sample_parameters(
-    rng: np.random.Generator, hands_components: np.ndarray, hands_mean: np.ndarray, size_px: int
+    rng: np.random.Generator,
+    hands_components: np.ndarray,
+    hands_mean: np.ndarray,
+    size_px: int,
+    scene: SceneConfig = DEFAULT_SCENE,
 ) -> SynthSample:
     """Draw one scene (see the module docstring for the distributions)."""
     rows = hands_components[:NUM_PCA]
-    coeffs = rng.standard_normal(NUM_PCA) * PCA_STD / np.linalg.norm(rows, axis=1)
+    std = scene.pose_scale * PCA_STD
+    coeffs = rng.standard_normal(NUM_PCA) * std / np.linalg.norm(rows, axis=1)
     pose = hands_mean + coeffs @ rows
     pose = pose + POSE_NOISE_RAD * rng.standard_normal(pose.shape)
     betas = np.clip(rng.standard_normal(NUM_BETAS), -2.5, 2.5)
-    orient = sample_orientation(rng)
+    orient = sample_orientation(rng, scene)
     focal = size_px * rng.uniform(1.8, 2.6)
     centre = (size_px - 1) / 2.0 + rng.uniform(-0.03, 0.03, 2) * size_px
     K = np.array([[focal, 0.0, centre[0]], [0.0, focal, centre[1]], [0.0, 0.0, 1.0]])
@@ -161,16 +211,16 @@ def _worker_init(mano: ManoData) -> None:
     _WORKER["layer"] = HandLayer(mano, flat_hand_mean=True)
 
 
-def _render_chunk(task: tuple[int, str, int, int, int, str]) -> list[dict]:
+def _render_chunk(task: tuple[int, str, int, int, int, str, SceneConfig]) -> list[dict]:
     """Render samples ``start..stop`` of ``split``; write JPEGs; return the annotations."""
     import torch
 
-    seed, split, start, stop, size_px, image_dir = task
+    seed, split, start, stop, size_px, image_dir, config = task
     layer, mano = _WORKER["layer"], _WORKER["mano"]
     components, mean = mano.hands_components, mano.hands_mean
     faces = np.asarray(mano.f, dtype=np.int64)
     rngs = [np.random.default_rng([seed, SPLIT_CODES[split], i]) for i in range(start, stop)]
-    scenes = [sample_parameters(rng, components, mean, size_px) for rng in rngs]
+    scenes = [sample_parameters(rng, components, mean, size_px, config) for rng in rngs]
     with torch.no_grad():
         out = layer.forward_axis_angle(
             torch.tensor(np.stack([s.global_orient for s in scenes]), dtype=torch.float32),
@@ -187,7 +237,7 @@ def _render_chunk(task: tuple[int, str, int, int, int, str]) -> list[dict]:
         background = procedural_background(rng, (size_px, size_px))
         albedo = np.clip(scene.tone * (1.0 + 0.04 * rng.standard_normal((len(verts), 1))), 0, 1)
         image, raster = render_mesh(verts, faces, scene.K, background, albedo, scene.light_dir)
-        corruption = sample_corruption(rng, size_px)
+        corruption = sample_corruption(rng, size_px, clean_fraction=config.clean_fraction)
         image, occluders = apply_corruption(image, corruption, joints_2d, rng)
         tolerance = tissue_tolerance(joints, verts)
         visibility = joint_visibility(joints, joints_2d, raster.depth_m, occluders, tolerance)
@@ -216,7 +266,7 @@ def _round(array: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(array, dtype=np.float64), 7)
 
 
-def _write_split(root: Path, split: str, records: list[dict]) -> None:
+def _write_split(root: Path, split: str, records: list[dict], scene: SceneConfig) -> None:
     xyz = _round(np.stack([r["xyz"] for r in records]))
     write_json(root / f"{split}_xyz.json", xyz)
     write_json(root / f"{split}_K.json", _round(np.stack([r["K"] for r in records])))
@@ -228,6 +278,7 @@ def _write_split(root: Path, split: str, records: list[dict]) -> None:
         "visibility": np.stack([r["visibility"] for r in records]).astype(np.int64),
         "severity": np.array([c["severity"] for c in corruption]),
         "corruption": corruption,
+        "scene": asdict(scene),
     }
     write_json(root / f"{split}_synth.json", side)
 
@@ -241,12 +292,14 @@ def generate_dataset(
     workers: int = 1,
     mano: str | os.PathLike[str] | None = None,
     progress: Callable[[int], None] | None = None,
+    scene: SceneConfig = DEFAULT_SCENE,
 ) -> Path:
     """Render ``n_train`` training and ``n_eval`` evaluation samples into ``out``.
 
     ``out`` must not exist or be an empty folder. ``mano``: a MANO ``.pkl`` / ``.npz`` (``None``:
-    the embedded procedural hand). ``progress`` is called with the number of samples done
-    after each chunk. Returns ``out``.
+    the embedded procedural hand). ``progress`` is called after each chunk with the number of
+    samples it finished (the calls add up to ``n_train + n_eval``). ``scene``: the view, pose
+    and corruption distributions. Returns ``out``.
     """
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -270,7 +323,8 @@ def generate_dataset(
         if n:
             image_dir.mkdir(parents=True)
         tasks += [
-            (seed, split, s, min(s + CHUNK, n), size_px, str(image_dir)) for s in range(0, n, CHUNK)
+            (seed, split, s, min(s + CHUNK, n), size_px, str(image_dir), scene)
+            for s in range(0, n, CHUNK)
         ]
     try:
         results = _run_tasks(tasks, workers, mano_data, progress)
@@ -282,7 +336,7 @@ def generate_dataset(
                 for r in chunk
             ]
             if records:
-                _write_split(tmp, split, records)
+                _write_split(tmp, split, records, scene)
         if out.exists():
             out.rmdir()
         os.replace(tmp, out)
