@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from scipy import stats
 
 from handuq.evaluation.uncertainty import (
     SPARSIFICATION_PERCENT,
@@ -7,6 +8,7 @@ from handuq.evaluation.uncertainty import (
     joint_errors_mm,
     keep_counts,
     pearson,
+    pearson_within_joint,
     random_curve,
     sparsification_curve,
     uncertainty_metrics,
@@ -86,3 +88,27 @@ def test_random_curve_is_seeded():
     np.testing.assert_array_equal(random_curve(error, 3), random_curve(error, 3))
     assert not np.array_equal(random_curve(error, 3), random_curve(error, 4))
     assert random_curve(error, 3)[-1] == pytest.approx(error.mean())
+
+
+def test_pearson_within_joint_takes_out_the_per_joint_levels():
+    rng = np.random.default_rng(5)
+    level = np.linspace(1.0, 20.0, 21)  # per-joint error levels, as fingertips vs knuckles
+    error = level * rng.uniform(0.5, 1.5, (200, 21))
+    per_joint_constant = np.broadcast_to(level, error.shape)
+    assert pearson(error, per_joint_constant) > 0.5  # the pooled rho rewards the levels
+    assert np.isnan(pearson_within_joint(error, per_joint_constant))  # undefined at each joint
+    noisy = per_joint_constant + 1e-3 * rng.random(error.shape)  # levels and nothing else
+    assert abs(pearson_within_joint(error, noisy)) < 0.1
+    # by hand: one scipy Pearson per joint 1-20, then their mean; constant joints left out
+    unc = error * rng.uniform(0.2, 1.8, error.shape)
+    unc[:, 7] = 3.0
+    expected = np.mean(
+        [stats.pearsonr(error[:, j], unc[:, j]).statistic for j in range(1, 21) if j != 7]
+    )
+    assert pearson_within_joint(error, unc) == pytest.approx(expected, rel=1e-12)
+    assert uncertainty_metrics(error, unc)["metrics"]["pearson_within_joint"] == pytest.approx(
+        expected, rel=1e-12
+    )
+    unc_wild = unc.copy()
+    unc_wild[:, 0] = rng.random(200) * 1e6  # the wrist must not matter
+    assert pearson_within_joint(error, unc_wild) == pearson_within_joint(error, unc)

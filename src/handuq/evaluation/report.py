@@ -20,6 +20,7 @@ _UNCERTAINTY_COLUMNS = (
     ("AUSE ↓", "ause", 1),
     ("Pearson's ρ ↑", "pearson", 3),
     ("Spearman's ρ ↑", "spearman", 3),
+    ("ρ within joints ↑", "pearson_within_joint", 3),
 )
 
 

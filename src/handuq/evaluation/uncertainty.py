@@ -1,5 +1,9 @@
 """The paper's uncertainty protocol: sparsification curves, AUSC, AUSE, Pearson and Spearman.
 
+Beyond the paper, :func:`pearson_within_joint` takes the per-joint levels out of Pearson's
+rho: pooled over joints, a model whose uncertainty depends only on the joint (fingertips
+more uncertain than knuckles, as their errors are larger) already scores a high rho.
+
 Convention:
     ``error_mm (N, 21)`` is the per-joint Euclidean error in millimetres after the chosen
     alignment (:func:`joint_errors_mm`); ``uncertainty (N, 21)`` is one non-negative number per
@@ -25,6 +29,7 @@ __all__ = [
     "joint_errors_mm",
     "keep_counts",
     "pearson",
+    "pearson_within_joint",
     "pool",
     "random_curve",
     "sparsification_curve",
@@ -97,6 +102,20 @@ def pearson(error: np.ndarray, uncertainty: np.ndarray) -> float:
     return float(stats.pearsonr(x, y).statistic)
 
 
+def pearson_within_joint(error: np.ndarray, uncertainty: np.ndarray) -> float:
+    """Mean over joints 1-20 of Pearson's rho across the samples of ``error (N, 21)`` and
+    ``uncertainty (N, 21)`` at that joint (ours). Joints where either input is constant are left
+    out; NaN when every joint is (a per-joint constant uncertainty, for one)."""
+    e = np.asarray(error, dtype=np.float64)[:, list(CORRELATION_JOINTS)]
+    u = np.asarray(uncertainty, dtype=np.float64)[:, list(CORRELATION_JOINTS)]
+    defined = (np.ptp(e, axis=0) > 0) & (np.ptp(u, axis=0) > 0)
+    if not defined.any():
+        return float("nan")
+    e, u = e[:, defined] - e[:, defined].mean(0), u[:, defined] - u[:, defined].mean(0)
+    rho = (e * u).sum(0) / np.sqrt((e * e).sum(0) * (u * u).sum(0))
+    return float(rho.mean())
+
+
 def spearman(error: np.ndarray, uncertainty: np.ndarray) -> float:
     """Spearman's rho (Pearson's on average ranks) over the same pooled joints 1-20."""
     x, y = pool(error, CORRELATION_JOINTS), pool(uncertainty, CORRELATION_JOINTS)
@@ -108,8 +127,9 @@ def spearman(error: np.ndarray, uncertainty: np.ndarray) -> float:
 def uncertainty_metrics(
     error_mm: np.ndarray, uncertainty: np.ndarray, seed: int = 0
 ) -> dict[str, object]:
-    """``ausc``, ``ause``, ``pearson``, ``spearman`` and the curves (``sparsification``,
-    ``oracle``, ``random`` over ``percent``) for ``error_mm (N, 21)``, ``uncertainty (N, 21)``.
+    """``ausc``, ``ause``, ``pearson``, ``spearman``, ``pearson_within_joint`` and the curves
+    (``sparsification``, ``oracle``, ``random`` over ``percent``) for ``error_mm (N, 21)``,
+    ``uncertainty (N, 21)``.
 
     All 21 joints are pooled for the curves; AUSE is Simpson's rule on ``curve - oracle``.
     """
@@ -121,6 +141,7 @@ def uncertainty_metrics(
         "ause": area_under(curve - oracle),
         "pearson": pearson(error_mm, uncertainty),
         "spearman": spearman(error_mm, uncertainty),
+        "pearson_within_joint": pearson_within_joint(error_mm, uncertainty),
     }
     curves = {
         "percent": SPARSIFICATION_PERCENT,
