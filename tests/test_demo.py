@@ -5,11 +5,12 @@ import math
 
 import numpy as np
 import pytest
+from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from handuq.cli import main
 from handuq.demo.presets import VARIANTS, get_demo_preset
-from handuq.demo.report import claims
+from handuq.demo.report import claims, per_joint_constant_pearson
 from handuq.demo.run import check_gates, procrustes_mean_pose
 from handuq.evaluation.pose import pose_metrics
 
@@ -38,6 +39,20 @@ def test_demo_writes_every_artefact(demo_out):
     assert summary["preset"] == "tiny" and summary["gates"]
     assert math.isfinite(summary["procrustes_baseline_pa_mpjpe_mm"])
     assert "Procrustes mean of the training poses" in report
+
+
+def test_per_joint_constant_pearson_by_hand(demo_out):
+    with np.load(demo_out / "eval" / "diagonal" / "predictions.npz") as data:
+        pred, gt, cov = data["joints_m"], data["gt_joints_m"], data["joint_cov_m2"]
+    error = np.linalg.norm((pred - pred[:, :1]) - (gt - gt[:, :1]), axis=-1) * 1000.0
+    level = np.trace(cov, axis1=-2, axis2=-1).mean(axis=0)  # (21,) per-joint mean
+    pooled_e = error[:, 1:].T.ravel()
+    pooled_u = np.repeat(level[1:], len(error))
+    expected = stats.pearsonr(pooled_e, pooled_u).statistic
+    assert per_joint_constant_pearson(demo_out, "diagonal") == pytest.approx(expected, rel=1e-9)
+    assert per_joint_constant_pearson(demo_out, "deterministic") is None  # no covariance
+    report = (demo_out / "report.md").read_text()
+    assert f"scores a pooled rho of {expected:.3f}" in report and "rho within joints" in report
 
 
 def test_rerun_skips_finished_stages(demo_out):

@@ -8,7 +8,9 @@ lambda_MSE = 5e-4, with HaMeR's batch-summed deterministic losses).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from handuq.data.synth import SceneConfig
 
 __all__ = ["DEMO_PRESETS", "VARIANTS", "DemoPreset", "Variant", "get_demo_preset"]
 
@@ -48,6 +50,7 @@ class DemoPreset:
 
     Attributes:
         n_train, n_eval: synthetic training and held-out samples; image_px: their size.
+        scene: what the synthetic data draws (views, pose prior, clean share).
         model_preset: a :data:`handuq.models.PRESETS` name.
         batch_size: the training batch; pretrain_steps / finetune_steps: optimiser steps.
         pretrain_lr / finetune_lr: AdamW learning rates.
@@ -77,7 +80,13 @@ class DemoPreset:
     workers: int = 2
     data_workers: int = 1
     qualitative: int = 4
+    scene: SceneConfig = field(default_factory=SceneConfig)
 
+
+# Hands seen from the front, fingers up: a model trained from scratch for a few CPU minutes
+# learns no articulation when it must also untangle FreiHAND-like views (measured by
+# benchmarks/probe_learnability.py, results in benchmarks/RESULTS_learnability.md).
+QUICK_SCENE = SceneConfig(in_plane_deg=0.0, tilt_std_deg=0.0, back_view_rate=0.0)
 
 DEMO_PRESETS: dict[str, DemoPreset] = {
     "tiny": DemoPreset(
@@ -89,6 +98,7 @@ DEMO_PRESETS: dict[str, DemoPreset] = {
         name="quick", n_train=3000, n_eval=600, image_px=128, model_preset="tiny", batch_size=32,
         pretrain_steps=1400, finetune_steps=140, pretrain_lr=5e-4, finetune_lr=3e-4,
         bootstrap=500, enforce_gates=False, expected="at most 15 minutes on 2 CPU cores",
+        scene=QUICK_SCENE,
     ),
     "full": DemoPreset(
         name="full", n_train=32560, n_eval=3960, image_px=224, model_preset="small",

@@ -72,13 +72,16 @@ def _uncertainty_rows(metrics: dict[str, dict], names: Sequence[str]) -> list[li
             _ci(metrics[n], "ause", 2),
             _ci(metrics[n], "pearson", 3),
             _ci(metrics[n], "spearman", 3),
+            _ci(metrics[n], "pearson_within_joint", 3),
         ]
         for n in names
         if n in metrics
     ]
 
 
-_UNCERTAINTY_HEADER = ("Method", "AUSC (lower)", "AUSE (lower)", "Pearson rho", "Spearman rho")
+_UNCERTAINTY_HEADER = (
+    "Method", "AUSC (lower)", "AUSE (lower)", "Pearson rho", "Spearman rho", "rho within joints",
+)  # fmt: skip
 _POSE_KEYS = (
     ("pa_mpjpe_mm", "PA-MPJPE (mm)", 2),
     ("pa_mpvpe_mm", "PA-MPVPE (mm)", 2),
@@ -200,6 +203,23 @@ def _slices(out: Path, names: Sequence[str]) -> list[list[str]]:
     return rows
 
 
+def per_joint_constant_pearson(out: Path, name: str) -> float | None:
+    """The paper's pooled rho of ``name``'s uncertainty replaced by its per-joint means over
+    the held-out hands (what an uncertainty that depends only on the joint scores)."""
+    from handuq.demo.run import load_predictions
+    from handuq.evaluation.uncertainty import joint_errors_mm, pearson
+
+    try:
+        arrays = load_predictions(out, name)
+    except FileNotFoundError:
+        return None
+    if "joint_cov_m2" not in arrays:
+        return None
+    error = joint_errors_mm(arrays["joints_m"], arrays["gt_joints_m"], "root")
+    trace = np.trace(arrays["joint_cov_m2"], axis1=-2, axis2=-1)
+    return pearson(error, np.broadcast_to(trace.mean(axis=0), trace.shape))
+
+
 def write_report(
     result: DemoResult,
     seed: int,
@@ -220,7 +240,7 @@ def write_report(
         f" {torch.get_num_threads()} torch threads), in {result.seconds.get('total', 0.0):.0f} s."
         " Every number below comes from this run. Data: the synthetic FreiHAND-layout set"
         f" ({preset.n_train} training, {preset.n_eval} held-out hands, {preset.image_px} px)"
-        " rendered from the procedural hand; model: the"
+        f" rendered from the procedural hand, scene: {preset.scene.describe()}; model: the"
         f" `{preset.model_preset}` preset, pre-trained deterministically for"
         f" {preset.pretrain_steps}"
         f" steps, then each variant fine-tuned for {preset.finetune_steps} steps from it"
@@ -248,7 +268,13 @@ def write_report(
         "",
         "Paper (FreiHAND, for orientation only): "
         + "; ".join(f"{_label(k)} {a} / {b} / {c}" for k, (a, b, c) in PAPER_TABLE_2.items())
-        + ". AUSC and AUSE are in mm x percent (Simpson's rule over x = 2..100 %).",
+        + ". AUSC and AUSE are in mm x percent (Simpson's rule over x = 2..100 %)."
+        " Rho within joints (beyond the paper) is the mean over joints 1-20 of each joint's"
+        " Pearson rho across hands: the paper's rho pools the joints, so an uncertainty that"
+        " depends only on the joint (fingertips above knuckles, as their errors are) already"
+        " scores well on it; this one does not reward that. Diagonal's uncertainty replaced"
+        " by its per-joint means over the held-out hands scores a pooled rho of"
+        f" {_fmt(per_joint_constant_pearson(out, 'diagonal'), 3)}.",
         "",
         "## Table 3: 3D hand pose estimation",
         "",
@@ -284,7 +310,7 @@ def write_report(
         "## Table 7: number of samples N",
         "",
         markdown_table(
-            ("N", "AUSC", "AUSE", "Pearson rho", "Spearman rho"),
+            ("N", *_UNCERTAINTY_HEADER[1:]),
             [
                 [str(_BY_NAME[n].num_samples), *_uncertainty_rows(metrics, (n,))[0][1:]]
                 for n in ("ours_n1", "ours_n5", "ours_n10", "ours")

@@ -109,15 +109,9 @@ def ensure_data(
         raise HandUQError(f"{root}: exists but is not a complete demo dataset; remove it")
     total = preset.n_train + preset.n_eval
     with tqdm(total=total, desc="synthetic data", unit="img", disable=not progress) as bar:
-        done = [0]
-
-        def report(count: int) -> None:
-            bar.update(count - done[0])
-            done[0] = count
-
         generate_dataset(
             root, preset.n_train, preset.n_eval, seed=seed, size_px=preset.image_px,
-            workers=preset.workers, mano=mano, progress=report,
+            workers=preset.workers, mano=mano, progress=bar.update, scene=preset.scene,
         )  # fmt: skip
     return root
 
