@@ -27,7 +27,9 @@ from handuq.models import (
 )
 from handuq.models.checkpoint import expected_state_shapes, map_state_dict
 
-REFERENCE = Path(__file__).parents[3] / "shared" / "reference" / "hamer_state_dict_shapes.json"
+# A copy of the project's shared reference list (HaMeR's and the paper's release checkpoints:
+# every parameter's name and shape), kept beside the test so that it runs on any clone.
+REFERENCE = Path(__file__).with_name("hamer_state_dict_shapes.json")
 RELEASE_HEADS = {"diagonal": "diag", "full": "full", "ours": "ours", "ours_wo_linear": "ours"}
 MANO_BUFFERS = {"mano.shapedirs": (778, 3, 10), "mano.faces_tensor": (1538, 3)}
 
@@ -37,8 +39,6 @@ class FakeCfgNode(dict):
 
 
 def _reference():
-    if not REFERENCE.is_file():
-        pytest.skip(f"reference list of HaMeR's names and shapes not found at {REFERENCE}")
     return json.loads(REFERENCE.read_text())
 
 
