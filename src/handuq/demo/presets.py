@@ -56,8 +56,8 @@ class DemoPreset:
         pretrain_lr / finetune_lr: AdamW learning rates.
         bootstrap: bootstrap replicates for the confidence intervals.
         enforce_gates: fail the run when a quality gate fails; otherwise the gates are
-            printed and reported (``tiny`` is too short to learn; ``quick`` does not meet them
-            on a CPU budget, see the report).
+            printed and reported (``tiny`` is too short to learn; ``quick`` does not meet the
+            pose gate on a CPU budget: see the README and benchmarks/RESULTS_learnability.md).
         expected: the documented wall time on a 2-core CPU (or the GPU for ``full``).
         workers: processes rendering the synthetic data; data_workers: loader processes
             feeding the training (one overlaps JPEG decoding and cropping with the model).
