@@ -179,21 +179,31 @@ def _head_parameter_rows() -> list[list[str]]:
     ]
 
 
-def _slices(out: Path, names: Sequence[str]) -> list[list[str]]:
-    """Mean error and uncertainty of visible vs occluded joints (synthetic side labels)."""
+def _errors_and_traces(out: Path, name: str) -> tuple[np.ndarray, np.ndarray, dict] | None:
+    """``name``'s root-aligned joint errors ``(N, 21)`` mm, covariance traces ``(N, 21)`` m^2
+    and its saved arrays; ``None`` without predictions or covariances."""
     from handuq.demo.run import load_predictions
     from handuq.evaluation.uncertainty import joint_errors_mm
 
+    try:
+        arrays = load_predictions(out, name)
+    except FileNotFoundError:
+        return None
+    if "joint_cov_m2" not in arrays:
+        return None
+    error = joint_errors_mm(arrays["joints_m"], arrays["gt_joints_m"], "root")
+    return error, np.trace(arrays["joint_cov_m2"], axis1=-2, axis2=-1), arrays
+
+
+def _slices(out: Path, names: Sequence[str]) -> list[list[str]]:
+    """Mean error and uncertainty of visible vs occluded joints (synthetic side labels)."""
     rows = []
     for name in names:
-        try:
-            arrays = load_predictions(out, name)
-        except FileNotFoundError:
+        loaded = _errors_and_traces(out, name)
+        if loaded is None or "extra_visibility" not in loaded[2]:
             continue
-        if "extra_visibility" not in arrays or "joint_cov_m2" not in arrays:
-            continue
-        error = joint_errors_mm(arrays["joints_m"], arrays["gt_joints_m"], "root")[:, 1:]
-        sigma = 1e3 * np.sqrt(np.trace(arrays["joint_cov_m2"], axis1=-2, axis2=-1))[:, 1:]
+        error_mm, trace, arrays = loaded
+        error, sigma = error_mm[:, 1:], 1e3 * np.sqrt(trace)[:, 1:]
         visible = arrays["extra_visibility"][:, 1:] > 0.5
         cells = [_label(name)]
         for mask in (visible, ~visible):
@@ -206,17 +216,12 @@ def _slices(out: Path, names: Sequence[str]) -> list[list[str]]:
 def per_joint_constant_pearson(out: Path, name: str) -> float | None:
     """The paper's pooled rho of ``name``'s uncertainty replaced by its per-joint means over
     the held-out hands (what an uncertainty that depends only on the joint scores)."""
-    from handuq.demo.run import load_predictions
-    from handuq.evaluation.uncertainty import joint_errors_mm, pearson
+    from handuq.evaluation.uncertainty import pearson
 
-    try:
-        arrays = load_predictions(out, name)
-    except FileNotFoundError:
+    loaded = _errors_and_traces(out, name)
+    if loaded is None:
         return None
-    if "joint_cov_m2" not in arrays:
-        return None
-    error = joint_errors_mm(arrays["joints_m"], arrays["gt_joints_m"], "root")
-    trace = np.trace(arrays["joint_cov_m2"], axis1=-2, axis2=-1)
+    error, trace, _ = loaded
     return pearson(error, np.broadcast_to(trace.mean(axis=0), trace.shape))
 
 
