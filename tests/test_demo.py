@@ -11,8 +11,10 @@ from scipy.spatial.transform import Rotation
 from handuq.cli import main
 from handuq.demo.presets import VARIANTS, get_demo_preset
 from handuq.demo.report import claims, per_joint_constant_pearson
-from handuq.demo.run import check_gates, procrustes_mean_pose
+from handuq.demo.run import check_gates
+from handuq.evaluation.baselines import procrustes_mean_pose
 from handuq.evaluation.pose import pose_metrics
+from handuq.models import load_model
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +39,23 @@ def test_demo_writes_every_artefact(demo_out):
         assert (demo_out / "figures" / figure).stat().st_size > 1000
     summary = json.loads((demo_out / "summary.json").read_text())
     assert summary["preset"] == "tiny" and summary["gates"]
-    assert math.isfinite(summary["procrustes_baseline_pa_mpjpe_mm"])
+    assert summary["backbone"] == "handuq-tiny-synth" and summary["freeze_backbone"]
+    assert all(math.isfinite(v) for v in summary["constants_mm"].values())
     assert "Procrustes mean of the training poses" in report
+    assert "fine-tuned from the backbone `handuq-tiny-synth` with the backbone frozen" in report
+    assert "FreiHAND-like views" in report  # the shipped backbone's ratio there
+    assert (demo_out / "features" / "training.pt").is_file()
+
+
+def test_every_variant_starts_from_the_shipped_backbone_and_keeps_it(demo_out):
+    """The backbone is frozen: every fine-tuned checkpoint holds the shipped backbone's
+    weights unchanged (a fine-tune that trained it, or started from scratch, fails)."""
+    shipped = load_model("handuq-tiny-synth").backbone.state_dict()
+    for variant in VARIANTS:
+        tuned = load_model(demo_out / "checkpoints" / f"{variant.name}.ckpt")
+        for key, value in tuned.backbone.state_dict().items():
+            assert np.array_equal(value.numpy(), shipped[key].numpy()), (variant.name, key)
+        assert tuned.head_kind == variant.head
 
 
 def test_per_joint_constant_pearson_by_hand(demo_out):
@@ -65,17 +82,21 @@ def test_rerun_skips_finished_stages(demo_out):
 
 
 def test_gates_follow_the_numbers():
+    constants = {"procrustes_mean_pa_mpjpe_mm": 10.0, "mean_pose_mpjpe_mm": 20.0}
     metrics = {
-        "deterministic": {"pa_mpjpe_mm": 4.0},
-        "diagonal": {"pa_mpjpe_mm": 4.0, "pearson": 0.25},
+        "deterministic": {"pa_mpjpe_mm": 5.9, "mpjpe_mm": 12.1},
+        "diagonal": {"pa_mpjpe_mm": 4.0, "pearson": 0.9, "pearson_within_joint": 0.25},
     }
-    gates = {g.name: g for g in check_gates(metrics, baseline_mm=10.0)}
-    assert gates["deterministic PA-MPJPE (mm)"].passed  # 4 <= 10 / 2
-    assert not gates["diagonal Pearson's rho"].passed  # 0.25 < 0.3
-    gates = {g.name: g for g in check_gates(metrics, baseline_mm=7.0)}
-    assert not gates["deterministic PA-MPJPE (mm)"].passed  # 4 > 3.5
+    gates = {g.name: g for g in check_gates(metrics, constants)}
+    assert gates["deterministic pa_mpjpe_mm"].passed  # 5.9 <= 0.6 x 10
+    assert not gates["deterministic mpjpe_mm"].passed  # 12.1 > 0.6 x 20
+    assert not gates["diagonal rho within joints"].passed  # 0.25 < 0.3, pooled rho not used
+    metrics["deterministic"]["mpjpe_mm"] = 11.9
+    metrics["diagonal"]["pearson_within_joint"] = 0.31
+    assert all(g.passed for g in check_gates(metrics, constants))
     metrics["diagonal"]["pa_mpjpe_mm"] = float("nan")
-    assert not {g.name: g for g in check_gates(metrics, 10.0)}["diagonal: finite metrics"].passed
+    gates = {g.name: g for g in check_gates(metrics, constants)}
+    assert not gates["diagonal: finite metrics"].passed
 
 
 def test_claims_compare_our_numbers():
@@ -97,7 +118,7 @@ def test_other_settings_do_not_reuse_the_run(demo_out, capsys):
     assert len(err) == 1 and "seed" in err[0]
 
 
-def test_procrustes_mean_recovers_a_pose_seen_in_every_orientation():
+def test_the_procrustes_mean_recovers_a_pose_seen_in_every_orientation():
     rng = np.random.default_rng(0)
     base = rng.normal(0.0, 0.05, (21, 3))
     rotations = Rotation.random(400, random_state=1).as_matrix()

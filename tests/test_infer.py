@@ -1,19 +1,22 @@
 """``handuq infer`` -> ``handuq evaluate``: a checkpoint's predictions on a split, evaluated."""
 
+import hashlib
 import json
+import os
+import signal
 
 import numpy as np
 import pytest
 import torch
 
-from handuq.cli import main
+from handuq.cli import Terminated, main
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.ho3d import openpose_to_ho3d_covariance
 from handuq.data.synth import generate_dataset
 from handuq.evaluation.evaluate import evaluate
 from handuq.evaluation.io import _ho3d_covariance
-from handuq.inference import predict_dataset
+from handuq.inference import DatasetPredictions, predict_dataset
 from handuq.models import build_model, save_model_checkpoint
 
 
@@ -108,3 +111,81 @@ def test_left_hands_come_back_in_their_own_frame(setup):
         np.testing.assert_allclose(ours.joints_m[i], hand.joints_m, atol=1e-6)
         np.testing.assert_allclose(ours.joint_cov_m2[i], hand.joint_cov_m2, rtol=1e-4, atol=1e-7)
         np.testing.assert_allclose(ours.gt_joints_m[i], raw.joints_m, atol=1e-6)
+
+
+def _infer(ckpt, data, out, *extra):
+    return main(["infer", "--checkpoint", str(ckpt), "--dataset", "synthetic", "--root",
+                 str(data), "--out", str(out), *extra])  # fmt: skip
+
+
+def test_uncertainty_records_the_digest_of_its_prediction_file(setup, tmp_path):
+    """Catches: ``infer`` not writing ``pred_sha256``, or hashing other bytes than the
+    ``pred.json`` it writes."""
+    _, data, ckpt, _ = setup
+    assert _infer(ckpt, data, tmp_path / "out") == 0
+    with np.load(tmp_path / "out" / "uncertainty.npz") as arrays:
+        recorded = str(arrays["pred_sha256"])
+    assert recorded == hashlib.sha256((tmp_path / "out" / "pred.json").read_bytes()).hexdigest()
+
+
+def test_a_run_stopped_between_its_two_writes_is_refused_by_evaluate(
+    setup, tmp_path, capsys, monkeypatch
+):
+    """A second ``infer`` into the same folder is stopped (SIGTERM) after its first output file
+    and before its second. Catches: the pair not being verifiable (no digest written, or
+    ``evaluate`` not checking it): the old and the new file were then evaluated together."""
+    _, data, ckpt, _ = setup
+    out = tmp_path / "out"
+    assert _infer(ckpt, data, out) == 0
+    torch.manual_seed(1)
+    other = tmp_path / "other.ckpt"
+    save_model_checkpoint(build_model("tiny", head="ours", num_samples=4), other)
+    replace, renamed = os.replace, []
+
+    def stopped_at_the_second_file(src, dst):
+        renamed.append(dst)
+        if len(renamed) == 2:
+            raise Terminated
+        replace(src, dst)
+
+    monkeypatch.setattr("handuq.fileio.os.replace", stopped_at_the_second_file)
+    assert _infer(other, data, out) == 128 + signal.SIGTERM
+    monkeypatch.undo()
+    capsys.readouterr()
+    pair = ["--pred", str(out / "pred.json"), "--uncertainty", str(out / "uncertainty.npz")]
+    assert main(["evaluate", "--gt", str(data), *pair, "--out", str(tmp_path / "eval")]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and err[0].startswith("handuq evaluate: error: ")
+    assert str(out / "uncertainty.npz") in err[0] and str(out / "pred.json") in err[0]
+    assert "pred_sha256 does not match" in err[0]
+    assert not (tmp_path / "eval" / "metrics.json").exists()
+
+
+def test_a_deterministic_run_removes_the_previous_uncertainty(setup, tmp_path):
+    """Catches: an earlier run's ``uncertainty.npz`` left beside a new deterministic
+    ``pred.json`` it does not belong to."""
+    _, data, ckpt, _ = setup
+    out = tmp_path / "out"
+    assert _infer(ckpt, data, out) == 0
+    deterministic = tmp_path / "det.ckpt"
+    save_model_checkpoint(build_model("tiny", head="deterministic"), deterministic)
+    assert _infer(deterministic, data, out) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["pred.json"]
+
+
+def test_first_non_finite_names_the_first_bad_sample():
+    """Catches: reporting a position instead of the dataset's sample index, or missing a
+    NaN that is only in the full covariance."""
+    n = 4
+    predictions = DatasetPredictions(
+        joints_m=np.zeros((n, 21, 3)), vertices_m=np.zeros((n, 778, 3)),
+        joint_cov_m2=np.tile(np.eye(3), (n, 21, 1, 1)), cov_m2=np.tile(np.eye(63), (n, 1, 1)),
+        gt_joints_m=np.zeros((n, 21, 3)), gt_vertices_m=np.zeros((n, 778, 3)),
+        index=np.arange(10, 10 + n), extras={},
+    )  # fmt: skip
+    assert predictions.first_non_finite() is None
+    predictions.vertices_m[3, 5, 0] = np.inf
+    predictions.cov_m2[2, 7, 9] = np.nan
+    assert predictions.first_non_finite() == (12, "cov_m2")
+    predictions.joints_m[2, 0, 0] = np.nan
+    assert predictions.first_non_finite() == (12, "joints_m")

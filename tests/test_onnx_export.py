@@ -3,16 +3,18 @@
 import contextlib
 import copy
 import io
+import types
 
 import numpy as np
 import pytest
 import torch
 
 from handuq.cli import main
-from handuq.errors import InputError
+from handuq.errors import HandUQError, InputError
 from handuq.models import build_model, load_model, save_model_checkpoint
 from handuq.onnx_export import (
     OUTPUT_NAMES,
+    SUPPORTED_OPSETS,
     OnnxExport,
     OnnxMismatchError,
     export_model,
@@ -33,9 +35,13 @@ def _tiny(head, seed=0):
     return model
 
 
+# not the default (18): the requested opset must reach the file
+EXPORT_OPSET = 19
+
+
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """The ``ours`` tiny checkpoint exported through the command line."""
+    """The ``ours`` tiny checkpoint exported through the command line at ``EXPORT_OPSET``."""
     torch.set_num_threads(1)
     folder = tmp_path_factory.mktemp("onnx")
     checkpoint = folder / "tiny.ckpt"
@@ -43,8 +49,35 @@ def exported(tmp_path_factory):
     out = folder / "tiny.onnx"
     printed = io.StringIO()
     with contextlib.redirect_stdout(printed):
-        assert main(["export-onnx", str(checkpoint), str(out)]) == 0
+        assert main(["export-onnx", str(checkpoint), str(out), "--opset", str(EXPORT_OPSET)]) == 0
     return checkpoint, out, printed.getvalue()
+
+
+def test_the_file_has_the_requested_opset(exported):
+    """Catches: the exporter's opset (18) written whatever ``--opset`` asked for."""
+    import onnx
+
+    _, out, printed = exported
+    opsets = {entry.domain: entry.version for entry in onnx.load(str(out)).opset_import}
+    assert opsets[""] == EXPORT_OPSET
+    assert f"(opset {EXPORT_OPSET})" in printed.splitlines()[0]
+
+
+def test_an_exporter_writing_another_opset_is_refused(tmp_path, monkeypatch):
+    """An exporter that keeps its own opset (as torch does below 18). Catches: removing the
+    check of the graph's opset, which then wrote opset 18 for a requested 19."""
+    kept = types.SimpleNamespace(model=types.SimpleNamespace(opset_imports={"": 18}))
+    monkeypatch.setattr(torch.onnx, "export", lambda *args, **kwargs: kept)
+    with pytest.raises(HandUQError, match="wrote opset 18, not 19"):
+        export_model(_tiny("ours"), tmp_path / "x.onnx", opset=19)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_library_refuses_an_unsupported_opset(tmp_path):
+    """Catches: opset 17 exported as 18 (torch only warns) through the Python API."""
+    with pytest.raises(ValueError, match=f"opsets {SUPPORTED_OPSETS[0]} to"):
+        export_model(_tiny("ours"), tmp_path / "x.onnx", opset=SUPPORTED_OPSETS[0] - 1)
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_cli_wrote_a_graph_with_every_output(exported):

@@ -419,6 +419,8 @@ def test_predictor_is_exported_at_the_top_level():
     "device", ["foo", "cuda:x"] + ([] if torch.cuda.is_available() else ["cuda"])
 )
 def test_cli_unavailable_device_is_one_line(tmp_path, synth, checkpoint, capsys, device):
+    """Catches: removing ``check_device`` (``--device cuda`` without CUDA was then reported by
+    the checkpoint reader as "not a readable torch checkpoint", naming no flag)."""
     code = main(["predict", str(synth[0].image_path), "--checkpoint", str(checkpoint),
                  "--out", str(tmp_path / "o"), "--device", device])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()

@@ -55,6 +55,27 @@ class DatasetPredictions:
             return None
         return np.trace(self.joint_cov_m2, axis1=-2, axis2=-1)
 
+    def first_non_finite(self) -> tuple[int, str] | None:
+        """``(sample index, array name)`` of the first sample whose prediction (joints,
+        vertices or covariance) holds a NaN or an infinity, else ``None``."""
+        predicted = {
+            "joints_m": self.joints_m,
+            "vertices_m": self.vertices_m,
+            "joint_cov_m2": self.joint_cov_m2,
+            "cov_m2": self.cov_m2,
+        }
+        bad = {
+            name: ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+            for name, values in predicted.items()
+            if values is not None
+        }
+        first = min(
+            ((int(np.argmax(rows)), name) for name, rows in bad.items() if rows.any()),
+            key=lambda item: item[0],  # the first sample; at a tie, the order above
+            default=None,
+        )
+        return None if first is None else (int(self.index[first[0]]), first[1])
+
 
 _EXTRA_KEYS = ("visibility", "severity")
 

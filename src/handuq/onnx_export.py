@@ -24,8 +24,11 @@ output              shape             meaning
 ==================  ================  =========================================================
 
 Cropping, left-hand mirroring and the full-image camera stay outside the graph
-(:mod:`handuq.predict`). The exporter is ``torch.onnx.export(dynamo=True)`` (opset 18): the
-TorchScript-based one cannot translate ``diag_embed`` or ``mT``. ONNX has no triangular solve,
+(:mod:`handuq.predict`). The exporter is ``torch.onnx.export(dynamo=True)``: the
+TorchScript-based one cannot translate ``diag_embed`` or ``mT``. Its operator library is written
+for opset 18 and converted up to torch's newest opset; an opset outside
+:data:`SUPPORTED_OPSETS` (below 18 torch silently keeps 18) is refused, and the written graph's
+opset is checked to be the one requested. ONNX has no triangular solve,
 so the Full head's covariance ``(L L^T)^-1`` is computed in the graph by recursive block
 inversion of ``L`` (:func:`tril_inverse_blocked`).
 
@@ -40,7 +43,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import shutil
 import tempfile
 import warnings
 from collections.abc import Iterator
@@ -50,9 +52,11 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import Tensor, nn
+from torch.onnx._constants import ONNX_MAX_OPSET
+from torch.onnx._internal.exporter._constants import TORCHLIB_OPSET
 
 from handuq.distributions import FullGaussian, JointGaussian
-from handuq.errors import HandUQError, InputError
+from handuq.errors import HandUQError
 from handuq.topology import JOINT_DIM
 
 __all__ = [
@@ -61,14 +65,18 @@ __all__ = [
     "OnnxExport",
     "OnnxMismatchError",
     "OnnxReport",
+    "SUPPORTED_OPSETS",
     "export_onnx",
     "export_model",
     "run_onnx",
+    "supported_opsets_text",
     "verify_onnx",
     "tril_inverse_blocked",
 ]
 
 DEFAULT_OPSET = 18
+# opsets the installed exporter writes as asked: its operator library's, up to torch's newest
+SUPPORTED_OPSETS = range(TORCHLIB_OPSET, ONNX_MAX_OPSET + 1)
 OUTPUT_NAMES = (
     "joints_m",
     "vertices_m",
@@ -272,9 +280,11 @@ def export_model(
 ) -> OnnxReport:
     """Export ``model`` (a :class:`~handuq.models.HandPoseModel` with an uncertainty head),
     verify it (see the module docstring) and write ``out_path`` (plus ``out_path.data`` for
-    graphs over 2 GB) only if it matches."""
+    graphs over 2 GB) only if it matches. ``opset`` must lie in :data:`SUPPORTED_OPSETS`."""
     if getattr(model, "uncertainty_head", None) is None:
         raise ValueError("the model has no uncertainty head (deterministic): nothing to export")
+    if opset not in SUPPORTED_OPSETS:
+        raise ValueError(f"opset {opset}: {supported_opsets_text()}")
     module = OnnxExport(model.eval().float().cpu(), full_covariance=full_covariance)
     crop = int(model.config.crop_size)
     generator = torch.Generator().manual_seed(seed)
@@ -296,12 +306,20 @@ def export_model(
                 opset_version=opset,
                 verbose=False,
             )
+        written = program.model.opset_imports.get("")
+        if written != opset:
+            raise HandUQError(f"{out_path.name}: the exporter wrote opset {written}, not {opset}")
         program.save(str(tmp_path))
         diffs, scales = verify_onnx(module, tmp_path, check, atol, rtol)
-        for produced in sorted(Path(tmp).iterdir()):
-            target = out_path.parent / produced.name
-            shutil.move(str(produced), str(target))
+        for produced in sorted(Path(tmp).iterdir()):  # the graph, and its .data if any
+            os.replace(produced, out_path.parent / produced.name)
     return OnnxReport(out_path, module.output_names, diffs, scales, atol, rtol, opset)
+
+
+def supported_opsets_text() -> str:
+    """``"the installed torch exporter writes opsets 18 to 23"`` (:data:`SUPPORTED_OPSETS`)."""
+    first, last = SUPPORTED_OPSETS[0], SUPPORTED_OPSETS[-1]
+    return f"the installed torch exporter writes opsets {first} to {last}"
 
 
 def export_onnx(
@@ -316,7 +334,4 @@ def export_onnx(
     from handuq.predict import Predictor
 
     predictor = Predictor.from_checkpoint(checkpoint)  # refuses other files and deterministic
-    try:
-        return export_model(predictor.model, out_path, full_covariance, opset, atol, rtol)
-    except ValueError as error:
-        raise InputError(checkpoint, str(error)) from None
+    return export_model(predictor.model, out_path, full_covariance, opset, atol, rtol)

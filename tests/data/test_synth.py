@@ -232,5 +232,5 @@ def test_cli_scene_options(tmp_path, capsys):
     )
     assert main([*args[:2], str(tmp_path / "f"), *args[3:], "--clean-fraction", "1.5"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "clean_fraction must be in [0, 1], got 1.5" in err[0]
+    assert len(err) == 1 and "--clean-fraction must be in [0, 1], got 1.5" in err[0]
     assert not (tmp_path / "f").exists()

@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 
 from handuq.errors import InputError
-from handuq.evaluation.io import load_ground_truth, load_predictions, load_uncertainty
+from handuq.evaluation.io import (
+    file_sha256,
+    load_ground_truth,
+    load_predictions,
+    load_uncertainty,
+)
 from handuq.topology import MANO_TO_OPENPOSE
 
 from .conftest import make_hands, random_full_cov, random_joint_cov
@@ -153,6 +158,27 @@ def test_bad_uncertainty(tmp_path):
     _expect("'cov'", None, lambda: load_uncertainty(tmp_path / "k.npz"))
     (tmp_path / "z.npz").write_bytes(b"not a zip")
     _expect("not a readable .npz", None, lambda: load_uncertainty(tmp_path / "z.npz"))
+
+
+def test_recorded_prediction_digest_must_match_the_prediction_file(tmp_path):
+    """``pred_sha256`` pairs an ``.npz`` with the bytes of its ``pred.json``. Catches: the
+    digest being ignored (a mismatched pair evaluated), an archive without it refused (other
+    tools' files must still load), a non-string digest accepted."""
+    _, _, pred_j, pred_v = make_hands(3)
+    ours = write_pred(tmp_path / "pred.json", pred_j, pred_v)
+    other = write_pred(tmp_path / "other.json", pred_j + 1e-3, pred_v)
+    blocks = random_joint_cov(3, seed=2)
+    np.savez(tmp_path / "paired.npz", joint_cov=blocks, pred_sha256=file_sha256(ours))
+    u = load_uncertainty(tmp_path / "paired.npz", num_samples=3, pred_path=ours)
+    np.testing.assert_allclose(u.joint_cov, blocks)
+    err = _expect("pred_sha256 does not match", None,
+                  lambda: load_uncertainty(tmp_path / "paired.npz", pred_path=other))  # fmt: skip
+    assert str(tmp_path / "paired.npz") in str(err) and str(other) in str(err)
+    np.savez(tmp_path / "plain.npz", joint_cov=blocks)  # written by another tool
+    assert load_uncertainty(tmp_path / "plain.npz", pred_path=other).has_distribution
+    np.savez(tmp_path / "odd.npz", joint_cov=blocks, pred_sha256=np.arange(3))
+    _expect("expected a hex string", None,
+            lambda: load_uncertainty(tmp_path / "odd.npz", pred_path=ours))  # fmt: skip
 
 
 @pytest.mark.parametrize("processes", [1, 2])

@@ -126,3 +126,61 @@ def test_config_dict_is_plain_and_resolves_back():
     assert values["optim"]["betas"] == [0.9, 0.999]
     assert config_from_dict(values) == config
     assert config_from_dict({}) == preset_config("tiny")  # the default preset
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("model.head=banana", "model.head: unknown head 'banana'; valid: deterministic, diagonal"),
+        ("model.preset=banana", "model.preset: unknown model preset 'banana'; valid: hamer,"),
+        ("optim.lr=nan", "optim.lr must be a finite number > 0, got nan"),
+        ("optim.lr=inf", "optim.lr must be a finite number > 0, got inf"),
+        ("optim.lr=0", "optim.lr must be a finite number > 0, got 0.0"),
+        ("optim.lr=-1e-4", "optim.lr must be a finite number > 0, got -0.0001"),
+        ("optim.weight_decay=-1", "optim.weight_decay must be a finite number >= 0, got -1.0"),
+        ("optim.weight_decay=nan", "optim.weight_decay must be a finite number >= 0, got nan"),
+        ("optim.grad_clip=-1", "optim.grad_clip must be a finite number >= 0, got -1.0"),
+        ("optim.grad_clip=inf", "optim.grad_clip must be a finite number >= 0, got inf"),
+        ("optim.betas=[0.9, 1.0]", "optim.betas.1 must be in [0, 1), got 1.0"),
+        ("loss.keypoints_3d=nan", "loss.keypoints_3d must be a finite number >= 0, got nan"),
+        ("loss.lambda_nll=inf", "loss.lambda_nll must be a finite number >= 0, got inf"),
+        ("loss.adversarial=-1", "loss.adversarial must be a finite number >= 0, got -1.0"),
+        ("loss.mse=exact", "loss.mse: unknown MSE estimator 'exact'; valid: mc, closed_form"),
+        ("loss.nll=mc", "loss.nll: unknown NLL 'mc'; valid: paper, exact"),
+        ("trainer.precision=bogus", "trainer.precision: unknown precision 'bogus'; valid: auto,"),
+        ("trainer.accelerator=tpu9", "trainer.accelerator: unknown accelerator 'tpu9'; valid:"),
+        ("trainer.strategy=ddpp", "trainer.strategy: unknown strategy 'ddpp'; valid: auto, ddp,"),
+        ("trainer.seed=-1", "trainer.seed must be in [0, 4294967295], got -1"),
+        ("data.num_workers=-1", "data.num_workers must be >= 0, got -1"),
+        ("data.train.0.weight=nan", "data.train.0.weight must be a finite number > 0, got nan"),
+        ("data.train.0.subset=0", "data.train.0.subset must be > 0 or null"),
+        ("data.max_val_samples=0", "data.max_val_samples must be > 0 or null"),
+    ],
+)
+def test_values_training_would_refuse_raise_input_error_naming_the_override(override, message):
+    """Each bad value is refused at load with one line: the override, the key, what is valid.
+
+    Catches any one check dropped from ``_validate`` (the value then loads, and training
+    fails later or, for ``optim.lr=inf``, writes non-finite checkpoints) and an error that
+    names the file instead of the override.
+    """
+    with pytest.raises(InputError) as info:
+        load_config(None, [override])
+    assert str(info.value).startswith(f"override {override!r}: {message}")
+
+
+def test_a_bad_value_names_the_file_unless_an_override_set_it(tmp_path):
+    """A file's bad value names the file; an override of that key (or of a key of the same
+    check, such as ``trainer.devices`` for the batch) is named instead, and an override that
+    fixes the value wins.
+
+    Catches errors naming the file for an override's value (or the reverse).
+    """
+    path = tmp_path / "run.yaml"
+    path.write_text("optim: {lr: .nan}\ndata: {batch_size: 6}\n")
+    with pytest.raises(InputError) as info:
+        load_config(path, ["optim.weight_decay=0"])
+    assert str(info.value) == f"{path}: optim.lr must be a finite number > 0, got nan"
+    with pytest.raises(InputError, match=r"^override 'trainer.devices=4': data.batch_size \(6\)"):
+        load_config(path, ["optim.lr=1e-3", "trainer.devices=4"])
+    assert load_config(path, ["optim.lr=1e-3"]).optim.lr == 1e-3

@@ -7,9 +7,8 @@ tiny model and a synthetic set, a few optimiser steps long.
 from __future__ import annotations
 
 import math
+import shlex
 import signal
-import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -17,11 +16,14 @@ import torch
 from training_helpers import (
     base_overrides,
     global_step,
+    logged_steps,
     model_weights,
     run_train,
-    subprocess_env,
+    start_and_signal,
     train_command,
 )
+
+from handuq.training.run import SIGTERM_EXIT_CODE
 
 RESUME_STEPS = 12
 RESUME_EVERY = 3
@@ -67,26 +69,6 @@ def uninterrupted(synth_root, tmp_path_factory) -> dict:
     return model_weights(out / "checkpoints" / "last.ckpt")
 
 
-def _start_and_signal(out: Path, overrides: list[str], signum: int) -> subprocess.Popen:
-    """Start a run; send ``signum`` once its ``last.ckpt`` exists (after the first K steps)."""
-    process = subprocess.Popen(
-        train_command(out, overrides),
-        env=subprocess_env(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    first = out / "checkpoints" / "last.ckpt"
-    deadline = time.monotonic() + 240
-    while not first.exists():
-        assert process.poll() is None, process.communicate()[1][-4000:]
-        assert time.monotonic() < deadline, "no checkpoint appeared"
-        time.sleep(0.02)
-    process.send_signal(signum)
-    process.wait(timeout=240)
-    return process
-
-
 def _assert_same(a: dict, b: dict) -> None:
     assert a.keys() == b.keys()
     for key in a:
@@ -94,28 +76,49 @@ def _assert_same(a: dict, b: dict) -> None:
 
 
 def test_kill_9_then_resume_equals_an_uninterrupted_run(synth_root, tmp_path, uninterrupted):
+    """kill -9 after the first checkpoint, then ``--resume``: the same weights as a run never
+    stopped, from the resumed launch running only the steps that were left.
+
+    Catches a resume that ignores the checkpoint (``ckpt_path=None`` in ``train``'s
+    ``trainer.fit``): seeded, it reproduces the same weights from step 0, but its launch logs
+    steps 0..11 instead of ``stopped_at``..11. Catches a resume that restores the step but not
+    the weights, optimiser or sample order: the weights differ.
+    """
     out = tmp_path / "run"
     overrides = _deterministic(synth_root)
-    process = _start_and_signal(out, overrides, signal.SIGKILL)
+    process = start_and_signal(train_command(out, overrides), out, signal.SIGKILL)
     assert process.returncode == -signal.SIGKILL
     last = out / "checkpoints" / "last.ckpt"
     stopped_at = global_step(last)  # readable: written atomically
     assert RESUME_EVERY <= stopped_at < RESUME_STEPS
     assert not list((out / "checkpoints").glob(".*.tmp"))
     run_train(out, [], "--resume")  # config from the run folder
+    assert logged_steps(out) == list(range(stopped_at, RESUME_STEPS))
     assert global_step(last) == RESUME_STEPS
     _assert_same(model_weights(last), uninterrupted)
 
 
-def test_sigterm_saves_a_checkpoint_and_exits_cleanly(synth_root, tmp_path, uninterrupted):
+def test_sigterm_saves_a_checkpoint_and_exits_143(synth_root, tmp_path, uninterrupted):
+    """SIGTERM: ``last.ckpt`` at the step reached, exit 143 (not 0: ``train && infer`` must not
+    go on with an unfinished model), one line naming the step, the checkpoint and the
+    ``--resume`` command; resuming then runs only the steps left and ends where an
+    uninterrupted run does.
+
+    Catches exit 0 (or 3) after SIGTERM, a changed message, and a resume that ignores the
+    checkpoint (``ckpt_path=None``: the resumed launch logs steps from 0).
+    """
     out = tmp_path / "run"
-    process = _start_and_signal(out, _deterministic(synth_root), signal.SIGTERM)
+    process = start_and_signal(train_command(out, _deterministic(synth_root)), out, signal.SIGTERM)
     stdout, stderr = process.communicate()
-    assert process.returncode == 0, stderr[-4000:]
-    assert "SIGTERM" in stderr
+    assert process.returncode == SIGTERM_EXIT_CODE == 143, stderr[-4000:]
     last = out / "checkpoints" / "last.ckpt"
     stopped_at = global_step(last)
     assert RESUME_EVERY <= stopped_at < RESUME_STEPS
-    assert f"step {stopped_at}" in stderr
+    assert (
+        f"handuq train: stopped by SIGTERM at step {stopped_at}; saved {last}; "
+        f"resume: handuq train --out {shlex.quote(str(out))} --resume"
+    ) in stderr.splitlines()
+    assert stdout == ""  # no checkpoint path: the run did not finish
     run_train(out, [], "--resume")
+    assert logged_steps(out) == list(range(stopped_at, RESUME_STEPS))
     _assert_same(model_weights(last), uninterrupted)

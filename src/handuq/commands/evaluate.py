@@ -7,8 +7,11 @@ Examples::
     handuq evaluate --dataset ho3d --gt ho3d_gt/ --pred ours=ours.json diag=diag.json \\
         --uncertainty ours=ours.npz diag=diag_unc.json --recalibrate-fraction 0.5 --out eval/
 
-Writes ``OUT/metrics.json`` (last, atomically: a failed run leaves none), ``OUT/report.md`` and
-PNG figures. With several ``--pred NAME=FILE``, ``metrics.json`` maps each name to its metrics.
+Writes ``OUT/metrics.json`` (last, atomically: a failed or stopped run leaves none),
+``OUT/report.md`` and PNG figures; an output folder that cannot be written is refused before
+anything is computed. An ``.npz`` uncertainty that records the SHA-256 of its prediction file
+(``pred_sha256``, written by ``handuq infer``) must match the ``--pred`` file it is given.
+With several ``--pred NAME=FILE``, ``metrics.json`` maps each name to its metrics.
 ``--recalibrate-fraction F`` splits the hands at random (``--seed``) into a calibration share
 ``F``, on which a covariance scale is fitted by maximum likelihood, and a test share on which
 the metrics are reported before and after (key ``recalibration``).
@@ -147,12 +150,13 @@ def _json_ready(value: object) -> object:
 def run(args: argparse.Namespace) -> int:
     from handuq.evaluation import evaluate_method, load_inputs, load_uncertainty, plots
     from handuq.evaluation.report import render_report
-    from handuq.fileio import atomic_open, write_json_atomic
+    from handuq.fileio import atomic_open, check_writable_folder, write_json_atomic
 
     preds = _named(args.pred, "--pred")
     uncertainties = _match_uncertainty(preds, args.uncertainty)
     if args.bootstrap < 0:
         raise InputError(None, f"--bootstrap must be >= 0, got {args.bootstrap}")
+    check_writable_folder(args.out)  # before the metrics are computed, not after
     stale = Path(args.out) / "metrics.json"
     if stale.is_file():  # a failed run must not leave an earlier run's metrics looking current
         stale.unlink()
@@ -166,7 +170,9 @@ def run(args: argparse.Namespace) -> int:
         for (name, _), (joints, vertices) in zip(preds.items(), loaded, strict=True):
             uncertainty = None
             if name in uncertainties:
-                uncertainty = load_uncertainty(uncertainties[name], args.dataset, len(gt_joints))
+                uncertainty = load_uncertainty(
+                    uncertainties[name], args.dataset, len(gt_joints), pred_path=preds[name]
+                )
             bar.update()
             bar.set_postfix_str(f"{name}: metrics")
             results[name] = evaluate_method(
@@ -178,8 +184,9 @@ def run(args: argparse.Namespace) -> int:
         bar.set_postfix_str("writing")
         try:
             _write(args, results, plots, render_report, atomic_open, write_json_atomic)
-        except OSError as error:
-            raise HandUQError(f"cannot write to {args.out}: {error.strerror or error}") from None
+        except OSError as error:  # a full disk, say: name the file that failed
+            where = error.filename or args.out
+            raise HandUQError(f"cannot write to {where}: {error.strerror or error}") from None
         bar.update()
     print(f"wrote {args.out / 'metrics.json'}, report.md and figures")
     return 0

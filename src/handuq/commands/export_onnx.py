@@ -6,11 +6,15 @@ Example::
 
 The graph (inputs and outputs in ``docs/predict.md``) is checked by onnxruntime against
 PyTorch on the same input before it is written; the largest difference per output is printed.
+An opset the installed exporter does not write, a negative tolerance, an output path that is a
+folder or cannot be written are refused (one line, exit code 2) before the checkpoint is read.
 """
 
 from __future__ import annotations
 
 import argparse
+
+from handuq.errors import HandUQError
 
 HELP = "export a checkpoint with its uncertainty head to ONNX"
 
@@ -32,16 +36,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=1e-4,
         help="allowed |onnx - torch| per output, relative to the output's largest magnitude",
     )
+    parser.add_argument(
+        "--atol", type=float, default=0.0, help="allowed |onnx - torch| per output, absolute"
+    )
+
+
+def _check_arguments(args: argparse.Namespace) -> None:
+    """Refuse, in one line naming the argument, what would fail only after the export."""
+    from handuq.fileio import check_writable_file
+    from handuq.onnx_export import SUPPORTED_OPSETS, supported_opsets_text
+
+    if args.opset not in SUPPORTED_OPSETS:
+        raise HandUQError(f"--opset {args.opset}: {supported_opsets_text()}")
+    for flag, value in (("--rtol", args.rtol), ("--atol", args.atol)):
+        if not value >= 0:  # NaN too
+            raise HandUQError(f"{flag} {value:g}: must be a number >= 0")
+    check_writable_file(args.out)
 
 
 def run(args: argparse.Namespace) -> int:
     from handuq.onnx_export import export_onnx
 
+    _check_arguments(args)
     report = export_onnx(
         args.checkpoint,
         args.out,
         opset=args.opset,
         full_covariance=not args.no_full_covariance,
+        atol=args.atol,
         rtol=args.rtol,
     )
     print(f"wrote {report.path} (opset {report.opset}); onnxruntime vs PyTorch, max |diff|:")

@@ -11,6 +11,7 @@ import argparse
 import sys
 
 from handuq.distributions import DEFAULT_NUM_SAMPLES
+from handuq.errors import InputError
 from handuq.heads import HEAD_KINDS
 from handuq.models.checkpoint import CheckpointImportError, import_checkpoint
 from handuq.models.presets import PRESETS
@@ -43,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.num_samples is not None and args.num_samples < 1:
+        raise InputError(None, f"--num-samples must be at least 1, got {args.num_samples}")
     try:
         report = import_checkpoint(
             args.checkpoint,

@@ -3,8 +3,14 @@
 Writes ``OUT/pred.json`` (the challenge format ``[xyz_list, verts_list]``, metres, in the
 dataset's own convention: FreiHAND's OpenPose order and OpenCV frame, or HO3D's order and
 OpenGL frame) and ``OUT/uncertainty.npz`` with ``joint_cov (N, 21, 3, 3)`` (and ``cov
-(N, 63, 63)`` with ``--full-covariance``) in m^2, in the same convention; for HO3D also
-``OUT/ho3d_submission.zip`` for the challenge server.
+(N, 63, 63)`` with ``--full-covariance``) in m^2, in the same convention, and ``pred_sha256``,
+the SHA-256 of the ``pred.json`` bytes it belongs to (``handuq evaluate`` refuses a pair whose
+digests differ); for HO3D also ``OUT/ho3d_submission.zip`` for the challenge server.
+
+The arguments and the output folder are checked before the model runs; predictions or
+covariances holding NaN or infinities are refused (nothing written). ``pred.json`` is written
+last, so a run stopped part-way leaves the previous ``pred.json``, which a new
+``uncertainty.npz`` does not match.
 
 Example::
 
@@ -17,7 +23,14 @@ Example::
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+from handuq.errors import HandUQError
+
+if TYPE_CHECKING:
+    from handuq.inference import DatasetPredictions
 
 HELP = "predict a whole FreiHAND / HO3D / synthetic split for handuq evaluate"
 
@@ -26,30 +39,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a handuq checkpoint (.ckpt)")
     parser.add_argument("--dataset", choices=("freihand", "ho3d", "synthetic"), required=True)
     parser.add_argument("--root", required=True, help="the dataset folder")
-    parser.add_argument("--split", default="evaluation", help="evaluation (default) or training")
+    parser.add_argument(
+        "--split", default="evaluation", help="evaluation (default), training (HO3D: train)"
+    )
     parser.add_argument("--full-covariance", action="store_true", help="also write cov (N,63,63)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
     parser.add_argument("--out", required=True, help="output folder")
 
 
-def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    import orjson
+def _check_arguments(args: argparse.Namespace) -> None:
+    """Refuse, in one line naming the argument, what would fail only after the model ran."""
+    from handuq.commands.predict import check_device
+    from handuq.data.freihand import SPLITS
+    from handuq.data.ho3d import HO3D_SPLITS
+    from handuq.fileio import check_writable_folder
 
+    splits = HO3D_SPLITS if args.dataset == "ho3d" else SPLITS
+    if args.split not in splits:
+        raise HandUQError(
+            f"--split {args.split!r}: --dataset {args.dataset} has the splits " + ", ".join(splits)
+        )
+    if args.batch_size < 1:
+        raise HandUQError(f"--batch-size {args.batch_size}: must be a positive integer")
+    check_device(args.device)
+    check_writable_folder(args.out)
+
+
+def run(args: argparse.Namespace) -> int:
     from handuq.data.dataset import HandDataset
-    from handuq.data.ho3d import (
-        ho3d_prediction_lists,
-        openpose_to_ho3d_covariance,
-        write_ho3d_submission,
-    )
     from handuq.errors import InputError
-    from handuq.fileio import atomic_open, atomic_path
     from handuq.inference import predict_dataset
     from handuq.models import load_model
     from handuq.training.config import DatasetConfig
     from handuq.training.datamodule import build_dataset
 
+    _check_arguments(args)
     model = load_model(args.checkpoint, map_location=args.device)
     config = DatasetConfig(kind=args.dataset, root=args.root, split=args.split)
     dataset: HandDataset = build_dataset(config, model.crop_size, train=False)
@@ -57,11 +82,35 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(args.root, f"the {args.split} split holds no samples")
     predictions = predict_dataset(
         model, dataset, batch_size=args.batch_size, device=args.device,
-        full_covariance=args.full_covariance, progress=True, description="infer",
+        full_covariance=args.full_covariance, progress=sys.stderr.isatty(), description="infer",
     )  # fmt: skip
-    out = Path(args.out)
+    bad = predictions.first_non_finite()
+    if bad is not None:
+        sample, name = bad
+        raise InputError(
+            args.checkpoint, f"{name}: NaN or infinite prediction; nothing written", sample
+        )
+    _write(Path(args.out), predictions, ho3d=args.dataset == "ho3d")
+    print(f"{len(dataset)} hands -> {args.out}")
+    return 0
+
+
+def _write(out: Path, predictions: DatasetPredictions, ho3d: bool) -> None:
+    """``ho3d_submission.zip`` (HO3D), ``uncertainty.npz`` (with ``pred_sha256``, or a stale
+    one removed for a deterministic model), then ``pred.json``, each atomically."""
+    import hashlib
+
+    import numpy as np
+    import orjson
+
+    from handuq.data.ho3d import (
+        ho3d_prediction_lists,
+        openpose_to_ho3d_covariance,
+        write_ho3d_submission,
+    )
+    from handuq.fileio import atomic_open
+
     out.mkdir(parents=True, exist_ok=True)
-    ho3d = args.dataset == "ho3d"
     if ho3d:
         lists = ho3d_prediction_lists(predictions.joints_m, predictions.vertices_m)
         write_ho3d_submission(
@@ -69,15 +118,17 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         lists = [predictions.joints_m.tolist(), predictions.vertices_m.tolist()]
-    with atomic_open(out / "pred.json", "wb") as handle:
-        handle.write(orjson.dumps(lists))
-    if predictions.joint_cov_m2 is not None:
+    pred_bytes = orjson.dumps(lists)
+    if predictions.joint_cov_m2 is None:
+        (out / "uncertainty.npz").unlink(missing_ok=True)  # it belonged to an earlier pred.json
+    else:
         arrays = {"joint_cov": predictions.joint_cov_m2}
         if predictions.cov_m2 is not None:
             arrays["cov"] = predictions.cov_m2
         if ho3d:
             arrays = {k: openpose_to_ho3d_covariance(v) for k, v in arrays.items()}
-        with atomic_path(out / "uncertainty.npz") as tmp, open(tmp, "wb") as handle:
+        arrays["pred_sha256"] = np.array(hashlib.sha256(pred_bytes).hexdigest())
+        with atomic_open(out / "uncertainty.npz", "wb") as handle:
             np.savez(handle, **arrays)
-    print(f"{len(dataset)} hands -> {out}")
-    return 0
+    with atomic_open(out / "pred.json", "wb") as handle:
+        handle.write(pred_bytes)

@@ -7,7 +7,8 @@ Example::
 For each image ``<stem>.json`` (a list of hands, schema in ``docs/predict.md``) and
 ``<stem>.png`` (skeleton, per-joint 2-D uncertainty ellipses, colourbar). A bad image or box
 prints one line naming the file and the rest are still processed; the failures are listed at
-the end and the exit code is 2.
+the end and the exit code is 2. An unavailable ``--device`` or an output folder that cannot be
+written is refused (one line, exit code 2) before the checkpoint is read.
 """
 
 from __future__ import annotations
@@ -162,10 +163,12 @@ def _fail(failures: list[str], line: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from handuq.data.jsonio import write_json
+    from handuq.fileio import check_writable_folder
     from handuq.overlay import OverlayHand, save_overlay
     from handuq.predict import Predictor, load_image
 
     check_device(args.device)
+    check_writable_folder(args.out)
     boxes = read_boxes(args.boxes) if args.boxes else {}
     predictor = Predictor.from_checkpoint(
         args.checkpoint, device=args.device, rescale_factor=args.rescale_factor

@@ -48,10 +48,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Render the dataset and print where it is."""
+    for flag, value, least in (("--n", args.n, 0), ("--n-eval", args.n_eval, 0),
+                               ("--size", args.size, 32), ("--workers", args.workers, 1),
+                               ("--seed", args.seed, 0)):  # fmt: skip
+        if value < least:
+            raise HandUQError(f"{flag} must be at least {least}, got {value}")
+    if args.n + args.n_eval == 0:
+        raise HandUQError("--n and --n-eval are both 0: nothing to render")
     try:
         scene = SceneConfig(**{name: getattr(args, name) for name in SCENE_HELP})
     except ValueError as error:
-        raise HandUQError(str(error)) from None
+        raise HandUQError(f"--{str(error).replace('_', '-')}") from None
     with tqdm(total=args.n + args.n_eval, unit="img", disable=args.quiet) as bar:
         out = generate_dataset(
             args.out,

@@ -9,13 +9,19 @@ Examples::
     handuq train --config paper.yaml --devices 8 --strategy ddp --out runs/paper
 
 The flags ``--devices``, ``--num-nodes``, ``--strategy``, ``--precision`` and ``--accelerator``
-are shorthands for ``--set trainer.<name>=VALUE``. See ``docs/training.md``.
+are shorthands for ``--set trainer.<name>=VALUE``. ``--resume`` refuses a config that differs
+from ``OUT/config.yaml`` in anything but ``trainer.max_steps`` and ``trainer.progress_bar``.
+
+Exit codes: 0 trained; 2 a bad config or input, a non-finite loss or weights (the run folder
+keeps only finite checkpoints); 143 stopped by SIGTERM after saving ``last.ckpt`` (the line
+printed says the step and the ``--resume`` command). See ``docs/training.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 HELP = "train a model with Lightning"
@@ -38,7 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--resume",
         action="store_true",
-        help="continue from OUT/checkpoints/last.ckpt (config from OUT/config.yaml unless given)",
+        help="continue from OUT/checkpoints/last.ckpt with OUT/config.yaml (--config/--set may "
+        "change only trainer.max_steps and trainer.progress_bar)",
     )
     parser.add_argument("--devices", type=int, help="devices per node")
     parser.add_argument("--num-nodes", type=int, help="number of nodes")
@@ -49,32 +56,45 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lightning.pytorch.utilities.exceptions import SIGTERMException
+    from handuq.training.run import train
 
-    from handuq.models.checkpoint import read_checkpoint
-    from handuq.training.callbacks import LAST_CHECKPOINT
-    from handuq.training.config import load_config
-    from handuq.training.run import CONFIG_FILE, checkpoint_folder, train
-
-    config_path = args.config
-    if config_path is None and args.resume and (args.out / CONFIG_FILE).is_file():
-        config_path = args.out / CONFIG_FILE
     overrides = list(args.overrides)
     for name in _TRAINER_FLAGS:
         value = getattr(args, name)
         if value is not None:
             overrides.append(f"trainer.{name}={value}")
-    config = load_config(config_path, overrides, preset=args.preset)
+    return run_resumable("train", args, overrides, train)
+
+
+def run_resumable(
+    command: str,
+    args: argparse.Namespace,
+    overrides: list[str],
+    fit: Callable[..., Path],
+    default_preset: str | None = None,
+) -> int:
+    """Resolve the run config and call ``fit(config, args.out, resume=args.resume)``.
+
+    The config: ``--config``, else the run's own ``config.yaml`` on ``--resume``, else the
+    preset (``--preset`` where the command has it, else ``default_preset``), updated by
+    ``overrides``. SIGTERM: the checkpoint is saved, one line says how to resume, exit 143.
+    """
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    from handuq.training.config import load_config
+    from handuq.training.run import CONFIG_FILE, SIGTERM_EXIT_CODE, sigterm_report
+
+    config_path = args.config
+    if config_path is None and args.resume and (args.out / CONFIG_FILE).is_file():
+        config_path = args.out / CONFIG_FILE
+    preset = getattr(args, "preset", None)
+    if preset is None and config_path is None:
+        preset = default_preset
+    config = load_config(config_path, overrides, preset=preset)
     try:
-        last = train(config, args.out, resume=args.resume)
+        last = fit(config, args.out, resume=args.resume)
     except SIGTERMException:
-        last = checkpoint_folder(args.out) / LAST_CHECKPOINT
-        step = read_checkpoint(last)["global_step"]
-        print(
-            f"handuq train: stopped by SIGTERM at step {step}; checkpoint {last}; "
-            "continue with --resume",
-            file=sys.stderr,
-        )
-        return 0
+        print(sigterm_report(command, args.out), file=sys.stderr)
+        return SIGTERM_EXIT_CODE
     print(last)
     return 0

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from handuq.compiled import kernel
+
 __all__ = [
     "HAMER_ASPECT_WH",
     "apply_affine",
@@ -111,32 +113,49 @@ def warp_affine(image: np.ndarray, M: np.ndarray, out_size: int, border: float =
     """Bilinear ``cv2.warpAffine`` equivalent: ``out[y, x] = image(M^-1 [x, y, 1])``.
 
     ``image (H, W, C)`` any numeric dtype; returns ``(out_size, out_size, C)`` float32; samples
-    outside the image read ``border``.
+    outside the image read ``border``. Source positions are computed in float64, the
+    interpolation in float32 (a compiled kernel, :func:`_warp_kernel`).
     """
-    src = np.asarray(image, dtype=np.float32)
-    height, width = src.shape[:2]
+    src = np.ascontiguousarray(image, dtype=np.float32)
+    if src.ndim != 3:
+        raise ValueError(f"image: expected (H, W, C), got shape {src.shape}")
     full = np.vstack([np.asarray(M, dtype=np.float64), [0.0, 0.0, 1.0]])
-    inv = np.linalg.inv(full)[:2]
-    grid = np.arange(out_size, dtype=np.float64)
-    sx = inv[0, 0] * grid[None, :] + inv[0, 1] * grid[:, None] + inv[0, 2]
-    sy = inv[1, 0] * grid[None, :] + inv[1, 1] * grid[:, None] + inv[1, 2]
-    x0 = np.floor(sx).astype(np.int64)
-    y0 = np.floor(sy).astype(np.int64)
-    fx = (sx - x0).astype(np.float32)[..., None]
-    fy = (sy - y0).astype(np.float32)[..., None]
-    padded = np.pad(src, ((1, 1), (1, 1), (0, 0)), constant_values=border)
+    inv = np.ascontiguousarray(np.linalg.inv(full)[:2])
+    return _warp_kernel(src, inv, int(out_size), np.float32(border))
 
-    def tap(yy: np.ndarray, xx: np.ndarray) -> np.ndarray:
-        yy = np.clip(yy + 1, 0, height + 1)
-        xx = np.clip(xx + 1, 0, width + 1)
-        return padded[yy, xx]
 
-    out = (
-        tap(y0, x0) * (1 - fx) * (1 - fy)
-        + tap(y0, x0 + 1) * fx * (1 - fy)
-        + tap(y0 + 1, x0) * (1 - fx) * fy
-        + tap(y0 + 1, x0 + 1) * fx * fy
-    )
-    outside = (sx < -1) | (sx > width) | (sy < -1) | (sy > height)
-    out[outside] = border
-    return out.astype(np.float32)
+@kernel()
+def _warp_kernel(src: np.ndarray, inv: np.ndarray, out_size: int, border: np.float32) -> np.ndarray:
+    """Bilinear samples of ``src (H, W, C)`` float32 at ``inv @ [x, y, 1]`` for each output
+    pixel; taps outside the image read ``border``, and so does every pixel whose source
+    position lies more than one pixel outside it."""
+    height, width, channels = src.shape
+    out = np.empty((out_size, out_size, channels), dtype=np.float32)
+    one = np.float32(1.0)
+    for y in range(out_size):
+        for x in range(out_size):
+            sx = inv[0, 0] * x + inv[0, 1] * y + inv[0, 2]
+            sy = inv[1, 0] * x + inv[1, 1] * y + inv[1, 2]
+            if sx < -1 or sx > width or sy < -1 or sy > height:
+                for c in range(channels):
+                    out[y, x, c] = border
+                continue
+            x0 = int(np.floor(sx))
+            y0 = int(np.floor(sy))
+            fx = np.float32(sx - x0)
+            fy = np.float32(sy - y0)
+            w00 = (one - fx) * (one - fy)
+            w01 = fx * (one - fy)
+            w10 = (one - fx) * fy
+            w11 = fx * fy
+            inside_y0 = 0 <= y0 < height
+            inside_y1 = 0 <= y0 + 1 < height
+            inside_x0 = 0 <= x0 < width
+            inside_x1 = 0 <= x0 + 1 < width
+            for c in range(channels):
+                t00 = src[y0, x0, c] if inside_y0 and inside_x0 else border
+                t01 = src[y0, x0 + 1, c] if inside_y0 and inside_x1 else border
+                t10 = src[y0 + 1, x0, c] if inside_y1 and inside_x0 else border
+                t11 = src[y0 + 1, x0 + 1, c] if inside_y1 and inside_x1 else border
+                out[y, x, c] = t00 * w00 + t01 * w01 + t10 * w10 + t11 * w11
+    return out

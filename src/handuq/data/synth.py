@@ -70,7 +70,9 @@ __all__ = [
     "SceneConfig",
     "SynthSample",
     "generate_dataset",
+    "render_scenes",
     "sample_orientation",
+    "scene_joints",
     "sample_parameters",
 ]
 
@@ -104,6 +106,9 @@ class SceneConfig:
     clean_fraction: float = 0.25
 
     def __post_init__(self) -> None:
+        for item in fields(self):
+            if not np.isfinite(getattr(self, item.name)):
+                raise ValueError(f"{item.name} must be finite, got {getattr(self, item.name)}")
         if not self.pose_scale >= 0:
             raise ValueError(f"pose_scale must be >= 0, got {self.pose_scale}")
         if not 0 <= self.in_plane_deg <= 180:
@@ -211,28 +216,66 @@ def _worker_init(mano: ManoData) -> None:
     _WORKER["layer"] = HandLayer(mano, flat_hand_mean=True)
 
 
-def _render_chunk(task: tuple[int, str, int, int, int, str, SceneConfig]) -> list[dict]:
-    """Render samples ``start..stop`` of ``split``; write JPEGs; return the annotations."""
+def _posed_scenes(
+    layer: object,
+    mano: ManoData,
+    rngs: list[np.random.Generator],
+    size_px: int,
+    config: SceneConfig,
+) -> tuple[list[SynthSample], np.ndarray, np.ndarray, np.ndarray]:
+    """Draw each generator's scene and pose it: scenes, ``joints (N, 21, 3)``,
+    ``vertices (N, 778, 3)`` placed in the camera frame and the placing translations
+    ``(N, 3)`` (float64, metres)."""
     import torch
 
-    seed, split, start, stop, size_px, image_dir, config = task
-    layer, mano = _WORKER["layer"], _WORKER["mano"]
-    components, mean = mano.hands_components, mano.hands_mean
-    faces = np.asarray(mano.f, dtype=np.int64)
-    rngs = [np.random.default_rng([seed, SPLIT_CODES[split], i]) for i in range(start, stop)]
-    scenes = [sample_parameters(rng, components, mean, size_px, config) for rng in rngs]
+    scenes = [
+        sample_parameters(rng, mano.hands_components, mano.hands_mean, size_px, config)
+        for rng in rngs
+    ]
     with torch.no_grad():
-        out = layer.forward_axis_angle(
+        out = layer.forward_axis_angle(  # type: ignore[attr-defined]
             torch.tensor(np.stack([s.global_orient for s in scenes]), dtype=torch.float32),
             torch.tensor(np.stack([s.hand_pose for s in scenes]), dtype=torch.float32),
             torch.tensor(np.stack([s.betas for s in scenes]), dtype=torch.float32),
         )
-    joints0 = out.joints_m.double().numpy()
-    verts0 = out.vertices_m.double().numpy()
-    records = []
-    for k, (rng, scene) in enumerate(zip(rngs, scenes, strict=True)):
-        trans = _place(scene, verts0[k], size_px)
-        joints, verts = joints0[k] + trans, verts0[k] + trans
+    joints = out.joints_m.double().numpy()
+    verts = out.vertices_m.double().numpy()
+    trans = np.stack([_place(scene, v, size_px) for scene, v in zip(scenes, verts, strict=True)])
+    return scenes, joints + trans[:, None], verts + trans[:, None], trans
+
+
+def scene_joints(
+    layer: object,
+    mano: ManoData,
+    rngs: list[np.random.Generator],
+    size_px: int,
+    config: SceneConfig,
+) -> np.ndarray:
+    """``(N, 21, 3)`` camera-frame joints (m) of the samples the generators would render,
+    without rendering them (what :func:`render_scenes` labels them with)."""
+    return _posed_scenes(layer, mano, rngs, size_px, config)[1]
+
+
+def render_scenes(
+    layer: object,
+    mano: ManoData,
+    rngs: list[np.random.Generator],
+    size_px: int,
+    config: SceneConfig,
+) -> list[tuple[np.ndarray, dict]]:
+    """Draw and render one sample per generator: ``(image (S, S, 3) uint8, record)`` each.
+
+    ``layer`` is a :class:`handuq.hand.HandLayer` over ``mano`` (``flat_hand_mean=True``).
+    The record holds ``xyz (21, 3)``, ``K (3, 3)``, ``mano (1, 61)`` (FreiHAND's layout),
+    ``verts (778, 3)``, ``visibility (21,)``, ``corruption`` (its summary) and the full
+    articulated ``hand_pose (45,)``. Every generator makes the same draws in the same order
+    whatever ``config`` says, so a sample's seed fixes it.
+    """
+    faces = np.asarray(mano.f, dtype=np.int64)
+    scenes, all_joints, all_verts, all_trans = _posed_scenes(layer, mano, rngs, size_px, config)
+    rendered = []
+    posed = zip(rngs, scenes, all_joints, all_verts, all_trans, strict=True)
+    for rng, scene, joints, verts, trans in posed:
         joints_2d = project_points(joints, scene.K)
         background = procedural_background(rng, (size_px, size_px))
         albedo = np.clip(scene.tone * (1.0 + 0.04 * rng.standard_normal((len(verts), 1))), 0, 1)
@@ -241,24 +284,34 @@ def _render_chunk(task: tuple[int, str, int, int, int, str, SceneConfig]) -> lis
         image, occluders = apply_corruption(image, corruption, joints_2d, rng)
         tolerance = tissue_tolerance(joints, verts)
         visibility = joint_visibility(joints, joints_2d, raster.depth_m, occluders, tolerance)
+        record = {
+            "xyz": joints,
+            "K": scene.K,
+            "mano": np.concatenate(
+                [scene.global_orient, scene.hand_pose - mano.hands_mean, scene.betas, trans]
+            )[None],
+            "verts": verts,
+            "visibility": visibility,
+            "corruption": corruption.summary(),
+            "hand_pose": scene.hand_pose,
+        }
+        rendered.append((np.rint(image * 255.0).astype(np.uint8), record))
+    return rendered
+
+
+def _render_chunk(task: tuple[int, str, int, int, int, str, SceneConfig]) -> list[dict]:
+    """Render samples ``start..stop`` of ``split``; write JPEGs; return the annotations."""
+    seed, split, start, stop, size_px, image_dir, config = task
+    rngs = [np.random.default_rng([seed, SPLIT_CODES[split], i]) for i in range(start, stop)]
+    rendered = render_scenes(_WORKER["layer"], _WORKER["mano"], rngs, size_px, config)
+    records = []
+    for k, (image, record) in enumerate(rendered):
         buffer = io.BytesIO()
-        Image.fromarray(np.rint(image * 255.0).astype(np.uint8)).save(
-            buffer, format="JPEG", quality=JPEG_QUALITY
-        )
+        Image.fromarray(image).save(buffer, format="JPEG", quality=JPEG_QUALITY)
         # Plain write: the whole output folder is renamed into place at the end (atomic).
         (Path(image_dir) / f"{start + k:08d}.jpg").write_bytes(buffer.getvalue())
-        records.append(
-            {
-                "xyz": joints,
-                "K": scene.K,
-                "mano": np.concatenate(
-                    [scene.global_orient, scene.hand_pose - mean, scene.betas, trans]
-                )[None],
-                "verts": verts,
-                "visibility": visibility,
-                "corruption": corruption.summary(),
-            }
-        )
+        record.pop("hand_pose")
+        records.append(record)
     return records
 
 
@@ -305,18 +358,24 @@ def generate_dataset(
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise InputError(out, "output folder exists and is not empty; choose a new one")
     if n_train < 0 or n_eval < 0 or n_train + n_eval == 0:
-        raise ValueError(
-            f"need n_train, n_eval >= 0 and at least one sample, got {n_train}, {n_eval}"
+        raise InputError(
+            out, f"need n_train, n_eval >= 0 and at least one sample, got {n_train}, {n_eval}"
         )
     if size_px < 32:
-        raise ValueError(f"size_px must be at least 32, got {size_px}")
+        raise InputError(out, f"the image size must be at least 32 px, got {size_px}")
+    if seed < 0:
+        raise InputError(out, f"the seed must be >= 0, got {seed}")
     from handuq.hand import load_mano, procedural_mano
 
     mano_data = procedural_mano() if mano is None else load_mano(mano)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    remove_stale_partials(out)
+    tmp = out.parent / f"{_partial_prefix(out)}{os.getpid()}"
+    try:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+    except OSError as error:
+        raise InputError(out, f"cannot create the output folder ({error.strerror})") from None
     tasks = []
     for split, n in (("training", n_train), ("evaluation", n_eval)):
         image_dir = tmp / split / "rgb"
@@ -344,6 +403,35 @@ def generate_dataset(
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def _partial_prefix(out: Path) -> str:
+    return f".{out.name}.partial-"
+
+
+def remove_stale_partials(out: str | os.PathLike[str]) -> list[Path]:
+    """Remove the hidden ``.OUT.partial-PID`` folders of runs whose process no longer exists
+    (a run killed before it could clean up); returns what was removed."""
+    out = Path(out)
+    removed = []
+    if not out.parent.is_dir():
+        return removed
+    for folder in out.parent.glob(f"{_partial_prefix(out)}*"):
+        pid = folder.name.rsplit("-", 1)[-1]
+        if pid.isdigit() and not _process_exists(int(pid)):
+            shutil.rmtree(folder, ignore_errors=True)
+            removed.append(folder)
+    return removed
+
+
+def _process_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _run_tasks(

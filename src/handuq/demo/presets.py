@@ -1,18 +1,30 @@
 """The demo's presets (sizes and schedules) and the variants it trains.
 
-The paper fine-tunes HaMeR for 550k steps at lr 1e-6 on 2.7M images; a CPU cannot, so the
-demo pre-trains a small model on synthetic data and fine-tunes each variant for a short
-schedule at a larger learning rate. The loss weights are the paper's (lambda_NLL =
-lambda_MSE = 5e-4, with HaMeR's batch-summed deterministic losses).
+The paper fine-tunes HaMeR's released weights for 550k steps at lr 1e-6 on 2.7M images. The
+demo fine-tunes handuq's shipped backbone (``handuq-tiny-synth``, pre-trained on rendered
+hands: ``benchmarks/RESULTS_pretrain.md``) instead: on a CPU with the backbone frozen and
+its features computed once, for a short schedule at a larger learning rate. The loss
+weights are the paper's (lambda_NLL = lambda_MSE = 5e-4, with HaMeR's batch-summed
+deterministic losses).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from handuq.data.rendered import SCENES
 from handuq.data.synth import SceneConfig
 
-__all__ = ["DEMO_PRESETS", "VARIANTS", "DemoPreset", "Variant", "get_demo_preset"]
+__all__ = [
+    "DEMO_PRESETS",
+    "SHIPPED_BACKBONE",
+    "VARIANTS",
+    "DemoPreset",
+    "Variant",
+    "get_demo_preset",
+]
+
+SHIPPED_BACKBONE = "handuq-tiny-synth"
 
 
 @dataclass(frozen=True)
@@ -48,19 +60,24 @@ VARIANTS: tuple[Variant, ...] = (
 class DemoPreset:
     """Sizes and schedules of one demo run.
 
+    Every variant starts from ``backbone``, as the paper's start from HaMeR's release: a
+    shipped checkpoint's name (:mod:`handuq.weights`) or a checkpoint path; the demo never
+    pre-trains.
+
     Attributes:
         n_train, n_eval: synthetic training and held-out samples; image_px: their size.
         scene: what the synthetic data draws (views, pose prior, clean share).
-        model_preset: a :data:`handuq.models.PRESETS` name.
-        batch_size: the training batch; pretrain_steps / finetune_steps: optimiser steps.
-        pretrain_lr / finetune_lr: AdamW learning rates.
+        backbone: the checkpoint every variant is fine-tuned from.
+        freeze_backbone: keep the backbone fixed; its features are then computed once per
+            image and the fine-tunes train only the decoders and heads on them.
+        batch_size: the training batch; finetune_steps: optimiser steps per variant;
+        finetune_lr: AdamW learning rate.
         bootstrap: bootstrap replicates for the confidence intervals.
-        enforce_gates: fail the run when a quality gate fails; otherwise the gates are
-            printed and reported (``tiny`` is too short to learn; ``quick`` does not meet the
-            pose gate on a CPU budget: see the README and benchmarks/RESULTS_learnability.md).
-        expected: the documented wall time on a 2-core CPU (or the GPU for ``full``).
+        enforce_gates: fail the run when a quality gate fails (``tiny`` is too short to
+            learn and only reports them).
+        expected: the documented wall time.
         workers: processes rendering the synthetic data; data_workers: loader processes
-            feeding the training (one overlaps JPEG decoding and cropping with the model).
+            feeding the training.
         qualitative: held-out hands in the qualitative panel.
     """
 
@@ -68,44 +85,36 @@ class DemoPreset:
     n_train: int
     n_eval: int
     image_px: int
-    model_preset: str
     batch_size: int
-    pretrain_steps: int
     finetune_steps: int
-    pretrain_lr: float
     finetune_lr: float
     bootstrap: int
     enforce_gates: bool
     expected: str
+    backbone: str = SHIPPED_BACKBONE
+    freeze_backbone: bool = True
     workers: int = 2
-    data_workers: int = 1
+    data_workers: int = 0
     qualitative: int = 4
-    scene: SceneConfig = field(default_factory=SceneConfig)
+    scene: SceneConfig = field(default_factory=lambda: SCENES["front"])
 
-
-# Hands seen from the front, fingers up: a model trained from scratch for a few CPU minutes
-# learns no articulation when it must also untangle FreiHAND-like views (measured by
-# benchmarks/probe_learnability.py, results in benchmarks/RESULTS_learnability.md).
-QUICK_SCENE = SceneConfig(in_plane_deg=0.0, tilt_std_deg=0.0, back_view_rate=0.0)
 
 DEMO_PRESETS: dict[str, DemoPreset] = {
     "tiny": DemoPreset(
-        name="tiny", n_train=96, n_eval=48, image_px=96, model_preset="tiny", batch_size=16,
-        pretrain_steps=12, finetune_steps=4, pretrain_lr=1e-3, finetune_lr=3e-4, bootstrap=50,
-        enforce_gates=False, expected="about 1 minute on 2 CPU cores", qualitative=2,
+        name="tiny", n_train=128, n_eval=64, image_px=128, batch_size=16, finetune_steps=10,
+        finetune_lr=3e-4, bootstrap=50, enforce_gates=False,
+        expected="about 1 minute on 2 CPU cores", qualitative=2,
     ),
     "quick": DemoPreset(
-        name="quick", n_train=3000, n_eval=600, image_px=128, model_preset="tiny", batch_size=32,
-        pretrain_steps=1400, finetune_steps=140, pretrain_lr=5e-4, finetune_lr=3e-4,
-        bootstrap=500, enforce_gates=False, expected="at most 15 minutes on 2 CPU cores",
-        scene=QUICK_SCENE,
+        name="quick", n_train=6000, n_eval=600, image_px=128, batch_size=32,
+        finetune_steps=800, finetune_lr=3e-4, bootstrap=500, enforce_gates=True,
+        expected="at most 15 minutes on 2 CPU cores",
     ),
     "full": DemoPreset(
-        name="full", n_train=32560, n_eval=3960, image_px=224, model_preset="small",
-        batch_size=64, pretrain_steps=30000, finetune_steps=5000, pretrain_lr=3e-4,
-        finetune_lr=5e-5, bootstrap=1000, enforce_gates=True,
-        expected="sized for one GPU; not yet timed (no GPU has been lent to this project)",
-        workers=8, qualitative=8,
+        name="full", n_train=32560, n_eval=3960, image_px=128, batch_size=64,
+        finetune_steps=20000, finetune_lr=5e-5, bootstrap=1000, enforce_gates=True,
+        expected="sized for one GPU (the whole model fine-tuned); not yet timed",
+        freeze_backbone=False, workers=8, data_workers=4, qualitative=8,
     ),
 }  # fmt: skip
 

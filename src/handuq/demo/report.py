@@ -225,6 +225,57 @@ def per_joint_constant_pearson(out: Path, name: str) -> float | None:
     return pearson(error, np.broadcast_to(trace.mean(axis=0), trace.shape))
 
 
+def _protocol(result: DemoResult) -> str:
+    preset = result.preset
+    frozen = (
+        "with the backbone frozen (its features of the training crops computed once; the pose"
+        " decoder, MANO head and uncertainty head trained on them, no augmentation)"
+        if preset.freeze_backbone
+        else "with every weight trained (HaMeR's augmentation)"
+    )
+    return (
+        f"Protocol: every variant fine-tuned from the backbone `{preset.backbone}` {frozen} for"
+        f" {preset.finetune_steps} steps (batch {preset.batch_size}, AdamW lr"
+        f" {preset.finetune_lr:g}; lambda_NLL = {LAMBDA_NLL:g}, lambda_MSE = {LAMBDA_MSE:g})."
+    )
+
+
+def _backbone_lines(result: DemoResult) -> list[str]:
+    """What the backbone's manifest says it measured, on these views and on FreiHAND-like
+    ones (empty for a backbone given as a path)."""
+    manifest = result.backbone_manifest
+    if manifest is None:
+        return []
+    lines = [
+        f"The backbone `{manifest['name']}` was pre-trained for {manifest['steps']} steps on"
+        f" {manifest['distinct_hands_seen']} distinct rendered hands (scene"
+        f" `{manifest['training_data']['scene']}`; `benchmarks/RESULTS_pretrain.md`). On"
+        " held-out rendered hands its manifest gives:",
+        "",
+    ]
+    rows = []
+    for key, label in (("heldout", "its training views"), ("heldout_freihand_views",
+                                                              "FreiHAND-like views")):  # fmt: skip
+        m = manifest.get(key)
+        if m:
+            rows.append([label, str(m["hands"]), _fmt(m["pa_mpjpe_mm"], 2),
+                         _fmt(m["procrustes_mean_pa_mpjpe_mm"], 2), _fmt(m["pa_ratio"], 2),
+                         _fmt(m["mpjpe_mm"], 2), _fmt(m["mean_pose_mpjpe_mm"], 2),
+                         _fmt(m["mpjpe_ratio"], 2)])  # fmt: skip
+    header = ("Views", "Hands", "PA-MPJPE", "Procrustes mean", "ratio", "RR-MPJPE",
+              "mean pose", "ratio")  # fmt: skip
+    return [*lines, markdown_table(header, rows), ""]
+
+
+def _constant_row(label: str, prefix: str, baselines: dict[str, float]) -> list[str]:
+    values = {"pa_mpjpe_mm": baselines.get(f"{prefix}_pa_mpjpe_mm")}
+    if prefix == "mean_pose":
+        values["mpjpe_mm"] = baselines.get("mean_pose_mpjpe_mm")
+    return [label] + [
+        "-" if values.get(key) is None else _fmt(values[key], 2) for key, _, _ in _POSE_KEYS
+    ]
+
+
 def write_report(
     result: DemoResult,
     seed: int,
@@ -245,15 +296,12 @@ def write_report(
         f" {torch.get_num_threads()} torch threads), in {result.seconds.get('total', 0.0):.0f} s."
         " Every number below comes from this run. Data: the synthetic FreiHAND-layout set"
         f" ({preset.n_train} training, {preset.n_eval} held-out hands, {preset.image_px} px)"
-        f" rendered from the procedural hand, scene: {preset.scene.describe()}; model: the"
-        f" `{preset.model_preset}` preset, pre-trained deterministically for"
-        f" {preset.pretrain_steps}"
-        f" steps, then each variant fine-tuned for {preset.finetune_steps} steps from it"
-        f" (batch {preset.batch_size}, lr {preset.finetune_lr:g}; lambda_NLL = {LAMBDA_NLL:g},"
-        f" lambda_MSE = {LAMBDA_MSE:g})."
-        " Brackets are bootstrap 95 % intervals over hands. These are synthetic-data numbers:"
+        f" rendered from the procedural hand, scene: {preset.scene.describe()}. "
+        + _protocol(result)
+        + " Brackets are bootstrap 95 % intervals over hands. These are synthetic-data numbers:"
         " they test the method's behaviour, not the paper's FreiHAND values.",
         "",
+        *_backbone_lines(result),
         "## The paper's claims on this run",
         "",
         markdown_table(
@@ -287,21 +335,18 @@ def write_report(
             ("Method", *(label for _, label, _ in _POSE_KEYS)),
             [
                 *_pose_rows(metrics, ("deterministic", "diagonal", "full", "ours")),
-                ["Mean training pose", _fmt(result.baseline_pa_mpjpe_mm, 2)]
-                + ["-"] * (len(_POSE_KEYS) - 1),
-                [
-                    "Procrustes mean of the training poses",
-                    _fmt(result.procrustes_baseline_pa_mpjpe_mm, 2),
-                ]
-                + ["-"] * (len(_POSE_KEYS) - 1),
+                _constant_row("Mean training pose", "mean_pose", result.baselines),
+                _constant_row(
+                    "Procrustes mean of the training poses", "procrustes_mean", result.baselines
+                ),  # fmt: skip
             ],
         ),
         "",
         "The two constant predictors: the mean training pose (root-relative, in the camera frame:"
-        " the gate's reference) and the Procrustes mean (each pose rotated and scaled onto the"
-        " mean before averaging), which is what a model that reads nothing of the articulation"
-        " from the image can reach. A model at or above the second has learnt the hand's"
-        " average shape, not its pose.",
+        " the root-relative gate's reference) and the Procrustes mean (each pose rotated and"
+        " scaled onto the mean before averaging), which is what a model that reads nothing of"
+        " the articulation from the image can reach under Procrustes alignment (the PA-MPJPE"
+        " gate's reference).",
         "",
         "## Tables 4 and 5: ablation without the linear layer",
         "",
@@ -369,8 +414,9 @@ def write_report(
             "command": command,
             "seed": seed,
             "preset": preset.name,
-            "baseline_pa_mpjpe_mm": result.baseline_pa_mpjpe_mm,
-            "procrustes_baseline_pa_mpjpe_mm": result.procrustes_baseline_pa_mpjpe_mm,
+            "backbone": preset.backbone,
+            "freeze_backbone": preset.freeze_backbone,
+            "constants_mm": result.baselines,
             "gates": [vars(g) for g in result.gates],
             "seconds": result.seconds,
             "claims": [{"claim": c, "numbers": n, "holds": h} for c, n, h in claims(metrics)],

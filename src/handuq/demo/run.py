@@ -1,13 +1,18 @@
 """The demo's stages. Every stage writes atomically and is skipped when its output exists.
 
+Every variant is fine-tuned from the preset's backbone (the shipped ``handuq-tiny-synth``):
+with ``freeze_backbone`` the backbone's features of the training crops are computed once and
+each variant trains its decoders and heads on them (:mod:`handuq.training.features`).
+
 Output folder ``OUT`` (default ``runs/demo``)::
 
     OUT/data/                       synthetic FreiHAND-layout data (training + evaluation)
+    OUT/features/training.pt        the frozen backbone's features of the training crops
     OUT/runs/<variant>/             Lightning run folders (logs, step checkpoints)
-    OUT/checkpoints/<variant>.ckpt  each trained model (``pretrain`` is the deterministic start)
+    OUT/checkpoints/<variant>.ckpt  each fine-tuned model
     OUT/eval/<variant>/metrics.json the evaluation toolkit's metrics (+ curves.npz, predictions.npz)
     OUT/report.md, OUT/figures/     the paper's tables and figures from this run
-    OUT/summary.json                gates, baseline and the command that made it
+    OUT/summary.json                gates, constants and the command that made it
 """
 
 from __future__ import annotations
@@ -28,11 +33,9 @@ from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.synth import generate_dataset
 from handuq.demo.presets import VARIANTS, DemoPreset, Variant, get_demo_preset
-from handuq.distributions import DEFAULT_NUM_SAMPLES
 from handuq.errors import HandUQError
-from handuq.evaluation.align import procrustes_align
+from handuq.evaluation.baselines import constant_pose_baselines
 from handuq.evaluation.evaluate import evaluate_method
-from handuq.evaluation.pose import pose_metrics
 from handuq.fileio import atomic_path, write_json_atomic
 from handuq.inference import DatasetPredictions, predict_dataset
 from handuq.models import load_model
@@ -45,12 +48,15 @@ from handuq.training.config import (
     RunConfig,
     TrainerConfig,
 )
+from handuq.training.features import extract_features
 from handuq.training.run import train
+from handuq.weights import manifest, shipped_names
 
 __all__ = ["DemoResult", "GateResult", "QualityGateError", "run_demo", "variant_config"]
 
-PRETRAIN = "pretrain"
 RECALIBRATION_FRACTION = 0.5  # share of held-out hands that fit the covariance scale
+GATE_POSE_RATIO = 0.6  # a model that sees: at most 0.6 x each constant's error
+GATE_WITHIN_JOINT_RHO = 0.3
 
 
 class QualityGateError(HandUQError):
@@ -68,13 +74,17 @@ class GateResult:
 
 @dataclass
 class DemoResult:
+    """A finished run: its metrics per variant, the constants (keys of
+    :func:`~handuq.evaluation.baselines.constant_pose_baselines`), gates and stage times, and
+    the backbone's manifest (``None`` for a backbone given as a path)."""
+
     out: Path
     preset: DemoPreset
     metrics: dict[str, dict]
-    baseline_pa_mpjpe_mm: float
+    baselines: dict[str, float]
     gates: list[GateResult]
     seconds: dict[str, float] = field(default_factory=dict)
-    procrustes_baseline_pa_mpjpe_mm: float = math.nan
+    backbone_manifest: dict | None = None
 
 
 SETTINGS_FILE = "demo_settings.json"
@@ -117,35 +127,42 @@ def ensure_data(
 
 
 def variant_config(
-    variant: Variant | None,
+    variant: Variant,
     preset: DemoPreset,
     data_root: Path,
+    features: Path | None,
     seed: int,
     mano: str | None,
-    init_checkpoint: Path | None,
     progress: bool,
 ) -> RunConfig:
-    """The run config of the pre-training (``variant=None``) or of one variant's fine-tune."""
-    steps = preset.pretrain_steps if variant is None else preset.finetune_steps
-    head = "deterministic" if variant is None else variant.head
-    loss = LossConfig() if variant is None else LossConfig(nll=variant.nll, mse=variant.mse)
+    """The run config of one variant's fine-tune from the preset's backbone: on the cached
+    ``features`` of the training crops when given (frozen backbone), else on the images."""
+    steps = preset.finetune_steps
+    backbone = load_model(preset.backbone)
+    train_set = (
+        DatasetConfig(kind="synthetic", root=str(data_root), split="training")
+        if features is None
+        else DatasetConfig(kind="features", root=str(features))
+    )
     return RunConfig(
         preset=f"demo-{preset.name}",
         model=ModelConfig(
-            preset=preset.model_preset,
-            head=head,
-            num_samples=DEFAULT_NUM_SAMPLES if variant is None else variant.num_samples,
+            preset=backbone.preset,
+            head=variant.head,
+            num_samples=variant.num_samples,
             mano=mano,
-            init_checkpoint=None if init_checkpoint is None else str(init_checkpoint),
+            init_checkpoint=preset.backbone,
+            freeze_backbone=preset.freeze_backbone,
         ),
         data=DataConfig(
-            train=[DatasetConfig(kind="synthetic", root=str(data_root), split="training")],
+            train=[train_set],
             val=[],
             batch_size=preset.batch_size,
             num_workers=preset.data_workers,
+            augment=features is None,
         ),
-        optim=OptimConfig(lr=preset.pretrain_lr if variant is None else preset.finetune_lr),
-        loss=loss,
+        optim=OptimConfig(lr=preset.finetune_lr),
+        loss=LossConfig(nll=variant.nll, mse=variant.mse),
         trainer=TrainerConfig(
             max_steps=steps,
             val_every_steps=steps,
@@ -155,6 +172,15 @@ def variant_config(
             progress_bar=progress,
         ),
     )
+
+
+def features_stage(preset: DemoPreset, data_root: Path, path: Path) -> Path:
+    """The frozen backbone's features of the un-augmented training crops (computed once)."""
+    if path.is_file():
+        return path
+    model = load_model(preset.backbone)
+    dataset = HandDataset(FreiHAND(data_root, split="training"), crop_size=model.crop_size)
+    return extract_features(model, dataset, path)
 
 
 def train_stage(config: RunConfig, run_dir: Path, checkpoint: Path) -> Path:
@@ -210,35 +236,13 @@ def evaluate_stage(
     return result.metrics
 
 
-def constant_baselines_mm(data_root: Path) -> tuple[float, float]:
-    """PA-MPJPE (mm) on the held-out split of two predictors that ignore the image: the mean
-    training pose (root-relative, in the camera frame: the gate's reference) and the
-    :func:`procrustes_mean_pose` of the training poses (what a model that reads nothing of the
-    articulation can reach)."""
-    train_joints = FreiHAND(data_root, split="training").joints_m
-    eval_joints = FreiHAND(data_root, split="evaluation").joints_m
-    mean_pose = (train_joints - train_joints[:, :1]).mean(axis=0)
-    return (
-        _constant_pa_mpjpe_mm(mean_pose, eval_joints),
-        _constant_pa_mpjpe_mm(procrustes_mean_pose(train_joints), eval_joints),
+def constant_baselines_mm(data_root: Path) -> dict[str, float]:
+    """:func:`handuq.evaluation.baselines.constant_pose_baselines` of the demo's data: fitted
+    on the training split, scored on the held-out one (mm)."""
+    return constant_pose_baselines(
+        FreiHAND(data_root, split="training").joints_m,
+        FreiHAND(data_root, split="evaluation").joints_m,
     )
-
-
-def procrustes_mean_pose(joints_m: np.ndarray, iterations: int = 10) -> np.ndarray:
-    """Generalised Procrustes mean ``(J, 3)`` of poses ``(N, J, 3)``: every pose rotated,
-    scaled and translated onto the current mean (no reflections), then averaged; repeated
-    ``iterations`` times from the first pose. Unlike the plain mean, it does not blur the hand
-    over its global orientations."""
-    mean = joints_m[0] - joints_m[0].mean(axis=0)
-    for _ in range(iterations):
-        mean = procrustes_align(joints_m, mean, fix_reflection=True).mean(axis=0)
-        mean = mean - mean.mean(axis=0)
-    return mean
-
-
-def _constant_pa_mpjpe_mm(pose_m: np.ndarray, eval_joints_m: np.ndarray) -> float:
-    prediction = np.broadcast_to(pose_m, eval_joints_m.shape)
-    return float(pose_metrics(prediction, eval_joints_m)["metrics"]["pa_mpjpe_mm"])
 
 
 def _finite(value: object) -> bool:
@@ -251,20 +255,32 @@ def _finite(value: object) -> bool:
     return True
 
 
-def check_gates(metrics: dict[str, dict], baseline_mm: float) -> list[GateResult]:
-    """The demo's quality gates, computed from this run's numbers."""
+def check_gates(metrics: dict[str, dict], baselines: dict[str, float]) -> list[GateResult]:
+    """The demo's quality gates, computed from this run's numbers: the deterministic model
+    sees (PA-MPJPE and root-relative MPJPE at most :data:`GATE_POSE_RATIO` of the constants'),
+    Diagonal's uncertainty ranks the hands at each joint, and every metric is finite."""
     gates = []
     if "deterministic" in metrics:
-        value = float(metrics["deterministic"]["pa_mpjpe_mm"])
+        for key, constant, label in (
+            ("pa_mpjpe_mm", "procrustes_mean_pa_mpjpe_mm", "the Procrustes-mean constant"),
+            ("mpjpe_mm", "mean_pose_mpjpe_mm", "the mean training pose"),
+        ):
+            value = float(metrics["deterministic"][key])
+            limit = GATE_POSE_RATIO * baselines[constant]
+            gates.append(
+                GateResult(
+                    f"deterministic {key}", value, limit, value <= limit,
+                    f"<= {GATE_POSE_RATIO} x {label}'s {baselines[constant]:.2f} mm",
+                )
+            )  # fmt: skip
+    if "diagonal" in metrics:
+        value = float(metrics["diagonal"].get("pearson_within_joint", float("nan")))
         gates.append(
             GateResult(
-                "deterministic PA-MPJPE (mm)", value, baseline_mm / 2, value <= baseline_mm / 2,
-                f"<= half the mean-pose predictor's {baseline_mm:.2f} mm",
+                "diagonal rho within joints", value, GATE_WITHIN_JOINT_RHO,
+                value >= GATE_WITHIN_JOINT_RHO, f">= {GATE_WITHIN_JOINT_RHO}",
             )
         )  # fmt: skip
-    if "diagonal" in metrics:
-        value = float(metrics["diagonal"].get("pearson", float("nan")))
-        gates.append(GateResult("diagonal Pearson's rho", value, 0.3, value >= 0.3, ">= 0.3"))
     for name, values in metrics.items():
         finite = _finite(values)
         gates.append(
@@ -304,18 +320,16 @@ def run_demo(
     done = stage("data")
     data_root = ensure_data(out / "data", preset, seed, mano, progress)
     done()
+    features = None
+    if preset.freeze_backbone:
+        done = stage("backbone features")
+        features = features_stage(preset, data_root, out / "features" / "training.pt")
+        done()
     checkpoints = out / "checkpoints"
-    done = stage("pre-train the deterministic model")
-    pretrain = train_stage(
-        variant_config(None, preset, data_root, seed, mano, None, progress),
-        out / "runs" / PRETRAIN,
-        checkpoints / f"{PRETRAIN}.ckpt",
-    )
-    done()
     metrics: dict[str, dict] = {}
     for variant in VARIANTS:
         done = stage(f"fine-tune and evaluate {variant.name}")
-        config = variant_config(variant, preset, data_root, seed, mano, pretrain, progress)
+        config = variant_config(variant, preset, data_root, features, seed, mano, progress)
         checkpoint = train_stage(
             config, out / "runs" / variant.name, checkpoints / f"{variant.name}.ckpt"
         )
@@ -323,10 +337,12 @@ def run_demo(
             checkpoint, data_root, out / "eval" / variant.name, preset, seed, progress
         )
         done()
-    baseline, procrustes_baseline = constant_baselines_mm(data_root)
-    gates = check_gates(metrics, baseline)
+    baselines = constant_baselines_mm(data_root)
+    gates = check_gates(metrics, baselines)
     seconds["total"] = round(time.perf_counter() - started, 1)
-    result = DemoResult(out, preset, metrics, baseline, gates, seconds, procrustes_baseline)
+    result = DemoResult(
+        out, preset, metrics, baselines, gates, seconds, backbone_manifest(preset.backbone)
+    )
     done = stage("report")
     write_report(result, seed=seed, command=command)
     done()
@@ -342,6 +358,11 @@ def run_demo(
         )
     log(f"[demo] report: {out / 'report.md'} ({seconds['total']:.0f} s)")
     return result
+
+
+def backbone_manifest(backbone: str) -> dict | None:
+    """The shipped backbone's manifest, or ``None`` for a backbone given as a path."""
+    return manifest(backbone) if backbone in shipped_names() else None
 
 
 def load_predictions(out: Path, variant: str) -> dict[str, np.ndarray]:

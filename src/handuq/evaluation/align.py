@@ -10,7 +10,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from handuq.evaluation.compiled import kernel
+from handuq.compiled import kernel
 from handuq.topology import FINGER_JOINTS, ROOT_JOINT
 
 __all__ = ["ALIGNMENTS", "align", "procrustes_align", "root_align", "scale_translation_align"]

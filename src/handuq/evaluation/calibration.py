@@ -15,7 +15,7 @@ import numba
 import numpy as np
 from scipy import stats
 
-from handuq.evaluation.compiled import kernel
+from handuq.compiled import kernel
 from handuq.topology import JOINT_DIM, NUM_JOINTS
 
 __all__ = [

@@ -15,6 +15,7 @@ import numba
 import numpy as np
 from scipy import stats
 
+from handuq.compiled import kernel
 from handuq.evaluation.align import ALIGNMENTS, align
 from handuq.evaluation.bootstrap import bootstrap_counts, bootstrap_intervals
 from handuq.evaluation.calibration import (
@@ -28,7 +29,6 @@ from handuq.evaluation.calibration import (
     joint_blocks,
     joint_mahalanobis_sq,
 )
-from handuq.evaluation.compiled import kernel
 from handuq.evaluation.io import DATASETS, PredictedUncertainty
 from handuq.evaluation.pose import M_TO_MM, pose_metrics
 from handuq.evaluation.uncertainty import (

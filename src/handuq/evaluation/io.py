@@ -11,12 +11,15 @@ Formats:
     ground truth ``DIR/evaluation_xyz.json`` (list of 21 x 3) and ``DIR/evaluation_verts.json``
     (list of 778 x 3); predictions ``pred.json`` = ``[xyz_list, verts_list]``; uncertainty as the
     paper release's JSON (``[[u_0, u_1, ...]]``, a list holding one list with 21 numbers per
-    sample) or ``.npz`` with ``cov (N, 63, 63)`` or ``joint_cov (N, 21, 3, 3)``.
+    sample) or ``.npz`` with ``cov (N, 63, 63)`` or ``joint_cov (N, 21, 3, 3)``, and
+    optionally ``pred_sha256``: the SHA-256 (hex) of the bytes of the ``pred.json`` the
+    covariances belong to (``handuq infer`` writes it; a different prediction file is refused).
 """
 
 from __future__ import annotations
 
 import gc
+import hashlib
 import json
 import os
 import zipfile
@@ -44,7 +47,9 @@ __all__ = [
     "DATASETS",
     "GT_JOINTS_FILE",
     "GT_VERTICES_FILE",
+    "PRED_SHA256_KEY",
     "PredictedUncertainty",
+    "file_sha256",
     "load_ground_truth",
     "load_inputs",
     "load_predictions",
@@ -59,6 +64,8 @@ GT_VERTICES_FILE = "evaluation_verts.json"
 HO3D_TO_OPENPOSE = np.argsort(OPENPOSE_TO_HO3D)
 _FRAME_SIGN = np.asarray(OPENGL_TO_OPENCV, dtype=np.float64)
 _SYMMETRY_RTOL = 1e-6
+# the .npz entry naming, by its SHA-256, the pred.json file the covariances belong to
+PRED_SHA256_KEY = "pred_sha256"
 
 
 @dataclass(frozen=True)
@@ -280,14 +287,42 @@ def _check_covariance(cov: np.ndarray, path: Path, key: str, group: int = 1) -> 
     return cov
 
 
-def _distribution_uncertainty(path: Path, dataset: str) -> PredictedUncertainty:
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """The SHA-256 (hex) of a file's bytes, read in 1 MiB chunks."""
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as handle:
+            for chunk in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(chunk)
+    except OSError as error:
+        raise InputError(path, f"cannot read: {error.strerror}") from None
+    return digest.hexdigest()
+
+
+def _check_pairing(path: Path, recorded: np.ndarray, pred_path: Path) -> None:
+    """Refuse ``path`` when its ``pred_sha256`` entry is not the digest of ``pred_path``."""
+    if recorded.ndim != 0 or recorded.dtype.kind != "U":
+        raise InputError(path, f"{PRED_SHA256_KEY}: expected a hex string, got {recorded!r}")
+    if str(recorded) != file_sha256(pred_path):
+        raise InputError(
+            path,
+            f"{PRED_SHA256_KEY} does not match {pred_path}: the two files come from different runs",
+        )
+
+
+def _distribution_uncertainty(
+    path: Path, dataset: str, pred_path: Path | None
+) -> PredictedUncertainty:
+    keys = ("cov", "joint_cov", PRED_SHA256_KEY)
     try:
         with np.load(path, allow_pickle=False) as archive:
-            arrays = {key: archive[key] for key in ("cov", "joint_cov") if key in archive.files}
+            arrays = {key: archive[key] for key in keys if key in archive.files}
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
         raise InputError(path, f"not a readable .npz archive ({error})") from None
+    if pred_path is not None and PRED_SHA256_KEY in arrays:
+        _check_pairing(path, arrays[PRED_SHA256_KEY], pred_path)
     if "cov" in arrays:
         key, expected = "cov", (OUT_DIM, OUT_DIM)
     elif "joint_cov" in arrays:
@@ -323,14 +358,23 @@ def _distribution_uncertainty(path: Path, dataset: str) -> PredictedUncertainty:
 
 
 def load_uncertainty(
-    path: str | os.PathLike[str], dataset: str = "freihand", num_samples: int | None = None
+    path: str | os.PathLike[str],
+    dataset: str = "freihand",
+    num_samples: int | None = None,
+    pred_path: str | os.PathLike[str] | None = None,
 ) -> PredictedUncertainty:
     """Read a release-format ``.json`` (scalars only: sorting metrics) or an ``.npz`` with
-    covariances (full distributions: NLL and coverage too)."""
+    covariances (full distributions: NLL and coverage too).
+
+    With ``pred_path``, an ``.npz`` that records the digest of its prediction file
+    (``pred_sha256``) must match that file's bytes; archives without the entry are accepted.
+    """
     _check_dataset(dataset)
     path = Path(path)
     if path.suffix.lower() == ".npz":
-        result = _distribution_uncertainty(path, dataset)
+        result = _distribution_uncertainty(
+            path, dataset, None if pred_path is None else Path(pred_path)
+        )
     else:
         result = PredictedUncertainty(scalar=_scalar_uncertainty(path, dataset))
     if num_samples is not None and len(result.scalar) != num_samples:

@@ -30,7 +30,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
-from handuq.evaluation.compiled import kernel
+from handuq.compiled import kernel
 
 __all__ = ["coverage_masks", "squared_bound"]
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from handuq.compiled import kernel
 from handuq.evaluation.align import procrustes_align, root_align, scale_translation_align
-from handuq.evaluation.compiled import kernel
 from handuq.evaluation.nearest import coverage_masks
 
 __all__ = [

@@ -232,8 +232,13 @@ def _validate(raw: dict[str, Any], path: Path) -> ManoData:
             raise InputError(path, f"MANO key {key!r} is not an array ({error})") from None
         if array.shape != shape:
             raise InputError(path, f"MANO key {key!r}: expected shape {shape}, got {array.shape}")
-        if not np.issubdtype(array.dtype, np.number):
-            raise InputError(path, f"MANO key {key!r}: expected numbers, got {array.dtype}")
+        if not np.issubdtype(array.dtype, np.number) or np.iscomplexobj(array):
+            raise InputError(path, f"MANO key {key!r}: expected real numbers, got {array.dtype}")
+        if not np.all(np.isfinite(array)):
+            bad = int(np.size(array) - np.count_nonzero(np.isfinite(array)))
+            raise InputError(path, f"MANO key {key!r}: {bad} non-finite values (NaN or inf)")
+        if kind != "f" and not np.array_equal(array, np.round(array)):
+            raise InputError(path, f"MANO key {key!r}: expected integer ids, got fractions")
         target = np.float64 if kind == "f" else np.int64
         arrays[key] = np.ascontiguousarray(array, dtype=target)
     if arrays["f"].min() < 0 or arrays["f"].max() >= NUM_VERTICES:

@@ -37,7 +37,6 @@ import types
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from os import PathLike
-from pathlib import Path
 from typing import Any
 
 import torch
@@ -55,6 +54,7 @@ from handuq.models.hamer import (
     build_uncertainty_head,
 )
 from handuq.models.presets import build_model, get_preset
+from handuq.weights import resolve_checkpoint
 
 __all__ = [
     "DISCRIMINATOR_PREFIX",
@@ -273,13 +273,21 @@ class _RestrictedUnpickler(pickle.Unpickler):
         return _Opaque if found is None else found
 
 
+def _restricted_load(file: Any, **kwargs: Any) -> Any:
+    """``pickle.load`` through :class:`_RestrictedUnpickler` (torch's legacy format calls it)."""
+    return _RestrictedUnpickler(file, **kwargs).load()
+
+
+# Every entry point torch.load uses: ``Unpickler`` (zip and legacy formats) and ``load``
+# (the legacy format's header records and a plain pickle), both restricted.
 _RESTRICTED_PICKLE = types.SimpleNamespace(
-    __name__="handuq_restricted_pickle", Unpickler=_RestrictedUnpickler, load=pickle.load
+    __name__="handuq_restricted_pickle", Unpickler=_RestrictedUnpickler, load=_restricted_load
 )
 
 
 def read_checkpoint(path: str | PathLike[str], map_location: str | torch.device = "cpu") -> Any:
-    """``torch.load`` without running code from the file.
+    """``torch.load`` without running code from the file (``path`` may name a shipped
+    checkpoint: :func:`handuq.weights.resolve_checkpoint`).
 
     Tries ``weights_only=True`` (memory-mapped); a checkpoint whose metadata pickles other
     classes (HaMeR's yacs config) is read with those classes replaced by inert placeholders.
@@ -287,7 +295,7 @@ def read_checkpoint(path: str | PathLike[str], map_location: str | torch.device 
     Raises:
         InputError: the file is missing or is not a torch checkpoint.
     """
-    path = Path(path)
+    path = resolve_checkpoint(path)
     if not path.is_file():
         raise InputError(path, "no such checkpoint file")
     try:

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-__all__ = ["ModelConfig"]
+__all__ = ["BACKBONES", "ModelConfig"]
+
+BACKBONES = ("vit", "cnn")
 
 
 @dataclass(frozen=True)
@@ -20,6 +22,9 @@ class ModelConfig:
         decoder_dim, decoder_depth, decoder_heads, decoder_dim_head, decoder_mlp_dim: the
             pose and uncertainty decoders (same shape); their context width is ``embed_dim``.
         decoder_dropout: dropout inside the decoders (HaMeR: 0).
+        backbone: ``"vit"`` (HaMeR's ViT) or ``"cnn"`` (:class:`~handuq.models.convnet.ConvNet`,
+            ``embed_dim`` channels on the same stride-16 grid; ``depth``, ``num_heads``,
+            ``mlp_dim`` and ``patch_size`` are the ViT's and unused by it).
     """
 
     crop_size: int
@@ -35,8 +40,13 @@ class ModelConfig:
     decoder_dim_head: int
     decoder_mlp_dim: int
     decoder_dropout: float = 0.0
+    backbone: str = "vit"
 
     def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise ValueError(
+                f"backbone: expected one of {', '.join(BACKBONES)}, got {self.backbone!r}"
+            )
         if self.crop_size % 8:
             raise ValueError(f"crop_size: expected a multiple of 8, got {self.crop_size}")
         if self.embed_dim % self.num_heads:

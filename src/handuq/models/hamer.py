@@ -31,6 +31,7 @@ from handuq.distributions import DEFAULT_NUM_SAMPLES, JointGaussian
 from handuq.hand import HandLayer, build_hand_layer
 from handuq.heads import HEAD_KINDS, UncertaintyHead, make_head
 from handuq.models.config import ModelConfig
+from handuq.models.convnet import ConvNet
 from handuq.models.decoder import TransformerDecoder
 from handuq.models.mano_head import ManoHead, ManoParams, mean_pose_rot6d
 from handuq.models.vit import ViT
@@ -108,8 +109,10 @@ def _decoder(config: ModelConfig) -> TransformerDecoder:
     )
 
 
-def build_backbone(config: ModelConfig) -> ViT:
-    """The ViT of ``config`` (the model's ``backbone``)."""
+def build_backbone(config: ModelConfig) -> ViT | ConvNet:
+    """The backbone of ``config`` (the model's ``backbone``): its ViT or its ConvNet."""
+    if config.backbone == "cnn":
+        return ConvNet(config.embed_dim)
     return ViT(
         config.image_hw,
         config.patch_size,

@@ -6,13 +6,18 @@ preset      crop   patch  dim   depth  heads  mlp     decoder (depth/dim/heads) 
 hamer       256    16     1280  32     16     5120    6 / 1024 / 8 x 64, 1024   HaMeR, import
 small       128    8      192   6      3      768     3 / 256 / 4 x 32, 512     CPU studies
 tiny        128    16     96    3      3      384     2 / 128 / 4 x 32, 256     CPU demo, tests
+tiny-cnn    128    -      96    -      -      -       2 / 128 / 4 x 32, 256     CPU pre-training
 ==========  =====  =====  ====  =====  =====  ======  ========================  ============
+
+``tiny-cnn`` is ``tiny`` with the convolutional backbone (:mod:`handuq.models.convnet`) in
+the ViT's place: the same decoders, heads and output, about 3x the ViT's step time on a CPU.
 
 Parameter counts are in ``docs/model.md``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from os import PathLike
 
 from handuq.distributions import DEFAULT_NUM_SAMPLES
@@ -65,6 +70,7 @@ PRESETS: dict[str, ModelConfig] = {
         decoder_mlp_dim=256,
     ),
 }
+PRESETS["tiny-cnn"] = dataclasses.replace(PRESETS["tiny"], backbone="cnn")
 
 
 def get_preset(name: str) -> ModelConfig:

@@ -4,7 +4,8 @@ Every checkpoint is written to a temporary file beside its target and renamed ov
 (:func:`handuq.fileio.atomic_path`), so a crash or ``kill -9`` leaves the previous file
 intact. Lightning's own SIGTERM handling stops the loop at the end of the current step by
 raising ``SIGTERMException``; :class:`SaveOnSigterm` writes ``last.ckpt`` at that point (all
-ranks reach it together), so ``--resume`` continues from the exact step.
+ranks reach it together), so ``--resume`` continues from the exact step; the command then
+exits 143 (:data:`handuq.training.run.SIGTERM_EXIT_CODE`).
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ LAST_CHECKPOINT = "last.ckpt"
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """``torch.save`` into a temporary file in the target folder, then rename it over the target."""
+    """``torch.save`` into a temporary file in the target folder, then rename it over the target;
+    reads go through handuq's safe checkpoint reader."""
 
     def save_checkpoint(
         self,
@@ -42,9 +44,27 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         with atomic_path(path) as tmp:
             super().save_checkpoint(checkpoint, tmp, storage_options=storage_options)
 
+    def load_checkpoint(
+        self,
+        path: str | os.PathLike[str],
+        map_location: Any | None = None,
+        weights_only: bool | None = None,
+    ) -> dict[str, Any]:
+        """Read a checkpoint to resume from with handuq's safe reader (no code from the file
+        runs, whatever its format): :func:`handuq.models.checkpoint.read_checkpoint`."""
+        from handuq.models.checkpoint import read_checkpoint
+
+        return read_checkpoint(path, map_location if map_location is not None else "cpu")
+
 
 def step_checkpoints(folder: str | os.PathLike[str], every_n_steps: int) -> ModelCheckpoint:
-    """``step-000123.ckpt`` every ``every_n_steps`` optimiser steps (all kept) and ``last.ckpt``."""
+    """``step-000123.ckpt`` every ``every_n_steps`` optimiser steps (all kept) and ``last.ckpt``.
+
+    Written in ``on_train_batch_end``, after
+    :meth:`~handuq.training.module.HandPoseLightning.optimizer_step` checked that the update
+    left the weights finite; nothing is saved on an exception (Lightning's default), so the
+    weights a ``NonFiniteWeightsError`` stopped on reach no file.
+    """
     checkpoint = ModelCheckpoint(
         dirpath=folder,
         filename="step-{step:06d}",

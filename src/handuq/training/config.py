@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import os
 import types
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +33,9 @@ from handuq.errors import InputError
 from handuq.fileio import atomic_open
 
 __all__ = [
+    "ACCELERATORS",
     "DATASET_KINDS",
+    "PRECISIONS",
     "PRESETS",
     "DataConfig",
     "DatasetConfig",
@@ -48,7 +52,14 @@ __all__ = [
     "save_config",
 ]
 
-DATASET_KINDS = ("freihand", "ho3d", "synthetic")
+DATASET_KINDS = ("freihand", "ho3d", "synthetic", "rendered", "features")
+# Lightning's precisions (and its aliases 32, 16, bf16, 64); auto: bf16-mixed on GPUs
+PRECISIONS = (
+    "auto", "32-true", "bf16-mixed", "16-mixed", "bf16-true", "16-true", "64-true",
+    "32", "16", "bf16", "64",
+)  # fmt: skip
+ACCELERATORS = ("auto", "cpu", "gpu", "cuda", "mps")
+SEED_LIMIT = 2**32  # NumPy's and Lightning's seeds are unsigned 32-bit
 
 
 @dataclass
@@ -59,21 +70,31 @@ class ModelConfig:
     head: str = "ours"
     num_samples: int = 25
     mano: str | None = None  # MANO .pkl/.npz; None: the procedural hand
-    init_checkpoint: str | None = None  # a handuq checkpoint (e.g. imported HaMeR weights)
+    init_checkpoint: str | None = None  # a handuq checkpoint or a shipped name (handuq.weights)
+    freeze_backbone: bool = False  # train the decoders and heads only
 
 
 @dataclass
 class DatasetConfig:
     """One dataset of a training or validation mix; ``weight`` is its share of the mix.
 
-    ``synthetic`` is the FreiHAND loader on a folder written by ``handuq synth``.
+    ``synthetic`` is the FreiHAND loader on a folder written by ``handuq synth``;
+    ``features`` a file of a frozen backbone's features (:mod:`handuq.training.features`,
+    ``root`` is the file; needs ``model.freeze_backbone``);
+    ``rendered`` draws ``hands`` synthetic hands of ``split`` in the loader workers
+    (:class:`handuq.data.rendered.RenderedHands`, seeded by ``trainer.seed``, ``image_px``
+    images of the named ``scene``); it needs no ``root``. ``hands: 0`` means one distinct
+    hand per training sample of the run (``max_steps x batch_size``).
     """
 
     kind: str = "synthetic"
     root: str = ""
-    split: str = "training"  # FreiHAND/synthetic: training|evaluation; HO3D: train|evaluation
+    split: str = "training"  # FreiHAND/synthetic/rendered: training|evaluation; HO3D: train|...
     weight: float = 1.0
     subset: int | None = None  # the first n annotations only
+    hands: int = 0  # rendered: how many distinct hands
+    image_px: int = 128  # rendered: image side
+    scene: str = "freihand"  # rendered: a name of handuq.data.rendered.SCENES
 
 
 @dataclass
@@ -198,10 +219,42 @@ def _paper() -> RunConfig:
     )
 
 
+PRETRAIN_HANDS = 2**21  # distinct rendered hands: 65,536 steps of 32 without a repeat
+
+
+def _pretrain() -> RunConfig:
+    """Pre-training of a CPU model on hands rendered on the fly (``handuq pretrain``).
+
+    The deterministic ``tiny-cnn`` model, HaMeR's losses with the MANO rotation terms ten
+    times HaMeR's weight (the rendered hands carry exact MANO parameters), AdamW at a constant
+    lr, batch 32 of distinct hands of the ``front`` scene rendered by two loader workers,
+    validated on 500 held-out rendered hands every 1,000 steps, checkpointed every 500 steps.
+    """
+    return RunConfig(
+        preset="pretrain",
+        model=ModelConfig(preset="tiny-cnn", head="deterministic"),
+        data=DataConfig(
+            train=[DatasetConfig(kind="rendered", split="training", hands=PRETRAIN_HANDS,
+                                 scene="front")],
+            val=[DatasetConfig(kind="rendered", split="evaluation", hands=500, scene="front")],
+            batch_size=32,
+            val_batch_size=50,
+            num_workers=2,
+        ),
+        optim=OptimConfig(lr=5e-4, weight_decay=1e-4),
+        loss=LossConfig(global_orient=0.01, hand_pose=0.01),
+        trainer=TrainerConfig(
+            max_steps=60_000, val_every_steps=1_000, checkpoint_every_steps=500,
+            log_every_steps=50, progress_bar=False,
+        ),
+    )  # fmt: skip
+
+
 PRESETS: dict[str, typing.Callable[[], RunConfig]] = {
     "tiny": _tiny,
     "small": _small,
     "paper": _paper,
+    "pretrain": _pretrain,
 }
 
 
@@ -225,8 +278,43 @@ def config_to_dict(config: RunConfig) -> dict[str, Any]:
     return plain(dataclasses.asdict(config))
 
 
-def _coerce(hint: Any, value: Any, where: str, source: str | None) -> Any:
-    """Convert ``value`` to the type ``hint``; raise InputError naming the key ``where``."""
+class _BadValue(Exception):
+    """A wrong config value: ``keys`` (dotted) are the values involved, ``problem`` says why.
+
+    Raised while resolving a config and turned into an :class:`InputError` by
+    :meth:`_Origin.error`, which names the file or the override the value came from.
+    """
+
+    def __init__(self, keys: Sequence[str], problem: str) -> None:
+        super().__init__(problem)
+        self.keys = tuple(keys)
+        self.problem = problem
+
+
+def _related(a: str, b: str) -> bool:
+    """Whether dotted keys ``a`` and ``b`` are equal or one holds the other."""
+    return a == b or a.startswith(b + ".") or b.startswith(a + ".")
+
+
+@dataclass(frozen=True)
+class _Origin:
+    """Where a config's values came from: an optional file, then ``key=value`` overrides."""
+
+    path: str | None = None
+    overrides: tuple[str, ...] = ()
+
+    def error(self, bad: _BadValue) -> InputError:
+        """``bad`` naming the last override that set one of its keys (or a parent or child of
+        one), else the file."""
+        for text in reversed(self.overrides):
+            key = text.split("=", 1)[0].strip()
+            if any(_related(key, k) for k in bad.keys):
+                return InputError(None, f"override {text!r}: {bad.problem}")
+        return InputError(self.path, bad.problem)
+
+
+def _coerce(hint: Any, value: Any, where: str) -> Any:
+    """Convert ``value`` to the type ``hint``; raise :class:`_BadValue` naming the key ``where``."""
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         options = typing.get_args(hint)
@@ -238,59 +326,56 @@ def _coerce(hint: Any, value: Any, where: str, source: str | None) -> Any:
             if option is type(None):
                 continue
             try:
-                return _coerce(option, value, where, source)
-            except InputError as error:
+                return _coerce(option, value, where)
+            except _BadValue as error:
                 problems.append(error.problem)
-        raise InputError(source, "; ".join(problems))
+        raise _BadValue([where], "; ".join(problems))
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
-            raise InputError(source, f"{where}: expected a mapping, got {value!r}")
-        return _dataclass_from_dict(hint, value, where, source)
+            raise _BadValue([where], f"{where}: expected a mapping, got {value!r}")
+        return _dataclass_from_dict(hint, value, where)
     if origin is list:
         (item,) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
-            raise InputError(source, f"{where}: expected a list, got {value!r}")
-        return [_coerce(item, v, f"{where}.{i}", source) for i, v in enumerate(value)]
+            raise _BadValue([where], f"{where}: expected a list, got {value!r}")
+        return [_coerce(item, v, f"{where}.{i}") for i, v in enumerate(value)]
     if origin is tuple:
         items = typing.get_args(hint)
         if isinstance(value, str):
             value = yaml.safe_load(value)
         if not isinstance(value, list | tuple) or len(value) != len(items):
-            raise InputError(source, f"{where}: expected {len(items)} values, got {value!r}")
+            raise _BadValue([where], f"{where}: expected {len(items)} values, got {value!r}")
         pairs = enumerate(zip(items, value, strict=True))
-        return tuple(_coerce(t, v, f"{where}.{i}", source) for i, (t, v) in pairs)
+        return tuple(_coerce(t, v, f"{where}.{i}") for i, (t, v) in pairs)
     if hint is bool:
         if isinstance(value, bool):
             return value
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
-        raise InputError(source, f"{where}: expected true or false, got {value!r}")
+        raise _BadValue([where], f"{where}: expected true or false, got {value!r}")
     if hint in (int, float):
         if isinstance(value, bool):
-            raise InputError(source, f"{where}: expected a number, got {value!r}")
+            raise _BadValue([where], f"{where}: expected a number, got {value!r}")
         try:
             number = hint(value) if hint is float else int(str(value), 10)
         except (TypeError, ValueError):
-            raise InputError(source, f"{where}: expected {hint.__name__}, got {value!r}") from None
+            raise _BadValue([where], f"{where}: expected {hint.__name__}, got {value!r}") from None
         return number
     if hint is str:
         if not isinstance(value, str | int | float) or isinstance(value, bool):
-            raise InputError(source, f"{where}: expected a string, got {value!r}")
+            raise _BadValue([where], f"{where}: expected a string, got {value!r}")
         return str(value)
     raise TypeError(f"unsupported config type {hint!r} at {where}")
 
 
-def _dataclass_from_dict(cls: type, values: dict[str, Any], where: str, source: str | None) -> Any:
+def _dataclass_from_dict(cls: type, values: dict[str, Any], where: str) -> Any:
     hints = typing.get_type_hints(cls)
     unknown = sorted(set(values) - set(hints))
     if unknown:
-        prefix = f"{where}." if where else ""
-        raise InputError(
-            source,
-            f"unknown config key {prefix}{unknown[0]}; valid keys: {', '.join(hints)}",
-        )
+        key = f"{where}.{unknown[0]}" if where else unknown[0]
+        raise _BadValue([key], f"unknown config key {key}; valid keys: {', '.join(hints)}")
     kwargs = {
-        name: _coerce(hints[name], value, f"{where}.{name}" if where else name, source)
+        name: _coerce(hints[name], value, f"{where}.{name}" if where else name)
         for name, value in values.items()
     }
     return cls(**kwargs)
@@ -310,53 +395,146 @@ def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
 def config_from_dict(values: dict[str, Any], source: str | None = None) -> RunConfig:
     """Resolve a (partial) config dict: its ``preset`` (default ``tiny``) updated by the rest.
 
-    Unknown keys and values of the wrong type raise :class:`InputError` naming the key.
+    Unknown keys, values of the wrong type and values out of range (:func:`_validate`) raise
+    :class:`InputError` naming ``source`` and the key.
     """
     if not isinstance(values, dict):
         raise InputError(source, f"a run config must be a mapping, got {type(values).__name__}")
     name = values.get("preset", "tiny")
     if name not in PRESETS:
         raise InputError(source, f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
-    resolved = _merge(config_to_dict(preset_config(name)), values)
-    config = _dataclass_from_dict(RunConfig, resolved, "", source)
-    _validate(config, source)
+    return _resolve(_merge(config_to_dict(preset_config(name)), values), _Origin(source))
+
+
+def _resolve(values: dict[str, Any], origin: _Origin) -> RunConfig:
+    """The typed, validated config of a full config dict; errors name where the value came from."""
+    try:
+        config = _dataclass_from_dict(RunConfig, values, "")
+        _validate(config)
+    except _BadValue as bad:
+        raise origin.error(bad) from None
     return config
 
 
-def _validate(config: RunConfig, source: str | None) -> None:
+def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
+    """``key -> (what it names, value, valid values)`` for every key with a fixed set of values."""
+    from lightning.pytorch.strategies import StrategyRegistry
+
+    from handuq.heads import HEAD_KINDS
+    from handuq.models.presets import PRESETS as MODEL_PRESETS
+
+    strategies = ("auto", *StrategyRegistry.available_strategies())
+    return {
+        "model.preset": ("model preset", config.model.preset, tuple(MODEL_PRESETS)),
+        "model.head": ("head", config.model.head, HEAD_KINDS),
+        "loss.mse": ("MSE estimator", config.loss.mse, ("mc", "closed_form")),
+        "loss.nll": ("NLL", config.loss.nll, ("paper", "exact")),
+        "trainer.precision": ("precision", config.trainer.precision, PRECISIONS),
+        "trainer.accelerator": ("accelerator", config.trainer.accelerator, ACCELERATORS),
+        "trainer.strategy": ("strategy", config.trainer.strategy, strategies),
+    }
+
+
+def _validate_choices(config: RunConfig) -> None:
+    for key, (what, value, valid) in _choices(config).items():
+        if value not in valid:
+            raise _BadValue([key], f"{key}: unknown {what} {value!r}; valid: {', '.join(valid)}")
+
+
+def _validate_datasets(config: RunConfig) -> None:
     for group in ("train", "val"):
         for i, dataset in enumerate(getattr(config.data, group)):
+            where = f"data.{group}.{i}"
             if dataset.kind not in DATASET_KINDS:
-                raise InputError(
-                    source,
-                    f"data.{group}.{i}.kind: unknown dataset kind {dataset.kind!r}; "
+                raise _BadValue(
+                    [f"{where}.kind"],
+                    f"{where}.kind: unknown dataset kind {dataset.kind!r}; "
                     f"valid: {', '.join(DATASET_KINDS)}",
                 )
-            if dataset.weight <= 0:
-                raise InputError(source, f"data.{group}.{i}.weight must be > 0")
+            if not (math.isfinite(dataset.weight) and dataset.weight > 0):
+                problem = f"{where}.weight must be a finite number > 0, got {dataset.weight}"
+                raise _BadValue([f"{where}.weight"], problem)
+            if dataset.subset is not None and dataset.subset <= 0:
+                raise _BadValue([f"{where}.subset"], f"{where}.subset must be > 0 or null")
+            if dataset.kind == "rendered":
+                from handuq.data.rendered import SCENES
+
+                if dataset.scene not in SCENES:
+                    raise _BadValue(
+                        [f"{where}.scene"],
+                        f"{where}.scene: unknown scene {dataset.scene!r}; "
+                        f"valid: {', '.join(SCENES)}",
+                    )
+                if dataset.hands < 0 or dataset.image_px < 32:
+                    raise _BadValue(
+                        [f"{where}.hands", f"{where}.image_px"],
+                        f"{where}: need hands >= 0 and image_px >= 32",
+                    )
     if not config.data.train:
-        raise InputError(source, "data.train: at least one training dataset is required")
+        raise _BadValue(["data.train"], "data.train: at least one training dataset is required")
+
+
+def _validate_counts(config: RunConfig) -> None:
+    data, trainer = config.data, config.trainer
     positive = {
-        "data.batch_size": config.data.batch_size,
-        "data.val_batch_size": config.data.val_batch_size,
-        "trainer.max_steps": config.trainer.max_steps,
-        "trainer.val_every_steps": config.trainer.val_every_steps,
-        "trainer.checkpoint_every_steps": config.trainer.checkpoint_every_steps,
-        "trainer.log_every_steps": config.trainer.log_every_steps,
-        "trainer.devices": config.trainer.devices,
-        "trainer.num_nodes": config.trainer.num_nodes,
+        "data.batch_size": data.batch_size,
+        "data.val_batch_size": data.val_batch_size,
+        "trainer.max_steps": trainer.max_steps,
+        "trainer.val_every_steps": trainer.val_every_steps,
+        "trainer.checkpoint_every_steps": trainer.checkpoint_every_steps,
+        "trainer.log_every_steps": trainer.log_every_steps,
+        "trainer.devices": trainer.devices,
+        "trainer.num_nodes": trainer.num_nodes,
         "model.num_samples": config.model.num_samples,
     }
     for key, value in positive.items():
         if value <= 0:
-            raise InputError(source, f"{key} must be > 0, got {value}")
-    world = config.trainer.devices * config.trainer.num_nodes
-    if config.data.batch_size % world:
-        raise InputError(
-            source,
-            f"data.batch_size ({config.data.batch_size}) is the global batch and must be "
+            raise _BadValue([key], f"{key} must be > 0, got {value}")
+    if data.num_workers < 0:
+        raise _BadValue(
+            ["data.num_workers"], f"data.num_workers must be >= 0, got {data.num_workers}"
+        )
+    if data.max_val_samples is not None and data.max_val_samples <= 0:
+        raise _BadValue(["data.max_val_samples"], "data.max_val_samples must be > 0 or null")
+    if not 0 <= trainer.seed < SEED_LIMIT:
+        raise _BadValue(
+            ["trainer.seed"], f"trainer.seed must be in [0, {SEED_LIMIT - 1}], got {trainer.seed}"
+        )
+    world = trainer.devices * trainer.num_nodes
+    if data.batch_size % world:
+        raise _BadValue(
+            ["data.batch_size", "trainer.devices", "trainer.num_nodes"],
+            f"data.batch_size ({data.batch_size}) is the global batch and must be "
             f"divisible by devices x num_nodes ({world})",
         )
+
+
+def _validate_rates(config: RunConfig) -> None:
+    """The optimiser's settings and the loss weights: finite, and positive where they must be."""
+    optim = config.optim
+    if not (math.isfinite(optim.lr) and optim.lr > 0):
+        raise _BadValue(["optim.lr"], f"optim.lr must be a finite number > 0, got {optim.lr}")
+    non_negative = {"optim.weight_decay": optim.weight_decay, "optim.grad_clip": optim.grad_clip}
+    non_negative |= {
+        f"loss.{name}": getattr(config.loss, name)
+        for name, hint in typing.get_type_hints(LossConfig).items()
+        if hint is float
+    }
+    for key, value in non_negative.items():
+        if not (math.isfinite(value) and value >= 0):
+            raise _BadValue([key], f"{key} must be a finite number >= 0, got {value}")
+    for i, beta in enumerate(optim.betas):
+        if not 0 <= beta < 1:
+            raise _BadValue([f"optim.betas.{i}"], f"optim.betas.{i} must be in [0, 1), got {beta}")
+
+
+def _validate(config: RunConfig) -> None:
+    """Raise :class:`_BadValue` for the first value of ``config`` that training would refuse
+    (or silently mistrain with), before any of it starts."""
+    _validate_choices(config)
+    _validate_datasets(config)
+    _validate_counts(config)
+    _validate_rates(config)
 
 
 def _parse_override(text: str) -> tuple[list[str], Any]:
@@ -410,7 +588,8 @@ def load_config(
 
     The preset is ``preset`` if given, else an override ``preset=NAME``, else the file's
     ``preset`` key, else ``tiny``. Raises :class:`InputError` for a missing or malformed file,
-    an unknown key or a value of the wrong type.
+    an unknown key, a value of the wrong type or out of range (e.g. ``model.head: banana``,
+    ``optim.lr: nan``); it names the override that set the value, else the file.
     """
     values: dict[str, Any] = {}
     source = None if path is None else str(path)
@@ -435,7 +614,7 @@ def load_config(
     if name not in PRESETS:
         raise InputError(source, f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
     full = _merge(config_to_dict(preset_config(name)), values)
-    return config_from_dict(apply_overrides(full, overrides), source)
+    return _resolve(apply_overrides(full, overrides), _Origin(source, tuple(overrides)))
 
 
 def save_config(config: RunConfig, path: str | os.PathLike[str]) -> None:

@@ -41,14 +41,28 @@ def build_dataset(
     seed: int = 0,
     mano: str | None = None,
     key: str = "data.train.0",
-) -> HandDataset:
+    default_hands: int = 1,
+) -> Dataset:
     """One configured dataset as a :class:`HandDataset` of ``crop_size`` crops.
 
     ``train``: draw HaMeR's augmentation for each item.
     ``mano``: the MANO file whose ``hands_mean`` FreiHAND's stored poses are relative to
     (``None``: the procedural hand, which ``handuq synth`` uses). ``key`` names the dataset's
-    config entry in error messages.
+    config entry in error messages. ``default_hands``: the length of a ``rendered`` set that
+    says ``hands: 0``.
     """
+    if dataset.kind == "rendered":
+        from handuq.data.rendered import RenderedHands
+
+        return RenderedHands(
+            dataset.hands or default_hands, seed=seed, split=dataset.split,
+            image_px=dataset.image_px, crop_size=crop_size, scene=dataset.scene, mano=mano,
+            train=train,
+        )  # fmt: skip
+    if dataset.kind == "features" and dataset.root:
+        from handuq.training.features import FeatureDataset
+
+        return FeatureDataset(dataset.root)
     if not dataset.root:
         raise InputError(None, f"the {dataset.kind} dataset needs a folder: set {key}.root")
     if dataset.kind in ("freihand", "synthetic"):
@@ -113,8 +127,9 @@ class HandDataModule(pl.LightningDataModule):
     def from_config(cls, config: RunConfig, crop_size: int) -> HandDataModule:
         """Build the datasets of ``config.data`` (training ones augmented) at ``crop_size``."""
         data, seed, mano = config.data, config.trainer.seed, config.model.mano
+        run_samples = config.trainer.max_steps * data.batch_size
         train_sets = [
-            build_dataset(d, crop_size, data.augment, seed, mano, f"data.train.{i}")
+            build_dataset(d, crop_size, data.augment, seed, mano, f"data.train.{i}", run_samples)
             for i, d in enumerate(data.train)
         ]
         if len(train_sets) == 1:
@@ -124,7 +139,7 @@ class HandDataModule(pl.LightningDataModule):
         val: Dataset | None = None
         if data.val:
             val_sets = [
-                build_dataset(d, crop_size, False, seed, mano, f"data.val.{i}")
+                build_dataset(d, crop_size, False, seed, mano, f"data.val.{i}", 1000)
                 for i, d in enumerate(data.val)
             ]
             val = val_sets[0] if len(val_sets) == 1 else ConcatDataset(val_sets)

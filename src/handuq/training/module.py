@@ -12,16 +12,22 @@ Randomness: the Monte Carlo draws of the uncertainty loss use a generator, and t
 (drop-path) is reseeded, from ``(seed, global_step, rank)`` at every step, so a resumed run
 draws exactly what the uninterrupted run drew.
 
+Non-finite values: the loss is checked before each update (:class:`NonFiniteLossError`) and
+the trainable parameters right after it (:class:`NonFiniteWeightsError`), each with one
+reduction across ranks, so no checkpoint is written from NaN or infinite weights.
+
 Run: ``handuq train --preset tiny --set data.train.0.root=DATA --out RUN`` (``docs/training.md``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import lightning.pytorch as pl
 import numpy as np
 import torch
+from lightning.pytorch.core.optimizer import LightningOptimizer
 from torch import Tensor
 from torch.func import functional_call
 
@@ -40,13 +46,24 @@ from handuq.training.losses_deter import (
     generator_adversarial_loss,
 )
 
-__all__ = ["HandPoseLightning", "NonFiniteLossError", "step_seed", "uncertainty_target"]
+__all__ = [
+    "HandPoseLightning",
+    "NonFiniteLossError",
+    "NonFiniteWeightsError",
+    "step_seed",
+    "uncertainty_target",
+]
 
 _MANO_POSE_JOINTS = 15
 
 
 class NonFiniteLossError(HandUQError):
     """The training loss became NaN or infinite; the run stopped before the bad update."""
+
+
+class NonFiniteWeightsError(HandUQError):
+    """An optimiser update made a trainable parameter NaN or infinite (e.g. an overflowing lr);
+    the run stopped before any checkpoint held it."""
 
 
 def uncertainty_target(pred_joints_m: Tensor, gt_joints_m: Tensor, mask: Tensor) -> Tensor:
@@ -120,6 +137,37 @@ class HandPoseLightning(pl.LightningModule):
         if self.config.optim.grad_clip > 0:
             self.clip_gradients(optimizer, self.config.optim.grad_clip, "norm")
 
+    def optimizer_step(
+        self,
+        epoch: int,
+        batch_idx: int,
+        optimizer: torch.optim.Optimizer | LightningOptimizer,
+        optimizer_closure: Callable[[], Any] | None = None,
+    ) -> None:
+        """The optimiser's step, then :meth:`check_finite_weights`.
+
+        It runs inside the training batch: before ``on_train_batch_end`` (where ModelCheckpoint
+        writes ``step-K.ckpt`` and ``last.ckpt``), before validation and before the run's
+        final save, so no checkpoint can hold the weights of an update that overflowed.
+        """
+        super().optimizer_step(epoch, batch_idx, optimizer, optimizer_closure)
+        self.check_finite_weights()
+
+    def check_finite_weights(self) -> None:
+        """Raise :class:`NonFiniteWeightsError` unless every trainable parameter is finite on
+        every rank (one reduction; names the step and up to three bad tensors)."""
+        named = [(name, p) for name, p in self.named_parameters() if p.requires_grad]
+        finite = torch.stack([p.detach().isfinite().all() for _, p in named]).all()
+        if self.trainer.strategy.reduce_boolean_decision(bool(finite.item()), all=True):
+            return
+        bad = [name for name, p in named if not p.detach().isfinite().all()]
+        where = f"{len(bad)} of {len(named)} tensors, e.g. {', '.join(bad[:3])}" if bad else ""
+        raise NonFiniteWeightsError(
+            f"non-finite weights after the optimiser update at step {self.global_step} "
+            f"({where or 'on another rank'}); the run stopped before saving them, so no "
+            "checkpoint in the run folder holds them (too large an optim.lr?)"
+        )
+
     # ----------------------------------------------------------------- the shared step
     def _loss_generator(self, device: torch.device) -> torch.Generator:
         if self._generator is None or self._generator.device != device:
@@ -156,14 +204,17 @@ class HandPoseLightning(pl.LightningModule):
 
     def step(self, batch: dict[str, Tensor], stage: str) -> tuple[Tensor, Any, dict[str, Tensor]]:
         """Forward pass and every loss term; returns ``(loss, model output, terms)``."""
-        output = self.model(batch["img"])
+        if "context" in batch:  # a frozen backbone's cached features
+            output = self.model.forward_heads(batch["context"])
+        else:
+            output = self.model(batch["img"])
         terms = {
             f"deter/{name}": value
             for name, value in deterministic_losses(output, batch, self.weights).items()
         }
         generator = None
         if stage == "train":
-            generator = self._loss_generator(batch["img"].device)
+            generator = self._loss_generator(output.joints_m.device)
             generator.manual_seed(
                 step_seed(self.config.trainer.seed, self.global_step, self.global_rank)
             )
@@ -179,7 +230,7 @@ class HandPoseLightning(pl.LightningModule):
                 adversarial["adversarial"] + adversarial["discriminator"]
             )
         terms["loss"] = loss
-        batch_size = batch["img"].shape[0]
+        batch_size = output.joints_m.shape[0]
         for name, value in terms.items():  # per hand; the total on the progress bar
             self.log(
                 f"{stage}/{name}",
@@ -192,6 +243,8 @@ class HandPoseLightning(pl.LightningModule):
 
     def on_train_batch_start(self, batch: Any, batch_idx: int) -> None:
         torch.manual_seed(step_seed(self.config.trainer.seed, self.global_step, self.global_rank))
+        if self.config.model.freeze_backbone:
+            self.model.backbone.eval()  # batch-norm statistics stay the backbone's
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         loss, _, terms = self.step(batch, "train")

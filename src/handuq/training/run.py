@@ -2,7 +2,7 @@
 
 Run folder layout::
 
-    OUT/config.yaml                    the resolved run config
+    OUT/config.yaml                    the resolved run config (a resume must match it)
     OUT/checkpoints/step-000500.ckpt   every ``trainer.checkpoint_every_steps`` steps
     OUT/checkpoints/last.ckpt          the latest state (also written on SIGTERM and at the end)
     OUT/tensorboard/version_N/         TensorBoard events (one version per launch)
@@ -15,8 +15,12 @@ Scale-out is Lightning's: ``trainer.devices``, ``trainer.num_nodes``, ``trainer.
 from __future__ import annotations
 
 import os
+import shlex
+import signal
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import lightning.pytorch as pl
 import torch
@@ -25,6 +29,7 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from handuq.errors import InputError
 from handuq.models import build_model
 from handuq.models.checkpoint import (
+    FORMAT_VERSION,
     HAND_LAYER_PREFIX,
     MODEL_PREFIX,
     model_state_dict,
@@ -36,20 +41,34 @@ from handuq.training.callbacks import (
     SaveOnSigterm,
     step_checkpoints,
 )
-from handuq.training.config import RunConfig, save_config
+from handuq.training.config import (
+    RunConfig,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    save_config,
+)
 from handuq.training.datamodule import HandDataModule
 from handuq.training.module import HandPoseLightning
 
 __all__ = [
     "CONFIG_FILE",
+    "RESUME_MAY_CHANGE",
+    "SIGTERM_EXIT_CODE",
     "build_trainer",
+    "check_resumed_config",
     "checkpoint_folder",
     "init_from_checkpoint",
+    "check_resumable",
     "resume_checkpoint",
+    "sigterm_report",
     "train",
 ]
 
 CONFIG_FILE = "config.yaml"
+# What a resumed run may change: extending it keeps the sample order (seed and step only).
+RESUME_MAY_CHANGE = ("trainer.max_steps", "trainer.progress_bar")
+SIGTERM_EXIT_CODE = 128 + signal.SIGTERM  # a run stopped by SIGTERM is unfinished: not 0
 
 
 def checkpoint_folder(out_dir: str | os.PathLike[str]) -> Path:
@@ -79,6 +98,88 @@ def resume_checkpoint(out_dir: str | os.PathLike[str]) -> Path:
     return steps[-1]
 
 
+def check_resumable(path: str | os.PathLike[str]) -> None:
+    """Refuse (:class:`InputError`) a file that is not a handuq training checkpoint: one with
+    handuq's metadata, the model's weights, the optimiser's state and the global step."""
+    checkpoint = read_checkpoint(path)
+    meta = checkpoint.get("handuq") if isinstance(checkpoint, dict) else None
+    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
+        raise InputError(path, "not a handuq training checkpoint; cannot resume from it")
+    missing = [k for k in ("state_dict", "optimizer_states", "global_step") if k not in checkpoint]
+    if missing:
+        raise InputError(path, f"a training checkpoint needs {', '.join(missing)}; cannot resume")
+
+
+def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    """``{dotted key: leaf}`` of a plain config dict (list items by index)."""
+    if isinstance(value, dict):
+        items = value.items()
+    elif isinstance(value, list):
+        items = ((str(i), v) for i, v in enumerate(value))
+    else:
+        return {prefix: value}
+    flat: dict[str, Any] = {}
+    for key, item in items:
+        flat.update(_flatten(item, f"{prefix}.{key}" if prefix else key))
+    return flat
+
+
+def _shown(flat: dict[str, Any], key: str) -> str:
+    """The value of ``key`` in a flattened config as the refusal prints it."""
+    return repr(flat[key]) if key in flat else "absent"
+
+
+def _saved_config(out_dir: Path, checkpoint: Path) -> tuple[Path, RunConfig]:
+    """The config the run in ``out_dir`` was trained with and the file it was read from:
+    ``OUT/config.yaml``, else the ``handuq`` entry of the checkpoint it resumes from."""
+    path = out_dir / CONFIG_FILE
+    if path.is_file():
+        return path, load_config(path)
+    state = read_checkpoint(checkpoint)
+    entry = state.get("handuq") if isinstance(state, dict) else None
+    values = entry.get("config") if isinstance(entry, dict) else None
+    if not isinstance(values, dict):
+        raise InputError(
+            checkpoint, f"holds no run config and {path} is missing: cannot check the resumed one"
+        )
+    return checkpoint, config_from_dict(values, str(checkpoint))
+
+
+def check_resumed_config(
+    config: RunConfig, out_dir: str | os.PathLike[str], checkpoint: str | os.PathLike[str]
+) -> None:
+    """Refuse to resume the run in ``out_dir`` from ``checkpoint`` with another config.
+
+    The config is compared with ``OUT/config.yaml`` (else with the one ``checkpoint`` holds);
+    only the keys of :data:`RESUME_MAY_CHANGE` may differ. Raises :class:`InputError` naming
+    that file and listing each differing dotted key with both values.
+    """
+    source, saved_config = _saved_config(Path(out_dir), Path(checkpoint))
+    saved = _flatten(config_to_dict(saved_config))
+    given = _flatten(config_to_dict(config))
+    keys = sorted((saved.keys() | given.keys()) - set(RESUME_MAY_CHANGE))
+    differing = [
+        f"{key} (saved {_shown(saved, key)}, given {_shown(given, key)})"
+        for key in keys
+        if key not in saved or key not in given or saved[key] != given[key]
+    ]
+    if differing:
+        raise InputError(
+            source,
+            f"the resumed config differs from this run's in {', '.join(differing)}; resume with "
+            f"the saved config (only {' and '.join(RESUME_MAY_CHANGE)} may change) or train "
+            "into a new run folder",
+        )
+
+
+def sigterm_report(command: str, out_dir: str | os.PathLike[str]) -> str:
+    """The line ``handuq COMMAND`` prints when SIGTERM stopped its run: step, checkpoint, resume."""
+    last = checkpoint_folder(out_dir) / LAST_CHECKPOINT
+    step = read_checkpoint(last)["global_step"]
+    resume = f"handuq {command} --out {shlex.quote(str(out_dir))} --resume"
+    return f"handuq {command}: stopped by SIGTERM at step {step}; saved {last}; resume: {resume}"
+
+
 def init_from_checkpoint(model: torch.nn.Module, path: str | os.PathLike[str]) -> list[str]:
     """Load the ``model.*`` weights of a handuq checkpoint into ``model``; returns missing keys.
 
@@ -86,7 +187,8 @@ def init_from_checkpoint(model: torch.nn.Module, path: str | os.PathLike[str]) -
     their fresh initialisation. Unexpected keys or shape mismatches raise :class:`InputError`.
     """
     checkpoint = read_checkpoint(path)
-    if not isinstance(checkpoint, dict) or "handuq" not in checkpoint:
+    meta = checkpoint.get("handuq") if isinstance(checkpoint, dict) else None
+    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
         raise InputError(
             path, "not a handuq checkpoint (import HaMeR weights with handuq import-checkpoint)"
         )
@@ -95,6 +197,8 @@ def init_from_checkpoint(model: torch.nn.Module, path: str | os.PathLike[str]) -
         for key, value in checkpoint.get("state_dict", {}).items()
         if key.startswith(MODEL_PREFIX) and not key.startswith(MODEL_PREFIX + HAND_LAYER_PREFIX)
     }
+    if not weights:
+        raise InputError(path, "holds no model weights")
     own = model_state_dict(model)
     unexpected = sorted(set(weights) - set(own))
     mismatched = sorted(
@@ -111,8 +215,11 @@ def init_from_checkpoint(model: torch.nn.Module, path: str | os.PathLike[str]) -
     return sorted(result.missing_keys)
 
 
-def build_trainer(config: RunConfig, out_dir: str | os.PathLike[str]) -> pl.Trainer:
-    """The Lightning Trainer of a run: loggers, checkpoints, devices, precision."""
+def build_trainer(
+    config: RunConfig, out_dir: str | os.PathLike[str], callbacks: Sequence[pl.Callback] = ()
+) -> pl.Trainer:
+    """The Lightning Trainer of a run: loggers, checkpoints, devices, precision; ``callbacks``
+    are added to the run's own."""
     out = Path(out_dir)
     folder = checkpoint_folder(out)
     trainer_config = config.trainer
@@ -140,6 +247,7 @@ def build_trainer(config: RunConfig, out_dir: str | os.PathLike[str]) -> pl.Trai
         callbacks=[
             step_checkpoints(folder, trainer_config.checkpoint_every_steps),
             SaveOnSigterm(folder),
+            *callbacks,
         ],
         plugins=[AtomicCheckpointIO()],
     )
@@ -150,23 +258,34 @@ def train(
     out_dir: str | os.PathLike[str],
     resume: bool = False,
     datamodule: HandDataModule | None = None,
+    callbacks: Sequence[pl.Callback] = (),
 ) -> Path:
     """Train as ``config`` says, in the run folder ``out_dir``; returns ``checkpoints/last.ckpt``.
 
     Args:
         config: the resolved run config (written to ``out_dir/config.yaml``).
         out_dir: the run folder; must not hold a run unless ``resume``.
-        resume: continue from ``checkpoints/last.ckpt`` (weights, optimiser, step, sample order).
+        resume: continue from ``checkpoints/last.ckpt`` (weights, optimiser, step, sample order);
+            ``config`` must equal the run's (``out_dir/config.yaml``, else the checkpoint's)
+            but in :data:`RESUME_MAY_CHANGE`.
         datamodule: the data (default: :meth:`HandDataModule.from_config`).
+        callbacks: extra Lightning callbacks (e.g. a :class:`~handuq.training.curve.LearningCurve`).
 
     Raises:
-        InputError: a fresh run into a folder that holds one, a resume without a checkpoint.
+        InputError: a fresh run into a folder that holds one, a resume without a checkpoint
+            or with another config.
         NonFiniteLossError: the loss became NaN or infinite (the last checkpoint is kept).
+        NonFiniteWeightsError: an update made a weight NaN or infinite (no checkpoint holds it).
+        SIGTERMException: SIGTERM stopped the run after a step; ``last.ckpt`` holds that step.
     """
     out = Path(out_dir)
     last = checkpoint_folder(out) / LAST_CHECKPOINT
     start = resume_checkpoint(out) if resume else None
-    if not resume and checkpoint_folder(out).is_dir() and any(checkpoint_folder(out).iterdir()):
+    if start is not None:
+        check_resumable(start)
+    if resume:
+        check_resumed_config(config, out, start)
+    elif checkpoint_folder(out).is_dir() and any(checkpoint_folder(out).iterdir()):
         raise InputError(out, "already holds a run; pass --resume to continue it")
     pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
     model = build_model(
@@ -177,10 +296,12 @@ def train(
     )
     if config.model.init_checkpoint and not resume:
         init_from_checkpoint(model, config.model.init_checkpoint)
+    if config.model.freeze_backbone:
+        model.backbone.requires_grad_(False)  # out of the optimiser; its weights stay as loaded
     module = HandPoseLightning(model, config)
     if datamodule is None:
         datamodule = HandDataModule.from_config(config, crop_size=model.crop_size)
-    trainer = build_trainer(config, out)
+    trainer = build_trainer(config, out, callbacks)
     if trainer.is_global_zero:
         save_config(config, out / CONFIG_FILE)
     with warnings.catch_warnings():

@@ -134,3 +134,11 @@ class PassIndexed(Dataset):
         epoch, item = divmod(int(index), self.num_items)
         _set_epoch(self.dataset, epoch)
         return self.dataset[item]
+
+    def __getitems__(self, indices: list[int]) -> list[dict[str, Tensor]]:
+        """A batch; passed on whole to a dataset with ``__getitems__`` when it lies in one pass."""
+        epochs = {int(i) // self.num_items for i in indices}
+        if len(epochs) == 1 and hasattr(self.dataset, "__getitems__"):
+            _set_epoch(self.dataset, epochs.pop())
+            return self.dataset.__getitems__([int(i) % self.num_items for i in indices])
+        return [self[i] for i in indices]

@@ -1,0 +1,131 @@
+"""A run's learning curve: held-out pose errors beside the constants a model must beat.
+
+:class:`LearningCurve` appends one row to ``RUN/curve.csv`` after every validation and
+redraws ``RUN/curve.png``. Columns: ``step``, ``samples`` (training samples seen),
+``hours`` (wall-clock training hours over every launch of the run), ``pa_mpjpe_mm`` and
+``mpjpe_mm`` (root-relative) of the model on the validation set, the constants
+``procrustes_mean_pa_mpjpe_mm`` and ``mean_pose_mpjpe_mm``
+(:func:`handuq.evaluation.baselines.constant_pose_baselines`), and the ratios ``pa_ratio``
+(model / Procrustes mean) and ``mpjpe_ratio`` (model / mean pose). A resumed run keeps the
+rows before its checkpoint's step and continues the hours from there.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import time
+from pathlib import Path
+
+import lightning.pytorch as pl
+
+from handuq.fileio import atomic_open, atomic_path
+
+__all__ = ["CURVE_COLUMNS", "LearningCurve", "plot_curve", "read_curve"]
+
+CURVE_COLUMNS = (
+    "step", "samples", "hours", "pa_mpjpe_mm", "mpjpe_mm", "procrustes_mean_pa_mpjpe_mm",
+    "mean_pose_mpjpe_mm", "pa_ratio", "mpjpe_ratio",
+)  # fmt: skip
+
+
+def read_curve(path: str | os.PathLike[str]) -> list[dict[str, float]]:
+    """The rows of a ``curve.csv`` as floats (an empty list if there is no file)."""
+    path = Path(path)
+    if not path.is_file():
+        return []
+    with open(path, newline="") as handle:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+
+
+def plot_curve(rows: list[dict[str, float]], path: str | os.PathLike[str], title: str) -> None:
+    """Draw PA-MPJPE and root-relative MPJPE against the step, with both constants dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [r["step"] for r in rows]
+    figure, axes = plt.subplots(1, 2, figsize=(9, 3.4), constrained_layout=True)
+    panels = (
+        ("pa_mpjpe_mm", "procrustes_mean_pa_mpjpe_mm", "PA-MPJPE (mm)", "Procrustes mean"),
+        ("mpjpe_mm", "mean_pose_mpjpe_mm", "root-relative MPJPE (mm)", "mean training pose"),
+    )
+    for axis, (key, constant, label, constant_label) in zip(axes, panels, strict=True):
+        axis.plot(steps, [r[key] for r in rows], "o-", ms=3, label="model")
+        axis.plot(steps, [r[constant] for r in rows], "--", color="grey", label=constant_label)
+        axis.plot(steps, [0.6 * r[constant] for r in rows], ":", color="grey",
+                  label=f"0.6 x {constant_label}")  # fmt: skip
+        axis.set_xlabel("step")
+        axis.set_ylabel(label)
+        axis.set_ylim(bottom=0)
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=7)
+    figure.suptitle(title, fontsize=9)
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, dpi=110, format="png")
+    plt.close(figure)
+
+
+class LearningCurve(pl.Callback):
+    """Writes ``curve.csv`` and ``curve.png`` into ``run_dir`` after each validation.
+
+    Args:
+        run_dir: the run folder.
+        baselines: the constants (keys of :func:`constant_pose_baselines`), fixed for the run.
+        batch_size: the global batch (for the ``samples`` column).
+        title: the plot's title.
+    """
+
+    def __init__(
+        self, run_dir: str | os.PathLike[str], baselines: dict[str, float], batch_size: int,
+        title: str = "",
+    ) -> None:  # fmt: skip
+        self.csv_path = Path(run_dir) / "curve.csv"
+        self.png_path = Path(run_dir) / "curve.png"
+        self.baselines = baselines
+        self.batch_size = batch_size
+        self.title = title
+        self._hours_before = 0.0
+        self._started = time.monotonic()
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        # after a resume's restore: global_step is the checkpoint's here
+        rows = [r for r in read_curve(self.csv_path) if r["step"] <= trainer.global_step]
+        self._hours_before = rows[-1]["hours"] if rows else 0.0
+        self._started = time.monotonic()
+
+    def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if trainer.sanity_checking or not trainer.is_global_zero:
+            return
+        metrics = trainer.callback_metrics
+        if "val/pa_mpjpe_mm" not in metrics:
+            return
+        step = trainer.global_step
+        pa, rr = float(metrics["val/pa_mpjpe_mm"]), float(metrics["val/mpjpe_mm"])
+        hours = self._hours_before + (time.monotonic() - self._started) / 3600.0
+        row = {
+            "step": step,
+            "samples": step * self.batch_size,
+            "hours": round(hours, 4),
+            "pa_mpjpe_mm": round(pa, 3),
+            "mpjpe_mm": round(rr, 3),
+            "procrustes_mean_pa_mpjpe_mm": round(self.baselines["procrustes_mean_pa_mpjpe_mm"], 3),
+            "mean_pose_mpjpe_mm": round(self.baselines["mean_pose_mpjpe_mm"], 3),
+            "pa_ratio": round(pa / self.baselines["procrustes_mean_pa_mpjpe_mm"], 4),
+            "mpjpe_ratio": round(rr / self.baselines["mean_pose_mpjpe_mm"], 4),
+        }
+        rows = [r for r in read_curve(self.csv_path) if r["step"] < step] + [row]
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=CURVE_COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        for r in rows:
+            writer.writerow({k: _plain(r[k]) for k in CURVE_COLUMNS})
+        with atomic_open(self.csv_path, "w") as handle:
+            handle.write(text.getvalue())
+        plot_curve(rows, self.png_path, self.title)
+
+
+def _plain(value: float) -> int | float:
+    return int(value) if float(value).is_integer() else value

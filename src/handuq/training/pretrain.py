@@ -1,0 +1,156 @@
+"""Pre-training on rendered hands with a learning curve, and export of the result.
+
+:func:`pretrain` is :func:`handuq.training.run.train` plus a
+:class:`~handuq.training.curve.LearningCurve` whose constants are fitted on the first
+:data:`BASELINE_HANDS` training hands of the run's rendered set (their labels only: no pixel
+is rendered for them) and scored on its validation hands.
+
+:func:`export_pretrained` writes a run's checkpoint as a weights-only handuq checkpoint with
+its manifest (what ``handuq.weights`` ships), measuring :func:`heldout_metrics` on hands
+drawn with :data:`HELDOUT_SEED`, a seed no training or validation set of the run uses.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from handuq.data.rendered import RenderedHands
+from handuq.errors import InputError
+from handuq.evaluation.baselines import constant_pose_baselines
+from handuq.training.config import RunConfig
+from handuq.training.curve import LearningCurve
+from handuq.training.run import train
+
+__all__ = [
+    "BASELINE_HANDS",
+    "HELDOUT_SEED",
+    "export_pretrained",
+    "heldout_metrics",
+    "pretrain",
+    "rendered_baselines",
+]
+
+BASELINE_HANDS = 4096
+HELDOUT_SEED = 20_261_217  # held-out hands of a manifest: a seed no run trains on
+
+
+def _rendered(config: RunConfig, group: str) -> RenderedHands:
+    datasets = getattr(config.data, group)
+    if len(datasets) != 1 or datasets[0].kind != "rendered":
+        raise InputError(None, f"pre-training needs exactly one rendered dataset in data.{group}")
+    d = datasets[0]
+    return RenderedHands(
+        d.hands or BASELINE_HANDS, seed=config.trainer.seed, split=d.split,
+        image_px=d.image_px, scene=d.scene, mano=config.model.mano,
+    )  # fmt: skip
+
+
+def rendered_baselines(config: RunConfig) -> dict[str, float]:
+    """The constants of the run's rendered data (mm): fitted on the training hands, scored on
+    the validation hands."""
+    train_joints = _rendered(config, "train").joints_m(BASELINE_HANDS)
+    return constant_pose_baselines(train_joints, _rendered(config, "val").joints_m())
+
+
+def pretrain(config: RunConfig, out_dir: str | os.PathLike[str], resume: bool = False) -> Path:
+    """Train ``config`` into ``out_dir`` with the learning curve; returns ``last.ckpt``."""
+    baselines = rendered_baselines(config)
+    curve = LearningCurve(
+        out_dir, baselines, config.data.batch_size,
+        title=f"{config.model.preset}, scene {config.data.train[0].scene}, "
+        f"batch {config.data.batch_size}, lr {config.optim.lr:g}",
+    )  # fmt: skip
+    return train(config, Path(out_dir), resume=resume, callbacks=[curve])
+
+
+def heldout_metrics(
+    model: torch.nn.Module,
+    num_hands: int = 200,
+    seed: int = HELDOUT_SEED,
+    scene: str = "front",
+    image_px: int = 128,
+    batch_size: int = 50,
+) -> dict[str, Any]:
+    """PA-MPJPE and root-relative MPJPE (mm) of ``model`` on ``num_hands`` freshly rendered
+    evaluation hands of ``seed`` and ``scene``, beside the constants (fitted on that seed's
+    first :data:`BASELINE_HANDS` training hands) and the ratios to them."""
+    from handuq.evaluation.pose import pose_metrics
+    from handuq.inference import predict_dataset
+
+    hands = RenderedHands(
+        num_hands, seed=seed, split="evaluation", image_px=image_px, crop_size=model.crop_size,
+        scene=scene,
+    )  # fmt: skip
+    predictions = predict_dataset(model, hands, batch_size=batch_size)
+    pose = pose_metrics(predictions.joints_m, predictions.gt_joints_m)["metrics"]
+    train_joints = RenderedHands(BASELINE_HANDS, seed=seed, scene=scene).joints_m()
+    baselines = constant_pose_baselines(train_joints, predictions.gt_joints_m)
+    pa, rr = float(pose["pa_mpjpe_mm"]), float(pose["mpjpe_mm"])
+    return {
+        "hands": num_hands, "seed": seed, "split": "evaluation", "scene": scene,
+        "image_px": image_px, "pa_mpjpe_mm": round(pa, 3), "mpjpe_mm": round(rr, 3),
+        **{k: round(v, 3) for k, v in baselines.items()},
+        "pa_ratio": round(pa / baselines["procrustes_mean_pa_mpjpe_mm"], 4),
+        "mpjpe_ratio": round(rr / baselines["mean_pose_mpjpe_mm"], 4),
+    }  # fmt: skip
+
+
+def export_pretrained(
+    checkpoint: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    heldout_hands: int = 200,
+) -> dict[str, Any]:
+    """Write ``out`` (weights only) and ``out`` with ``.json`` (its manifest) from a run's
+    ``checkpoint``; returns the manifest. The run folder is the checkpoint's grandparent
+    (``RUN/checkpoints/x.ckpt``): its ``config.yaml`` and ``curve.csv`` fill the manifest.
+
+    The manifest's ``command`` reproduces the weights: the run's resolved ``config`` (also in
+    the manifest) trained for ``steps`` steps; interruptions and resumes do not change them
+    (the sample order, augmentation and every random draw are functions of seed and step)."""
+    from handuq.fileio import write_json_atomic
+    from handuq.models import load_model, save_model_checkpoint
+    from handuq.models.checkpoint import read_checkpoint
+    from handuq.training.config import config_to_dict, load_config
+    from handuq.training.curve import read_curve
+    from handuq.training.run import CONFIG_FILE
+    from handuq.weights import sha256_file
+
+    checkpoint, out = Path(checkpoint), Path(out)
+    run_dir = checkpoint.parent.parent
+    config = load_config(run_dir / CONFIG_FILE, [])
+    step = int(read_checkpoint(checkpoint)["global_step"])
+    model = load_model(checkpoint).eval()
+    save_model_checkpoint(model, out, config=config_to_dict(config))
+    rows = [r for r in read_curve(run_dir / "curve.csv") if r["step"] <= step]
+    train_data = config.data.train[0]
+    with torch.no_grad():
+        heldout = heldout_metrics(model, heldout_hands, scene=train_data.scene,
+                                  image_px=train_data.image_px)  # fmt: skip
+        freihand = heldout_metrics(model, heldout_hands, scene="freihand",
+                                   image_px=train_data.image_px)  # fmt: skip
+    manifest = {
+        "name": out.stem,
+        "file": out.name,
+        "sha256": sha256_file(out),
+        "bytes": out.stat().st_size,
+        "command": f"handuq pretrain --config CONFIG --out RUN --max-steps {step}",
+        "config": config_to_dict(config),
+        "model": {"preset": config.model.preset, "head": config.model.head},
+        "seed": config.trainer.seed,
+        "steps": step,
+        "batch_size": config.data.batch_size,
+        "distinct_hands_seen": step * config.data.batch_size,
+        "training_data": {"kind": train_data.kind, "scene": train_data.scene,
+                          "image_px": train_data.image_px, "split": train_data.split},
+        "wall_hours": rows[-1]["hours"] if rows else None,
+        "cpu_hours": None if not rows else round(rows[-1]["hours"] * (os.cpu_count() or 1), 3),
+        "heldout": heldout,
+        "heldout_freihand_views": freihand,
+        "curve": rows[-1] if rows else None,
+    }  # fmt: skip
+    write_json_atomic(out.with_suffix(".json"), manifest)
+    return manifest

@@ -1,0 +1,58 @@
+"""Model weights shipped inside the package, loadable by name.
+
+Each entry ``NAME`` is two files beside this module: ``NAME.ckpt`` (a handuq checkpoint,
+weights only) and ``NAME.json``, its manifest: ``sha256`` of the checkpoint, the exact
+``command`` that made it, ``seed``, ``steps``, ``cpu_hours``, the data it saw, and its
+held-out metrics (``heldout``: what :func:`handuq.training.pretrain.heldout_metrics` measured,
+with the hands it measured them on). Wherever handuq takes a checkpoint path
+(``model.init_checkpoint`` of a training config, ``--checkpoint``), a shipped name works too:
+:func:`resolve_checkpoint`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from handuq.errors import InputError
+
+__all__ = ["SHIPPED_DIR", "manifest", "resolve_checkpoint", "sha256_file", "shipped_names"]
+
+SHIPPED_DIR = Path(__file__).resolve().parent
+
+
+def shipped_names() -> list[str]:
+    """The names of the shipped checkpoints (those with both files present)."""
+    return sorted(p.stem for p in SHIPPED_DIR.glob("*.ckpt") if p.with_suffix(".json").is_file())
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def manifest(name: str) -> dict[str, Any]:
+    """The manifest of shipped checkpoint ``name``."""
+    if name not in shipped_names():
+        raise InputError(name, f"no shipped checkpoint of that name; shipped: {shipped_names()}")
+    return json.loads((SHIPPED_DIR / f"{name}.json").read_text())
+
+
+def resolve_checkpoint(name_or_path: str | os.PathLike[str]) -> Path:
+    """A shipped checkpoint's file for its name (its sha256 checked against the manifest),
+    else the path itself."""
+    text = str(name_or_path)
+    if text not in shipped_names():
+        return Path(name_or_path)
+    path = SHIPPED_DIR / f"{text}.ckpt"
+    expected = manifest(text)["sha256"]
+    if sha256_file(path) != expected:
+        raise InputError(path, f"sha256 differs from its manifest's {expected}: a damaged file")
+    return path

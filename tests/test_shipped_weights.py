@@ -1,0 +1,49 @@
+"""The shipped backbone: its file matches its manifest, and it still scores what the manifest
+says on freshly rendered held-out hands (a corrupted, truncated or swapped file fails)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from handuq.models import load_model
+from handuq.training.config import load_config
+from handuq.training.pretrain import heldout_metrics
+from handuq.weights import SHIPPED_DIR, manifest, sha256_file, shipped_names
+
+NAME = "handuq-tiny-synth"
+
+
+def test_the_backbone_is_shipped_with_a_complete_manifest():
+    assert NAME in shipped_names()
+    m = manifest(NAME)
+    assert m["sha256"] == sha256_file(SHIPPED_DIR / m["file"])
+    assert (SHIPPED_DIR / m["file"]).stat().st_size == m["bytes"] <= 25 * 2**20
+    for key in ("command", "config", "seed", "steps", "wall_hours", "cpu_hours", "heldout"):
+        assert key in m, key
+    assert m["model"] == {"preset": "tiny-cnn", "head": "deterministic"}
+
+
+def test_it_scores_its_manifests_pa_mpjpe_on_200_fresh_held_out_hands():
+    m = manifest(NAME)["heldout"]
+    model = load_model(NAME).eval()
+    with torch.no_grad():
+        fresh = heldout_metrics(model, 200, seed=m["seed"], scene=m["scene"],
+                                image_px=m["image_px"])  # fmt: skip
+    assert fresh["hands"] == 200
+    assert fresh["pa_mpjpe_mm"] == pytest.approx(m["pa_mpjpe_mm"], rel=0.10)
+    assert fresh["mpjpe_mm"] == pytest.approx(m["mpjpe_mm"], rel=0.10)
+
+
+def test_a_training_config_loads_it_by_name():
+    config = load_config(None, [f"model.init_checkpoint={NAME}", "model.preset=tiny-cnn"])
+    assert config.model.init_checkpoint == NAME
+    from handuq.models import build_model
+    from handuq.training.run import init_from_checkpoint
+
+    model = build_model("tiny-cnn", head="diagonal")
+    missing = init_from_checkpoint(model, NAME)
+    assert missing and all(k.startswith("uncertainty_head.") for k in missing)
+    shipped = load_model(NAME).state_dict()
+    for key, value in model.backbone.state_dict().items():
+        assert torch.equal(value, shipped[f"backbone.{key}"])

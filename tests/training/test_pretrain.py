@@ -1,0 +1,90 @@
+"""``handuq pretrain``: rendered data, the learning curve across a resume, and the export."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+import torch
+
+from handuq.cli import main
+from handuq.models import load_model
+from handuq.training.curve import CURVE_COLUMNS, read_curve
+from handuq.weights import sha256_file
+
+SMALL = [
+    "--set", "data.train.0.hands=64", "--set", "data.val.0.hands=8", "--set",
+    "data.batch_size=4", "--set", "data.val_batch_size=8", "--set", "data.num_workers=0",
+    "--set", "trainer.val_every_steps=2", "--set", "trainer.checkpoint_every_steps=2",
+    "--set", "trainer.log_every_steps=1", "--set", "data.train.0.image_px=64",
+    "--set", "data.val.0.image_px=64",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pretrain") / "run"
+    assert main(["pretrain", "--out", str(out), "--max-steps", "4", *SMALL]) == 0
+    return out
+
+
+def test_the_curve_has_a_row_per_validation_with_both_constants(run):
+    rows = read_curve(run / "curve.csv")
+    assert [r["step"] for r in rows] == [2, 4]
+    with open(run / "curve.csv") as handle:
+        assert tuple(next(csv.reader(handle))) == CURVE_COLUMNS
+    for row in rows:
+        assert row["samples"] == 4 * row["step"]
+        assert row["pa_ratio"] == pytest.approx(
+            row["pa_mpjpe_mm"] / row["procrustes_mean_pa_mpjpe_mm"], rel=1e-3
+        )
+        assert row["mpjpe_ratio"] == pytest.approx(
+            row["mpjpe_mm"] / row["mean_pose_mpjpe_mm"], rel=1e-3
+        )
+        assert 5 < row["procrustes_mean_pa_mpjpe_mm"] < row["mean_pose_mpjpe_mm"] < 60
+    assert (run / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_resumed_run_continues_the_curve_and_its_hours(run, tmp_path):
+    """Resuming keeps the rows before the checkpoint and adds to the hours (a resume that
+    restarted the curve or the clock fails here)."""
+    before = read_curve(run / "curve.csv")
+    assert main(["pretrain", "--out", str(run), "--resume", "--max-steps", "6"]) == 0
+    rows = read_curve(run / "curve.csv")
+    assert [r["step"] for r in rows] == [2, 4, 6]
+    assert rows[:2] == before
+    assert rows[2]["hours"] > rows[1]["hours"]
+
+
+def test_export_writes_weights_and_a_manifest_that_describe_each_other(run, tmp_path):
+    out = tmp_path / "weights.ckpt"
+    assert main(["pretrain", "--out", str(run), "--export", str(out)]) == 0
+    manifest = json.loads(out.with_suffix(".json").read_text())
+    assert manifest["sha256"] == sha256_file(out)
+    assert manifest["steps"] == 6 and manifest["seed"] == 0
+    assert manifest["command"].endswith("--max-steps 6")
+    assert manifest["training_data"]["scene"] == "front"
+    held_out = manifest["heldout"]
+    assert held_out["hands"] == 200 and held_out["split"] == "evaluation"
+    assert manifest["heldout_freihand_views"]["scene"] == "freihand"
+    model = load_model(out)
+    original = load_model(run / "checkpoints" / "last.ckpt")
+    for key, value in model.state_dict().items():
+        torch.testing.assert_close(value, original.state_dict()[key], rtol=0, atol=0)
+    # weights only: no optimiser state
+    assert "optimizer_states" not in torch.load(out, weights_only=True)
+
+
+def test_a_shipped_name_resolves_and_a_damaged_file_is_refused(run, tmp_path, monkeypatch):
+    import handuq.weights as weights
+
+    monkeypatch.setattr(weights, "SHIPPED_DIR", tmp_path)
+    assert main(["pretrain", "--out", str(run), "--export", str(tmp_path / "mine.ckpt")]) == 0
+    assert weights.shipped_names() == ["mine"]
+    assert load_model("mine").crop_size == 128
+    data = bytearray((tmp_path / "mine.ckpt").read_bytes())
+    data[-100] ^= 1
+    (tmp_path / "mine.ckpt").write_bytes(bytes(data))
+    with pytest.raises(Exception, match="sha256 differs"):
+        load_model("mine")

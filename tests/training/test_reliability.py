@@ -1,0 +1,233 @@
+"""How a run fails: SIGTERM in ``handuq pretrain``, a resume with another config, an update
+that makes the weights non-finite, a config value training would refuse.
+
+The CLI tests run ``handuq`` in a subprocess (or in-process through :func:`handuq.cli.main`
+where nothing trains); the ordering test trains in-process so that a callback can break one
+update on purpose.
+"""
+
+from __future__ import annotations
+
+import shlex
+import signal
+
+import lightning.pytorch as pl
+import pytest
+import torch
+from training_helpers import (
+    base_overrides,
+    cli_command,
+    global_step,
+    non_finite_tensors,
+    run_train,
+    start_and_signal,
+    train_process,
+)
+
+from handuq.cli import main
+from handuq.errors import HandUQError, InputError
+from handuq.training.config import config_to_dict, load_config, save_config
+from handuq.training.module import NonFiniteWeightsError
+from handuq.training.run import SIGTERM_EXIT_CODE, check_resumed_config, train
+
+
+def _pretrain_overrides() -> list[str]:
+    """The pretrain preset cut down: 4 rendered hands a step, no loader workers, no validation
+    before step 200 (the run is stopped long before)."""
+    return [
+        "data.train.0.hands=64",
+        "data.val.0.hands=8",
+        "data.batch_size=4",
+        "data.val_batch_size=8",
+        "data.num_workers=0",
+        "trainer.max_steps=200",
+        "trainer.val_every_steps=200",
+        "trainer.checkpoint_every_steps=2",
+        "trainer.accelerator=cpu",
+    ]
+
+
+def test_sigterm_stops_pretrain_with_exit_143_and_the_resume_command(tmp_path):
+    """``handuq pretrain`` stopped by SIGTERM: ``last.ckpt`` saved, exit 143, one line with the
+    step, the checkpoint and the ``--resume`` command.
+
+    Catches the old exit code 3 (or 0) and a message without the step or the command.
+    """
+    out = tmp_path / "pretrain"
+    command = cli_command("pretrain", out, _pretrain_overrides())
+    process = start_and_signal(command, out, signal.SIGTERM)
+    stdout, stderr = process.communicate()
+    assert process.returncode == SIGTERM_EXIT_CODE == 143, stderr[-4000:]
+    last = out / "checkpoints" / "last.ckpt"
+    assert (
+        f"handuq pretrain: stopped by SIGTERM at step {global_step(last)}; saved {last}; "
+        f"resume: handuq pretrain --out {shlex.quote(str(out))} --resume"
+    ) in stderr.splitlines()
+    assert stdout == ""
+
+
+def test_resume_with_another_config_is_refused_and_config_yaml_kept(synth_root, tmp_path):
+    """``--resume`` with ``--set`` values other than the run's: exit 2, one line naming
+    ``OUT/config.yaml`` and each differing key; ``config.yaml`` and the checkpoint untouched.
+    Extending the run (``--max-steps``) and ``trainer.progress_bar`` are allowed.
+
+    Catches :func:`check_resumed_config` dropped from ``train`` (the resume then succeeds and
+    overwrites ``config.yaml``) and a check that also refuses ``trainer.max_steps``.
+    """
+    out = tmp_path / "run"
+    run_train(out, base_overrides(synth_root, **{"trainer.max_steps": 2}))
+    saved = (out / "config.yaml").read_bytes()
+    last = out / "checkpoints" / "last.ckpt"
+    refused = train_process(out, ["optim.lr=5e-4", "model.head=full"], "--resume")
+    assert refused.returncode == 2, refused.stderr[-4000:]
+    assert refused.stderr.splitlines()[-1] == (
+        f"handuq train: error: {out / 'config.yaml'}: the resumed config differs from this "
+        "run's in model.head (saved 'ours', given 'full'), optim.lr (saved 0.001, given "
+        "0.0005); resume with the saved config (only trainer.max_steps and "
+        "trainer.progress_bar may change) or train into a new run folder"
+    )
+    assert (out / "config.yaml").read_bytes() == saved
+    assert global_step(last) == 2
+    extended = train_process(out, ["trainer.progress_bar=true"], "--resume", "--max-steps", "4")
+    assert extended.returncode == 0, extended.stderr[-4000:]
+    assert global_step(last) == 4
+
+
+def test_check_resumed_config_lists_each_differing_key(tmp_path):
+    """Every differing dotted key (list items by index, ``absent`` for a missing one), no error
+    for ``trainer.max_steps``/``trainer.progress_bar``; without ``config.yaml`` the resumed
+    checkpoint's config is the reference, and a checkpoint without one is refused.
+
+    Catches a comparison that stops at the first difference or misses list items, and a
+    resume that goes on unchecked when ``config.yaml`` is missing.
+    """
+    run_config = load_config(None, ["data.train.0.root=/a"])
+    checkpoint = tmp_path / "last.ckpt"
+    torch.save({"handuq": {"config": config_to_dict(run_config)}}, checkpoint)
+    save_config(run_config, tmp_path / "config.yaml")
+    longer = ["data.train.0.root=/a", "trainer.max_steps=900", "trainer.progress_bar=false"]
+    check_resumed_config(load_config(None, longer), tmp_path, checkpoint)
+    other = load_config(None, ["data.train.0.root=/b", "data.train.1.root=/c", "trainer.seed=3"])
+    with pytest.raises(InputError) as info:
+        check_resumed_config(other, tmp_path, checkpoint)
+    assert info.value.path == str(tmp_path / "config.yaml")
+    problem = info.value.problem
+    assert "data.train.0.root (saved '/a', given '/b')" in problem
+    assert "data.train.1.root (saved absent, given '/c')" in problem
+    assert "trainer.seed (saved 0, given 3)" in problem
+    assert "trainer.max_steps (" not in problem
+    (tmp_path / "config.yaml").unlink()
+    with pytest.raises(InputError, match="trainer.seed .saved 0, given 3.") as info:
+        check_resumed_config(other, tmp_path, checkpoint)
+    assert info.value.path == str(checkpoint)
+    torch.save({"state_dict": {}}, checkpoint)
+    with pytest.raises(InputError, match="holds no run config"):
+        check_resumed_config(run_config, tmp_path, checkpoint)
+
+
+class _NaNGradientAt(pl.Callback):
+    """Makes the update of step ``step`` non-finite: one NaN gradient entry, after a finite loss
+    (AdamW then writes NaN into that parameter)."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def on_before_optimizer_step(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, optimizer: torch.optim.Optimizer
+    ) -> None:
+        if trainer.global_step == self.step:
+            parameter = next(p for p in pl_module.parameters() if p.grad is not None)
+            parameter.grad.view(-1)[0] = float("nan")
+
+
+def test_non_finite_update_stops_before_any_checkpoint_holds_it(synth_root, tmp_path):
+    """The update of step 3 makes a weight NaN while every loss is finite: the run raises
+    :class:`NonFiniteWeightsError` naming step 3 before ``on_train_batch_end``, so the
+    checkpoint of step 4 is never written, ``last.ckpt`` stays at step 2 and no checkpoint
+    in the folder holds a non-finite tensor.
+
+    Catches the weight check removed (or moved after ModelCheckpoint): ``step-000004.ckpt``
+    and ``last.ckpt`` then hold NaN weights and the run stops one step later on a NaN loss.
+    """
+    config = load_config(None, base_overrides(synth_root), preset="tiny")
+    out = tmp_path / "run"
+    with pytest.raises(HandUQError) as info:
+        train(config, out, callbacks=[_NaNGradientAt(3)])
+    folder = out / "checkpoints"
+    assert sorted(p.name for p in folder.iterdir()) == ["last.ckpt", "step-000002.ckpt"]
+    assert global_step(folder / "last.ckpt") == 2
+    for checkpoint in folder.iterdir():
+        assert non_finite_tensors(checkpoint) == [], checkpoint
+    assert isinstance(info.value, NonFiniteWeightsError)
+    assert "optimiser update at step 3 (1 of " in str(info.value)
+    assert "no checkpoint" in str(info.value)
+
+
+def test_cli_reports_weights_that_overflow_in_one_line_with_exit_2(synth_root, tmp_path):
+    """A real overflow (AdamW's decoupled decay multiplies each weight by 1 - lr x wd =
+    -1e40 at the first update, with a finite loss): exit 2, one error line naming step 0,
+    and no checkpoint at all, though one is due after every step.
+
+    Catches the weight check removed: ``step-000001.ckpt`` and ``last.ckpt`` are then written
+    full of infinities before the NaN loss of step 1 stops the run.
+    """
+    out = tmp_path / "run"
+    overrides = base_overrides(
+        synth_root,
+        **{"optim.lr": 1e20, "optim.weight_decay": 1e20, "trainer.checkpoint_every_steps": 1},
+    )
+    result = train_process(out, overrides)
+    assert not list(out.glob("checkpoints/*"))
+    assert result.returncode == 2, result.stderr[-4000:]
+    errors = [line for line in result.stderr.splitlines() if line.startswith("handuq train:")]
+    assert len(errors) == 1 and errors == result.stderr.splitlines()[-1:]
+    assert errors[0].startswith(
+        "handuq train: error: non-finite weights after the optimiser update at step 0 ("
+    )
+    assert errors[0].endswith(
+        "; the run stopped before saving them, so no checkpoint in the run folder holds them "
+        "(too large an optim.lr?)"
+    )
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("model.head=banana", "model.head: unknown head 'banana'; valid: deterministic,"),
+        ("optim.lr=nan", "optim.lr must be a finite number > 0, got nan"),
+        ("trainer.precision=bogus", "trainer.precision: unknown precision 'bogus'; valid: auto,"),
+    ],
+)
+def test_cli_refuses_a_bad_config_value_before_training(tmp_path, capsys, override, message):
+    """``handuq train --set KEY=BAD``: exit 2, one line naming the override and the key, and no
+    run folder (nothing started).
+
+    Catches the value checks dropped from ``_validate`` (training then starts, or fails later
+    with a traceback) and an error that names neither the override nor the key.
+    """
+    out = tmp_path / "run"
+    code = main(["train", "--preset", "tiny", "--out", str(out), "--set", override])
+    assert code == 2
+    assert capsys.readouterr().err.startswith(
+        f"handuq train: error: override {override!r}: {message}"
+    )
+    assert not out.exists()
+
+
+def test_a_bad_value_in_the_config_file_names_the_file(tmp_path, capsys):
+    """A bad value from ``--config`` names the file; an override that fixes it wins.
+
+    Catches errors that name an override for a value the file set, or refuse a file value
+    that an override replaced.
+    """
+    path = tmp_path / "run.yaml"
+    path.write_text("optim: {lr: .inf}\nmodel: {head: ours}\n")
+    out = tmp_path / "run"
+    assert (
+        main(["train", "--config", str(path), "--out", str(out), "--set", "model.head=full"]) == 2
+    )
+    assert capsys.readouterr().err == (
+        f"handuq train: error: {path}: optim.lr must be a finite number > 0, got inf\n"
+    )
+    assert load_config(path, ["optim.lr=1e-3"]).optim.lr == 1e-3
+    assert not out.exists()
