@@ -150,3 +150,55 @@ def test_an_unexpected_os_error_is_one_line_naming_the_path(tmp_path, capsys, mo
     assert "No space left on device" in err and "training_xyz.json" in err
     assert not out.exists() and not list(tmp_path.iterdir())
     json.dumps(err)  # printable
+
+
+@pytest.fixture(scope="module")
+def small_data(tmp_path_factory) -> Path:
+    from handuq.data.synth import generate_dataset
+
+    root = tmp_path_factory.mktemp("inputs") / "synth"
+    generate_dataset(root, 4, 2, seed=0, size_px=64)
+    return root
+
+
+def _hamer_style_checkpoint(path: Path) -> Path:
+    """The shipped model's tensors under HaMeR's names (no handuq entry), to import."""
+    import torch
+
+    from handuq.models import load_model
+    from handuq.models.checkpoint import model_state_dict
+
+    torch.save({"state_dict": model_state_dict(load_model("handuq-tiny-synth"))}, path)
+    return path
+
+
+def _unwritable_commands(data: Path, out: Path, tmp: Path) -> dict[str, list[str]]:
+    mano = tmp / "mano.pkl"
+    _mano_pickle(mano)
+    hamer = _hamer_style_checkpoint(tmp / "hamer.ckpt")
+    return {
+        "convert-mano": ["convert-mano", str(mano), str(out / "mano.npz")],
+        "import-checkpoint": ["import-checkpoint", str(hamer), "--preset", "tiny-cnn",
+                              "--out", str(out / "m.ckpt")],
+        "train": ["train", "--preset", "tiny", "--set", f"data.train.0.root={data}",
+                  "--max-steps", "1", "--out", str(out / "run")],
+        "pretrain": ["pretrain", "--max-steps", "1", "--out", str(out / "run")],
+        "demo": ["demo", "--preset", "tiny", "--no-progress", "--out", str(out / "demo")],
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("where", ["below-a-file", "proc"])
+@pytest.mark.parametrize("command", ["convert-mano", "import-checkpoint", "train", "pretrain",
+                                     "demo"])  # fmt: skip
+def test_an_unwritable_output_is_one_line_for_every_writing_command(
+    small_data, tmp_path, capsys, command, where
+):
+    """The commands the reliability tests of infer, predict, evaluate, export-onnx and synth
+    do not cover: an output below a regular file, or under /proc (unwritable even for root),
+    is one line naming the output, exit 2, no traceback."""
+    (tmp_path / "file").write_text("x")
+    out = tmp_path / "file" if where == "below-a-file" else Path("/proc/handuq-test")
+    argv = _unwritable_commands(small_data, out, tmp_path)[command]
+    assert main(argv) == 2
+    err = _one_line(capsys)
+    assert str(out) in err, err

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import lightning.pytorch as pl
 import numpy as np
 import pytest
@@ -260,3 +262,36 @@ def test_uncertainty_loss_ignores_the_camera_translation(tmp_path):
             for joints in (batch["joints_m"], batch["joints_m"] + torch.tensor([0.3, -0.1, 1.0]))
         ]
     torch.testing.assert_close(terms[0]["nll"], terms[1]["nll"])
+
+
+def test_cosine_schedule_factor_by_hand():
+    """Warm-up, the cosine's midpoint and end, and the floor (hand-computed values)."""
+    from handuq.training.module import lr_factor
+
+    assert lr_factor(0, 110, 10, 0.0) == pytest.approx(0.1)
+    assert lr_factor(9, 110, 10, 0.0) == pytest.approx(1.0)
+    assert lr_factor(10, 110, 10, 0.0) == pytest.approx(1.0)
+    assert lr_factor(60, 110, 10, 0.0) == pytest.approx(0.5)
+    assert lr_factor(110, 110, 10, 0.1) == pytest.approx(0.1)
+    assert lr_factor(500, 110, 10, 0.1) == pytest.approx(0.1)
+    assert lr_factor(35, 110, 10, 0.2) == pytest.approx(
+        0.2 + 0.8 * 0.5 * (1 + math.cos(math.pi / 4))
+    )
+
+
+def test_a_cosine_run_sets_each_steps_learning_rate(synth_root, tmp_path):
+    """The optimiser's lr follows the schedule step by step through a real Lightning run (a
+    schedule that was built but never stepped, or stepped per epoch, fails)."""
+    from handuq.training.module import lr_factor
+
+    seen: list[float] = []
+
+    class Record(pl.Callback):
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):  # noqa: ANN001
+            seen.append(trainer.optimizers[0].param_groups[0]["lr"])
+
+    config = load_config(None, [f"data.train.0.root={synth_root}", "trainer.max_steps=6",
+                                "optim.schedule=cosine", "optim.warmup_steps=2", "optim.lr=1e-3",
+                                "data.batch_size=2", "trainer.progress_bar=false"])  # fmt: skip
+    train(config, tmp_path / "run", callbacks=[Record()])
+    assert seen == pytest.approx([1e-3 * lr_factor(k, 6, 2, 0.0) for k in range(6)])

@@ -71,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
         overrides.append(f"trainer.max_steps={args.max_steps}")
     return run_resumable("pretrain", args, overrides, pretrain, default_preset="pretrain")
 
+
 def _export(args: argparse.Namespace) -> int:
     import json
 

@@ -39,6 +39,7 @@ from handuq.evaluation.evaluate import evaluate_method
 from handuq.fileio import atomic_path, write_json_atomic
 from handuq.inference import DatasetPredictions, predict_dataset
 from handuq.models import load_model
+from handuq.models.checkpoint import checkpoint_model_spec
 from handuq.training.config import (
     DataConfig,
     DatasetConfig,
@@ -138,7 +139,7 @@ def variant_config(
     """The run config of one variant's fine-tune from the preset's backbone: on the cached
     ``features`` of the training crops when given (frozen backbone), else on the images."""
     steps = preset.finetune_steps
-    backbone = load_model(preset.backbone)
+    backbone = checkpoint_model_spec(preset.backbone)
     train_set = (
         DatasetConfig(kind="synthetic", root=str(data_root), split="training")
         if features is None
@@ -147,7 +148,7 @@ def variant_config(
     return RunConfig(
         preset=f"demo-{preset.name}",
         model=ModelConfig(
-            preset=backbone.preset,
+            preset=backbone["preset"],
             head=variant.head,
             num_samples=variant.num_samples,
             mano=mano,
@@ -166,7 +167,7 @@ def variant_config(
         trainer=TrainerConfig(
             max_steps=steps,
             val_every_steps=steps,
-            checkpoint_every_steps=max(steps // 4, 1),
+            checkpoint_every_steps=max(steps // 4, 50),
             log_every_steps=max(min(steps // 10, 50), 1),
             seed=seed,
             progress_bar=progress,

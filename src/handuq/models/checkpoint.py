@@ -63,6 +63,7 @@ __all__ = [
     "MODEL_PREFIX",
     "CheckpointImportError",
     "ImportReport",
+    "checkpoint_model_spec",
     "expected_state_shapes",
     "handuq_metadata",
     "import_checkpoint",
@@ -308,6 +309,16 @@ def read_checkpoint(path: str | PathLike[str], map_location: str | torch.device 
         )
     except Exception as error:  # noqa: BLE001 - any failure means "not a readable checkpoint"
         raise InputError(path, f"not a readable torch checkpoint ({error})") from None
+
+
+def checkpoint_model_spec(path: str | PathLike[str]) -> dict[str, Any]:
+    """The ``model`` entry (``preset``, ``head``, ``num_samples``, ``mano``) of the handuq
+    checkpoint ``path``, without building the model."""
+    checkpoint = read_checkpoint(path)
+    meta = checkpoint.get("handuq") if isinstance(checkpoint, Mapping) else None
+    if not isinstance(meta, Mapping) or meta.get("format_version") != FORMAT_VERSION:
+        raise InputError(path, "not a handuq checkpoint (no 'handuq' entry of this version)")
+    return dict(meta["model"])
 
 
 def load_model(

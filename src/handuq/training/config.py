@@ -53,6 +53,7 @@ __all__ = [
 ]
 
 DATASET_KINDS = ("freihand", "ho3d", "synthetic", "rendered", "features")
+LR_SCHEDULES = ("constant", "cosine")
 # Lightning's precisions (and its aliases 32, 16, bf16, 64); auto: bf16-mixed on GPUs
 PRECISIONS = (
     "auto", "32-true", "bf16-mixed", "16-mixed", "bf16-true", "16-true", "64-true",
@@ -112,12 +113,20 @@ class DataConfig:
 
 @dataclass
 class OptimConfig:
-    """AdamW over every trainable parameter; ``grad_clip`` 0 disables clipping."""
+    """AdamW over every trainable parameter; ``grad_clip`` 0 disables clipping.
+
+    ``schedule``: ``constant`` (``lr`` throughout) or ``cosine`` (``lr`` after a linear warm-up
+    of ``warmup_steps``, then down to ``lr * min_lr_ratio`` at ``trainer.max_steps``); both are
+    functions of the step alone, so a resumed run follows them exactly.
+    """
 
     lr: float = 1e-4
     weight_decay: float = 1e-4
     betas: tuple[float, float] = (0.9, 0.999)
     grad_clip: float = 0.0
+    schedule: str = "constant"
+    warmup_steps: int = 0
+    min_lr_ratio: float = 0.0
 
 
 @dataclass
@@ -526,6 +535,18 @@ def _validate_rates(config: RunConfig) -> None:
     for i, beta in enumerate(optim.betas):
         if not 0 <= beta < 1:
             raise _BadValue([f"optim.betas.{i}"], f"optim.betas.{i} must be in [0, 1), got {beta}")
+    if optim.schedule not in LR_SCHEDULES:
+        raise _BadValue(
+            ["optim.schedule"],
+            f"optim.schedule: unknown schedule {optim.schedule!r}; "
+            f"valid: {', '.join(LR_SCHEDULES)}",
+        )
+    if optim.warmup_steps < 0:
+        raise _BadValue(["optim.warmup_steps"], f"optim.warmup_steps must be >= 0, got "
+                        f"{optim.warmup_steps}")  # fmt: skip
+    if not 0 <= optim.min_lr_ratio <= 1:
+        raise _BadValue(["optim.min_lr_ratio"], f"optim.min_lr_ratio must be in [0, 1], got "
+                        f"{optim.min_lr_ratio}")  # fmt: skip
 
 
 def _validate(config: RunConfig) -> None:

@@ -21,6 +21,7 @@ Run: ``handuq train --preset tiny --set data.train.0.root=DATA --out RUN`` (``do
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -50,6 +51,7 @@ __all__ = [
     "HandPoseLightning",
     "NonFiniteLossError",
     "NonFiniteWeightsError",
+    "lr_factor",
     "step_seed",
     "uncertainty_target",
 ]
@@ -80,6 +82,16 @@ def uncertainty_target(pred_joints_m: Tensor, gt_joints_m: Tensor, mask: Tensor)
     count = weight.sum(dim=1, keepdim=True).clamp_min(1.0)
     shift = ((pred_joints_m.detach() - gt_joints_m) * weight).sum(dim=1, keepdim=True) / count
     return gt_joints_m + shift
+
+
+def lr_factor(step: int, total_steps: int, warmup_steps: int, min_ratio: float) -> float:
+    """The cosine schedule's multiple of ``optim.lr`` at ``step``: ``(step + 1) / warmup`` during
+    the warm-up, then ``min + (1 - min) (1 + cos(pi t)) / 2`` with ``t`` going from 0 after the
+    warm-up to 1 at ``total_steps``."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    t = min((step - warmup_steps) / max(total_steps - warmup_steps, 1), 1.0)
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * t))
 
 
 def step_seed(seed: int, step: int, rank: int) -> int:
@@ -118,15 +130,27 @@ class HandPoseLightning(pl.LightningModule):
         self._val_outputs: list[dict[str, Tensor]] = []
 
     # ----------------------------------------------------------------- optimisation
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        """AdamW over every trainable parameter: backbone, pose head, uncertainty head, W."""
+    def configure_optimizers(self) -> Any:
+        """AdamW over every trainable parameter: backbone, pose head, uncertainty head, W;
+        with ``optim.schedule: cosine``, its per-step learning-rate factor
+        (:func:`lr_factor`)."""
         optim = self.config.optim
-        return torch.optim.AdamW(
+        optimizer = torch.optim.AdamW(
             trainable_parameters(self),
             lr=optim.lr,
             weight_decay=optim.weight_decay,
             betas=tuple(optim.betas),
         )
+        if optim.schedule == "constant":
+            return optimizer
+        total = self.config.trainer.max_steps
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda step: lr_factor(step, total, optim.warmup_steps, optim.min_lr_ratio)
+        )
+        return {
+            "optimizer": optimizer,
+            "lr_scheduler": {"scheduler": scheduler, "interval": "step"},
+        }
 
     def configure_gradient_clipping(
         self,

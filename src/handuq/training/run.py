@@ -279,6 +279,10 @@ def train(
         SIGTERMException: SIGTERM stopped the run after a step; ``last.ckpt`` holds that step.
     """
     out = Path(out_dir)
+    try:
+        checkpoint_folder(out).mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(out, f"cannot create the run folder ({error.strerror})") from None
     last = checkpoint_folder(out) / LAST_CHECKPOINT
     start = resume_checkpoint(out) if resume else None
     if start is not None:
