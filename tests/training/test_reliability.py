@@ -231,3 +231,25 @@ def test_a_bad_value_in_the_config_file_names_the_file(tmp_path, capsys):
     )
     assert load_config(path, ["optim.lr=1e-3"]).optim.lr == 1e-3
     assert not out.exists()
+
+
+def test_a_scheduled_run_cannot_change_its_length_on_resume(tmp_path):
+    """Under a cosine schedule the lr at each step depends on trainer.max_steps, so a resume
+    that changed it would not continue the same run (allowing it like a constant-lr run's
+    extension fails here)."""
+    from handuq.errors import InputError
+    from handuq.training.config import load_config, save_config
+    from handuq.training.run import CONFIG_FILE, check_resumed_config
+
+    base = ["optim.schedule=cosine", "trainer.max_steps=100"]
+    save_config(load_config(None, base), tmp_path / CONFIG_FILE)
+    check_resumed_config(load_config(None, base), tmp_path, tmp_path / "last.ckpt")
+    with pytest.raises(InputError, match=r"trainer.max_steps \(saved 100, given 200\)"):
+        check_resumed_config(
+            load_config(None, [*base, "trainer.max_steps=200"]), tmp_path, tmp_path / "last.ckpt"
+        )
+    constant = ["trainer.max_steps=100"]
+    save_config(load_config(None, constant), tmp_path / CONFIG_FILE)
+    check_resumed_config(
+        load_config(None, ["trainer.max_steps=200"]), tmp_path, tmp_path / "last.ckpt"
+    )

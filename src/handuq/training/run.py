@@ -151,13 +151,17 @@ def check_resumed_config(
     """Refuse to resume the run in ``out_dir`` from ``checkpoint`` with another config.
 
     The config is compared with ``OUT/config.yaml`` (else with the one ``checkpoint`` holds);
-    only the keys of :data:`RESUME_MAY_CHANGE` may differ. Raises :class:`InputError` naming
+    only the keys of :data:`RESUME_MAY_CHANGE` may differ, and ``trainer.max_steps`` only under
+    a constant learning rate (a schedule is laid out over it). Raises :class:`InputError` naming
     that file and listing each differing dotted key with both values.
     """
     source, saved_config = _saved_config(Path(out_dir), Path(checkpoint))
     saved = _flatten(config_to_dict(saved_config))
     given = _flatten(config_to_dict(config))
-    keys = sorted((saved.keys() | given.keys()) - set(RESUME_MAY_CHANGE))
+    may_change = set(RESUME_MAY_CHANGE)
+    if saved_config.optim.schedule != "constant":
+        may_change.discard("trainer.max_steps")  # the schedule is laid out over max_steps
+    keys = sorted((saved.keys() | given.keys()) - may_change)
     differing = [
         f"{key} (saved {_shown(saved, key)}, given {_shown(given, key)})"
         for key in keys
@@ -167,7 +171,7 @@ def check_resumed_config(
         raise InputError(
             source,
             f"the resumed config differs from this run's in {', '.join(differing)}; resume with "
-            f"the saved config (only {' and '.join(RESUME_MAY_CHANGE)} may change) or train "
+            f"the saved config (only {' and '.join(sorted(may_change))} may change) or train "
             "into a new run folder",
         )
 
