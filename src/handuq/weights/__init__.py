@@ -2,7 +2,8 @@
 
 Each entry ``NAME`` is two files beside this module: ``NAME.ckpt`` (a handuq checkpoint,
 weights only) and ``NAME.json``, its manifest: ``sha256`` of the checkpoint, the exact
-``command`` that made it, ``seed``, ``steps``, ``cpu_hours``, the data it saw, and its
+``command`` that made it, ``seed``, ``steps``, ``wall_hours`` and ``cpu_hours`` (wall hours
+times the machine's cores: an upper bound), the data it saw, and its
 held-out metrics (``heldout``: what :func:`handuq.training.pretrain.heldout_metrics` measured,
 with the hands it measured them on). Wherever handuq takes a checkpoint path
 (``model.init_checkpoint`` of a training config, ``--checkpoint``), a shipped name works too:
