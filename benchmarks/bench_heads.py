@@ -5,7 +5,8 @@ Run from the repository root (about 4 minutes for 3 rounds on a loaded 2-core ma
     .venv/bin/python benchmarks/bench_heads.py --rounds 3 --out benchmarks/RESULTS_heads.md
 
 A step is ``make_head(kind, 1024)`` (mean regressed, Table 1's layout, the same mean readout
-and L1 mean loss for every head) + :class:`handuq.losses.UncertaintyLoss` + ``backward()`` on
+and L1 mean loss for every head) + :class:`handuq.uncertainty.losses.UncertaintyLoss` +
+``backward()`` on
 a batch of 64, for out-dim 63 (21 joints) and 2334 (778 vertices), N in {1, 25} and MC vs
 closed-form MSE; "masked" passes a joint mask of ones, as training does (it selects the
 fused MSE's draws path instead of its Gram path).
@@ -44,10 +45,16 @@ from pathlib import Path
 import torch
 
 from handuq.fileio import atomic_open
-from handuq.heads import make_head, parameter_count
-from handuq.losses import LAMBDA_MSE, LAMBDA_NLL, UncertaintyLoss, _sample_mse_of_draws, paper_nll
-from handuq.sample_mse import shared_linear_sample_mse
 from handuq.topology import OUT_DIM, VERTEX_OUT_DIM
+from handuq.uncertainty.heads import make_head, parameter_count
+from handuq.uncertainty.losses import (
+    LAMBDA_MSE,
+    LAMBDA_NLL,
+    UncertaintyLoss,
+    _sample_mse_of_draws,
+    paper_nll,
+)
+from handuq.uncertainty.sample_mse import shared_linear_sample_mse
 
 BATCH = 64
 IN_FEATURES = 1024

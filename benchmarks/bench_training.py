@@ -24,12 +24,12 @@ import lightning.pytorch as pl
 import torch
 
 from handuq.data.synth import generate_dataset
-from handuq.heads import HEAD_KINDS
 from handuq.models import build_model
 from handuq.training.config import load_config
 from handuq.training.datamodule import HandDataModule
 from handuq.training.module import HandPoseLightning
 from handuq.training.run import build_trainer
+from handuq.uncertainty.heads import HEAD_KINDS
 
 
 class StepTimer(pl.Callback):

@@ -8,13 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.distributions import MultivariateNormal
 
-from handuq.distributions import (
+from handuq.uncertainty.distributions import (
     DiagonalGaussian,
     FullGaussian,
     JointGaussian,
     SharedLinearGaussian,
 )
-from handuq.heads import make_head
+from handuq.uncertainty.heads import make_head
 
 F64 = torch.float64
 

@@ -5,8 +5,8 @@ import pytest
 import torch
 from torch import nn
 
-from handuq.distributions import DiagonalGaussian, FullGaussian, SharedLinearGaussian
-from handuq.heads import (
+from handuq.uncertainty.distributions import DiagonalGaussian, FullGaussian, SharedLinearGaussian
+from handuq.uncertainty.heads import (
     HEAD_KINDS,
     FullHead,
     UncertaintyHead,
@@ -14,7 +14,7 @@ from handuq.heads import (
     parameter_count,
     trainable_parameters,
 )
-from handuq.losses import UncertaintyLoss
+from handuq.uncertainty.losses import UncertaintyLoss
 
 IN_FEATURES = 32
 

@@ -16,7 +16,7 @@ from handuq.data.ho3d import openpose_to_ho3d_covariance
 from handuq.data.synth import generate_dataset
 from handuq.evaluation.evaluate import evaluate
 from handuq.evaluation.io import _ho3d_covariance
-from handuq.inference import DatasetPredictions, predict_dataset
+from handuq.inference.datasets import DatasetPredictions, predict_dataset
 from handuq.models import build_model, save_model_checkpoint
 
 
@@ -99,7 +99,7 @@ def test_left_hands_come_back_in_their_own_frame(setup):
 
     from handuq.data.crop import box_from_points
     from handuq.data.render import project_points
-    from handuq.predict import HandBox, Predictor
+    from handuq.inference.images import HandBox, Predictor
 
     _, data, ckpt, model = setup
     source = [dataclasses.replace(raw, is_right=False) for raw in FreiHAND(data, "evaluation")]

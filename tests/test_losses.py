@@ -6,9 +6,9 @@ import pytest
 import torch
 from torch.distributions import MultivariateNormal
 
-from handuq.distributions import DiagonalGaussian, FullGaussian, SharedLinearGaussian
-from handuq.heads import HEAD_KINDS, make_head
-from handuq.losses import (
+from handuq.uncertainty.distributions import DiagonalGaussian, FullGaussian, SharedLinearGaussian
+from handuq.uncertainty.heads import HEAD_KINDS, make_head
+from handuq.uncertainty.losses import (
     LAMBDA_MSE,
     LAMBDA_NLL,
     UncertaintyLoss,

@@ -11,8 +11,7 @@ import torch
 
 from handuq.cli import main
 from handuq.errors import HandUQError, InputError
-from handuq.models import build_model, load_model, save_model_checkpoint
-from handuq.onnx_export import (
+from handuq.inference.onnx_export import (
     OUTPUT_NAMES,
     SUPPORTED_OPSETS,
     OnnxExport,
@@ -23,6 +22,7 @@ from handuq.onnx_export import (
     tril_inverse_blocked,
     verify_onnx,
 )
+from handuq.models import build_model, load_model, save_model_checkpoint
 
 
 def _tiny(head, seed=0):

@@ -4,7 +4,7 @@ import pytest
 
 from handuq.cli import main
 from handuq.commands.params import measured_count, paper_formula, table_rows
-from handuq.heads import HEAD_KINDS, make_head
+from handuq.uncertainty.heads import HEAD_KINDS, make_head
 
 
 def test_paper_values_of_table_1():

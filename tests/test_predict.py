@@ -17,10 +17,10 @@ from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.render import project_points as project_points_np
 from handuq.errors import InputError
+from handuq.geometry import cam_crop_to_full, project_points
+from handuq.inference.images import HandBox, Predictor, mirror_covariance
+from handuq.inference.overlay import OverlayHand, ellipse_polygon, save_overlay
 from handuq.models import build_model, save_model_checkpoint
-from handuq.overlay import OverlayHand, ellipse_polygon, save_overlay
-from handuq.predict import HandBox, Predictor, mirror_covariance
-from handuq.projection import cam_crop_to_full, project_points
 from handuq.training.config import load_config
 from handuq.training.run import train
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 from scipy import stats
 
-from handuq.projection import (
+from handuq.geometry import (
     HAMER_FOCAL_PX,
     HAMER_IMAGE_SIZE_PX,
     cam_crop_to_full,

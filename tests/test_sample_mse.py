@@ -3,9 +3,9 @@
 import pytest
 import torch
 
-from handuq.distributions import SharedLinearGaussian
-from handuq.losses import _sample_mse_of_draws, sample_mse_mc
-from handuq.sample_mse import _use_gram, shared_linear_sample_mse
+from handuq.uncertainty.distributions import SharedLinearGaussian
+from handuq.uncertainty.losses import _sample_mse_of_draws, sample_mse_mc
+from handuq.uncertainty.sample_mse import _use_gram, shared_linear_sample_mse
 
 F64 = torch.float64
 

@@ -5,7 +5,7 @@ __version__ = "0.1.0"
 
 def __getattr__(name: str):  # noqa: ANN202 - lazy, so `import handuq` stays light for the CLI
     if name == "Predictor":
-        from handuq.predict import Predictor
+        from handuq.inference.images import Predictor
 
         return Predictor
     raise AttributeError(f"module 'handuq' has no attribute {name!r}")

@@ -16,7 +16,6 @@ import torch
 from handuq.cli import main
 from handuq.errors import InputError
 from handuq.hand import HandLayer
-from handuq.heads import HEAD_KINDS
 from handuq.models import (
     CheckpointImportError,
     build_model,
@@ -26,6 +25,7 @@ from handuq.models import (
     save_model_checkpoint,
 )
 from handuq.models.checkpoint import expected_state_shapes, map_state_dict
+from handuq.uncertainty.heads import HEAD_KINDS
 
 # A copy of the project's shared reference list (HaMeR's and the paper's release checkpoints:
 # every parameter's name and shape), kept beside the test so that it runs on any clone.

@@ -4,13 +4,13 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from handuq.distributions import JointGaussian
+from handuq.geometry import project_points
 from handuq.hand import HandLayer
-from handuq.heads import HEAD_KINDS
 from handuq.models import PRESETS, ModelOutput, build_model
 from handuq.models.hamer import focal_length_px
-from handuq.projection import project_points
 from handuq.topology import NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES, OUT_DIM
+from handuq.uncertainty.distributions import JointGaussian
+from handuq.uncertainty.heads import HEAD_KINDS
 
 CPU_PRESETS = [name for name in PRESETS if name != "hamer"]  # hamer: see test_checkpoint
 

@@ -16,12 +16,12 @@ from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.errors import InputError
 from handuq.evaluation.pose import pose_metrics
-from handuq.heads import HEAD_KINDS
 from handuq.models import build_model, load_model, save_model_checkpoint
 from handuq.training.config import config_to_dict, load_config
 from handuq.training.datamodule import HandDataModule
 from handuq.training.module import HandPoseLightning, NonFiniteLossError
 from handuq.training.run import init_from_checkpoint, train
+from handuq.uncertainty.heads import HEAD_KINDS
 
 
 def _optimised(module: HandPoseLightning) -> set[int]:
@@ -248,8 +248,8 @@ def test_uncertainty_loss_ignores_the_camera_translation(tmp_path):
         "joints_m": torch.randn(2, 21, 3) * 0.05 + torch.tensor([0.0, 0.0, 0.6]),
         "mask_joints_3d": torch.ones(2, 21),
     }
-    from handuq.losses import UncertaintyLoss
     from handuq.training.module import uncertainty_target
+    from handuq.uncertainty.losses import UncertaintyLoss
 
     loss = UncertaintyLoss()
     with torch.no_grad():

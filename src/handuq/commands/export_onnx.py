@@ -20,7 +20,7 @@ HELP = "export a checkpoint with its uncertainty head to ONNX"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from handuq.onnx_export import DEFAULT_OPSET
+    from handuq.inference.onnx_export import DEFAULT_OPSET
 
     parser.add_argument("checkpoint", metavar="CKPT", help="a handuq checkpoint (.ckpt)")
     parser.add_argument("out", metavar="OUT.onnx", help="the ONNX file to write")
@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _check_arguments(args: argparse.Namespace) -> None:
     """Refuse, in one line naming the argument, what would fail only after the export."""
     from handuq.fileio import check_writable_file
-    from handuq.onnx_export import SUPPORTED_OPSETS, supported_opsets_text
+    from handuq.inference.onnx_export import SUPPORTED_OPSETS, supported_opsets_text
 
     if args.opset not in SUPPORTED_OPSETS:
         raise HandUQError(f"--opset {args.opset}: {supported_opsets_text()}")
@@ -55,7 +55,7 @@ def _check_arguments(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handuq.onnx_export import export_onnx
+    from handuq.inference.onnx_export import export_onnx
 
     _check_arguments(args)
     report = export_onnx(

@@ -10,11 +10,11 @@ from __future__ import annotations
 import argparse
 import sys
 
-from handuq.distributions import DEFAULT_NUM_SAMPLES
 from handuq.errors import InputError
-from handuq.heads import HEAD_KINDS
 from handuq.models.checkpoint import CheckpointImportError, import_checkpoint
 from handuq.models.presets import PRESETS
+from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
+from handuq.uncertainty.heads import HEAD_KINDS
 
 HELP = "import a HaMeR or paper-release checkpoint"
 

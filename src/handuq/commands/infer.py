@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING
 from handuq.errors import HandUQError
 
 if TYPE_CHECKING:
-    from handuq.inference import DatasetPredictions
+    from handuq.inference.datasets import DatasetPredictions
 
 HELP = "predict a whole FreiHAND / HO3D / synthetic split for handuq evaluate"
 
@@ -69,7 +69,7 @@ def _check_arguments(args: argparse.Namespace) -> None:
 def run(args: argparse.Namespace) -> int:
     from handuq.data.dataset import HandDataset
     from handuq.errors import InputError
-    from handuq.inference import predict_dataset
+    from handuq.inference.datasets import predict_dataset
     from handuq.models import load_model
     from handuq.training.config import DatasetConfig
     from handuq.training.datamodule import build_dataset

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import torch
 
 from handuq.errors import InputError
-from handuq.heads import HEAD_KINDS, make_head, parameter_count
 from handuq.topology import JOINT_DIM, OUT_DIM
+from handuq.uncertainty.heads import HEAD_KINDS, make_head, parameter_count
 
 HELP = "print the paper's Table 1: parameters of each uncertainty head"
 

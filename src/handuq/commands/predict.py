@@ -164,8 +164,8 @@ def _fail(failures: list[str], line: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from handuq.data.jsonio import write_json
     from handuq.fileio import check_writable_folder
-    from handuq.overlay import OverlayHand, save_overlay
-    from handuq.predict import Predictor, load_image
+    from handuq.inference.images import Predictor, load_image
+    from handuq.inference.overlay import OverlayHand, save_overlay
 
     check_device(args.device)
     check_writable_folder(args.out)

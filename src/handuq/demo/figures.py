@@ -30,13 +30,13 @@ from handuq.evaluation.plots import (  # noqa: E402
     plot_sparsification,
 )
 from handuq.fileio import atomic_path  # noqa: E402
-from handuq.models import load_model  # noqa: E402
-from handuq.overlay import ellipse_polygon  # noqa: E402
-from handuq.projection import (  # noqa: E402
+from handuq.geometry import (  # noqa: E402
     default_intrinsics,
     project_covariance,
     project_points,
 )
+from handuq.inference.overlay import ellipse_polygon  # noqa: E402
+from handuq.models import load_model  # noqa: E402
 from handuq.topology import BONES, JOINT_NAMES  # noqa: E402
 
 __all__ = ["crop_intrinsics", "make_figures", "qualitative_panel"]

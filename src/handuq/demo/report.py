@@ -18,8 +18,8 @@ import torch
 from handuq.commands.params import table_rows
 from handuq.demo.presets import VARIANTS
 from handuq.fileio import atomic_open, write_json_atomic
-from handuq.losses import LAMBDA_MSE, LAMBDA_NLL
 from handuq.topology import OUT_DIM
+from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL
 
 if TYPE_CHECKING:
     from handuq.demo.run import DemoResult

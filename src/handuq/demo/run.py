@@ -37,7 +37,7 @@ from handuq.errors import HandUQError
 from handuq.evaluation.baselines import constant_pose_baselines
 from handuq.evaluation.evaluate import evaluate_method
 from handuq.fileio import atomic_path, write_json_atomic
-from handuq.inference import DatasetPredictions, predict_dataset
+from handuq.inference.datasets import DatasetPredictions, predict_dataset
 from handuq.models import load_model
 from handuq.models.checkpoint import checkpoint_model_spec
 from handuq.training.config import (

@@ -42,10 +42,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from handuq.distributions import DEFAULT_NUM_SAMPLES
 from handuq.errors import InputError
 from handuq.fileio import atomic_path
-from handuq.heads import HEAD_KINDS
 from handuq.models.config import ModelConfig
 from handuq.models.hamer import (
     HandPoseModel,
@@ -54,6 +52,8 @@ from handuq.models.hamer import (
     build_uncertainty_head,
 )
 from handuq.models.presets import build_model, get_preset
+from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
+from handuq.uncertainty.heads import HEAD_KINDS
 from handuq.weights import resolve_checkpoint
 
 __all__ = [

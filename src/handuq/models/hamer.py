@@ -1,5 +1,5 @@
 """HaMeR with an uncertainty head: ViT backbone -> MANO decoder -> hand layer, plus a second
-decoder whose token is read out as a :class:`~handuq.distributions.JointGaussian`.
+decoder whose token is read out as a :class:`~handuq.uncertainty.distributions.JointGaussian`.
 
 Data flow for ``img (B, 3, crop, crop)``::
 
@@ -27,15 +27,15 @@ from os import PathLike
 import torch
 from torch import nn
 
-from handuq.distributions import DEFAULT_NUM_SAMPLES, JointGaussian
+from handuq.geometry import HAMER_FOCAL_PX, HAMER_IMAGE_SIZE_PX
 from handuq.hand import HandLayer, build_hand_layer
-from handuq.heads import HEAD_KINDS, UncertaintyHead, make_head
 from handuq.models.config import ModelConfig
 from handuq.models.convnet import ConvNet
 from handuq.models.decoder import TransformerDecoder
 from handuq.models.mano_head import ManoHead, ManoParams, mean_pose_rot6d
 from handuq.models.vit import ViT
-from handuq.projection import HAMER_FOCAL_PX, HAMER_IMAGE_SIZE_PX
+from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES, JointGaussian
+from handuq.uncertainty.heads import HEAD_KINDS, UncertaintyHead, make_head
 
 __all__ = [
     "HandPoseModel",
@@ -147,7 +147,7 @@ class HandPoseModel(nn.Module):
 
     Args:
         config: the sizes.
-        head: uncertainty head kind, one of :data:`handuq.heads.HEAD_KINDS`.
+        head: uncertainty head kind, one of :data:`handuq.uncertainty.heads.HEAD_KINDS`.
         num_samples: Monte Carlo samples carried by the predicted distribution.
         hand_layer: a :class:`HandLayer`, a MANO file path, or ``None`` (procedural hand).
         preset: the preset name, recorded in checkpoints.

@@ -20,9 +20,9 @@ from __future__ import annotations
 import dataclasses
 from os import PathLike
 
-from handuq.distributions import DEFAULT_NUM_SAMPLES
 from handuq.models.config import ModelConfig
 from handuq.models.hamer import HandPoseModel
+from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
 
 __all__ = ["PRESETS", "build_model", "get_preset"]
 
@@ -90,7 +90,7 @@ def build_model(
 
     Args:
         preset: one of :data:`PRESETS`.
-        head: an uncertainty head kind (:data:`handuq.heads.HEAD_KINDS`).
+        head: an uncertainty head kind (:data:`handuq.uncertainty.heads.HEAD_KINDS`).
         num_samples: Monte Carlo samples the head's distribution carries (the paper's N).
         hand_layer: a :class:`handuq.hand.HandLayer`, a path to a MANO file (recorded in saved
             checkpoints), or ``None`` for the procedural hand.

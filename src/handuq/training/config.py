@@ -429,8 +429,8 @@ def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
     """``key -> (what it names, value, valid values)`` for every key with a fixed set of values."""
     from lightning.pytorch.strategies import StrategyRegistry
 
-    from handuq.heads import HEAD_KINDS
     from handuq.models.presets import PRESETS as MODEL_PRESETS
+    from handuq.uncertainty.heads import HEAD_KINDS
 
     strategies = ("auto", *StrategyRegistry.available_strategies())
     return {

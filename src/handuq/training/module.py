@@ -1,7 +1,8 @@
 """The LightningModule: a thin wrapper that trains a :class:`handuq.models.HandPoseModel`.
 
 ``L = L_DETER + lambda_NLL L_NLL + lambda_MSE L_MSE`` (paper Eq. 7): HaMeR's deterministic
-terms (:mod:`handuq.training.losses_deter`) plus :class:`handuq.losses.UncertaintyLoss`, all
+terms (:mod:`handuq.training.losses_deter`) plus
+:class:`handuq.uncertainty.losses.UncertaintyLoss`, all
 summed over the batch. Train, validation and test share :meth:`HandPoseLightning.step`.
 
 Distributed training: every loss is a sum over the *global* batch, so each rank's loss is
@@ -33,8 +34,6 @@ from torch import Tensor
 from torch.func import functional_call
 
 from handuq.errors import HandUQError
-from handuq.heads import trainable_parameters
-from handuq.losses import UncertaintyLoss
 from handuq.models.checkpoint import handuq_metadata
 from handuq.models.rotation import axis_angle_to_rotmat
 from handuq.training import metrics
@@ -46,6 +45,8 @@ from handuq.training.losses_deter import (
     discriminator_loss,
     generator_adversarial_loss,
 )
+from handuq.uncertainty.heads import trainable_parameters
+from handuq.uncertainty.losses import UncertaintyLoss
 
 __all__ = [
     "HandPoseLightning",

@@ -79,7 +79,7 @@ def heldout_metrics(
     evaluation hands of ``seed`` and ``scene``, beside the constants (fitted on that seed's
     first :data:`BASELINE_HANDS` training hands) and the ratios to them."""
     from handuq.evaluation.pose import pose_metrics
-    from handuq.inference import predict_dataset
+    from handuq.inference.datasets import predict_dataset
 
     hands = RenderedHands(
         num_hands, seed=seed, split="evaluation", image_px=image_px, crop_size=model.crop_size,

@@ -1,7 +1,7 @@
 """PNG overlays of predicted hands: skeleton, per-joint 2-D uncertainty ellipses, legend.
 
 Each joint's ellipse is the ``confidence`` region of its projected Gaussian
-(:func:`handuq.projection.project_covariance`, :func:`handuq.projection.covariance_to_ellipse`).
+(:func:`handuq.geometry.project_covariance`, :func:`handuq.geometry.covariance_to_ellipse`).
 Joints and ellipses are coloured by the joint's uncertainty, shown as ``sqrt(trace Sigma_j)`` in
 millimetres (the square root of the paper's per-joint uncertainty); one colour scale is shared by
 all hands in the image and explained by a colourbar. Drawing uses matplotlib's Agg canvas
@@ -24,7 +24,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
 
 from handuq.fileio import atomic_path
-from handuq.projection import covariance_to_ellipse
+from handuq.geometry import covariance_to_ellipse
 from handuq.topology import BONES, NUM_JOINTS
 
 __all__ = ["OverlayHand", "ellipse_polygon", "save_overlay"]

@@ -2,7 +2,7 @@
 
 Example::
 
-    from handuq.predict import HandBox, Predictor
+    from handuq.inference.images import HandBox, Predictor
 
     predictor = Predictor.from_checkpoint("run/last.ckpt", device="cpu")
     left = HandBox((120, 80, 260, 230), is_right=False)
@@ -21,8 +21,8 @@ Pipeline, per hand (HaMeR's, ``hamer/datasets/vitdet_dataset.py`` and ``demo.py`
    anatomical joints on either hand).
 3. The camera: ``K`` if given, otherwise HaMeR's default, a focal of
    ``5000 / 256 * max(W, H)`` px with the principal point at the image centre
-   (:func:`handuq.projection.default_intrinsics`). The crop's weak-perspective camera becomes the
-   translation ``cam_t_m`` of the hand in that camera (:func:`handuq.projection.cam_crop_to_full`).
+   (:func:`handuq.geometry.default_intrinsics`). The crop's weak-perspective camera becomes the
+   translation ``cam_t_m`` of the hand in that camera (:func:`handuq.geometry.cam_crop_to_full`).
 4. Frames: with a known ``K``, ``joints_m`` and ``vertices_m`` are in its camera frame (model
    output + ``cam_t_m``). Without one the depth is only HaMeR's guess, so they are
    root-relative: translated so that the predicted wrist (joint 0) is at the origin. Both are
@@ -30,7 +30,7 @@ Pipeline, per hand (HaMeR's, ``hamer/datasets/vitdet_dataset.py`` and ``demo.py`
    (in particular, in the root-relative frame ``joint_cov_m2[0]`` is the wrist's predicted
    uncertainty, not zero). ``joints_2d_px`` and ``joint_cov_2d_px2`` are the projections
    through ``K`` (default or given) of the camera-frame joints and covariances
-   (:func:`handuq.projection.project_covariance`).
+   (:func:`handuq.geometry.project_covariance`).
 """
 
 from __future__ import annotations
@@ -48,7 +48,7 @@ from PIL import Image
 from handuq.data.crop import crop_affine, hamer_box, warp_affine
 from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD, load_rgb
 from handuq.errors import InputError
-from handuq.projection import (
+from handuq.geometry import (
     cam_crop_to_full,
     default_intrinsics,
     project_covariance,

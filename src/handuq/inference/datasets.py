@@ -2,7 +2,7 @@
 
 Convention:
     Predicted joints and vertices are placed in the dataset's camera frame with HaMeR's
-    crop-to-full camera (:func:`handuq.projection.cam_crop_to_full`: the weak-perspective crop
+    crop-to-full camera (:func:`handuq.geometry.cam_crop_to_full`: the weak-perspective crop
     camera, the crop box and the image intrinsics ``K``); the depth is HaMeR's, so only the
     aligned metrics are meaningful, as in the FreiHAND and HO3D protocols. A translation does
     not change a covariance. Covariances are in m^2.
@@ -17,9 +17,9 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
+from handuq.geometry import cam_crop_to_full
+from handuq.inference.images import mirror_covariance
 from handuq.models import HandPoseModel
-from handuq.predict import mirror_covariance
-from handuq.projection import cam_crop_to_full
 
 __all__ = ["DatasetPredictions", "predict_dataset"]
 
@@ -88,7 +88,7 @@ def _unmirror_points(points: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
 
 
 def _unmirror_covariance(cov: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
-    """:func:`handuq.predict.mirror_covariance` for the hands flagged ``left (B,)``."""
+    """:func:`handuq.inference.images.mirror_covariance` for the hands flagged ``left (B,)``."""
     return torch.where(left.view(-1, *([1] * (cov.dim() - 1))), mirror_covariance(cov), cov)
 
 

@@ -19,7 +19,8 @@ Terms (``r = y - mu``, ``v = exp(l)``):
 - :func:`sample_mse_mc`, paper Eq. 6 by Monte Carlo:
   ``1/N sum_n sum_j m_j ||y_j - (mu + W z_n)_j||^2`` with ``N`` reparameterised draws
   (independent per hand). For ours the same draws go through the fused
-  :func:`handuq.sample_mse.shared_linear_sample_mse` (expanded square, Gram matrix, analytic
+  :func:`handuq.uncertainty.sample_mse.shared_linear_sample_mse` (expanded square, Gram matrix,
+  analytic
   backward); :func:`_sample_mse_of_draws` is the direct computation it is tested against.
 - :func:`sample_mse_closed_form`, its expectation: ``sum_j m_j (||r_j||^2 + tr Sigma_jj)``,
   since ``E||r - W z||^2 = ||r||^2 + tr(W diag(v) W^T)``. Same value and same gradient in
@@ -30,7 +31,8 @@ Terms (``r = y - mu``, ``v = exp(l)``):
 Which NLL the paper uses ("paper"): Diagonal Eq. 2; Full Eq. 4; ours and its ablation Eq. 2
 on ``(mu, l)``, i.e. on the latent variances before ``W`` (the release's ``HAMER_OURS`` feeds
 ``keypoint_3d_log_var`` to its diagonal NLL), so ``W`` is trained by the sample MSE alone.
-The sample MSE applies to :class:`~handuq.distributions.SharedLinearGaussian` only (ours and
+The sample MSE applies to :class:`~handuq.uncertainty.distributions.SharedLinearGaussian` only
+(ours and
 ours_wo_linear); for the other kinds ``mse`` is zero.
 
 What the MSE term does to ``W`` (and to ``v``): ``z`` is zero-mean and drawn independently
@@ -57,14 +59,14 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from handuq.distributions import (
+from handuq.topology import JOINT_DIM
+from handuq.uncertainty.distributions import (
     DiagonalGaussian,
     FullGaussian,
     JointGaussian,
     SharedLinearGaussian,
 )
-from handuq.sample_mse import shared_linear_sample_mse
-from handuq.topology import JOINT_DIM
+from handuq.uncertainty.sample_mse import shared_linear_sample_mse
 
 __all__ = [
     "diagonal_nll",
@@ -168,9 +170,11 @@ def sample_mse_mc(
 
     ``1/N sum_n sum_j m_j ||y_j - s_nj||^2`` with ``s_n = distribution.rsample()``,
     ``N = num_samples`` (default: the distribution's ``num_samples``, the head's N). For
-    :class:`~handuq.distributions.SharedLinearGaussian` the same standard normal draws (the
+    :class:`~handuq.uncertainty.distributions.SharedLinearGaussian` the same standard normal draws
+    (the
     ones ``rsample`` would take from ``generator``) go through
-    :func:`handuq.sample_mse.shared_linear_sample_mse`, which never forms ``mu + W z_n``.
+    :func:`handuq.uncertainty.sample_mse.shared_linear_sample_mse`, which never forms ``mu + W
+    z_n``.
     """
     mask = _check_target(target, distribution.mean, joint_mask)
     n = distribution.num_samples if num_samples is None else num_samples

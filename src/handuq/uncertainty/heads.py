@@ -41,14 +41,14 @@ from collections.abc import Callable, Iterable
 import torch
 from torch import Tensor, nn
 
-from handuq.distributions import (
+from handuq.topology import JOINT_DIM, OUT_DIM
+from handuq.uncertainty.distributions import (
     DEFAULT_NUM_SAMPLES,
     DiagonalGaussian,
     FullGaussian,
     JointGaussian,
     SharedLinearGaussian,
 )
-from handuq.topology import JOINT_DIM, OUT_DIM
 
 __all__ = [
     "HEAD_KINDS",

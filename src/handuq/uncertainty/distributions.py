@@ -85,7 +85,7 @@ class JointGaussian:
     Args:
         mean: ``(B, K, 3)``, the predicted joints (m).
         num_samples: Monte Carlo samples per hand used by the sample MSE
-            (:func:`handuq.losses.sample_mse_mc`); carried from the head that built it.
+            (:func:`handuq.uncertainty.losses.sample_mse_mc`); carried from the head that built it.
 
     Subclasses implement ``covariance``, ``variance``, ``log_prob``, ``_noise`` (zero-mean
     reparameterised draws, flat) and ``to_torch``; ``joint_covariance`` and ``uncertainty``
@@ -278,7 +278,7 @@ class FullGaussian(JointGaussian):
         mean: ``(B, K, 3)`` (m).
         precision_tril: ``(B, d, d)`` lower-triangular ``L`` with a positive diagonal
             (1/m). Only the lower triangle is read; positivity is the caller's contract
-            (:class:`handuq.heads.FullHead` builds the diagonal as ``exp(-a)``).
+            (:class:`handuq.uncertainty.heads.FullHead` builds the diagonal as ``exp(-a)``).
         num_samples: see :class:`JointGaussian`.
 
     Maths, with ``r = y - mu``::

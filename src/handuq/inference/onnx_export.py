@@ -2,7 +2,7 @@
 
 Example::
 
-    from handuq.onnx_export import export_onnx
+    from handuq.inference.onnx_export import export_onnx
 
     report = export_onnx("run/last.ckpt", "hand.onnx")
     report.max_abs_diff  # {"joints_m": 3e-8, ...}: onnxruntime vs PyTorch on the same input
@@ -24,7 +24,7 @@ output              shape             meaning
 ==================  ================  =========================================================
 
 Cropping, left-hand mirroring and the full-image camera stay outside the graph
-(:mod:`handuq.predict`). The exporter is ``torch.onnx.export(dynamo=True)``: the
+(:mod:`handuq.inference.images`). The exporter is ``torch.onnx.export(dynamo=True)``: the
 TorchScript-based one cannot translate ``diag_embed`` or ``mT``. Its operator library is written
 for opset 18 and converted up to torch's newest opset; an opset outside
 :data:`SUPPORTED_OPSETS` (below 18 torch silently keeps 18) is refused, and the written graph's
@@ -55,9 +55,9 @@ from torch import Tensor, nn
 from torch.onnx._constants import ONNX_MAX_OPSET
 from torch.onnx._internal.exporter._constants import TORCHLIB_OPSET
 
-from handuq.distributions import FullGaussian, JointGaussian
 from handuq.errors import HandUQError
 from handuq.topology import JOINT_DIM
+from handuq.uncertainty.distributions import FullGaussian, JointGaussian
 
 __all__ = [
     "DEFAULT_OPSET",
@@ -331,7 +331,7 @@ def export_onnx(
     rtol: float = 1e-4,
 ) -> OnnxReport:
     """Export a handuq checkpoint to ONNX (see :func:`export_model`)."""
-    from handuq.predict import Predictor
+    from handuq.inference.images import Predictor
 
     predictor = Predictor.from_checkpoint(checkpoint)  # refuses other files and deterministic
     return export_model(predictor.model, out_path, full_covariance, opset, atol, rtol)
