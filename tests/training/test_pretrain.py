@@ -57,6 +57,20 @@ def test_a_resumed_run_continues_the_curve_and_its_hours(run, tmp_path):
     assert rows[2]["hours"] > rows[1]["hours"]
 
 
+def test_a_moved_run_resumes_into_its_own_last_ckpt(run, tmp_path):
+    """A run folder copied elsewhere (the checkpoint remembers the old folder) and resumed
+    overwrites its ``last.ckpt``; a ``last-v1.ckpt`` beside it would leave ``--resume`` reading
+    the stale one next time and lose the steps in between."""
+    import shutil
+
+    moved = tmp_path / "moved"
+    shutil.copytree(run, moved)
+    assert main(["pretrain", "--out", str(moved), "--resume", "--max-steps", "8"]) == 0
+    names = sorted(p.name for p in (moved / "checkpoints").iterdir())
+    assert "last-v1.ckpt" not in names
+    assert torch.load(moved / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 8
+
+
 def test_export_writes_weights_and_a_manifest_that_describe_each_other(run, tmp_path):
     out = tmp_path / "weights.ckpt"
     assert main(["pretrain", "--out", str(run), "--export", str(out)]) == 0

@@ -47,15 +47,19 @@ def _pretrain_overrides() -> list[str]:
     ]
 
 
-def test_sigterm_stops_pretrain_with_exit_143_and_the_resume_command(tmp_path):
+@pytest.mark.parametrize("workers, group", [(0, False), (1, True)], ids=["process", "group"])
+def test_sigterm_stops_pretrain_with_exit_143_and_the_resume_command(tmp_path, workers, group):
     """``handuq pretrain`` stopped by SIGTERM: ``last.ckpt`` saved, exit 143, one line with the
-    step, the checkpoint and the ``--resume`` command.
+    step, the checkpoint and the ``--resume`` command. Also when the whole process group gets
+    the signal (a scheduler's stop): the loader workers must not die of it first, or the run
+    ends in a DataLoader error without the save.
 
     Catches the old exit code 3 (or 0) and a message without the step or the command.
     """
     out = tmp_path / "pretrain"
-    command = cli_command("pretrain", out, _pretrain_overrides())
-    process = start_and_signal(command, out, signal.SIGTERM)
+    overrides = [*_pretrain_overrides(), f"data.num_workers={workers}"]
+    command = cli_command("pretrain", out, overrides)
+    process = start_and_signal(command, out, signal.SIGTERM, group=group)
     stdout, stderr = process.communicate()
     assert process.returncode == SIGTERM_EXIT_CODE == 143, stderr[-4000:]
     last = out / "checkpoints" / "last.ckpt"

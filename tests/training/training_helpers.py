@@ -69,11 +69,19 @@ def run_train(out: Path, overrides: list[str], *flags: str, timeout: float = 240
     assert result.returncode == 0, result.stderr[-4000:]
 
 
-def start_and_signal(command: list[str], out: Path, signum: int) -> subprocess.Popen[str]:
+def start_and_signal(
+    command: list[str], out: Path, signum: int, group: bool = False
+) -> subprocess.Popen[str]:
     """Start ``command``; send ``signum`` once ``OUT/checkpoints/last.ckpt`` exists (after its
-    first checkpoint) and wait for the process to end."""
+    first checkpoint) and wait for the process to end. ``group``: signal its whole process
+    group (loader workers included), as a cluster scheduler or ``kill -- -PGID`` does."""
     process = subprocess.Popen(
-        command, env=subprocess_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        command,
+        env=subprocess_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=group,
     )
     first = out / "checkpoints" / "last.ckpt"
     deadline = time.monotonic() + 240
@@ -81,7 +89,10 @@ def start_and_signal(command: list[str], out: Path, signum: int) -> subprocess.P
         assert process.poll() is None, process.communicate()[1][-4000:]
         assert time.monotonic() < deadline, "no checkpoint appeared"
         time.sleep(0.02)
-    process.send_signal(signum)
+    if group:
+        os.killpg(process.pid, signum)
+    else:
+        process.send_signal(signum)
     process.wait(timeout=240)
     return process
 

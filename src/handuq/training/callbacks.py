@@ -73,6 +73,8 @@ def step_checkpoints(folder: str | os.PathLike[str], every_n_steps: int) -> Mode
         save_top_k=-1,
         save_last=True,
         save_on_train_epoch_end=False,
+        # a resumed run overwrites its own last.ckpt, also from a folder it was copied to
+        enable_version_counter=False,
     )
     checkpoint.CHECKPOINT_NAME_LAST = Path(LAST_CHECKPOINT).stem
     return checkpoint
