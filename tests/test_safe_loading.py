@@ -1,26 +1,40 @@
-"""No file a user hands to handuq runs code: a checkpoint whose pickle calls ``os.system``.
+"""No file a user hands to handuq runs code (:mod:`handuq.safe_load`).
 
-Each malicious file would create a marker file when unpickled by the standard library. Every
-command that reads a checkpoint is run on one file of each format (a legacy non-zip torch
-file, a plain pickle, a ``torch.save`` zip); each must exit 2 with one line naming the file,
-and the marker must not exist. This catches any reader that falls back to ``pickle.load``
-(as ``torch.load``'s legacy format does through ``pickle_module.load``).
+The unpickler on its own: allowed globals resolve, others are refused or, for checkpoints,
+become inert stand-ins; Python 2 pickles of numpy arrays read. Then a checkpoint whose pickle
+calls ``os.system``: each malicious file would create a marker file when unpickled by the
+standard library. Every command that reads a checkpoint is run on one file of each format (a
+legacy non-zip torch file, a plain pickle, a ``torch.save`` zip); each must exit 2 with one
+line naming the file, and the marker must not exist. This catches any reader that falls back
+to ``pickle.load`` (as ``torch.load``'s legacy format does through ``pickle_module.load``).
 """
 
 from __future__ import annotations
 
+import io
 import os
 import pickle
+import struct
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from handuq.cli import main
 from handuq.data.synth import generate_dataset
-from handuq.models.checkpoint import read_checkpoint
+from handuq.errors import InputError
+from handuq.safe_load import (
+    NUMPY_GLOBALS,
+    Opaque,
+    RefusedGlobalError,
+    RestrictedUnpickler,
+    read_checkpoint,
+    unpickle,
+)
 
 FORMATS = ("legacy", "plain-pickle", "zip")
 
@@ -44,6 +58,44 @@ def _malicious(path: Path, marker: Path, kind: str) -> Path:
     else:
         path.write_bytes(pickle.dumps(payload))
     return path
+
+
+def test_the_unpickler_resolves_only_its_list_and_refuses_or_stands_in_for_the_rest():
+    data = pickle.dumps({"path": Path("/data"), "values": [1.5, 2]}, protocol=2)
+    with pytest.raises(RefusedGlobalError, match="pathlib.PosixPath"):
+        RestrictedUnpickler(io.BytesIO(data), NUMPY_GLOBALS).load()
+    loaded = RestrictedUnpickler(io.BytesIO(data), NUMPY_GLOBALS, stand_in=Opaque).load()
+    assert loaded == {"path": {}, "values": [1.5, 2]} and isinstance(loaded["path"], Opaque)
+    allowed = {**NUMPY_GLOBALS, "pathlib.PosixPath": Path}
+    assert RestrictedUnpickler(io.BytesIO(data), allowed).load()["path"] == Path("/data")
+
+
+def _calling(module: str, name: str, marker: Path) -> bytes:
+    """A protocol-0 pickle calling ``module.name(...)``, which would create ``marker``."""
+    command = f"touch {marker}" if name == "system" else f"open({str(marker)!r}, 'w')"
+    return f"c{module}\n{name}\n(S'{command}'\ntR.".encode()
+
+
+@pytest.mark.parametrize(("module", "name"), [("os", "system"), ("builtins", "eval")])
+def test_unpickle_refuses_a_forbidden_global_naming_the_file(tmp_path, module, name):
+    control, marker = tmp_path / "control", tmp_path / "ran"
+    pickle.loads(_calling(module, name, control))
+    assert control.exists()  # the payload really runs under the standard unpickler
+    path = tmp_path / "meta.pkl"
+    path.write_bytes(_calling(module, name, marker))
+    with pytest.raises(InputError) as caught:
+        unpickle(path)
+    assert f"{module}.{name}" in str(caught.value) and str(path) in str(caught.value)
+    assert not marker.exists()
+
+
+def test_unpickle_reports_unreadable_files_by_name(tmp_path):
+    with pytest.raises(InputError, match="cannot read file"):
+        unpickle(tmp_path)
+    broken = tmp_path / "broken.pkl"
+    broken.write_bytes(b"\x80\x02not a pickle")
+    with pytest.raises(InputError, match=f"{broken}: not a readable pickle"):
+        unpickle(broken)
 
 
 def test_the_payload_really_runs_under_plain_pickle(tmp_path):
@@ -119,3 +171,49 @@ def test_resume_from_a_malicious_last_ckpt_does_not_run_it(tmp_path, data_root, 
     assert code == 2
     assert not marker.exists()
     assert str(evil) in err, err
+
+
+def test_unpickle_reads_plain_meta_pickles(tmp_path):
+    meta = {"handPose": np.arange(48.0), "camMat": np.eye(3), "handBoundingBox": [1, 2, 3, 4]}
+    meta["objName"], meta["scale"] = "mug", np.float32(0.5)
+    path = tmp_path / "0000.pkl"
+    path.write_bytes(pickle.dumps(meta, protocol=2))
+    loaded = unpickle(path)
+    np.testing.assert_array_equal(loaded["handPose"], meta["handPose"])
+    assert loaded["objName"] == "mug" and loaded["scale"] == np.float32(0.5)
+    assert loaded["handBoundingBox"] == [1, 2, 3, 4]
+
+
+def test_python2_str_payload_decodes_as_latin1(tmp_path):
+    # Python 2 str objects (opcode SHORT_BINSTRING) hold raw bytes; latin1 maps them 1:1.
+    payload = textwrap.dedent(
+        """\
+        (dp0
+        S'bs_style'
+        p1
+        S'l\\xe9s'
+        p2
+        s."""
+    ).encode()
+    path = tmp_path / "py2.pkl"
+    path.write_bytes(payload)
+    assert unpickle(path) == {"bs_style": "l\xe9s"}
+
+
+def test_python2_numpy_array_pickle(tmp_path):
+    # What numpy wrote under Python 2 (protocol 2): the raw data is a py2 str (SHORT_BINSTRING)
+    # and the module is spelled numpy.core.multiarray.
+    raw = struct.pack("<3d", 1.5, -2.0, 3.25)
+    payload = (
+        b"\x80\x02}q\x00U\x01aq\x01"
+        b"cnumpy.core.multiarray\n_reconstruct\nq\x02cnumpy\nndarray\nq\x03"
+        b"K\x00\x85q\x04U\x01bq\x05\x87q\x06Rq\x07"
+        b"(K\x01K\x03\x85q\x08cnumpy\ndtype\nq\tU\x02f8q\nK\x00K\x01\x87q\x0bRq\x0c"
+        b"(K\x03U\x01<q\rNNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tq\x0eb"
+        b"\x89U\x18" + raw + b"q\x0ftq\x10bs."
+    )
+    path = tmp_path / "py2_array.pkl"
+    path.write_bytes(payload)
+    loaded = unpickle(path)
+    assert loaded["a"].dtype == np.float64
+    np.testing.assert_array_equal(loaded["a"], [1.5, -2.0, 3.25])

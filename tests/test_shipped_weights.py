@@ -1,17 +1,25 @@
-"""The shipped backbone: its file matches its manifest, and it still scores what the manifest
-says on freshly rendered held-out hands (a corrupted, truncated or swapped file fails)."""
+"""Checkpoints kept in the repository still load: the shipped backbone (its file matches its
+manifest, and it still scores what the manifest says on freshly rendered held-out hands: a
+corrupted, truncated or swapped file fails) and the committed resumable pre-training run
+``benchmarks/pretrain_runs/stage2`` (read only, never written)."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import pytest
 import torch
 
-from handuq.models import load_model
+from handuq.models import build_model, load_model
+from handuq.models.checkpoint import init_from_checkpoint
+from handuq.training.callbacks import AtomicCheckpointIO
 from handuq.training.config import load_config
 from handuq.training.pretrain import heldout_metrics
+from handuq.training.run import check_resumable, check_resumed_config
 from handuq.weights import SHIPPED_DIR, manifest, sha256_file, shipped_names
 
 NAME = "handuq-tiny-synth"
+STAGE2 = Path(__file__).resolve().parents[1] / "benchmarks" / "pretrain_runs" / "stage2"
 
 
 def test_the_backbone_is_shipped_with_a_complete_manifest():
@@ -38,12 +46,21 @@ def test_it_scores_its_manifests_pa_mpjpe_on_200_fresh_held_out_hands():
 def test_a_training_config_loads_it_by_name():
     config = load_config(None, [f"model.init_checkpoint={NAME}", "model.preset=tiny-cnn"])
     assert config.model.init_checkpoint == NAME
-    from handuq.models import build_model
-    from handuq.training.run import init_from_checkpoint
-
     model = build_model("tiny-cnn", head="diagonal")
     missing = init_from_checkpoint(model, NAME)
     assert missing and all(k.startswith("uncertainty_head.") for k in missing)
     shipped = load_model(NAME).state_dict()
     for key, value in model.backbone.state_dict().items():
         assert torch.equal(value, shipped[f"backbone.{key}"])
+
+
+def test_the_committed_pretraining_run_is_accepted_by_the_resume_reader():
+    last = STAGE2 / "last.ckpt"
+    check_resumable(last)
+    config = load_config(STAGE2 / "config.yaml", [])
+    check_resumed_config(config, STAGE2, last)
+    checkpoint = AtomicCheckpointIO().load_checkpoint(last)
+    assert checkpoint["global_step"] > 0 and checkpoint["optimizer_states"]
+    assert checkpoint["handuq"]["config"] is not None
+    model = load_model(last)
+    assert (model.preset, model.head_kind) == (config.model.preset, config.model.head)

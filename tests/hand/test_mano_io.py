@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import json
 import pickle
-import struct
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +13,7 @@ import pytest
 
 from handuq.cli import main
 from handuq.errors import InputError
-from handuq.hand import load_mano, procedural_mano, restricted_load, save_mano_npz
+from handuq.hand import load_mano, procedural_mano, save_mano_npz
 
 # Stand-in chumpy, written to a temporary folder as a package named ``chumpy``: the same
 # pickled state as mattloper/chumpy (``Ch.__getstate__`` drops ``_parents`` and ``_cache``;
@@ -190,9 +188,6 @@ def test_pickle_with_forbidden_global_is_refused_and_not_run(tmp_path, module, n
         load_mano(path)
     assert f"{module}.{name}" in str(caught.value) and str(path) in str(caught.value)
     assert not marker.exists()
-    with pytest.raises(InputError):
-        restricted_load(path)
-    assert not marker.exists()
 
 
 def test_npz_round_trip_is_pickle_free(tmp_path):
@@ -241,49 +236,3 @@ def test_wrong_shape_and_missing_key_name_the_key(tmp_path):
         pickle.dump(missing, handle, protocol=2)
     with pytest.raises(InputError, match="hands_mean"):
         load_mano(tmp_path / "missing.pkl")
-
-
-def test_restricted_load_reads_plain_meta_pickles(tmp_path):
-    meta = {"handPose": np.arange(48.0), "camMat": np.eye(3), "handBoundingBox": [1, 2, 3, 4]}
-    meta["objName"], meta["scale"] = "mug", np.float32(0.5)
-    path = tmp_path / "0000.pkl"
-    path.write_bytes(pickle.dumps(meta, protocol=2))
-    loaded = restricted_load(path)
-    np.testing.assert_array_equal(loaded["handPose"], meta["handPose"])
-    assert loaded["objName"] == "mug" and loaded["scale"] == np.float32(0.5)
-    assert loaded["handBoundingBox"] == [1, 2, 3, 4]
-
-
-def test_python2_str_payload_decodes_as_latin1(tmp_path):
-    # Python 2 str objects (opcode SHORT_BINSTRING) hold raw bytes; latin1 maps them 1:1.
-    payload = textwrap.dedent(
-        """\
-        (dp0
-        S'bs_style'
-        p1
-        S'l\\xe9s'
-        p2
-        s."""
-    ).encode()
-    path = tmp_path / "py2.pkl"
-    path.write_bytes(payload)
-    assert restricted_load(path) == {"bs_style": "l\xe9s"}
-
-
-def test_python2_numpy_array_pickle(tmp_path):
-    # What numpy wrote under Python 2 (protocol 2): the raw data is a py2 str (SHORT_BINSTRING)
-    # and the module is spelled numpy.core.multiarray.
-    raw = struct.pack("<3d", 1.5, -2.0, 3.25)
-    payload = (
-        b"\x80\x02}q\x00U\x01aq\x01"
-        b"cnumpy.core.multiarray\n_reconstruct\nq\x02cnumpy\nndarray\nq\x03"
-        b"K\x00\x85q\x04U\x01bq\x05\x87q\x06Rq\x07"
-        b"(K\x01K\x03\x85q\x08cnumpy\ndtype\nq\tU\x02f8q\nK\x00K\x01\x87q\x0bRq\x0c"
-        b"(K\x03U\x01<q\rNNNJ\xff\xff\xff\xffJ\xff\xff\xff\xffK\x00tq\x0eb"
-        b"\x89U\x18" + raw + b"q\x0ftq\x10bs."
-    )
-    path = tmp_path / "py2_array.pkl"
-    path.write_bytes(payload)
-    loaded = restricted_load(path)
-    assert loaded["a"].dtype == np.float64
-    np.testing.assert_array_equal(loaded["a"], [1.5, -2.0, 3.25])

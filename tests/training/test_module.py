@@ -14,13 +14,12 @@ from training_helpers import global_step, model_weights
 from handuq.cli import main
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
-from handuq.errors import InputError
 from handuq.evaluation.pose import pose_metrics
-from handuq.models import build_model, load_model, save_model_checkpoint
+from handuq.models import build_model, load_model
 from handuq.training.config import config_to_dict, load_config
 from handuq.training.datamodule import HandDataModule
 from handuq.training.module import HandPoseLightning, NonFiniteLossError
-from handuq.training.run import init_from_checkpoint, train
+from handuq.training.run import train
 from handuq.uncertainty.heads import HEAD_KINDS
 
 
@@ -192,19 +191,6 @@ def test_adversarial_training_updates_the_discriminator(synth_root, tmp_path):
     changed = [k for k, v in initial.items() if not torch.equal(v, state[f"discriminator.{k}"])]
     assert len(changed) == len(initial)  # every discriminator tensor took AdamW steps
     assert load_model(last).head_kind == "diagonal"  # extra keys do not disturb the model
-
-
-def test_init_from_checkpoint_copies_weights_and_rejects_another_preset(tmp_path):
-    source = build_model("tiny", head="deterministic")
-    save_model_checkpoint(source, tmp_path / "init.ckpt")
-    target = build_model("tiny", head="ours")
-    missing = init_from_checkpoint(target, tmp_path / "init.ckpt")
-    assert missing and all(k.startswith("uncertainty_head.") for k in missing)
-    for name, value in source.state_dict().items():
-        if not name.startswith(("uncertainty_head.", "hand_layer.")):
-            assert torch.equal(target.state_dict()[name], value), name
-    with pytest.raises(InputError, match="does not fit the model"):
-        init_from_checkpoint(build_model("small", head="ours"), tmp_path / "init.ckpt")
 
 
 def test_cli_reports_bad_runs_in_one_line(tmp_path, capsys):

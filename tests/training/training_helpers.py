@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from handuq.models.checkpoint import read_checkpoint
+from handuq.safe_load import read_checkpoint
 
 
 def base_overrides(root: Path, **extra: object) -> list[str]:

@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from handuq.errors import InputError
-from handuq.models.checkpoint import CheckpointImportError, import_checkpoint
+from handuq.models.hamer_import import CheckpointImportError, import_checkpoint
 from handuq.models.presets import PRESETS
 from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
 from handuq.uncertainty.heads import HEAD_KINDS

@@ -13,8 +13,7 @@ HO3D's camera frame is OpenGL's (the hand lies along -z): coordinates are multip
 ``diag(1, -1, -1)`` (:data:`handuq.topology.OPENGL_TO_OPENCV`) and the global orientation is
 pre-multiplied by the same matrix; joints are reordered from HO3D's order (16 MANO joints, then
 the tips) to OpenPose's. ``handPose`` is the full pose (``flat_hand_mean=True``). Meta pickles
-are read with the restricted unpickler of :mod:`handuq.hand.mano_io` (plain numpy only; no
-code runs).
+are read with :func:`handuq.safe_load.unpickle` (plain numpy only; no code runs).
 """
 
 from __future__ import annotations
@@ -31,7 +30,7 @@ from scipy.spatial.transform import Rotation
 from handuq.data.sample import RawSample
 from handuq.errors import InputError
 from handuq.fileio import atomic_path
-from handuq.hand.mano_io import restricted_load
+from handuq.safe_load import unpickle
 from handuq.topology import NUM_JOINTS, NUM_VERTICES, OPENGL_TO_OPENCV, OPENPOSE_TO_HO3D
 
 __all__ = [
@@ -65,14 +64,7 @@ def read_meta(path: str | os.PathLike[str]) -> dict:
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "meta file not found")
-    try:
-        meta = restricted_load(path)
-    except InputError:
-        raise
-    except Exception as error:  # noqa: BLE001 - any unpickling failure is bad input
-        raise InputError(
-            path, f"cannot read meta pickle ({type(error).__name__}: {error})"
-        ) from None
+    meta = unpickle(path)
     if not isinstance(meta, dict):
         raise InputError(path, f"expected a dict, got {type(meta).__name__}")
     return meta

@@ -6,7 +6,7 @@ the embedded stand-in (see :mod:`handuq.hand.procedural` and ``docs/hand.md``);
 layer (torch, smplx) is imported on first use, so file conversion stays light.
 """
 
-from handuq.hand.mano_io import ManoData, load_mano, restricted_load, save_mano_npz
+from handuq.hand.mano_io import ManoData, load_mano, save_mano_npz
 from handuq.hand.procedural import procedural_mano
 
 __all__ = [
@@ -17,7 +17,6 @@ __all__ = [
     "default_mano_path",
     "load_mano",
     "procedural_mano",
-    "restricted_load",
     "save_mano_npz",
 ]
 

@@ -3,22 +3,20 @@
 ``MANO_RIGHT.pkl`` / ``MANO_LEFT.pkl`` (2017) are Python 2 pickles of a dict whose values are
 numpy arrays, a ``scipy.sparse.csc_matrix`` (``J_regressor``) and chumpy objects (``Ch``, whose
 value is its ``x``; ``Select``, the entries ``a.ravel()[idxs]`` reshaped to
-``preferred_shape``; and a few other reorderings). :func:`load_mano` reads them with a
-restricted unpickler: only the globals in :data:`ALLOWED_GLOBALS` resolve, numpy's own array
-reconstruction runs, and every other allowed class becomes an inert :class:`_Pickled` record
-of its arguments and state, turned into plain arrays afterwards. Any other global
+``preferred_shape``; and a few other reorderings). :func:`load_mano` reads them with
+:func:`handuq.safe_load.unpickle`: only the globals in :data:`ALLOWED_GLOBALS` resolve, numpy's
+own array reconstruction runs, and every other allowed class becomes an inert :class:`_Pickled`
+record of its arguments and state, turned into plain arrays afterwards. Any other global
 (``os.system``, ``builtins.eval``, ...) is refused with :class:`handuq.errors.InputError` before
 it is called. ``.npz`` files (:func:`save_mano_npz`) load with ``allow_pickle=False``.
 """
 
 from __future__ import annotations
 
-import codecs
-import importlib
-import io
 import os
-import pickle
+import types
 import zipfile
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -28,9 +26,10 @@ import scipy.sparse as sp
 
 from handuq.errors import InputError
 from handuq.fileio import atomic_path
+from handuq.safe_load import NUMPY_GLOBALS, unpickle
 from handuq.topology import NUM_BETAS, NUM_FACES, NUM_MANO_JOINTS, NUM_VERTICES
 
-__all__ = ["ALLOWED_GLOBALS", "ManoData", "load_mano", "restricted_load", "save_mano_npz"]
+__all__ = ["ALLOWED_GLOBALS", "ManoData", "load_mano", "save_mano_npz"]
 
 _NUM_POSE = 3 * (NUM_MANO_JOINTS - 1)  # 45
 # key -> (shape, dtype kind) as in MANO_RIGHT.pkl ("f" float, "i" integer)
@@ -91,38 +90,8 @@ def _stand_in(module: str, name: str) -> type[_Pickled]:
     return type(name, (_Pickled,), {"module": module, "name": name})
 
 
-def _multiarray_attr(name: str) -> Any:
-    for module in ("numpy._core.multiarray", "numpy.core.multiarray"):
-        try:
-            return getattr(importlib.import_module(module), name)
-        except (ImportError, AttributeError):
-            continue
-    raise ImportError(f"numpy has no multiarray.{name}")
-
-
-def _copyreg_reconstructor(cls: type, base: type, state: Any) -> Any:
-    """``copy_reg._reconstructor`` limited to allowed classes (protocol 0/1 pickles)."""
-    if base is not object or state is not None:
-        raise pickle.UnpicklingError(f"unsupported _reconstructor({cls!r}, {base!r})")
-    return cls.__new__(cls)
-
-
-def _allowed_globals() -> dict[tuple[str, str], Any]:
-    table: dict[tuple[str, str], Any] = {}
-    for module in ("numpy.core.multiarray", "numpy._core.multiarray"):
-        table[(module, "_reconstruct")] = _multiarray_attr("_reconstruct")
-        table[(module, "scalar")] = _multiarray_attr("scalar")
-    for module in ("numpy", "numpy.core.multiarray", "numpy._core.multiarray"):
-        table[(module, "ndarray")] = np.ndarray
-        table[(module, "dtype")] = np.dtype
-    for builtins_module in ("__builtin__", "builtins"):
-        for name, value in (("set", set), ("frozenset", frozenset), ("object", object)):
-            table[(builtins_module, name)] = value
-        for name in ("list", "dict", "tuple", "int", "float", "bool", "str", "complex"):
-            table[(builtins_module, name)] = getattr(__import__("builtins"), name)
-    table[("_codecs", "encode")] = codecs.encode
-    for module in ("copy_reg", "copyreg"):
-        table[(module, "_reconstructor")] = _copyreg_reconstructor
+def _mano_globals() -> dict[str, Any]:
+    table = dict(NUMPY_GLOBALS)
     sparse_modules = {
         "csc_matrix": ("scipy.sparse.csc", "scipy.sparse._csc", "scipy.sparse"),
         "csr_matrix": ("scipy.sparse.csr", "scipy.sparse._csr", "scipy.sparse"),
@@ -130,7 +99,7 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
     }
     for name, modules in sparse_modules.items():
         for module in modules:
-            table[(module, name)] = _stand_in(module, name)
+            table[f"{module}.{name}"] = _stand_in(module, name)
     chumpy = {
         "chumpy.ch": ("Ch",),
         "chumpy.reordering": (
@@ -146,26 +115,13 @@ def _allowed_globals() -> dict[tuple[str, str], Any]:
     }
     for module, names in chumpy.items():
         for name in names:
-            table[(module, name)] = _stand_in(module, name)
+            table[f"{module}.{name}"] = _stand_in(module, name)
     return table
 
 
-#: (module, name) pairs a MANO pickle may name; anything else is refused.
-ALLOWED_GLOBALS: dict[tuple[str, str], Any] = _allowed_globals()
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    def __init__(self, handle: io.BufferedIOBase, path: Path) -> None:
-        super().__init__(handle, encoding="latin1")
-        self._path = path
-
-    def find_class(self, module: str, name: str) -> Any:
-        try:
-            return ALLOWED_GLOBALS[(module, name)]
-        except KeyError:
-            raise InputError(
-                self._path, f"refusing to load pickle global {module}.{name} (not allowed)"
-            ) from None
+#: ``module.name`` globals a MANO pickle may name (:data:`handuq.safe_load.NUMPY_GLOBALS`
+#: and the chumpy / scipy.sparse stand-ins); anything else is refused.
+ALLOWED_GLOBALS: Mapping[str, Any] = types.MappingProxyType(_mano_globals())
 
 
 def _sparse_to_dense(obj: _Pickled) -> np.ndarray:
@@ -246,23 +202,10 @@ def _validate(raw: dict[str, Any], path: Path) -> ManoData:
     return ManoData(**arrays)
 
 
-def restricted_load(path: str | os.PathLike[str]) -> Any:
-    """Unpickle ``path`` with the allow-list (latin1 for Python 2 strings); stand-ins for
-    chumpy and scipy.sparse objects come back as numpy arrays.
-
-    Raises :class:`~handuq.errors.InputError` naming the file for a refused global or an
-    unreadable pickle.
-    """
-    path = Path(path)
-    try:
-        with open(path, "rb") as handle:
-            raw = _RestrictedUnpickler(handle, path).load()
-    except InputError:
-        raise
-    except OSError as error:
-        raise InputError(path, f"cannot read file ({error.strerror or error})") from None
-    except Exception as error:  # noqa: BLE001 - any unpickling failure is bad input
-        raise InputError(path, f"not a readable pickle ({type(error).__name__}: {error})") from None
+def _read_pickle(path: Path) -> Any:
+    """Unpickle a MANO ``.pkl`` with :data:`ALLOWED_GLOBALS`; stand-ins for chumpy and
+    scipy.sparse objects come back as numpy arrays."""
+    raw = unpickle(path, ALLOWED_GLOBALS)
     try:
         return _to_plain(raw)
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
@@ -288,7 +231,7 @@ def load_mano(path: str | os.PathLike[str]) -> ManoData:
         raise InputError(path, "MANO model file not found")
     suffix = path.suffix.lower()
     if suffix == ".pkl":
-        raw = restricted_load(path)
+        raw = _read_pickle(path)
         if not isinstance(raw, dict):
             raise InputError(path, f"expected a dict of MANO arrays, got {type(raw).__name__}")
     elif suffix == ".npz":

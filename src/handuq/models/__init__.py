@@ -6,15 +6,10 @@
 converts HaMeR's and the paper release's checkpoints. See ``docs/model.md``.
 """
 
-from handuq.models.checkpoint import (
-    CheckpointImportError,
-    ImportReport,
-    import_checkpoint,
-    load_model,
-    save_model_checkpoint,
-)
+from handuq.models.checkpoint import load_model, save_model_checkpoint
 from handuq.models.config import ModelConfig
 from handuq.models.hamer import HandPoseModel, ModelOutput
+from handuq.models.hamer_import import CheckpointImportError, ImportReport, import_checkpoint
 from handuq.models.presets import PRESETS, build_model, get_preset
 
 __all__ = [

@@ -1,41 +1,19 @@
-"""handuq checkpoints, and import of HaMeR's and the paper release's checkpoints.
+"""handuq's checkpoint format: writing it, recognising it, and rebuilding the model from it.
 
 A handuq checkpoint (``docs/ARCHITECTURE.md``, "Checkpoints") is a ``torch.save``'d dict with
 ``state_dict`` (the :class:`HandPoseModel`'s tensors, keys prefixed ``model.``) and ``handuq``
 ``= {"format_version": 1, "model": {"preset", "head", "num_samples", "mano"}, "config": ...}``.
 The hand layer's buffers (MANO itself) are never stored: the ``mano`` entry names the file
-they come from (``None``: the procedural hand).
-
-Import maps every tensor of a HaMeR Lightning checkpoint (``state_dict`` of ``hamer.ckpt``) or
-a paper-release checkpoint (``hamer_diag/full/ours/ours_wo_linear.ckpt``) to handuq's names:
-
-=====================================  ===========================================
-source key                             handuq key
-=====================================  ===========================================
-``backbone.*``, ``mano_head.*``        unchanged
-``uncertainty_head.transformer.*``     unchanged
-``uncertainty_head.dec3dkeypoint.0.*`` ``uncertainty_head.readout.log_var.*`` (diagonal)
-``uncertainty_head.dec3dkeypoint.*``   ``uncertainty_head.readout.log_var.*`` (ours)
-``uncertainty_head.dec3dkeypoint_diag`` ``uncertainty_head.readout.precision_diag.*`` (full)
-``uncertainty_head.dec3dkeypoint_cov`` ``uncertainty_head.readout.precision_offdiag.*`` (full)
-``out_layer_keypoints_3d.weight``      ``uncertainty_head.readout.weight`` (ours: W)
-``mano.*``, ``initialized``            ignored: MANO's buffers, a Lightning flag
-``uncertainty_head.init_*``            ignored: mean-parameter copies the release never reads
-``discriminator.*``                    kept apart, as ``discriminator_state_dict``
-=====================================  ===========================================
-
-The head kind is read off the keys: ``dec3dkeypoint_cov`` means full, ``dec3dkeypoint.0``
-diagonal, ``dec3dkeypoint`` ours with ``out_layer_keypoints_3d`` and ours_wo_linear without;
-no ``uncertainty_head`` at all is plain HaMeR, onto which any head may be put, freshly
-initialised (the paper's starting point).
+they come from (``None``: the procedural hand). A training run's checkpoints are Lightning's
+with that ``handuq`` entry added; :mod:`handuq.models.hamer_import` writes the format from
+HaMeR's and the paper release's checkpoints. Files are read with
+:func:`handuq.safe_load.read_checkpoint` (no code from the file runs); wherever a path is
+taken, a shipped checkpoint's name works too (:func:`handuq.weights.resolve_checkpoint`).
 """
 
 from __future__ import annotations
 
-import pickle
-import types
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
 from os import PathLike
 from typing import Any
 
@@ -44,171 +22,41 @@ from torch import nn
 
 from handuq.errors import InputError
 from handuq.fileio import atomic_path
-from handuq.models.config import ModelConfig
-from handuq.models.hamer import (
-    HandPoseModel,
-    build_backbone,
-    build_mano_head,
-    build_uncertainty_head,
-)
-from handuq.models.presets import build_model, get_preset
-from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
-from handuq.uncertainty.heads import HEAD_KINDS
+from handuq.models.hamer import HandPoseModel
+from handuq.models.presets import build_model
+from handuq.safe_load import read_checkpoint
 from handuq.weights import resolve_checkpoint
 
 __all__ = [
-    "DISCRIMINATOR_PREFIX",
     "FORMAT_VERSION",
     "HAND_LAYER_PREFIX",
+    "IMPORT_HINT",
     "MODEL_PREFIX",
-    "CheckpointImportError",
-    "ImportReport",
+    "abbreviate_keys",
     "checkpoint_model_spec",
-    "expected_state_shapes",
     "handuq_metadata",
-    "import_checkpoint",
-    "infer_head_kind",
+    "init_from_checkpoint",
     "load_model",
-    "map_state_dict",
+    "model_spec",
     "model_state_dict",
-    "read_checkpoint",
+    "read_handuq_checkpoint",
     "save_model_checkpoint",
+    "write_checkpoint",
 ]
 
 FORMAT_VERSION = 1
 MODEL_PREFIX = "model."
 HAND_LAYER_PREFIX = "hand_layer."
-DISCRIMINATOR_PREFIX = "discriminator."
-
-# (source prefix, handuq prefix); the first match wins.
-_RENAMES: tuple[tuple[str, str], ...] = (
-    ("backbone.", "backbone."),
-    ("mano_head.", "mano_head."),
-    ("uncertainty_head.transformer.", "uncertainty_head.transformer."),
-    ("uncertainty_head.dec3dkeypoint.0.", "uncertainty_head.readout.log_var."),
-    ("uncertainty_head.dec3dkeypoint.", "uncertainty_head.readout.log_var."),
-    ("uncertainty_head.dec3dkeypoint_diag.", "uncertainty_head.readout.precision_diag."),
-    ("uncertainty_head.dec3dkeypoint_cov.", "uncertainty_head.readout.precision_offdiag."),
-    ("out_layer_keypoints_3d.weight", "uncertainty_head.readout.weight"),
-)
-# (source prefix or exact key, why it is not needed)
-_IGNORED: tuple[tuple[str, str], ...] = (
-    ("mano.", "MANO layer buffers (handuq's hand layer brings its own)"),
-    ("initialized", "HaMeR's Lightning bookkeeping buffer"),
-    ("uncertainty_head.init_", "release copies of the mean parameters, unused by its head"),
-)
-_RELEASE_HEAD_KEYS = {
-    "full": "uncertainty_head.dec3dkeypoint_cov.weight",
-    "diagonal": "uncertainty_head.dec3dkeypoint.0.weight",
-    "ours": "uncertainty_head.dec3dkeypoint.weight",
-}
-_RELEASE_W_KEY = "out_layer_keypoints_3d.weight"
-_REPORT_LIST_LIMIT = 5
+#: What a refusal of a file without the ``handuq`` entry suggests by default.
+IMPORT_HINT = "convert HaMeR or paper-release checkpoints with `handuq import-checkpoint`"
+_LIST_LIMIT = 5
 
 
-class CheckpointImportError(InputError):
-    """A strict import found missing, unexpected or shape-mismatched keys; holds the report."""
-
-    def __init__(self, path: str | PathLike[str], report: ImportReport) -> None:
-        super().__init__(path, report.summary())
-        self.report = report
-
-
-@dataclass
-class ImportReport:
-    """What happened to every tensor of an imported checkpoint.
-
-    Attributes:
-        source: the file read.
-        source_head: head kind found in the source (``deterministic``: plain HaMeR).
-        head: head kind of the imported model.
-        mapped: handuq keys filled from the source.
-        fresh: handuq keys freshly initialised because the source has no uncertainty head.
-        missing: handuq keys the source should have held but did not.
-        unexpected: source keys with no handuq counterpart.
-        mismatched: ``(source key, handuq key, source shape, expected shape)``.
-        ignored: source keys deliberately left out, by reason.
-        discriminator: source keys of HaMeR's pose discriminator, kept apart.
-    """
-
-    source: str
-    source_head: str
-    head: str
-    mapped: list[str] = field(default_factory=list)
-    fresh: list[str] = field(default_factory=list)
-    missing: list[str] = field(default_factory=list)
-    unexpected: list[str] = field(default_factory=list)
-    mismatched: list[tuple[str, str, tuple[int, ...], tuple[int, ...]]] = field(
-        default_factory=list
-    )
-    ignored: dict[str, list[str]] = field(default_factory=dict)
-    discriminator: list[str] = field(default_factory=list)
-
-    @property
-    def ok(self) -> bool:
-        """No missing, unexpected or mismatched keys."""
-        return not (self.missing or self.unexpected or self.mismatched)
-
-    def summary(self) -> str:
-        """One line: the counts, and the first offending keys if any."""
-
-        def first(keys: list[str]) -> str:
-            more = len(keys) - _REPORT_LIST_LIMIT
-            return ", ".join(keys[:_REPORT_LIST_LIMIT]) + (f", ... (+{more})" if more > 0 else "")
-
-        parts = [f"{len(self.mapped)} tensors mapped"]
-        if self.fresh:
-            parts.append(f"{len(self.fresh)} freshly initialised ({self.head} head)")
-        if self.missing:
-            parts.append(f"{len(self.missing)} missing: {first(self.missing)}")
-        if self.unexpected:
-            parts.append(f"{len(self.unexpected)} unexpected: {first(self.unexpected)}")
-        if self.mismatched:
-            shapes = [f"{s} {list(a)} vs {list(b)}" for s, _, a, b in self.mismatched]
-            parts.append(f"{len(self.mismatched)} shape-mismatched: {first(shapes)}")
-        return "; ".join(parts)
-
-    def format(self) -> str:
-        """The full report, one key per line."""
-        lines = [
-            f"import of {self.source}: source head {self.source_head!r} -> head {self.head!r}",
-            f"  mapped: {len(self.mapped)} tensors",
-        ]
-        sections: list[tuple[str, list[str]]] = [
-            ("freshly initialised", self.fresh),
-            ("MISSING", self.missing),
-            ("UNEXPECTED", self.unexpected),
-            (
-                "SHAPE-MISMATCHED",
-                [f"{s} -> {t}: {list(a)} vs expected {list(b)}" for s, t, a, b in self.mismatched],
-            ),
-            ("pose discriminator, kept as discriminator_state_dict", self.discriminator),
-        ]
-        sections += [(f"ignored, {reason}", keys) for reason, keys in self.ignored.items()]
-        for title, keys in sections:
-            if keys:
-                lines.append(f"  {title}: {len(keys)}")
-                lines.extend(f"    {key}" for key in keys)
-        lines.append("  result: " + ("ok" if self.ok else "FAILED (strict)"))
-        return "\n".join(lines)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Counts and lists, for storing in the imported checkpoint."""
-        return {
-            "source": self.source,
-            "source_head": self.source_head,
-            "head": self.head,
-            "mapped": len(self.mapped),
-            "fresh": list(self.fresh),
-            "missing": list(self.missing),
-            "unexpected": list(self.unexpected),
-            "mismatched": [[s, t, list(a), list(b)] for s, t, a, b in self.mismatched],
-            "ignored": {reason: len(keys) for reason, keys in self.ignored.items()},
-            "discriminator": len(self.discriminator),
-        }
-
-
-# --- handuq checkpoints ------------------------------------------------------------------
+def abbreviate_keys(keys: Iterable[str]) -> str:
+    """The first few ``keys``, comma-separated, with a count of the rest."""
+    keys = list(keys)
+    more = len(keys) - _LIST_LIMIT
+    return ", ".join(keys[:_LIST_LIMIT]) + (f", ... (+{more})" if more > 0 else "")
 
 
 def model_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
@@ -216,25 +64,43 @@ def model_state_dict(model: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v for k, v in model.state_dict().items() if not k.startswith(HAND_LAYER_PREFIX)}
 
 
+def model_spec(model: HandPoseModel) -> dict[str, Any]:
+    """The ``model`` entry of a checkpoint of ``model``: what :func:`load_model` builds."""
+    return {
+        "preset": model.preset,
+        "head": model.head_kind,
+        "num_samples": model.num_samples,
+        "mano": model.mano_path,
+    }
+
+
 def handuq_metadata(
-    model: HandPoseModel, config: Mapping[str, Any] | None = None
+    spec: Mapping[str, Any], config: Mapping[str, Any] | None = None
 ) -> dict[str, Any]:
-    """The ``handuq`` entry of a checkpoint of ``model`` (for Lightning's checkpoint hook too)."""
+    """The ``handuq`` entry of a checkpoint of the model ``spec`` (:func:`model_spec`) trained
+    with ``config``; Lightning's checkpoint hook adds it too."""
     return {
         "format_version": FORMAT_VERSION,
-        "model": {
-            "preset": model.preset,
-            "head": model.head_kind,
-            "num_samples": model.num_samples,
-            "mano": model.mano_path,
-        },
+        "model": dict(spec),
         "config": None if config is None else dict(config),
     }
 
 
-def _save(obj: dict[str, Any], path: str | PathLike[str]) -> None:
+def write_checkpoint(
+    path: str | PathLike[str],
+    state: Mapping[str, torch.Tensor],
+    metadata: Mapping[str, Any],
+    **extra: Any,
+) -> None:
+    """Write a handuq checkpoint at ``path``, atomically: the model tensors ``state`` (keys
+    without the ``model.`` prefix), the ``handuq`` entry ``metadata`` and ``extra`` entries."""
+    checkpoint = {
+        "state_dict": {MODEL_PREFIX + k: v for k, v in state.items()},
+        "handuq": dict(metadata),
+        **extra,
+    }
     with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
+        torch.save(checkpoint, tmp)
 
 
 def save_model_checkpoint(
@@ -245,80 +111,83 @@ def save_model_checkpoint(
         raise ValueError(
             "model.preset: a checkpoint needs a named preset (build it with build_model)"
         )
-    state = {MODEL_PREFIX + k: v for k, v in model_state_dict(model).items()}
-    _save({"state_dict": state, "handuq": handuq_metadata(model, config)}, path)
+    write_checkpoint(path, model_state_dict(model), handuq_metadata(model_spec(model), config))
 
 
-class _Opaque(dict):
-    """Stand-in for any class a checkpoint pickles that is not a tensor building block."""
-
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
-        super().__init__()
-
-    def __setstate__(self, state: Any) -> None:
-        """Drop the state: only tensors are read from checkpoints."""
-
-
-def _allowed_globals() -> dict[str, Any]:
-    from torch._weights_only_unpickler import _get_allowed_globals
-
-    return _get_allowed_globals()
-
-
-class _RestrictedUnpickler(pickle.Unpickler):
-    """Resolves only what ``torch.load(weights_only=True)`` allows; anything else (a yacs
-    config, a path, a numpy scalar in the hyper-parameters) becomes an inert :class:`_Opaque`."""
-
-    def find_class(self, module: str, name: str) -> Any:
-        found = _allowed_globals().get(f"{module}.{name}")
-        return _Opaque if found is None else found
-
-
-def _restricted_load(file: Any, **kwargs: Any) -> Any:
-    """``pickle.load`` through :class:`_RestrictedUnpickler` (torch's legacy format calls it)."""
-    return _RestrictedUnpickler(file, **kwargs).load()
-
-
-# Every entry point torch.load uses: ``Unpickler`` (zip and legacy formats) and ``load``
-# (the legacy format's header records and a plain pickle), both restricted.
-_RESTRICTED_PICKLE = types.SimpleNamespace(
-    __name__="handuq_restricted_pickle", Unpickler=_RestrictedUnpickler, load=_restricted_load
-)
-
-
-def read_checkpoint(path: str | PathLike[str], map_location: str | torch.device = "cpu") -> Any:
-    """``torch.load`` without running code from the file (``path`` may name a shipped
-    checkpoint: :func:`handuq.weights.resolve_checkpoint`).
-
-    Tries ``weights_only=True`` (memory-mapped); a checkpoint whose metadata pickles other
-    classes (HaMeR's yacs config) is read with those classes replaced by inert placeholders.
+def read_handuq_checkpoint(
+    path: str | PathLike[str], map_location: Any = "cpu", hint: str = IMPORT_HINT
+) -> dict[str, Any]:
+    """The checkpoint at ``path`` (a file or a shipped name), checked to be a handuq
+    checkpoint of :data:`FORMAT_VERSION` with a ``model`` entry.
 
     Raises:
-        InputError: the file is missing or is not a torch checkpoint.
+        InputError: naming the file: unreadable, no ``handuq`` entry (the message ends with
+            ``hint``), another ``format_version``, or no ``model`` entry.
     """
     path = resolve_checkpoint(path)
-    if not path.is_file():
-        raise InputError(path, "no such checkpoint file")
-    try:
-        return torch.load(path, map_location=map_location, weights_only=True, mmap=True)
-    except Exception:  # noqa: BLE001 - retried below, where a real failure is reported
-        pass
-    try:
-        return torch.load(
-            path, map_location=map_location, weights_only=False, pickle_module=_RESTRICTED_PICKLE
-        )
-    except Exception as error:  # noqa: BLE001 - any failure means "not a readable checkpoint"
-        raise InputError(path, f"not a readable torch checkpoint ({error})") from None
+    checkpoint = read_checkpoint(path, map_location)
+    entry = checkpoint.get("handuq") if isinstance(checkpoint, Mapping) else None
+    if not isinstance(entry, Mapping) or "format_version" not in entry:
+        raise InputError(path, f"not a handuq checkpoint (no 'handuq' entry); {hint}")
+    version = entry["format_version"]
+    if version != FORMAT_VERSION:
+        raise InputError(path, f"handuq format_version {version!r}, expected {FORMAT_VERSION}")
+    if not isinstance(entry.get("model"), Mapping):
+        raise InputError(path, "the 'handuq' entry holds no 'model' entry")
+    return checkpoint
 
 
 def checkpoint_model_spec(path: str | PathLike[str]) -> dict[str, Any]:
     """The ``model`` entry (``preset``, ``head``, ``num_samples``, ``mano``) of the handuq
     checkpoint ``path``, without building the model."""
-    checkpoint = read_checkpoint(path)
-    meta = checkpoint.get("handuq") if isinstance(checkpoint, Mapping) else None
-    if not isinstance(meta, Mapping) or meta.get("format_version") != FORMAT_VERSION:
-        raise InputError(path, "not a handuq checkpoint (no 'handuq' entry of this version)")
-    return dict(meta["model"])
+    return dict(read_handuq_checkpoint(path)["handuq"]["model"])
+
+
+def _fit_state_dict(
+    model: HandPoseModel,
+    checkpoint: Mapping[str, Any],
+    path: str | PathLike[str],
+    allow_missing: bool,
+) -> list[str]:
+    """Load the ``model.*`` tensors of a read ``checkpoint`` into ``model`` (hand layer
+    excluded); returns the model's keys the checkpoint lacks, sorted.
+
+    Raises:
+        InputError: naming ``path``: no model tensors, keys the model lacks, other shapes, or
+            (unless ``allow_missing``) keys the checkpoint lacks.
+    """
+    saved = checkpoint.get("state_dict")
+    state = {
+        key[len(MODEL_PREFIX) :]: value
+        for key, value in (saved.items() if isinstance(saved, Mapping) else ())
+        if key.startswith(MODEL_PREFIX) and not key.startswith(MODEL_PREFIX + HAND_LAYER_PREFIX)
+    }
+    if not state:
+        raise InputError(path, "holds no model weights")
+    expected = model_state_dict(model)
+    missing = sorted(expected.keys() - state.keys())
+    unexpected = sorted(state.keys() - expected.keys())
+    mismatched = [
+        f"{key} {list(state[key].shape)} vs {list(expected[key].shape)}"
+        for key in sorted(expected.keys() & state.keys())
+        if state[key].shape != expected[key].shape
+    ]
+    problems = [
+        f"{len(keys)} {what}: {abbreviate_keys(keys)}"
+        for what, keys in (
+            ("missing", [] if allow_missing else missing),
+            ("unexpected", unexpected),
+            ("shape-mismatched", mismatched),
+        )
+        if keys
+    ]
+    if problems:
+        raise InputError(
+            path,
+            f"tensors do not fit a {model.preset}/{model.head_kind} model: " + "; ".join(problems),
+        )
+    model.load_state_dict(state, strict=False)
+    return missing
 
 
 def load_model(
@@ -330,7 +199,7 @@ def load_model(
 
     Args:
         path: a handuq checkpoint (:func:`save_model_checkpoint`, a training run's ``.ckpt``
-            or :func:`import_checkpoint`'s output).
+            or :func:`~handuq.models.hamer_import.import_checkpoint`'s output).
         map_location: device for the tensors.
         hand_layer: overrides the MANO file recorded in the checkpoint.
 
@@ -338,18 +207,8 @@ def load_model(
         InputError: not a handuq checkpoint, another ``format_version``, or tensors that do
             not fit the recorded model; the message names the file.
     """
-    checkpoint = read_checkpoint(path, map_location)
-    if not isinstance(checkpoint, Mapping) or "handuq" not in checkpoint:
-        raise InputError(
-            path,
-            "not a handuq checkpoint (no 'handuq' entry); convert HaMeR or paper-release "
-            "checkpoints with `handuq import-checkpoint`",
-        )
-    meta = checkpoint["handuq"]
-    version = meta.get("format_version") if isinstance(meta, Mapping) else None
-    if version != FORMAT_VERSION:
-        raise InputError(path, f"handuq format_version {version!r}, expected {FORMAT_VERSION}")
-    spec = meta["model"]
+    checkpoint = read_handuq_checkpoint(path, map_location)
+    spec = checkpoint["handuq"]["model"]
     try:
         model = build_model(
             spec["preset"],
@@ -359,227 +218,17 @@ def load_model(
         )
     except (KeyError, ValueError) as error:
         raise InputError(path, f"invalid model entry {dict(spec)!r}: {error}") from None
-    state = {
-        k[len(MODEL_PREFIX) :]: v
-        for k, v in checkpoint.get("state_dict", {}).items()
-        if k.startswith(MODEL_PREFIX) and not k.startswith(MODEL_PREFIX + HAND_LAYER_PREFIX)
-    }
-    expected = model_state_dict(model)
-    missing = sorted(expected.keys() - state.keys())
-    unexpected = sorted(state.keys() - expected.keys())
-    mismatched = sorted(
-        k for k in expected.keys() & state.keys() if expected[k].shape != state[k].shape
-    )
-    if missing or unexpected or mismatched:
-        problems = [
-            f"{len(keys)} {what}: {', '.join(keys[:_REPORT_LIST_LIMIT])}"
-            for what, keys in (
-                ("missing", missing),
-                ("unexpected", unexpected),
-                ("shape-mismatched", mismatched),
-            )
-            if keys
-        ]
-        raise InputError(
-            path,
-            f"tensors do not fit a {spec['preset']}/{spec['head']} model: " + "; ".join(problems),
-        )
-    model.load_state_dict(state, strict=False)
+    _fit_state_dict(model, checkpoint, path, allow_missing=False)
     return model.to(map_location)
 
 
-# --- import ---------------------------------------------------------------------------
-
-
-def infer_head_kind(keys: Iterable[str], path: str | PathLike[str] | None = None) -> str:
-    """The uncertainty head kind a HaMeR / release state dict holds (see the module docstring).
-
-    Raises:
-        InputError: an ``uncertainty_head`` of no known layout.
-    """
-    keys = set(keys)
-    for kind, key in _RELEASE_HEAD_KEYS.items():
-        if key in keys:
-            if kind == "ours" and _RELEASE_W_KEY not in keys:
-                return "ours_wo_linear"
-            return kind
-    if any(k.startswith("uncertainty_head.") for k in keys):
-        raise InputError(path, "holds an uncertainty_head of no known layout")
-    return "deterministic"
-
-
-def _rename(key: str) -> str | None:
-    for source, target in _RENAMES:
-        if key == source or (source.endswith(".") and key.startswith(source)):
-            return target + key[len(source) :]
-    return None
-
-
-def _ignored_reason(key: str) -> str | None:
-    for prefix, reason in _IGNORED:
-        if key == prefix or (prefix.endswith((".", "_")) and key.startswith(prefix)):
-            return reason
-    return None
-
-
-def expected_state_shapes(
-    config: ModelConfig, head: str, num_samples: int = DEFAULT_NUM_SAMPLES
-) -> dict[str, torch.Tensor]:
-    """The checkpointed tensors of a model of ``config`` and ``head``, on the meta device
-    (names, shapes and dtypes only; nothing is allocated, even for the ``hamer`` preset)."""
-    with torch.device("meta"):
-        parts = nn.ModuleDict(
-            {"backbone": build_backbone(config), "mano_head": build_mano_head(config)}
-        )
-        uncertainty = build_uncertainty_head(config, head, num_samples)
-        if uncertainty is not None:
-            parts["uncertainty_head"] = uncertainty
-    return dict(parts.state_dict())
-
-
-def map_state_dict(
-    source: Mapping[str, torch.Tensor],
-    config: ModelConfig,
-    head: str | None = None,
-    num_samples: int = DEFAULT_NUM_SAMPLES,
-    path: str | PathLike[str] | None = None,
-) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], ImportReport]:
-    """Map a HaMeR / release ``source`` state dict onto handuq's names (no fresh values).
-
-    Works on meta tensors too, so a name-and-shape check of the full ``hamer`` preset
-    allocates nothing.
-
-    Args:
-        source: the source ``state_dict``.
-        config: the sizes of the target model.
-        head: target head kind; ``None`` takes the source's. A source with an uncertainty head
-            must be imported as that kind; plain HaMeR takes any.
-        num_samples: the target head's Monte Carlo samples.
-        path: named in errors.
-
-    Returns:
-        ``(state, discriminator, report)``: the mapped handuq tensors, the pose
-        discriminator's tensors (prefix stripped) and the report. Keys to initialise fresh
-        are listed in ``report.fresh`` and absent from ``state``.
+def init_from_checkpoint(model: HandPoseModel, path: str | PathLike[str]) -> list[str]:
+    """Load the ``model.*`` weights of the handuq checkpoint ``path`` into ``model``; returns
+    the keys it lacks, which keep their fresh initialisation (e.g. the uncertainty head when
+    starting from plain HaMeR).
 
     Raises:
-        InputError: ``head`` differs from the source's head, or is unknown.
+        InputError: not a handuq checkpoint, no model weights, or keys the model lacks or of
+            other shapes; the message names the file.
     """
-    source_head = infer_head_kind(source.keys(), path)
-    target_head = source_head if head is None else head
-    if target_head not in HEAD_KINDS:
-        raise InputError(path, f"unknown head {target_head!r}; valid: {', '.join(HEAD_KINDS)}")
-    if source_head != "deterministic" and target_head != source_head:
-        raise InputError(
-            path, f"holds a {source_head!r} uncertainty head, cannot import it as {target_head!r}"
-        )
-    expected = expected_state_shapes(config, target_head, num_samples)
-    report = ImportReport(str(path), source_head, target_head)
-    state: dict[str, torch.Tensor] = {}
-    discriminator: dict[str, torch.Tensor] = {}
-    for key, tensor in source.items():
-        if key.startswith(DISCRIMINATOR_PREFIX):
-            discriminator[key[len(DISCRIMINATOR_PREFIX) :]] = tensor
-            report.discriminator.append(key)
-            continue
-        reason = _ignored_reason(key)
-        if reason is not None:
-            report.ignored.setdefault(reason, []).append(key)
-            continue
-        target = _rename(key)
-        if target is None or target not in expected:
-            report.unexpected.append(key)
-        elif tuple(tensor.shape) != tuple(expected[target].shape):
-            report.mismatched.append(
-                (key, target, tuple(tensor.shape), tuple(expected[target].shape))
-            )
-        else:
-            state[target] = tensor.to(expected[target].dtype)
-            report.mapped.append(target)
-    mismatched_targets = {target for _, target, _, _ in report.mismatched}
-    for key in expected:
-        if key in state or key in mismatched_targets:
-            continue
-        fresh = source_head == "deterministic" and key.startswith("uncertainty_head.")
-        (report.fresh if fresh else report.missing).append(key)
-    return state, discriminator, report
-
-
-def _fresh_values(
-    config: ModelConfig, head: str, num_samples: int, keys: Iterable[str]
-) -> dict[str, torch.Tensor]:
-    """Freshly initialised values for ``keys``, building only the parts that hold them."""
-    builders = {
-        "backbone": lambda: build_backbone(config),
-        "mano_head": lambda: build_mano_head(config),
-        "uncertainty_head": lambda: build_uncertainty_head(config, head, num_samples),
-    }
-    keys = list(keys)
-    values: dict[str, torch.Tensor] = {}
-    for part, builder in builders.items():
-        if any(k.startswith(part + ".") for k in keys):
-            built = {f"{part}.{k}": v for k, v in builder().state_dict().items()}
-            values.update({k: built[k] for k in keys if k in built})
-    return values
-
-
-def import_checkpoint(
-    src: str | PathLike[str],
-    out: str | PathLike[str],
-    preset: str = "hamer",
-    head: str | None = None,
-    num_samples: int = DEFAULT_NUM_SAMPLES,
-    strict: bool = True,
-) -> ImportReport:
-    """Convert a HaMeR or paper-release checkpoint into a handuq checkpoint at ``out``.
-
-    Args:
-        src: the ``.ckpt`` (a Lightning checkpoint with ``state_dict``, or a bare state dict).
-        out: the handuq checkpoint to write (atomically).
-        preset: target model sizes (``hamer`` for the released weights).
-        head: target head kind; ``None`` keeps the source's (plain HaMeR: ``deterministic``).
-        num_samples: the head's Monte Carlo samples.
-        strict: refuse any missing, unexpected or shape-mismatched key. Without it, missing
-            and mismatched tensors are freshly initialised and unexpected ones dropped, all
-            listed in the report.
-
-    Returns:
-        The :class:`ImportReport` (also stored, as counts, in the output's ``handuq.import``).
-
-    Raises:
-        InputError: unreadable file, no state dict, a handuq checkpoint already, or a head
-            of another kind than the one requested.
-        CheckpointImportError: a strict import with missing / unexpected / mismatched keys.
-    """
-    config = get_preset(preset)
-    checkpoint = read_checkpoint(src)
-    if isinstance(checkpoint, Mapping) and "handuq" in checkpoint:
-        raise InputError(src, "is already a handuq checkpoint; load it with load_model")
-    source = checkpoint.get("state_dict", checkpoint) if isinstance(checkpoint, Mapping) else None
-    if not isinstance(source, Mapping) or not all(
-        isinstance(v, torch.Tensor) for v in source.values()
-    ):
-        raise InputError(src, "holds no state_dict of tensors")
-    state, discriminator, report = map_state_dict(source, config, head, num_samples, src)
-    if strict and not report.ok:
-        raise CheckpointImportError(src, report)
-    to_initialise = report.fresh + report.missing + [t for _, t, _, _ in report.mismatched]
-    state.update(_fresh_values(config, report.head, num_samples, to_initialise))
-    output: dict[str, Any] = {
-        "state_dict": {MODEL_PREFIX + k: v.contiguous() for k, v in state.items()},
-        "handuq": {
-            "format_version": FORMAT_VERSION,
-            "model": {
-                "preset": preset,
-                "head": report.head,
-                "num_samples": num_samples,
-                "mano": None,
-            },
-            "config": None,
-            "import": report.to_dict(),
-        },
-    }
-    if discriminator:
-        output["discriminator_state_dict"] = discriminator
-    _save(output, out)
-    return report
+    return _fit_state_dict(model, read_handuq_checkpoint(path), path, allow_missing=True)

@@ -20,6 +20,7 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from handuq.fileio import atomic_path
+from handuq.safe_load import read_checkpoint
 
 __all__ = [
     "LAST_CHECKPOINT",
@@ -51,9 +52,7 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         weights_only: bool | None = None,
     ) -> dict[str, Any]:
         """Read a checkpoint to resume from with handuq's safe reader (no code from the file
-        runs, whatever its format): :func:`handuq.models.checkpoint.read_checkpoint`."""
-        from handuq.models.checkpoint import read_checkpoint
-
+        runs, whatever its format): :func:`handuq.safe_load.read_checkpoint`."""
         return read_checkpoint(path, map_location if map_location is not None else "cpu")
 
 

@@ -34,7 +34,7 @@ from torch import Tensor
 from torch.func import functional_call
 
 from handuq.errors import HandUQError
-from handuq.models.checkpoint import handuq_metadata
+from handuq.models.checkpoint import handuq_metadata, model_spec
 from handuq.models.rotation import axis_angle_to_rotmat
 from handuq.training import metrics
 from handuq.training.config import RunConfig, config_to_dict
@@ -335,4 +335,4 @@ class HandPoseLightning(pl.LightningModule):
     # ----------------------------------------------------------------- checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Add the ``handuq`` entry that :func:`handuq.models.load_model` reads."""
-        checkpoint["handuq"] = handuq_metadata(self.model, config_to_dict(self.config))
+        checkpoint["handuq"] = handuq_metadata(model_spec(self.model), config_to_dict(self.config))

@@ -23,6 +23,7 @@ from handuq.errors import InputError
 from handuq.evaluation.baselines import constant_pose_baselines
 from handuq.training.config import RunConfig
 from handuq.training.curve import LearningCurve
+from handuq.training.datamodule import build_dataset
 from handuq.training.run import train
 
 __all__ = [
@@ -42,10 +43,10 @@ def _rendered(config: RunConfig, group: str) -> RenderedHands:
     datasets = getattr(config.data, group)
     if len(datasets) != 1 or datasets[0].kind != "rendered":
         raise InputError(None, f"pre-training needs exactly one rendered dataset in data.{group}")
-    d = datasets[0]
-    return RenderedHands(
-        d.hands or BASELINE_HANDS, seed=config.trainer.seed, split=d.split,
-        image_px=d.image_px, scene=d.scene, mano=config.model.mano,
+    # labels only: the crop size changes no joint
+    return build_dataset(
+        datasets[0], crop_size=datasets[0].image_px, train=False, seed=config.trainer.seed,
+        mano=config.model.mano, default_hands=BASELINE_HANDS,
     )  # fmt: skip
 
 
@@ -113,7 +114,7 @@ def export_pretrained(
     (the sample order, augmentation and every random draw are functions of seed and step)."""
     from handuq.fileio import write_json_atomic
     from handuq.models import load_model, save_model_checkpoint
-    from handuq.models.checkpoint import read_checkpoint
+    from handuq.safe_load import read_checkpoint
     from handuq.training.config import config_to_dict, load_config
     from handuq.training.curve import read_curve
     from handuq.training.run import CONFIG_FILE

@@ -28,13 +28,8 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
 from handuq.errors import InputError
 from handuq.models import build_model
-from handuq.models.checkpoint import (
-    FORMAT_VERSION,
-    HAND_LAYER_PREFIX,
-    MODEL_PREFIX,
-    model_state_dict,
-    read_checkpoint,
-)
+from handuq.models.checkpoint import init_from_checkpoint, read_handuq_checkpoint
+from handuq.safe_load import read_checkpoint
 from handuq.training.callbacks import (
     LAST_CHECKPOINT,
     AtomicCheckpointIO,
@@ -58,7 +53,6 @@ __all__ = [
     "build_trainer",
     "check_resumed_config",
     "checkpoint_folder",
-    "init_from_checkpoint",
     "check_resumable",
     "resume_checkpoint",
     "sigterm_report",
@@ -101,10 +95,7 @@ def resume_checkpoint(out_dir: str | os.PathLike[str]) -> Path:
 def check_resumable(path: str | os.PathLike[str]) -> None:
     """Refuse (:class:`InputError`) a file that is not a handuq training checkpoint: one with
     handuq's metadata, the model's weights, the optimiser's state and the global step."""
-    checkpoint = read_checkpoint(path)
-    meta = checkpoint.get("handuq") if isinstance(checkpoint, dict) else None
-    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
-        raise InputError(path, "not a handuq training checkpoint; cannot resume from it")
+    checkpoint = read_handuq_checkpoint(path, hint="cannot resume from it")
     missing = [k for k in ("state_dict", "optimizer_states", "global_step") if k not in checkpoint]
     if missing:
         raise InputError(path, f"a training checkpoint needs {', '.join(missing)}; cannot resume")
@@ -182,41 +173,6 @@ def sigterm_report(command: str, out_dir: str | os.PathLike[str]) -> str:
     step = read_checkpoint(last)["global_step"]
     resume = f"handuq {command} --out {shlex.quote(str(out_dir))} --resume"
     return f"handuq {command}: stopped by SIGTERM at step {step}; saved {last}; resume: {resume}"
-
-
-def init_from_checkpoint(model: torch.nn.Module, path: str | os.PathLike[str]) -> list[str]:
-    """Load the ``model.*`` weights of a handuq checkpoint into ``model``; returns missing keys.
-
-    Keys the checkpoint lacks (e.g. the uncertainty head when starting from plain HaMeR) keep
-    their fresh initialisation. Unexpected keys or shape mismatches raise :class:`InputError`.
-    """
-    checkpoint = read_checkpoint(path)
-    meta = checkpoint.get("handuq") if isinstance(checkpoint, dict) else None
-    if not isinstance(meta, dict) or meta.get("format_version") != FORMAT_VERSION:
-        raise InputError(
-            path, "not a handuq checkpoint (import HaMeR weights with handuq import-checkpoint)"
-        )
-    weights = {
-        key[len(MODEL_PREFIX) :]: value
-        for key, value in checkpoint.get("state_dict", {}).items()
-        if key.startswith(MODEL_PREFIX) and not key.startswith(MODEL_PREFIX + HAND_LAYER_PREFIX)
-    }
-    if not weights:
-        raise InputError(path, "holds no model weights")
-    own = model_state_dict(model)
-    unexpected = sorted(set(weights) - set(own))
-    mismatched = sorted(
-        key for key in set(weights) & set(own) if weights[key].shape != own[key].shape
-    )
-    if unexpected or mismatched:
-        problems = [f"unexpected keys: {', '.join(unexpected[:5])}"] if unexpected else []
-        problems += [
-            f"{key}: checkpoint {tuple(weights[key].shape)} vs model {tuple(own[key].shape)}"
-            for key in mismatched[:5]
-        ]
-        raise InputError(path, "does not fit the model: " + "; ".join(problems))
-    result = model.load_state_dict(weights, strict=False)
-    return sorted(result.missing_keys)
 
 
 def build_trainer(
