@@ -28,6 +28,7 @@ from PIL import Image
 
 from handuq.data import corruption, render, synth
 from handuq.fileio import atomic_open
+from handuq.geometry import project_points
 from handuq.hand import HandLayer, procedural_mano
 
 
@@ -82,7 +83,7 @@ def stages(n: int, size: int) -> dict[str, float]:
     for k, (g, s) in enumerate(zip(rngs, scenes, strict=True)):
         trans = synth._place(s, verts0[k], size)
         verts, joints = verts0[k] + trans, joints0[k] + trans
-        joints_2d = render.project_points(joints, s.K)
+        joints_2d = project_points(joints, s.K)
         t0 = time.process_time()
         background = render.procedural_background(g, (size, size))
         t1 = time.process_time()

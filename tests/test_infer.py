@@ -12,10 +12,8 @@ import torch
 from handuq.cli import Terminated, main
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
-from handuq.data.ho3d import openpose_to_ho3d_covariance
 from handuq.data.synth import generate_dataset
 from handuq.evaluation.evaluate import evaluate
-from handuq.evaluation.io import _ho3d_covariance
 from handuq.inference.datasets import DatasetPredictions, predict_dataset
 from handuq.models import build_model, save_model_checkpoint
 
@@ -69,19 +67,6 @@ def test_predictions_are_in_the_camera_frame(setup):
     assert (reference.joints_m[..., 2] > 0).all()
 
 
-def test_ho3d_covariance_conversion_inverts_the_evaluators():
-    rng = np.random.default_rng(0)
-    a = rng.normal(size=(3, 63, 63))
-    cov = a @ a.transpose(0, 2, 1)
-    np.testing.assert_allclose(_ho3d_covariance(openpose_to_ho3d_covariance(cov)), cov)
-    blocks = np.stack([cov[:, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3] for j in range(21)], axis=1)
-    converted = openpose_to_ho3d_covariance(cov)
-    converted_blocks = np.stack(
-        [converted[:, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3] for j in range(21)], axis=1
-    )
-    np.testing.assert_allclose(openpose_to_ho3d_covariance(blocks), converted_blocks)
-
-
 def test_wrong_checkpoint_is_one_line_error(tmp_path, capsys):
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"not a checkpoint")
@@ -98,7 +83,7 @@ def test_left_hands_come_back_in_their_own_frame(setup):
     import dataclasses
 
     from handuq.data.crop import box_from_points
-    from handuq.data.render import project_points
+    from handuq.geometry import project_points
     from handuq.inference.images import HandBox, Predictor
 
     _, data, ckpt, model = setup

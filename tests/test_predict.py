@@ -15,10 +15,9 @@ from handuq.cli import main
 from handuq.data.crop import box_from_points
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
-from handuq.data.render import project_points as project_points_np
 from handuq.errors import InputError
 from handuq.geometry import cam_crop_to_full, project_points
-from handuq.inference.images import HandBox, Predictor, mirror_covariance
+from handuq.inference.images import HandBox, Predictor
 from handuq.inference.overlay import OverlayHand, ellipse_polygon, save_overlay
 from handuq.models import build_model, save_model_checkpoint
 from handuq.training.config import load_config
@@ -97,7 +96,7 @@ def test_predictions_equal_the_evaluation_path(predictor, synth, is_right):
     mirror = np.array([1.0 if is_right else -1.0, 1.0, 1.0])
     for i, raw in enumerate(source):
         sample = dataset[i]
-        box = HandBox(tuple(box_from_points(project_points_np(raw.joints_m, raw.K))), is_right)
+        box = HandBox(tuple(box_from_points(project_points(raw.joints_m, raw.K))), is_right)
         [[hand]] = predictor.predict([raw.image_path], boxes=[[box]], K=raw.K)
         crop = predictor.crop(np.asarray(Image.open(raw.image_path)), box)[0]
         np.testing.assert_array_equal(crop, sample["img"].numpy())  # the very same crop
@@ -130,12 +129,10 @@ def test_predictions_equal_the_evaluation_path(predictor, synth, is_right):
 
 def test_2d_outputs_are_the_projection_of_the_3d_gaussian(predictor, synth):
     raw = synth[1]
-    box = box_from_points(project_points_np(raw.joints_m, raw.K))
+    box = box_from_points(project_points(raw.joints_m, raw.K))
     [[hand]] = predictor.predict([raw.image_path], boxes=[[list(box)]], K=raw.K)
     K = torch.from_numpy(raw.K)
-    np.testing.assert_allclose(
-        hand.joints_2d_px, project_points_np(hand.joints_m, raw.K), rtol=1e-9
-    )
+    np.testing.assert_allclose(hand.joints_2d_px, project_points(hand.joints_m, raw.K), rtol=1e-9)
     for j in range(21):
         mean = torch.from_numpy(hand.joints_m[j])
         J = torch.autograd.functional.jacobian(
@@ -186,17 +183,6 @@ def test_left_hand_prediction_mirrors_the_right_hand_of_the_mirrored_image(predi
     _assert_close(left.joints_2d_px[:, 1], right.joints_2d_px[:, 1])
     flip2 = np.array([-1.0, 1.0])
     _assert_close(left.joint_cov_2d_px2, flip2[:, None] * right.joint_cov_2d_px2 * flip2)
-
-
-def test_mirror_covariance_is_d_sigma_d():
-    rng = np.random.default_rng(0)
-    a = rng.normal(size=(2, 63, 63))
-    cov = torch.from_numpy(a @ a.transpose(0, 2, 1))
-    D = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64).repeat(21))
-    torch.testing.assert_close(mirror_covariance(cov), D @ cov @ D)
-    blocks = cov.reshape(2, 21, 3, 21, 3).diagonal(dim1=1, dim2=3).permute(0, 3, 1, 2)
-    d3 = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
-    torch.testing.assert_close(mirror_covariance(blocks), d3 @ blocks @ d3)
 
 
 def test_full_covariance_blocks_and_inputs_of_every_kind(predictor, synth, image):

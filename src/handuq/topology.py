@@ -53,5 +53,5 @@ MANO_TO_OPENPOSE: tuple[int, ...] = (
 OPENPOSE_TO_HO3D: tuple[int, ...] = (
     0, 5, 6, 7, 9, 10, 11, 17, 18, 19, 13, 14, 15, 1, 2, 3, 4, 8, 12, 16, 20,
 )  # fmt: skip
-# OpenCV <- OpenGL camera frame (HO3D): multiply coordinates by this diagonal.
-OPENGL_TO_OPENCV = (1.0, -1.0, -1.0)
+# HO3D_TO_OPENPOSE[k] is the HO3D slot holding OpenPose joint k (the inverse permutation).
+HO3D_TO_OPENPOSE: tuple[int, ...] = tuple(OPENPOSE_TO_HO3D.index(k) for k in range(NUM_JOINTS))

@@ -15,8 +15,8 @@ from handuq.data.augment import (
     sample_augmentation,
 )
 from handuq.data.dataset import make_sample
-from handuq.data.render import project_points
 from handuq.data.sample import RawSample
+from handuq.geometry import project_points
 
 from .fixtures import random_hand
 

@@ -12,30 +12,12 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from handuq.data.dataset import HandDataset
-from handuq.data.ho3d import HO3D, ho3d_to_openpose, openpose_to_ho3d, write_ho3d_submission
+from handuq.data.ho3d import HO3D, write_ho3d_submission
 from handuq.errors import InputError
-from handuq.topology import JOINT_NAMES, OPENPOSE_TO_HO3D
+from handuq.geometry import ho3d_to_handuq_points
+from handuq.topology import OPENPOSE_TO_HO3D
 
 from .fixtures import write_ho3d
-
-# HO3D's slots by name: the 16 MANO joints, then the tips (PROTOCOLS.md), written out here.
-HO3D_NAMES = (
-    "wrist",
-    "index_mcp", "index_pip", "index_dip",
-    "middle_mcp", "middle_pip", "middle_dip",
-    "little_mcp", "little_pip", "little_dip",
-    "ring_mcp", "ring_pip", "ring_dip",
-    "thumb_mcp", "thumb_pip", "thumb_dip",
-    "thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip",
-)  # fmt: skip
-
-
-def test_joint_order_by_name():
-    joints_op = np.arange(21.0)[:, None] * np.ones((1, 3))
-    ho3d = openpose_to_ho3d(joints_op)
-    for slot, name in enumerate(HO3D_NAMES):
-        assert ho3d[slot, 0] == JOINT_NAMES.index(name)
-    np.testing.assert_array_equal(ho3d_to_openpose(ho3d), joints_op)
 
 
 def test_train_frames_flip_and_reorder(tmp_path):
@@ -80,7 +62,7 @@ def test_submission_round_trip(tmp_path):
     assert len(pred_xyz) == 2 and np.shape(pred_verts) == (2, 778, 3)
     # Slot 1 is index_mcp (OpenPose 5), in OpenGL's frame (y and z negated).
     np.testing.assert_allclose(pred_xyz[0][1], xyz[0][5] * [1, -1, -1])
-    np.testing.assert_allclose(ho3d_to_openpose(np.array(pred_xyz[1]) * [1, -1, -1]), xyz[1])
+    np.testing.assert_allclose(ho3d_to_handuq_points(np.array(pred_xyz[1])), xyz[1])
     np.testing.assert_allclose(np.array(pred_verts[0]), verts[0] * [1, -1, -1])
     with pytest.raises(ValueError, match="frames"):
         write_ho3d_submission(xyz, verts[:1], tmp_path / "bad.zip")

@@ -9,12 +9,12 @@ from handuq.data.render import (
     facing_camera,
     outward_sign,
     procedural_background,
-    project_points,
     rasterize,
     rasterize_naive,
     render_mesh,
     vertex_normals,
 )
+from handuq.geometry import project_points
 
 K = np.array([[90.0, 0.0, 23.5], [0.0, 95.0, 24.0], [0.0, 0.0, 1.0]])
 

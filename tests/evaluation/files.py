@@ -7,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
-from handuq.topology import OPENGL_TO_OPENCV, OPENPOSE_TO_HO3D
+from handuq.topology import OPENPOSE_TO_HO3D
 
 
 def to_ho3d(points: np.ndarray, joints: bool) -> np.ndarray:
-    """handuq (OpenPose order, OpenCV) -> HO3D (its order, OpenGL)."""
+    """handuq (OpenPose order, OpenCV) -> HO3D (its order, OpenGL: y and z negated)."""
     if joints:
         points = points[:, list(OPENPOSE_TO_HO3D)]
-    return points * np.asarray(OPENGL_TO_OPENCV)
+    return points * np.array([1.0, -1.0, -1.0])
 
 
 def write_gt(folder: Path, joints, vertices, dataset: str = "freihand") -> Path:

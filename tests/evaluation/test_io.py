@@ -10,7 +10,6 @@ from handuq.evaluation.io import (
     load_predictions,
     load_uncertainty,
 )
-from handuq.topology import MANO_TO_OPENPOSE
 
 from .conftest import make_hands, random_full_cov, random_joint_cov
 from .files import write_gt, write_pred, write_release_uncertainty
@@ -31,15 +30,6 @@ def test_round_trip_in_each_convention(tmp_path, dataset):
     u = load_uncertainty(tmp_path / "u.json", dataset, 3)
     np.testing.assert_allclose(u.scalar, scalar)
     assert not u.has_distribution
-
-
-def test_ho3d_order_is_mano_then_tips():
-    # HO3D's order is [16 MANO joints, 5 tips], which MANO_TO_OPENPOSE permutes into OpenPose
-    ho3d = np.arange(21.0)[None, :, None] * np.ones((1, 21, 3))
-    from handuq.evaluation.io import HO3D_TO_OPENPOSE
-
-    np.testing.assert_array_equal(HO3D_TO_OPENPOSE, MANO_TO_OPENPOSE)
-    assert ho3d[0, HO3D_TO_OPENPOSE][1, 0] == 13  # OpenPose thumb MCP = MANO joint 13
 
 
 def test_ho3d_covariances_are_reordered_and_flipped(tmp_path):
@@ -91,7 +81,7 @@ def test_bad_points(tmp_path):
     path = _bad(tmp_path, "p.json", json.dumps([j, pred_v.tolist()]))
     _expect("NaN or infinite", 1, lambda: load_predictions(path))
     path = _bad(tmp_path, "p.json", json.dumps([pred_j.tolist(), pred_v.tolist()]))
-    _expect("3 samples|4 samples", None, lambda: load_predictions(path, num_samples=3))
+    _expect("3 samples|4 samples", None, lambda: load_predictions(path, num_hands=3))
     path = _bad(tmp_path, "p.json", json.dumps([pred_j.tolist(), pred_v[:3].tolist()]))
     _expect("vertex sets", None, lambda: load_predictions(path))
     path = _bad(tmp_path, "p.json", json.dumps(pred_j.tolist()))
@@ -126,7 +116,7 @@ def test_bad_uncertainty(tmp_path):
     path = _bad(tmp_path, "u.json", json.dumps([rows.tolist()]))
     _expect("negative uncertainty", 3, lambda: load_uncertainty(path))
     path = _bad(tmp_path, "u.json", json.dumps([scalar.tolist()]))
-    _expect("4 samples", None, lambda: load_uncertainty(path, num_samples=5))
+    _expect("4 samples", None, lambda: load_uncertainty(path, num_hands=5))
 
     cov = random_full_cov(3, seed=1)
     bad = cov.copy()
@@ -169,7 +159,7 @@ def test_recorded_prediction_digest_must_match_the_prediction_file(tmp_path):
     other = write_pred(tmp_path / "other.json", pred_j + 1e-3, pred_v)
     blocks = random_joint_cov(3, seed=2)
     np.savez(tmp_path / "paired.npz", joint_cov=blocks, pred_sha256=file_sha256(ours))
-    u = load_uncertainty(tmp_path / "paired.npz", num_samples=3, pred_path=ours)
+    u = load_uncertainty(tmp_path / "paired.npz", num_hands=3, pred_path=ours)
     np.testing.assert_allclose(u.joint_cov, blocks)
     err = _expect("pred_sha256 does not match", None,
                   lambda: load_uncertainty(tmp_path / "paired.npz", pred_path=other))  # fmt: skip

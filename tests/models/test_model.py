@@ -4,10 +4,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from handuq.geometry import project_points
+from handuq.geometry import focal_length_px, project_points
 from handuq.hand import HandLayer
 from handuq.models import PRESETS, ModelOutput, build_model
-from handuq.models.hamer import focal_length_px
 from handuq.topology import NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES, OUT_DIM
 from handuq.uncertainty.distributions import JointGaussian
 from handuq.uncertainty.heads import HEAD_KINDS

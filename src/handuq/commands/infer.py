@@ -103,12 +103,9 @@ def _write(out: Path, predictions: DatasetPredictions, ho3d: bool) -> None:
     import numpy as np
     import orjson
 
-    from handuq.data.ho3d import (
-        ho3d_prediction_lists,
-        openpose_to_ho3d_covariance,
-        write_ho3d_submission,
-    )
+    from handuq.data.ho3d import ho3d_prediction_lists, write_ho3d_submission
     from handuq.fileio import atomic_open
+    from handuq.geometry import handuq_to_ho3d_covariance
 
     out.mkdir(parents=True, exist_ok=True)
     if ho3d:
@@ -126,7 +123,7 @@ def _write(out: Path, predictions: DatasetPredictions, ho3d: bool) -> None:
         if predictions.cov_m2 is not None:
             arrays["cov"] = predictions.cov_m2
         if ho3d:
-            arrays = {k: openpose_to_ho3d_covariance(v) for k, v in arrays.items()}
+            arrays = {k: handuq_to_ho3d_covariance(v) for k, v in arrays.items()}
         arrays["pred_sha256"] = np.array(hashlib.sha256(pred_bytes).hexdigest())
         with atomic_open(out / "uncertainty.npz", "wb") as handle:
             np.savez(handle, **arrays)

@@ -43,9 +43,9 @@ from handuq.data.crop import (
     normalise_crop_points,
     warp_affine,
 )
-from handuq.data.render import project_points
 from handuq.data.sample import RawSample
 from handuq.errors import InputError
+from handuq.geometry import project_points
 from handuq.topology import NUM_BETAS, NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES
 
 __all__ = ["IMAGE_MEAN", "IMAGE_STD", "HandDataset", "MixedDataset", "load_rgb"]

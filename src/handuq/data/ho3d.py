@@ -1,6 +1,6 @@
 """HO3D (v2) loader and challenge submission writer.
 
-Layout (``/work/shared/PROTOCOLS.md``)::
+Layout (HO3D v2's release)::
 
     ROOT/train.txt, ROOT/evaluation.txt              lines "SEQ/ID"
     ROOT/{train,evaluation}/SEQ/rgb/ID.png (.jpg)
@@ -9,8 +9,8 @@ Layout (``/work/shared/PROTOCOLS.md``)::
                                                      handJoints3D (21, 3) train / (3,) root in
                                                      evaluation, handBoundingBox (4,) evaluation
 
-HO3D's camera frame is OpenGL's (the hand lies along -z): coordinates are multiplied by
-``diag(1, -1, -1)`` (:data:`handuq.topology.OPENGL_TO_OPENCV`) and the global orientation is
+HO3D's camera frame is OpenGL's (the hand lies along -z; :mod:`handuq.geometry` converts):
+coordinates are multiplied by ``diag(1, -1, -1)`` and the global orientation is
 pre-multiplied by the same matrix; joints are reordered from HO3D's order (16 MANO joints, then
 the tips) to OpenPose's. ``handPose`` is the full pose (``flat_hand_mean=True``). Meta pickles
 are read with the restricted unpickler of :mod:`handuq.hand.mano_io` (plain numpy only; no
@@ -31,33 +31,19 @@ from scipy.spatial.transform import Rotation
 from handuq.data.sample import RawSample
 from handuq.errors import InputError
 from handuq.fileio import atomic_path
+from handuq.geometry import OPENGL_TO_OPENCV, handuq_to_ho3d_points, ho3d_to_handuq_points
 from handuq.hand.mano_io import restricted_load
-from handuq.topology import NUM_JOINTS, NUM_VERTICES, OPENGL_TO_OPENCV, OPENPOSE_TO_HO3D
+from handuq.topology import NUM_JOINTS, NUM_VERTICES
 
 __all__ = [
     "HO3D",
     "HO3D_SPLITS",
     "ho3d_prediction_lists",
-    "ho3d_to_openpose",
-    "openpose_to_ho3d",
-    "openpose_to_ho3d_covariance",
     "read_meta",
     "write_ho3d_submission",
 ]
 
 HO3D_SPLITS = ("train", "evaluation")
-_FLIP = np.asarray(OPENGL_TO_OPENCV, dtype=np.float64)
-_HO3D_TO_OPENPOSE = np.argsort(OPENPOSE_TO_HO3D)
-
-
-def ho3d_to_openpose(joints_ho3d: np.ndarray) -> np.ndarray:
-    """Reorder ``(*, 21, D)`` joints from HO3D's order to OpenPose's."""
-    return np.asarray(joints_ho3d)[..., _HO3D_TO_OPENPOSE, :]
-
-
-def openpose_to_ho3d(joints_openpose: np.ndarray) -> np.ndarray:
-    """Reorder ``(*, 21, D)`` joints from OpenPose's order to HO3D's."""
-    return np.asarray(joints_openpose)[..., list(OPENPOSE_TO_HO3D), :]
 
 
 def read_meta(path: str | os.PathLike[str]) -> dict:
@@ -146,7 +132,7 @@ class HO3D(Sequence[RawSample]):
         pose = _meta_array(meta, "handPose", (48,), path)
         betas = _meta_array(meta, "handBeta", (10,), path)
         orient_gl = Rotation.from_rotvec(pose[:3]).as_matrix()
-        orient = Rotation.from_matrix(np.diag(_FLIP) @ orient_gl).as_rotvec()
+        orient = Rotation.from_matrix(np.diag(OPENGL_TO_OPENCV) @ orient_gl).as_rotvec()
         sample = RawSample(
             image_path=self.image_path(i),
             K=K,
@@ -158,8 +144,8 @@ class HO3D(Sequence[RawSample]):
         )
         joints = meta.get("handJoints3D")
         if joints is not None and np.asarray(joints).size == NUM_JOINTS * 3:
-            sample.joints_m = ho3d_to_openpose(
-                _meta_array(meta, "handJoints3D", (NUM_JOINTS, 3), path) * _FLIP
+            sample.joints_m = ho3d_to_handuq_points(
+                _meta_array(meta, "handJoints3D", (NUM_JOINTS, 3), path)
             )
         if meta.get("handBoundingBox") is not None:
             sample.box_xyxy = _meta_array(meta, "handBoundingBox", (4,), path)
@@ -173,25 +159,14 @@ def ho3d_prediction_lists(
 ) -> list[list[list]]:
     """``[xyz, verts]`` nested lists in HO3D's joint order and OpenGL frame (``pred.json``)."""
     xyz = [
-        openpose_to_ho3d(np.asarray(j, dtype=np.float64).reshape(NUM_JOINTS, 3)) * _FLIP
+        handuq_to_ho3d_points(np.asarray(j, dtype=np.float64).reshape(NUM_JOINTS, 3))
         for j in xyz_list
     ]
-    verts = [np.asarray(v, dtype=np.float64).reshape(NUM_VERTICES, 3) * _FLIP for v in verts_list]
+    verts = [
+        handuq_to_ho3d_points(np.asarray(v, dtype=np.float64).reshape(NUM_VERTICES, 3), False)
+        for v in verts_list
+    ]
     return [[x.tolist() for x in xyz], [v.tolist() for v in verts]]
-
-
-def openpose_to_ho3d_covariance(cov: np.ndarray) -> np.ndarray:
-    """``(N, 63, 63)`` or ``(N, 21, 3, 3)`` covariances from handuq's convention to HO3D's.
-
-    Reorders the joints as :func:`openpose_to_ho3d` and flips y and z (OpenCV -> OpenGL):
-    ``D Sigma D`` with ``D = diag(1, -1, -1)`` per joint.
-    """
-    cov = np.asarray(cov, dtype=np.float64)
-    if cov.ndim == 4:
-        return cov[:, list(OPENPOSE_TO_HO3D)] * _FLIP[:, None] * _FLIP[None, :]
-    dims = (np.asarray(OPENPOSE_TO_HO3D)[:, None] * 3 + np.arange(3)).ravel()
-    sign = np.tile(_FLIP, NUM_JOINTS)
-    return cov[:, dims][:, :, dims] * sign[None, :, None] * sign[None, None, :]
 
 
 def write_ho3d_submission(

@@ -2,8 +2,9 @@
 
 Convention:
     Camera frame is OpenCV's (x right, y down, z forward, metres). A point ``X`` projects to
-    pixel ``u = K @ X / X_z``; pixel ``(row, col)`` has its centre at ``(x = col, y = row)``
-    (the convention of ``cv2.warpAffine``), so a pixel covers ``[col - 0.5, col + 0.5)``.
+    pixel ``u = K @ X / X_z`` (:func:`handuq.geometry.project_points`); pixel ``(row, col)``
+    has its centre at ``(x = col, y = row)`` (the convention of ``cv2.warpAffine``), so a
+    pixel covers ``[col - 0.5, col + 0.5)``.
     Images are ``(H, W, 3)`` float32 RGB in ``[0, 1]``.
 
 Rasterisation enumerates, for every triangle at once, the pixel centres of its bounding box
@@ -20,10 +21,11 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image
 
+from handuq.geometry import project_points
+
 __all__ = [
     "Raster",
     "SKIN_TONES_RGB",
-    "project_points",
     "rasterize",
     "face_normals",
     "facing_camera",
@@ -67,12 +69,6 @@ class Raster:
     def mask(self) -> np.ndarray:
         """``(H, W)`` bool: pixels covered by the mesh."""
         return self.face_id >= 0
-
-
-def project_points(points_m: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Project ``points_m (*, N, 3)`` (camera frame) with ``K (3, 3)`` to pixels ``(*, N, 2)``."""
-    uvw = points_m @ np.asarray(K, dtype=np.float64).T
-    return uvw[..., :2] / uvw[..., 2:3]
 
 
 def _empty_raster(height: int, width: int) -> Raster:

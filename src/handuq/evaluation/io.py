@@ -34,14 +34,8 @@ import orjson
 
 from handuq.errors import InputError
 from handuq.evaluation.calibration import joint_blocks
-from handuq.topology import (
-    JOINT_DIM,
-    NUM_JOINTS,
-    NUM_VERTICES,
-    OPENGL_TO_OPENCV,
-    OPENPOSE_TO_HO3D,
-    OUT_DIM,
-)
+from handuq.geometry import ho3d_to_handuq_covariance, ho3d_to_handuq_points
+from handuq.topology import HO3D_TO_OPENPOSE, JOINT_DIM, NUM_JOINTS, NUM_VERTICES, OUT_DIM
 
 __all__ = [
     "DATASETS",
@@ -60,9 +54,6 @@ __all__ = [
 DATASETS = ("freihand", "ho3d")
 GT_JOINTS_FILE = "evaluation_xyz.json"
 GT_VERTICES_FILE = "evaluation_verts.json"
-# HO3D_TO_OPENPOSE[k]: the HO3D slot holding OpenPose joint k.
-HO3D_TO_OPENPOSE = np.argsort(OPENPOSE_TO_HO3D)
-_FRAME_SIGN = np.asarray(OPENGL_TO_OPENCV, dtype=np.float64)
 _SYMMETRY_RTOL = 1e-6
 # the .npz entry naming, by its SHA-256, the pred.json file the covariances belong to
 PRED_SHA256_KEY = "pred_sha256"
@@ -170,15 +161,8 @@ def _check_finite(array: np.ndarray, path: Path, what: str) -> None:
         raise InputError(path, f"{what}: NaN or infinite value", int(np.argmax(bad)))
 
 
-def _ho3d_points(points: np.ndarray, joints: bool) -> np.ndarray:
-    """HO3D (its order, OpenGL) -> handuq (OpenPose order, OpenCV)."""
-    if joints:
-        points = points[:, HO3D_TO_OPENPOSE]
-    return points * _FRAME_SIGN
-
-
 def _convert(points: np.ndarray, dataset: str, joints: bool) -> np.ndarray:
-    return _ho3d_points(points, joints) if dataset == "ho3d" else points
+    return ho3d_to_handuq_points(points, joints) if dataset == "ho3d" else points
 
 
 def _check_dataset(dataset: str) -> None:
@@ -201,9 +185,10 @@ def load_ground_truth(gt_dir: str | os.PathLike[str], dataset: str = "freihand")
 
 
 def load_predictions(
-    path: str | os.PathLike[str], dataset: str = "freihand", num_samples: int | None = None
+    path: str | os.PathLike[str], dataset: str = "freihand", num_hands: int | None = None
 ):
-    """``(joints (N, 21, 3), vertices (N, 778, 3))`` from ``pred.json`` = ``[xyz, verts]``."""
+    """``(joints (N, 21, 3), vertices (N, 778, 3))`` from ``pred.json`` = ``[xyz, verts]``;
+    with ``num_hands``, ``N`` must be that number of hands."""
     _check_dataset(dataset)
     path = Path(path)
     data = read_json(path)
@@ -213,8 +198,8 @@ def load_predictions(
     vertices = _points(data[1], path, NUM_VERTICES, "vertices")
     if len(vertices) != len(joints):
         raise InputError(path, f"{len(joints)} joint sets but {len(vertices)} vertex sets")
-    if num_samples is not None and len(joints) != num_samples:
-        raise InputError(path, f"{len(joints)} samples, but the ground truth has {num_samples}")
+    if num_hands is not None and len(joints) != num_hands:
+        raise InputError(path, f"{len(joints)} samples, but the ground truth has {num_hands}")
     return _convert(joints, dataset, True), _convert(vertices, dataset, False)
 
 
@@ -242,13 +227,7 @@ def _scalar_uncertainty(path: Path, dataset: str) -> np.ndarray:
     negative = (values < 0).any(axis=1)
     if negative.any():
         raise InputError(path, "negative uncertainty", int(np.argmax(negative)))
-    return values[:, HO3D_TO_OPENPOSE] if dataset == "ho3d" else values
-
-
-def _ho3d_covariance(cov: np.ndarray) -> np.ndarray:
-    dims = (HO3D_TO_OPENPOSE[:, None] * JOINT_DIM + np.arange(JOINT_DIM)).ravel()
-    sign = np.tile(_FRAME_SIGN, NUM_JOINTS)
-    return cov[:, dims][:, :, dims] * sign[None, :, None] * sign[None, None, :]
+    return values[:, list(HO3D_TO_OPENPOSE)] if dataset == "ho3d" else values
 
 
 def _check_covariance(cov: np.ndarray, path: Path, key: str, group: int = 1) -> np.ndarray:
@@ -343,7 +322,7 @@ def _distribution_uncertainty(
     if key == "cov":
         cov = _check_covariance(values, path, key)
         if dataset == "ho3d":
-            cov = _ho3d_covariance(cov)
+            cov = ho3d_to_handuq_covariance(cov)
         blocks = joint_blocks(cov)
     else:
         n = len(values)
@@ -351,7 +330,7 @@ def _distribution_uncertainty(
         blocks = _check_covariance(flat, path, key, group=NUM_JOINTS)
         blocks = blocks.reshape(n, NUM_JOINTS, JOINT_DIM, JOINT_DIM)
         if dataset == "ho3d":
-            blocks = blocks[:, HO3D_TO_OPENPOSE] * np.multiply.outer(_FRAME_SIGN, _FRAME_SIGN)
+            blocks = ho3d_to_handuq_covariance(blocks)
         cov = None
     scalar = np.trace(blocks, axis1=-2, axis2=-1)
     return PredictedUncertainty(scalar=scalar, joint_cov=blocks, cov=cov)
@@ -360,14 +339,15 @@ def _distribution_uncertainty(
 def load_uncertainty(
     path: str | os.PathLike[str],
     dataset: str = "freihand",
-    num_samples: int | None = None,
+    num_hands: int | None = None,
     pred_path: str | os.PathLike[str] | None = None,
 ) -> PredictedUncertainty:
     """Read a release-format ``.json`` (scalars only: sorting metrics) or an ``.npz`` with
     covariances (full distributions: NLL and coverage too).
 
-    With ``pred_path``, an ``.npz`` that records the digest of its prediction file
-    (``pred_sha256``) must match that file's bytes; archives without the entry are accepted.
+    With ``num_hands``, the file must hold that number of hands. With ``pred_path``, an
+    ``.npz`` that records the digest of its prediction file (``pred_sha256``) must match that
+    file's bytes; archives without the entry are accepted.
     """
     _check_dataset(dataset)
     path = Path(path)
@@ -377,9 +357,9 @@ def load_uncertainty(
         )
     else:
         result = PredictedUncertainty(scalar=_scalar_uncertainty(path, dataset))
-    if num_samples is not None and len(result.scalar) != num_samples:
+    if num_hands is not None and len(result.scalar) != num_hands:
         raise InputError(
-            path, f"{len(result.scalar)} samples, but the predictions have {num_samples}"
+            path, f"{len(result.scalar)} samples, but the predictions have {num_hands}"
         )
     return result
 

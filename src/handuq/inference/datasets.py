@@ -5,7 +5,9 @@ Convention:
     crop-to-full camera (:func:`handuq.geometry.cam_crop_to_full`: the weak-perspective crop
     camera, the crop box and the image intrinsics ``K``); the depth is HaMeR's, so only the
     aligned metrics are meaningful, as in the FreiHAND and HO3D protocols. A translation does
-    not change a covariance. Covariances are in m^2.
+    not change a covariance. Covariances are in m^2. The datasets mirror left hands into right
+    ones; predictions and labels of left hands are mirrored back
+    (:func:`handuq.geometry.mirror_points_x`, :func:`handuq.geometry.mirror_covariance_x`).
 """
 
 from __future__ import annotations
@@ -17,8 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
-from handuq.geometry import cam_crop_to_full
-from handuq.inference.images import mirror_covariance
+from handuq.geometry import cam_crop_to_full, mirror_covariance_x, mirror_points_x
 from handuq.models import HandPoseModel
 
 __all__ = ["DatasetPredictions", "predict_dataset"]
@@ -80,18 +81,6 @@ class DatasetPredictions:
 _EXTRA_KEYS = ("visibility", "severity")
 
 
-def _unmirror_points(points: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
-    """``x -> -x`` for the hands flagged ``left (B,)``; points ``(B, N, 3)``."""
-    sign = torch.ones_like(points[:, :1])
-    sign[left, 0, 0] = -1.0
-    return points * sign
-
-
-def _unmirror_covariance(cov: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
-    """:func:`handuq.inference.images.mirror_covariance` for the hands flagged ``left (B,)``."""
-    return torch.where(left.view(-1, *([1] * (cov.dim() - 1))), mirror_covariance(cov), cov)
-
-
 @torch.no_grad()
 def predict_dataset(
     model: HandPoseModel,
@@ -120,19 +109,19 @@ def predict_dataset(
         )[:, None]
         # the dataset mirrors left hands into right ones; mirror every output back
         left = (batch["is_right"] < 0.5).to(device)
-        add("joints_m", _unmirror_points(output.joints_m.double() + cam_t, left))
-        add("vertices_m", _unmirror_points(output.vertices_m.double() + cam_t, left))
-        add("gt_joints_m", _unmirror_points(batch["joints_m"].to(device), left))
-        add("gt_vertices_m", _unmirror_points(batch["vertices_m"].to(device), left))
+        add("joints_m", mirror_points_x(output.joints_m.double() + cam_t, left))
+        add("vertices_m", mirror_points_x(output.vertices_m.double() + cam_t, left))
+        add("gt_joints_m", mirror_points_x(batch["joints_m"].to(device), left))
+        add("gt_vertices_m", mirror_points_x(batch["vertices_m"].to(device), left))
         parts.setdefault("index", []).append(batch["index"].numpy())
         for key in _EXTRA_KEYS:
             if key in batch:
                 add(key, batch[key])
         if output.distribution is not None:
             distribution = output.distribution.to(torch.float64)
-            add("joint_cov_m2", _unmirror_covariance(distribution.joint_covariance, left))
+            add("joint_cov_m2", mirror_covariance_x(distribution.joint_covariance, left))
             if full_covariance:
-                add("cov_m2", _unmirror_covariance(distribution.covariance, left))
+                add("cov_m2", mirror_covariance_x(distribution.covariance, left))
     arrays = {key: np.concatenate(values) for key, values in parts.items()}
     return DatasetPredictions(
         joints_m=arrays["joints_m"],

@@ -17,8 +17,8 @@ Pipeline, per hand (HaMeR's, ``hamer/datasets/vitdet_dataset.py`` and ``demo.py`
 2. Left hands (``is_right=False``): the image is mirrored before cropping, so the network sees a
    right hand. Its outputs are mirrored back: ``x -> -x`` for joints and vertices, the sign of the
    x rows and columns of every covariance (``Sigma -> D Sigma D``, ``D = diag(-1, 1, 1)`` per
-   joint) and of the camera's ``tx``. Joint order is unchanged (the 21 joints are the same
-   anatomical joints on either hand).
+   joint; :func:`handuq.geometry.mirror_covariance_x`) and of the camera's ``tx``. Joint order
+   is unchanged (the 21 joints are the same anatomical joints on either hand).
 3. The camera: ``K`` if given, otherwise HaMeR's default, a focal of
    ``5000 / 256 * max(W, H)`` px with the principal point at the image centre
    (:func:`handuq.geometry.default_intrinsics`). The crop's weak-perspective camera becomes the
@@ -51,10 +51,12 @@ from handuq.errors import InputError
 from handuq.geometry import (
     cam_crop_to_full,
     default_intrinsics,
+    mirror_covariance_x,
+    mirror_points_x,
     project_covariance,
     project_points,
 )
-from handuq.topology import JOINT_DIM, ROOT_JOINT
+from handuq.topology import ROOT_JOINT
 
 __all__ = [
     "HandBox",
@@ -62,7 +64,6 @@ __all__ = [
     "ImageInput",
     "Predictor",
     "load_image",
-    "mirror_covariance",
 ]
 
 ImageInput = Union[str, os.PathLike, np.ndarray, Image.Image]  # noqa: UP007 - runtime alias
@@ -148,21 +149,6 @@ def load_image(image: ImageInput, index: int | None = None) -> np.ndarray:
     if Path(image).is_dir():
         raise InputError(image, "is a folder, not an image")
     return load_rgb(image)
-
-
-def mirror_covariance(cov: torch.Tensor) -> torch.Tensor:
-    """Mirror ``x -> -x`` on covariances of 3-D points: flip the sign of every x row and column.
-
-    Args:
-        cov: ``(*, 3N, 3N)`` joint-major covariance, or ``(*, N, 3, 3)`` per-point blocks.
-    """
-    if cov.shape[-2:] == (JOINT_DIM, JOINT_DIM):
-        sign = torch.tensor([-1.0, 1.0, 1.0], dtype=cov.dtype, device=cov.device)
-    else:
-        sign = torch.tensor([-1.0, 1.0, 1.0], dtype=cov.dtype, device=cov.device).repeat(
-            cov.shape[-1] // JOINT_DIM
-        )
-    return cov * sign[:, None] * sign[None, :]
 
 
 def _coerce_box(
@@ -387,16 +373,12 @@ class Predictor:
         uncertainty = distribution.uncertainty.to(**f64)
         cov = distribution.covariance.to(**f64) if full_covariance else None
 
-        right = torch.tensor([c.hand.is_right for c in chunk], device=self.device)
-        sign = torch.where(right, 1.0, -1.0).to(**f64)
-        ones = torch.ones_like(sign)
-        mirror = torch.stack([sign, ones, ones], -1)[:, None]  # x -> -x for left hands
-        joints, vertices = joints * mirror, vertices * mirror
-        cam = cam * torch.stack([ones, sign, ones], -1)  # (s, tx, ty): tx -> -tx
-        left = ~right
-        joint_cov = torch.where(left[:, None, None, None], mirror_covariance(joint_cov), joint_cov)
+        left = torch.tensor([not c.hand.is_right for c in chunk], device=self.device)
+        joints, vertices = mirror_points_x(joints, left), mirror_points_x(vertices, left)
+        cam = torch.where(left[:, None], cam * cam.new_tensor((1.0, -1.0, 1.0)), cam)  # tx -> -tx
+        joint_cov = mirror_covariance_x(joint_cov, left)
         if cov is not None:
-            cov = torch.where(left[:, None, None], mirror_covariance(cov), cov)
+            cov = mirror_covariance_x(cov, left)
 
         known = [intrinsics[c.image_index] is not None for c in chunk]
         K = torch.stack(

@@ -11,8 +11,9 @@ Data flow for ``img (B, 3, crop, crop)``::
     context -> uncertainty_head  decoder token (B, D) -> head(token, mean=joints_m)
 
 Convention (HaMeR's camera): the crop camera has focal length ``f = 5000 * crop / 256`` px and
-its principal point at the crop centre, and the weak-perspective ``(s, tx, ty)`` becomes the
-translation ``cam_t = (tx, ty, 2 f / (crop * s + 1e-9))``. ``joints_2d_crop`` is the
+its principal point at the crop centre (:func:`handuq.geometry.focal_length_px`), and the
+weak-perspective ``(s, tx, ty)`` becomes the translation ``cam_t = (tx, ty, 2 f / (crop * s +
+1e-9))`` (:func:`handuq.geometry.crop_translation`). ``joints_2d_crop`` is the
 perspective projection of ``joints_m + cam_t`` in crop widths from the centre (about
 ``[-0.5, 0.5]`` inside the crop), i.e. with focal ``f / crop``. MANO, the camera and the
 uncertainty readout run in the parameters' dtype with autocast disabled, as HaMeR runs MANO
@@ -27,7 +28,7 @@ from os import PathLike
 import torch
 from torch import nn
 
-from handuq.geometry import HAMER_FOCAL_PX, HAMER_IMAGE_SIZE_PX
+from handuq.geometry import crop_translation, focal_length_px
 from handuq.hand import HandLayer, build_hand_layer
 from handuq.models.config import ModelConfig
 from handuq.models.convnet import ConvNet
@@ -44,15 +45,7 @@ __all__ = [
     "build_backbone",
     "build_mano_head",
     "build_uncertainty_head",
-    "focal_length_px",
 ]
-
-_SCALE_EPS = 1e-9  # HaMeR's guard against a zero weak-perspective scale
-
-
-def focal_length_px(crop_size: int) -> float:
-    """HaMeR's crop focal length, scaled to ``crop_size``: 5000 px at 256 px."""
-    return HAMER_FOCAL_PX * crop_size / HAMER_IMAGE_SIZE_PX
 
 
 @dataclass(frozen=True)
@@ -225,8 +218,7 @@ class HandPoseModel(nn.Module):
         """
         crop = self.config.crop_size
         focal = focal_length_px(crop)
-        scale, tx, ty = cam.unbind(-1)
-        cam_t = torch.stack((tx, ty, 2.0 * focal / (crop * scale + _SCALE_EPS)), dim=-1)
+        cam_t = crop_translation(cam, focal, crop)
         points = joints_m + cam_t[:, None]
         joints_2d_crop = (focal / crop) * points[..., :2] / points[..., 2:]
         return cam_t, joints_2d_crop

@@ -1,3 +1,6 @@
+"""Camera geometry against independent references: per-point loops, explicit matrices,
+hand-computed cases and HaMeR's formulas, in float64."""
+
 import math
 
 import numpy as np
@@ -11,11 +14,21 @@ from handuq.geometry import (
     cam_crop_to_full,
     chi2_2dof_quantile,
     covariance_to_ellipse,
+    crop_translation,
     default_intrinsics,
+    flip_covariance,
+    focal_length_px,
+    handuq_to_ho3d_covariance,
+    handuq_to_ho3d_points,
+    ho3d_to_handuq_covariance,
+    ho3d_to_handuq_points,
+    mirror_covariance_x,
+    mirror_points_x,
     project_covariance,
     project_points,
     projection_jacobian,
 )
+from handuq.topology import JOINT_NAMES
 
 K_SKEW = np.array([[820.0, 3.5, 310.0], [0.0, 790.0, 250.0], [0.0, 0.0, 1.0]])
 K_PLAIN = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
@@ -45,6 +58,20 @@ def test_project_points_matches_per_point_loop(K):
     expected = np.stack([_naive_project(p, K) for p in points])
     got = project_points(torch.from_numpy(points), torch.from_numpy(K)).numpy()
     np.testing.assert_allclose(got, expected, rtol=1e-12)
+
+
+def test_project_points_takes_arrays_and_returns_float64_arrays():
+    rng = np.random.default_rng(9)
+    points = _random_points(rng, 21).reshape(3, 7, 3)
+    expected = np.stack([_naive_project(p, K_SKEW) for p in points.reshape(-1, 3)])
+    single = points.astype(np.float32)
+    got = project_points(single, K_SKEW)  # computed in float64
+    assert isinstance(got, np.ndarray) and got.dtype == np.float64 and got.shape == (3, 7, 2)
+    expected_single = np.stack([_naive_project(p, K_SKEW) for p in single.reshape(-1, 3)])
+    np.testing.assert_allclose(got.reshape(-1, 2), expected_single, rtol=1e-12)
+    np.testing.assert_allclose(project_points(points, K_SKEW).reshape(-1, 2), expected, rtol=1e-12)
+    with pytest.raises(ValueError, match="K must have shape"):
+        project_points(points, np.eye(2))
 
 
 @pytest.mark.parametrize("K", [K_SKEW, K_PLAIN])
@@ -239,3 +266,171 @@ def test_whole_image_crop_projects_exactly_like_the_crop_camera():
         np.testing.assert_allclose(
             _naive_project(point + t_full, K), center + size * crop, rtol=1e-9
         )
+
+
+def test_focal_length_and_crop_translation_hand_computed():
+    assert focal_length_px(256) == 5000.0
+    assert focal_length_px(128) == 2500.0
+    assert focal_length_px(300, focal_px=1000.0, crop_size_px=100) == 3000.0
+    cam = torch.tensor([[0.8, 0.03, -0.02], [1.25, -0.01, 0.04]], dtype=torch.float64)
+    got = crop_translation(cam, 5000.0, 256)
+    expected = torch.tensor(
+        [[0.03, -0.02, 10000.0 / (204.8 + 1e-9)], [-0.01, 0.04, 10000.0 / (320.0 + 1e-9)]],
+        dtype=torch.float64,
+    )
+    torch.testing.assert_close(got, expected, rtol=1e-15, atol=0)
+    with pytest.raises(ValueError, match="cam must have shape"):
+        crop_translation(torch.zeros(2, 2), 5000.0, 256)
+
+
+def test_cam_crop_to_full_of_the_crop_camera_is_the_crop_translation():
+    """A box that is the whole crop, seen by the crop's own camera, needs no shift."""
+    crop = 128
+    focal = focal_length_px(crop)
+    K = torch.tensor(
+        [[focal, 0, (crop - 1) / 2], [0, focal, (crop - 1) / 2], [0, 0, 1]], dtype=torch.float64
+    )
+    cam = torch.tensor([0.9, 0.02, -0.03], dtype=torch.float64)
+    center = torch.tensor([(crop - 1) / 2, (crop - 1) / 2], dtype=torch.float64)
+    size = torch.tensor(float(crop), dtype=torch.float64)
+    torch.testing.assert_close(
+        cam_crop_to_full(cam, center, size, K), crop_translation(cam, focal, crop), rtol=0, atol=0
+    )
+
+
+# --- mirroring --------------------------------------------------------------------------
+
+
+def _block_diagonal(d3: np.ndarray, joints: int = 21) -> np.ndarray:
+    """The (3J, 3J) matrix with ``d3`` on each diagonal block, written as a loop."""
+    D = np.zeros((3 * joints, 3 * joints))
+    for j in range(joints):
+        D[3 * j : 3 * j + 3, 3 * j : 3 * j + 3] = d3
+    return D
+
+
+def _random_cov(rng, batch, dim):
+    a = rng.normal(size=(batch, dim, dim))
+    return a @ a.transpose(0, 2, 1)
+
+
+def _blocks(cov: np.ndarray) -> np.ndarray:
+    """The (B, 21, 3, 3) diagonal blocks of (B, 63, 63) covariances."""
+    return np.stack([cov[:, 3 * j : 3 * j + 3, 3 * j : 3 * j + 3] for j in range(21)], axis=1)
+
+
+def test_mirror_points_hand_computed():
+    points = np.array([[[0.1, -0.2, 0.5], [-0.3, 0.4, 0.6]], [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]])
+    expected = np.array(
+        [[[-0.1, -0.2, 0.5], [0.3, 0.4, 0.6]], [[-1.0, 2.0, 3.0], [-4.0, 5.0, 6.0]]]
+    )
+    np.testing.assert_array_equal(mirror_points_x(points), expected)
+    left = np.array([False, True])
+    np.testing.assert_array_equal(mirror_points_x(points, left), [points[0], expected[1]])
+    got = mirror_points_x(torch.from_numpy(points), torch.from_numpy(left))
+    np.testing.assert_array_equal(got.numpy(), [points[0], expected[1]])
+
+
+def test_mirror_covariance_is_d_sigma_d():
+    rng = np.random.default_rng(0)
+    cov = _random_cov(rng, 3, 63)
+    D = _block_diagonal(np.diag([-1.0, 1.0, 1.0]))
+    expected = np.stack([D @ c @ D for c in cov])
+    np.testing.assert_allclose(mirror_covariance_x(cov), expected, rtol=1e-15)
+    np.testing.assert_allclose(mirror_covariance_x(torch.from_numpy(cov)).numpy(), expected)
+    d3 = np.diag([-1.0, 1.0, 1.0])
+    blocks = _blocks(cov)
+    np.testing.assert_allclose(mirror_covariance_x(blocks), d3 @ blocks @ d3, rtol=1e-15)
+    np.testing.assert_allclose(mirror_covariance_x(blocks), _blocks(expected), rtol=1e-15)
+    left = np.array([True, False, True])
+    masked = mirror_covariance_x(torch.from_numpy(cov), torch.from_numpy(left)).numpy()
+    np.testing.assert_array_equal(masked[1], cov[1])
+    np.testing.assert_allclose(masked[[0, 2]], expected[[0, 2]], rtol=1e-15)
+    masked_blocks = mirror_covariance_x(blocks, left)
+    np.testing.assert_array_equal(masked_blocks[1], blocks[1])
+    np.testing.assert_allclose(masked_blocks[0], d3 @ blocks[0] @ d3, rtol=1e-15)
+
+
+def test_mirror_then_project_is_the_mirrored_projection():
+    """x -> -x commutes with a centred camera: mirrored points land at the mirrored pixels."""
+    rng = np.random.default_rng(10)
+    points = _random_points(rng, 21)
+    cov = _random_spd(rng, 21, 0.004)
+    K = torch.from_numpy(K_PLAIN)
+    cx = K_PLAIN[0, 2]
+    pixels = project_points(torch.from_numpy(points), K).numpy()
+    mirrored = project_points(mirror_points_x(torch.from_numpy(points)), K).numpy()
+    np.testing.assert_allclose(mirrored[:, 0], 2 * cx - pixels[:, 0], rtol=1e-12)
+    np.testing.assert_allclose(mirrored[:, 1], pixels[:, 1], rtol=1e-12)
+    cov_2d = project_covariance(torch.from_numpy(points), torch.from_numpy(cov), K).numpy()
+    cov_2d_mirrored = project_covariance(
+        mirror_points_x(torch.from_numpy(points)), mirror_covariance_x(torch.from_numpy(cov)), K
+    ).numpy()
+    d2 = np.diag([-1.0, 1.0])
+    np.testing.assert_allclose(cov_2d_mirrored, d2 @ cov_2d @ d2, rtol=1e-10)
+
+
+def test_flip_covariance_rejects_other_shapes():
+    for shape in [(4, 5), (2, 62, 62), (21, 3, 4)]:
+        with pytest.raises(ValueError, match="cov must have shape"):
+            flip_covariance(np.zeros(shape), (1.0, -1.0, -1.0))
+
+
+# --- HO3D -------------------------------------------------------------------------------
+
+# HO3D's slots by name: the 16 MANO joints, then the tips, written out here.
+HO3D_NAMES = (
+    "wrist",
+    "index_mcp", "index_pip", "index_dip",
+    "middle_mcp", "middle_pip", "middle_dip",
+    "little_mcp", "little_pip", "little_dip",
+    "ring_mcp", "ring_pip", "ring_dip",
+    "thumb_mcp", "thumb_pip", "thumb_dip",
+    "thumb_tip", "index_tip", "middle_tip", "ring_tip", "little_tip",
+)  # fmt: skip
+# The OpenPose joint at each HO3D slot, from the names.
+SLOT_JOINT = [JOINT_NAMES.index(name) for name in HO3D_NAMES]
+
+
+def test_ho3d_points_by_name_and_frame():
+    rng = np.random.default_rng(11)
+    joints = rng.normal(size=(2, 21, 3))
+    ho3d = handuq_to_ho3d_points(joints)
+    for slot, joint in enumerate(SLOT_JOINT):
+        x, y, z = joints[:, joint].T
+        np.testing.assert_array_equal(ho3d[:, slot], np.stack([x, -y, -z], axis=-1))
+    np.testing.assert_array_equal(ho3d_to_handuq_points(ho3d), joints)
+    vertices = rng.normal(size=(778, 3))
+    np.testing.assert_array_equal(
+        handuq_to_ho3d_points(vertices, joints=False), vertices * [1, -1, -1]
+    )
+    np.testing.assert_array_equal(
+        ho3d_to_handuq_points(vertices, joints=False), vertices * [1, -1, -1]
+    )
+    got = ho3d_to_handuq_points(torch.from_numpy(ho3d)).numpy()
+    np.testing.assert_array_equal(got, joints)
+
+
+def _ho3d_matrix() -> np.ndarray:
+    """``A (63, 63)`` with ``x_ho3d = A x_handuq``: the slot permutation, then diag(1, -1, -1)."""
+    P = np.zeros((63, 63))
+    for slot, joint in enumerate(SLOT_JOINT):
+        P[3 * slot : 3 * slot + 3, 3 * joint : 3 * joint + 3] = np.eye(3)
+    return _block_diagonal(np.diag([1.0, -1.0, -1.0])) @ P
+
+
+def test_ho3d_covariance_is_the_linear_map_of_the_points():
+    rng = np.random.default_rng(12)
+    cov = _random_cov(rng, 3, 63)
+    A = _ho3d_matrix()
+    expected = np.stack([A @ c @ A.T for c in cov])
+    np.testing.assert_allclose(handuq_to_ho3d_covariance(cov), expected, rtol=1e-15)
+    np.testing.assert_allclose(handuq_to_ho3d_covariance(_blocks(cov)), _blocks(expected))
+    np.testing.assert_allclose(ho3d_to_handuq_covariance(expected), cov, rtol=1e-15)
+    np.testing.assert_allclose(ho3d_to_handuq_covariance(_blocks(expected)), _blocks(cov))
+    got = ho3d_to_handuq_covariance(torch.from_numpy(expected)).numpy()
+    np.testing.assert_allclose(got, cov, rtol=1e-15)
+    # A is also the map of the points, so the two conversions agree
+    points = rng.normal(size=(4, 21, 3))
+    converted = handuq_to_ho3d_points(points).reshape(4, 63)
+    np.testing.assert_allclose(converted, points.reshape(4, 63) @ A.T, rtol=1e-15)
