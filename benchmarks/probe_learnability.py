@@ -130,7 +130,7 @@ def run_variant(
         gt = held_out["joints_m"] - held_out["joints_m"][:, :1]
         joints = joints - joints[:, :1]
         return float(
-            pose_metrics(joints.double().numpy(), gt.double().numpy())["metrics"]["pa_mpjpe_mm"]
+            pose_metrics(gt.double().numpy(), joints.double().numpy())["metrics"]["pa_mpjpe_mm"]
         )
 
     return {

@@ -127,7 +127,7 @@ def test_the_procrustes_mean_recovers_a_pose_seen_in_every_orientation():
     poses = poses + rng.normal(0.0, 1e-3, poses.shape)  # 1 mm of noise per coordinate
 
     def constant_error_mm(pose):
-        return pose_metrics(np.broadcast_to(pose, (1, 21, 3)), base[None])["metrics"]["pa_mpjpe_mm"]
+        return pose_metrics(base[None], np.broadcast_to(pose, (1, 21, 3)))["metrics"]["pa_mpjpe_mm"]
 
     assert constant_error_mm(procrustes_mean_pose(poses)) < 0.2  # noise averages out
     # the plain mean of root-relative poses blurs the hand over its orientations

@@ -26,20 +26,20 @@ def test_known_rotation_scale_translation_is_undone():
     gt = _points()
     rot = Rotation.random(len(gt), random_state=1).as_matrix()
     pred = 2.5 * np.einsum("nij,npj->npi", rot, gt) + np.array([0.3, -0.1, 0.7])
-    np.testing.assert_allclose(procrustes_align(pred, gt), gt, atol=1e-9)
+    np.testing.assert_allclose(procrustes_align(gt, pred), gt, atol=1e-9)
 
 
 def test_reflection_wins_officially_but_not_with_the_fix():
     gt = _points()
     mirrored = gt * np.array([-1.0, 1.0, 1.0])  # a pure reflection, no rotation undoes it
-    np.testing.assert_allclose(procrustes_align(mirrored, gt), gt, atol=1e-9)
-    fixed = procrustes_align(mirrored, gt, fix_reflection=True)
+    np.testing.assert_allclose(procrustes_align(gt, mirrored), gt, atol=1e-9)
+    fixed = procrustes_align(gt, mirrored, fix_reflection=True)
     assert np.abs(fixed - gt).max() > 1e-3
     # the proper-rotation variant agrees with the official one when no reflection is involved
     rot = Rotation.random(len(gt), random_state=2).as_matrix()
     pred = np.einsum("nij,npj->npi", rot, gt) + 0.01 * _points(seed=3)
     np.testing.assert_allclose(
-        procrustes_align(pred, gt, fix_reflection=True), procrustes_align(pred, gt), atol=1e-12
+        procrustes_align(gt, pred, fix_reflection=True), procrustes_align(gt, pred), atol=1e-12
     )
 
 
@@ -48,7 +48,7 @@ def test_batched_matches_scipy_per_sample(points):
     gt, noise = _points(8, points, 4), _points(8, points, 5)
     rot = Rotation.random(8, random_state=6).as_matrix()
     pred = 1.3 * np.einsum("nij,npj->npi", rot, gt) + 0.2 * noise
-    fast = procrustes_align(pred, gt)
+    fast = procrustes_align(gt, pred)
     for i in range(len(gt)):
         np.testing.assert_allclose(fast[i], procrustes_one(gt[i], pred[i]), rtol=1e-9, atol=1e-12)
 
@@ -61,7 +61,7 @@ def test_scale_translation_by_hand():
     pred = np.zeros((1, 21, 3))
     pred[0, 9] = [0.2, 0.0, 0.0]  # length 0.2
     pred[0, 4] = [0.0, 0.0, 0.4]
-    out = scale_translation_align(pred, gt)
+    out = scale_translation_align(gt, pred)
     np.testing.assert_allclose(out[0, 0], [1, 1, 1])
     np.testing.assert_allclose(out[0, 9], [1.1, 1.0, 1.0])
     np.testing.assert_allclose(out[0, 4], [1.0, 1.0, 1.2])
@@ -69,10 +69,10 @@ def test_scale_translation_by_hand():
 
 def test_root_and_none():
     pred, gt = _points(seed=7), _points(seed=8)
-    p, g = align(pred, gt, "root")
+    g, p = align(gt, pred, "root")
     assert np.all(p[:, 0] == 0) and np.all(g[:, 0] == 0)
     np.testing.assert_array_equal(root_align(pred)[:, 3], pred[:, 3] - pred[:, 0])
-    p, g = align(pred, gt, "none")
+    g, p = align(gt, pred, "none")
     np.testing.assert_array_equal(p, pred)
     with pytest.raises(ValueError, match="alignment"):
-        align(pred, gt, "similarity")
+        align(gt, pred, "similarity")

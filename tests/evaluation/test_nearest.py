@@ -15,7 +15,7 @@ def _kdtree_masks(pred, gt, radii):
 
 
 def _assert_matches_kdtree(pred, gt, radii):
-    pred_found, gt_found = coverage_masks(pred, gt, radii)
+    gt_found, pred_found = coverage_masks(gt, pred, radii)
     ref_pred, ref_gt = _kdtree_masks(pred, gt, radii)
     np.testing.assert_array_equal(pred_found, ref_pred)
     np.testing.assert_array_equal(gt_found, ref_gt)
@@ -80,11 +80,11 @@ def test_squared_bound_is_the_sqrt_decision():
 def test_bad_inputs_name_the_problem():
     points = np.zeros((2, 5, 3))
     with pytest.raises(ValueError, match="N, V, 3"):
-        coverage_masks(points, np.zeros((2, 4, 3)), (0.01,))
+        coverage_masks(np.zeros((2, 4, 3)), points, (0.01,))
     with pytest.raises(ValueError, match="ascending"):
         coverage_masks(points, points, (0.02, 0.01))
     with pytest.raises(ValueError, match="finite"):
-        coverage_masks(points, np.full((2, 5, 3), np.nan), (0.01,))
+        coverage_masks(np.full((2, 5, 3), np.nan), points, (0.01,))
 
 
 def test_queries_beside_the_grid_match_the_kdtree():

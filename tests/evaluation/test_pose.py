@@ -28,7 +28,7 @@ def test_perfect_prediction():
 def test_point_errors_are_euclidean_and_broadcast():
     rng = np.random.default_rng(2)
     pred, gt = rng.normal(size=(5, 21, 3)), rng.normal(size=(21, 3))
-    np.testing.assert_array_equal(point_errors(pred, gt), np.sqrt(((pred - gt) ** 2).sum(-1)))
+    np.testing.assert_array_equal(point_errors(gt, pred), np.sqrt(((pred - gt) ** 2).sum(-1)))
     assert point_errors(gt, gt).shape == (21,)
     with pytest.raises(ValueError, match="3"):
         point_errors(np.zeros((4, 2)), np.zeros((4, 2)))
@@ -58,7 +58,7 @@ def test_fscores_match_brute_force():
     pred[0] += 1.0  # far away: F = 0
     pred[1, :400] = gt[1, :400]  # half exact
     pred[2] = gt[2][::-1]  # same set, other order: F = 1
-    fast = f_scores(pred, gt, (0.002, 0.005, 0.015))
+    fast = f_scores(gt, pred, (0.002, 0.005, 0.015))
     for i in range(n):
         for t, threshold in enumerate((0.002, 0.005, 0.015)):
             assert fast[i, t] == pytest.approx(fscore_one(gt[i], pred[i], threshold), rel=1e-12)
@@ -67,7 +67,7 @@ def test_fscores_match_brute_force():
 
 def test_pose_metrics_match_the_per_sample_loop():
     gt_j, gt_v, pred_j, pred_v = make_hands(20, seed=5)
-    fast = pose_metrics(pred_j, gt_j, pred_v, gt_v)["metrics"]
+    fast = pose_metrics(gt_j, pred_j, gt_v, pred_v)["metrics"]
     slow = pose_reference(gt_j, gt_v, pred_j, pred_v)
     for key, value in slow.items():
         assert fast[key] == pytest.approx(value, rel=1e-9), key
@@ -75,8 +75,8 @@ def test_pose_metrics_match_the_per_sample_loop():
 
 def test_scale_translation_error_only_when_asked():
     gt_j, gt_v, pred_j, pred_v = make_hands(4)
-    assert "sc_tr_mpjpe_mm" not in pose_metrics(pred_j, gt_j)["metrics"]
-    m = pose_metrics(gt_j * 2.0, gt_j, scale_translation=True)["metrics"]
+    assert "sc_tr_mpjpe_mm" not in pose_metrics(gt_j, pred_j)["metrics"]
+    m = pose_metrics(gt_j, gt_j * 2.0, scale_translation=True)["metrics"]
     assert m["sc_tr_mpjpe_mm"] == pytest.approx(0.0, abs=1e-9)
 
 
@@ -85,7 +85,7 @@ def test_fscores_thresholds_in_any_order():
     rng = np.random.default_rng(8)
     gt = rng.normal(size=(6, 778, 3)) * [0.05, 0.03, 0.015]
     pred = gt + rng.normal(size=gt.shape) * 0.006
-    shuffled = f_scores(pred, gt, (0.015, 0.002, 0.005))
+    shuffled = f_scores(gt, pred, (0.015, 0.002, 0.005))
     for i in range(len(gt)):
         for t, threshold in enumerate((0.015, 0.002, 0.005)):
             assert shuffled[i, t] == fscore_one(gt[i], pred[i], threshold)

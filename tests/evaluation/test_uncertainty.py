@@ -57,7 +57,7 @@ def test_ties_keep_the_pooled_order():
 
 def test_fast_matches_the_release_loop():
     gt_j, _, pred_j, _ = make_hands(40, seed=2)
-    error = joint_errors_mm(pred_j, gt_j)
+    error = joint_errors_mm(gt_j, pred_j)
     rng = np.random.default_rng(1)
     unc = error * rng.uniform(0.5, 1.5, error.shape) + rng.random(error.shape)
     fast = uncertainty_metrics(error, unc)["metrics"]
@@ -77,10 +77,10 @@ def test_pearson_leaves_out_the_wrist():
 
 def test_root_alignment_zeroes_the_wrist():
     gt_j, _, pred_j, _ = make_hands(5)
-    error = joint_errors_mm(pred_j, gt_j, "root")
+    error = joint_errors_mm(gt_j, pred_j, "root")
     assert np.all(error[:, 0] == 0)
-    assert np.all(joint_errors_mm(pred_j, gt_j, "none")[:, 0] > 0)
-    assert joint_errors_mm(pred_j, gt_j, "procrustes").mean() <= error.mean()
+    assert np.all(joint_errors_mm(gt_j, pred_j, "none")[:, 0] > 0)
+    assert joint_errors_mm(gt_j, pred_j, "procrustes").mean() <= error.mean()
 
 
 def test_random_curve_is_seeded():

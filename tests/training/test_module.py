@@ -166,9 +166,9 @@ def test_tiny_preset_learns_on_synthetic_data(synth_root, tmp_path):
     source = FreiHAND(synth_root, subset=16)
     gt = np.stack([s.joints_m for s in source])
     mean_pose = (gt - gt[:, :1]).mean(axis=0)
-    baseline = pose_metrics(np.broadcast_to(mean_pose, gt.shape), gt)["metrics"]
+    baseline = pose_metrics(gt, np.broadcast_to(mean_pose, gt.shape))["metrics"]
     predicted = _predict(model, HandDataset(source, crop_size=model.crop_size))
-    learned = pose_metrics(predicted, gt)["metrics"]
+    learned = pose_metrics(gt, predicted)["metrics"]
     assert learned["pa_mpjpe_mm"] <= 0.5 * baseline["pa_mpjpe_mm"], (learned, baseline)
 
 

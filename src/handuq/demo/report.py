@@ -191,7 +191,7 @@ def _errors_and_traces(out: Path, name: str) -> tuple[np.ndarray, np.ndarray, di
         return None
     if "joint_cov_m2" not in arrays:
         return None
-    error = joint_errors_mm(arrays["joints_m"], arrays["gt_joints_m"], "root")
+    error = joint_errors_mm(arrays["gt_joints_m"], arrays["joints_m"], "root")
     return error, np.trace(arrays["joint_cov_m2"], axis1=-2, axis2=-1), arrays
 
 

@@ -2,7 +2,9 @@
 calibration of predicted Gaussians, bootstrap intervals, figures and the Markdown report.
 
 Plain functions on arrays (float64 inside) that print nothing; :func:`evaluate` builds the
-``metrics.json`` dict. Definitions: ``docs/evaluation.md``.
+``metrics.json`` dict. A function of a ground truth and a prediction takes the ground truth
+first, ``(gt, pred)``, as scikit-learn's ``(y_true, y_pred)``. Definitions:
+``docs/evaluation.md``.
 """
 
 from handuq.evaluation.align import (

@@ -2,7 +2,8 @@
 
 Convention:
     Point sets are ``(..., P, 3)`` arrays in any one length unit; every function is batched over
-    the leading axes and computes in float64. ``pred`` is always moved onto ``gt``.
+    the leading axes and computes in float64. ``pred`` is always moved onto ``gt``; both
+    come in the order ``(gt, pred)``.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ def root_align(points: np.ndarray, root: int = ROOT_JOINT) -> np.ndarray:
     return points - points[..., root : root + 1, :]
 
 
-def procrustes_align(pred: np.ndarray, gt: np.ndarray, fix_reflection: bool = False) -> np.ndarray:
+def procrustes_align(gt: np.ndarray, pred: np.ndarray, fix_reflection: bool = False) -> np.ndarray:
     """Similarity-align ``pred (..., P, 3)`` onto ``gt (..., P, 3)``, the FreiHAND way.
 
     Both sets are centred and divided by their Frobenius norm (+1e-8), giving ``p`` and ``g``;
@@ -113,8 +114,8 @@ def _similarity(pred, mean_pred, transform, mean_gt):
 
 
 def scale_translation_align(
-    pred_joints: np.ndarray,
     gt_joints: np.ndarray,
+    pred_joints: np.ndarray,
     root: int = ROOT_JOINT,
     scale_joint: int = MIDDLE_MCP,
 ) -> np.ndarray:
@@ -133,16 +134,16 @@ def scale_translation_align(
     return scaled - scaled[..., root : root + 1, :] + gt[..., root : root + 1, :]
 
 
-def align(pred: np.ndarray, gt: np.ndarray, alignment: str) -> tuple[np.ndarray, np.ndarray]:
-    """``(pred, gt)`` in the frame named by ``alignment`` (one of :data:`ALIGNMENTS`).
+def align(gt: np.ndarray, pred: np.ndarray, alignment: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(gt, pred)`` in the frame named by ``alignment`` (one of :data:`ALIGNMENTS`).
 
     ``root``: both translated so that joint 0 is at the origin; ``none``: unchanged;
     ``procrustes``: ``pred`` similarity-aligned onto ``gt`` (official, reflections allowed).
     """
     if alignment == "root":
-        return root_align(pred), root_align(gt)
+        return root_align(gt), root_align(pred)
     if alignment == "none":
-        return np.asarray(pred, dtype=np.float64), np.asarray(gt, dtype=np.float64)
+        return np.asarray(gt, dtype=np.float64), np.asarray(pred, dtype=np.float64)
     if alignment == "procrustes":
-        return procrustes_align(pred, gt), np.asarray(gt, dtype=np.float64)
+        return np.asarray(gt, dtype=np.float64), procrustes_align(gt, pred)
     raise ValueError(f"alignment must be one of {ALIGNMENTS}, got {alignment!r}")

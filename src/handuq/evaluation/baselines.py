@@ -26,7 +26,7 @@ def procrustes_mean_pose(joints_m: np.ndarray, iterations: int = 10) -> np.ndarr
     over its global orientations."""
     mean = joints_m[0] - joints_m[0].mean(axis=0)
     for _ in range(iterations):
-        mean = procrustes_align(joints_m, mean, fix_reflection=True).mean(axis=0)
+        mean = procrustes_align(mean, joints_m, fix_reflection=True).mean(axis=0)
         mean = mean - mean.mean(axis=0)
     return mean
 
@@ -41,12 +41,12 @@ def constant_pose_baselines(
     train = np.asarray(train_joints_m, dtype=np.float64)
     held_out = np.asarray(eval_joints_m, dtype=np.float64)
     mean_pose = (train - train[:, :1]).mean(axis=0)
-    mean_metrics = pose_metrics(np.broadcast_to(mean_pose, held_out.shape), held_out)["metrics"]
+    mean_metrics = pose_metrics(held_out, np.broadcast_to(mean_pose, held_out.shape))["metrics"]
     procrustes = np.broadcast_to(procrustes_mean_pose(train), held_out.shape)
     return {
         "mean_pose_pa_mpjpe_mm": float(mean_metrics["pa_mpjpe_mm"]),
         "mean_pose_mpjpe_mm": float(mean_metrics["mpjpe_mm"]),
         "procrustes_mean_pa_mpjpe_mm": float(
-            pose_metrics(procrustes, held_out)["metrics"]["pa_mpjpe_mm"]
+            pose_metrics(held_out, procrustes)["metrics"]["pa_mpjpe_mm"]
         ),
     }

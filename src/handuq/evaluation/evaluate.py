@@ -211,21 +211,21 @@ def evaluate_method(
     if alignment not in ALIGNMENTS:
         raise ValueError(f"alignment must be one of {ALIGNMENTS}, got {alignment!r}")
     pose = pose_metrics(
-        pred_joints_m, gt_joints_m, pred_vertices_m, gt_vertices_m, dataset == "ho3d"
+        gt_joints_m, pred_joints_m, gt_vertices_m, pred_vertices_m, dataset == "ho3d"
     )
     metrics: dict[str, object] = {"n_samples": int(len(gt_joints_m)), **pose["metrics"]}
     curves: dict[str, np.ndarray] = dict(pose["curves"])
     if uncertainty is None:
         return MethodResult(metrics, curves)
     u = as_uncertainty(uncertainty)
-    error_mm = joint_errors_mm(pred_joints_m, gt_joints_m, alignment)
+    error_mm = joint_errors_mm(gt_joints_m, pred_joints_m, alignment)
     sorting = uncertainty_metrics(error_mm, u.scalar, seed)
     metrics.update(sorting["metrics"])
     curves.update(sorting["curves"], error_mm=error_mm, uncertainty=u.scalar)
     nll = covered = None
     if u.has_distribution:
         joints = calibration_joints(alignment)
-        pred, gt = align(pred_joints_m, gt_joints_m, alignment)
+        gt, pred = align(gt_joints_m, pred_joints_m, alignment)
         residual_m = pred - gt
         if alignment == "root":
             u = root_relative(u)

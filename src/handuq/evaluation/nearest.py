@@ -169,17 +169,17 @@ def _coverage(pred, gt, radii, bounds, pred_found, gt_found):
 
 
 def coverage_masks(
-    pred: np.ndarray, gt: np.ndarray, radii: tuple[float, ...]
+    gt: np.ndarray, pred: np.ndarray, radii: tuple[float, ...]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``(pred_covered, gt_covered)``, each ``(T, N, V)`` bool: has point ``(n, i)`` of that set
+    """``(gt_covered, pred_covered)``, each ``(T, N, V)`` bool: has point ``(n, i)`` of that set
     a point of the other set's sample ``n`` strictly closer than ``radii[t]``.
 
-    ``pred``, ``gt``: ``(N, V, 3)``, finite; ``radii``: ``T`` positive radii, ascending.
+    ``gt``, ``pred``: ``(N, V, 3)``, finite; ``radii``: ``T`` positive radii, ascending.
     """
     pred = np.ascontiguousarray(pred, dtype=np.float64)
     gt = np.ascontiguousarray(gt, dtype=np.float64)
     if pred.shape != gt.shape or pred.ndim != 3 or pred.shape[-1] != 3:
-        raise ValueError(f"pred and gt must both be (N, V, 3), got {pred.shape} and {gt.shape}")
+        raise ValueError(f"gt and pred must both be (N, V, 3), got {gt.shape} and {pred.shape}")
     radii_array = np.asarray(radii, dtype=np.float64)
     if radii_array.ndim != 1 or not (radii_array > 0).all() or (np.diff(radii_array) < 0).any():
         raise ValueError(f"radii must be positive and ascending, got {radii}")
@@ -191,4 +191,4 @@ def coverage_masks(
     gt_found = np.zeros((len(radii_array), n, v), dtype=np.bool_)
     if n and v and len(radii_array):
         _coverage(pred, gt, radii_array, bounds, pred_found, gt_found)
-    return pred_found, gt_found
+    return gt_found, pred_found

@@ -32,10 +32,10 @@ PCK_THRESHOLDS_M = np.linspace(0.0, 0.05, 100)  # 0 to 50 mm inclusive, as the o
 F_THRESHOLDS_M = (0.005, 0.015)
 
 
-def point_errors(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+def point_errors(gt: np.ndarray, pred: np.ndarray) -> np.ndarray:
     """Euclidean distance per point, ``(..., P)`` for ``(..., P, 3)`` inputs (broadcast), in the
     inputs' unit: ``sqrt((dx*dx + dy*dy) + dz*dz)`` in float64."""
-    pred, gt = np.broadcast_arrays(np.asarray(pred, np.float64), np.asarray(gt, np.float64))
+    gt, pred = np.broadcast_arrays(np.asarray(gt, np.float64), np.asarray(pred, np.float64))
     if pred.shape[-1:] != (3,):
         raise ValueError(f"points must be (..., 3), got {pred.shape}")
     flat = [np.ascontiguousarray(a).reshape(-1, 3) for a in (pred, gt)]
@@ -86,8 +86,8 @@ def auc(errors: np.ndarray, thresholds: np.ndarray = PCK_THRESHOLDS_M) -> float:
 
 
 def f_scores(
-    pred_vertices: np.ndarray,
     gt_vertices: np.ndarray,
+    pred_vertices: np.ndarray,
     thresholds: tuple[float, ...] = F_THRESHOLDS_M,
 ) -> np.ndarray:
     """F-score per sample and threshold, ``(N, T)``, for ``(N, V, 3)`` vertex sets.
@@ -99,7 +99,7 @@ def f_scores(
     """
     given = np.asarray(thresholds, dtype=np.float64)
     order = np.argsort(given, kind="stable")
-    recall_hit, precision_hit = coverage_masks(pred_vertices, gt_vertices, tuple(given[order]))
+    precision_hit, recall_hit = coverage_masks(gt_vertices, pred_vertices, tuple(given[order]))
     recall, precision = recall_hit.mean(axis=2), precision_hit.mean(axis=2)  # (T, N)
     total = precision + recall
     safe = np.where(total > 0, total, 1.0)
@@ -110,10 +110,10 @@ def f_scores(
 
 
 def pose_metrics(
-    pred_joints_m: np.ndarray,
     gt_joints_m: np.ndarray,
-    pred_vertices_m: np.ndarray | None = None,
+    pred_joints_m: np.ndarray,
     gt_vertices_m: np.ndarray | None = None,
+    pred_vertices_m: np.ndarray | None = None,
     scale_translation: bool = False,
 ) -> dict[str, object]:
     """The pose block of ``metrics.json`` plus the PCK curves for the figures.
@@ -124,8 +124,8 @@ def pose_metrics(
     (0-50 mm, 100 thresholds). ``curves`` holds ``pck_j``/``pck_v`` ``(T,)`` averaged over
     points, and ``thresholds_mm``.
     """
-    joint_err = point_errors(root_align(pred_joints_m), root_align(gt_joints_m))
-    pa_joint_err = point_errors(procrustes_align(pred_joints_m, gt_joints_m), gt_joints_m)
+    joint_err = point_errors(root_align(gt_joints_m), root_align(pred_joints_m))
+    pa_joint_err = point_errors(gt_joints_m, procrustes_align(gt_joints_m, pred_joints_m))
     pck_j = pck_curves(pa_joint_err)
     metrics: dict[str, object] = {
         "mpjpe_mm": mean_point_error(joint_err) * M_TO_MM,
@@ -134,13 +134,13 @@ def pose_metrics(
     }
     curves = {"thresholds_mm": PCK_THRESHOLDS_M * M_TO_MM, "pck_j": pck_j.mean(axis=0)}
     if scale_translation:
-        st = scale_translation_align(pred_joints_m, gt_joints_m)
-        metrics["sc_tr_mpjpe_mm"] = mean_point_error(point_errors(st, gt_joints_m)) * M_TO_MM
+        st = scale_translation_align(gt_joints_m, pred_joints_m)
+        metrics["sc_tr_mpjpe_mm"] = mean_point_error(point_errors(gt_joints_m, st)) * M_TO_MM
     if pred_vertices_m is not None and gt_vertices_m is not None:
-        aligned = procrustes_align(pred_vertices_m, gt_vertices_m)
-        pa_vert_err = point_errors(aligned, gt_vertices_m)
+        aligned = procrustes_align(gt_vertices_m, pred_vertices_m)
+        pa_vert_err = point_errors(gt_vertices_m, aligned)
         pck_v = pck_curves(pa_vert_err)
-        f = f_scores(aligned, gt_vertices_m).mean(axis=0)
+        f = f_scores(gt_vertices_m, aligned).mean(axis=0)
         metrics.update(
             pa_mpvpe_mm=mean_point_error(pa_vert_err) * M_TO_MM,
             auc_v=auc_from_pck(pck_v),

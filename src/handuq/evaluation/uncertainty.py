@@ -42,10 +42,10 @@ SPARSIFICATION_PERCENT = np.arange(2, 101, 2, dtype=np.float64)  # x = 2, 4, ...
 CORRELATION_JOINTS = tuple(j for j in range(NUM_JOINTS) if j != ROOT_JOINT)
 
 
-def joint_errors_mm(pred_joints_m: np.ndarray, gt_joints_m: np.ndarray, alignment: str = "root"):
+def joint_errors_mm(gt_joints_m: np.ndarray, pred_joints_m: np.ndarray, alignment: str = "root"):
     """Per-joint error ``(N, 21)``, mm, after ``alignment`` (``root``, ``none``, ``procrustes``)."""
-    pred, gt = align(pred_joints_m, gt_joints_m, alignment)
-    return point_errors(pred, gt) * M_TO_MM
+    gt, pred = align(gt_joints_m, pred_joints_m, alignment)
+    return point_errors(gt, pred) * M_TO_MM
 
 
 def pool(values: np.ndarray, joints: tuple[int, ...] | None = None) -> np.ndarray:

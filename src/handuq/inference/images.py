@@ -227,19 +227,12 @@ class Predictor:
     def from_checkpoint(
         cls, path: str | os.PathLike[str], device: str | torch.device = "cpu", **kwargs: Any
     ) -> Predictor:
-        """Load a handuq checkpoint (:func:`handuq.models.load_model`).
+        """Load a handuq checkpoint (:func:`handuq.inference.loading.load_uncertainty_model`:
+        other files, other format versions and deterministic heads raise :class:`InputError`
+        naming the file)."""
+        from handuq.inference.loading import load_uncertainty_model
 
-        Raises :class:`InputError` naming the file for other files, other format versions and
-        checkpoints of the deterministic head (no uncertainty to predict).
-        """
-        from handuq.models import load_model
-
-        model = load_model(path, map_location="cpu")
-        if model.uncertainty_head is None:
-            raise InputError(
-                path, "the checkpoint's head is deterministic: it predicts no uncertainty"
-            )
-        return cls(model, device=device, **kwargs)
+        return cls(load_uncertainty_model(path), device=device, **kwargs)
 
     # --- crops ------------------------------------------------------------------------
     def crop(

@@ -330,8 +330,10 @@ def export_onnx(
     atol: float = 0.0,
     rtol: float = 1e-4,
 ) -> OnnxReport:
-    """Export a handuq checkpoint to ONNX (see :func:`export_model`)."""
-    from handuq.inference.images import Predictor
+    """Export a handuq checkpoint to ONNX (see :func:`export_model`); other files and
+    deterministic heads raise :class:`~handuq.errors.InputError`
+    (:func:`handuq.inference.loading.load_uncertainty_model`)."""
+    from handuq.inference.loading import load_uncertainty_model
 
-    predictor = Predictor.from_checkpoint(checkpoint)  # refuses other files and deterministic
-    return export_model(predictor.model, out_path, full_covariance, opset, atol, rtol)
+    model = load_uncertainty_model(checkpoint)
+    return export_model(model, out_path, full_covariance, opset, atol, rtol)

@@ -20,10 +20,10 @@ def validation_metrics(
 ) -> dict[str, float]:
     """``pa_mpjpe_mm``, ``mpjpe_mm`` and, with ``uncertainty_m2 (N, 21)``, ``ausc``, ``ause``,
     ``pearson`` for predictions ``pred_joints_m (N, 21, 3)`` against ``gt_joints_m``."""
-    pose = pose_metrics(pred_joints_m, gt_joints_m)["metrics"]
+    pose = pose_metrics(gt_joints_m, pred_joints_m)["metrics"]
     values = {"pa_mpjpe_mm": float(pose["pa_mpjpe_mm"]), "mpjpe_mm": float(pose["mpjpe_mm"])}
     if uncertainty_m2 is not None and len(pred_joints_m) > 1:
-        error_mm = joint_errors_mm(pred_joints_m, gt_joints_m, alignment="root")
+        error_mm = joint_errors_mm(gt_joints_m, pred_joints_m, alignment="root")
         metrics = uncertainty_metrics(error_mm, np.asarray(uncertainty_m2, np.float64))["metrics"]
         values.update({name: float(metrics[name]) for name in ("ausc", "ause", "pearson")})
     return values

@@ -86,7 +86,7 @@ def heldout_metrics(
         scene=scene,
     )  # fmt: skip
     predictions = predict_dataset(model, hands, batch_size=batch_size)
-    pose = pose_metrics(predictions.joints_m, predictions.gt_joints_m)["metrics"]
+    pose = pose_metrics(predictions.gt_joints_m, predictions.joints_m)["metrics"]
     train_joints = RenderedHands(BASELINE_HANDS, seed=seed, scene=scene).joints_m()
     baselines = constant_pose_baselines(train_joints, predictions.gt_joints_m)
     pa, rr = float(pose["pa_mpjpe_mm"]), float(pose["mpjpe_mm"])
