@@ -94,7 +94,7 @@ def _peak_rss_bytes() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # Linux: KiB
 
 
-UncertaintyTerm = Callable[..., torch.Tensor]  # (dist, target, mask, generator) -> scalar
+UncertaintyTerm = Callable[..., torch.Tensor]  # (dist, target, mask, N, generator) -> scalar
 
 
 def make_step(
@@ -105,8 +105,8 @@ def make_step(
     ``uncertainty_term`` replaces ``UncertaintyLoss(mse=case.mse)(...)["loss"]``.
     """
     torch.manual_seed(0)
-    head = make_head(case.kind, IN_FEATURES, num_samples=case.num_samples, out_dim=case.out_dim)
-    loss_fn = UncertaintyLoss(mse=case.mse)
+    head = make_head(case.kind, IN_FEATURES, out_dim=case.out_dim)
+    loss_fn = UncertaintyLoss(num_samples=case.num_samples, mse=case.mse)
     features = torch.randn(BATCH, IN_FEATURES)
     target = 0.01 * torch.randn(BATCH, case.out_dim // 3, 3)
     mask = torch.ones(BATCH, case.out_dim // 3) if case.masked else None
@@ -117,17 +117,17 @@ def make_step(
         if uncertainty_term is None:
             uncertainty = loss_fn(dist, target, mask, generator=generator)["loss"]
         else:
-            uncertainty = uncertainty_term(dist, target, mask, generator)
+            uncertainty = uncertainty_term(dist, target, mask, case.num_samples, generator)
         ((mean - target).abs().sum() + uncertainty).backward()
         head.zero_grad(set_to_none=False)
 
     return step, head
 
 
-def _loss_through_draws(dist, target, mask, generator) -> torch.Tensor:
+def _loss_through_draws(dist, target, mask, num_samples, generator) -> torch.Tensor:
     """The paper's loss with the MSE computed from the draws (before the fused path)."""
     full_mask = torch.ones(target.shape[:2]) if mask is None else mask
-    mse = _sample_mse_of_draws(dist, target, full_mask, dist.num_samples, generator)
+    mse = _sample_mse_of_draws(dist, target, full_mask, num_samples, generator)
     return LAMBDA_NLL * paper_nll(dist, target, mask).sum() + LAMBDA_MSE * mse.sum()
 
 

@@ -65,7 +65,7 @@ def step_times(
     ]
     config = load_config(None, overrides, preset="tiny")
     pl.seed_everything(0, verbose=False)
-    model = build_model(preset, head=head, num_samples=config.model.num_samples)
+    model = build_model(preset, head=head)
     module = HandPoseLightning(model, config)
     data = HandDataModule.from_config(config, crop_size=model.crop_size)
     timer = StepTimer(warmup)

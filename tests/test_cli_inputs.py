@@ -125,14 +125,6 @@ def test_convert_mano_refuses_non_finite_and_fractional_arrays(
     assert not out.exists()
 
 
-def test_import_checkpoint_refuses_zero_samples(tmp_path, capsys):
-    out = tmp_path / "m.ckpt"
-    assert main(["import-checkpoint", str(tmp_path / "x.ckpt"), "--out", str(out),
-                 "--num-samples", "0"]) == 2  # fmt: skip
-    assert "--num-samples must be at least 1" in _one_line(capsys)
-    assert not out.exists()
-
-
 def test_an_unexpected_os_error_is_one_line_naming_the_path(tmp_path, capsys, monkeypatch):
     """An OSError from deep inside a command (here: the disk fills while the JSON labels are
     written) is one line naming the file, not a traceback."""

@@ -29,7 +29,7 @@ def files(tmp_path_factory):
     root = tmp_path_factory.mktemp("reliability")
     data = generate_dataset(root / "data", n_train=0, n_eval=3, seed=2, size_px=64)
     torch.manual_seed(0)
-    model = build_model("tiny", head="ours", num_samples=4)
+    model = build_model("tiny", head="ours")
     save_model_checkpoint(model, root / "ours.ckpt")
     with torch.no_grad():
         for parameter in model.uncertainty_head.parameters():

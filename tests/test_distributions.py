@@ -121,14 +121,6 @@ def test_rsample_shape_generator_and_reparameterisation(kind):
         assert p.grad is not None and p.grad.abs().sum() > 0
 
 
-def test_num_samples_is_carried_and_validated():
-    mean, log_var = torch.zeros(1, 21, 3), torch.zeros(1, 63)
-    assert DiagonalGaussian(mean, log_var).num_samples == 25
-    assert DiagonalGaussian(mean, log_var, num_samples=3).num_samples == 3
-    with pytest.raises(ValueError, match="num_samples"):
-        DiagonalGaussian(mean, log_var, num_samples=0)
-
-
 def test_shared_linear_singular_weight_gives_minus_inf_log_prob():
     gen = torch.Generator().manual_seed(0)
     weight = torch.randn(63, 63, generator=gen, dtype=F64)
@@ -304,5 +296,4 @@ def test_to_float64_keeps_the_distribution(kind):
     _, dist = head(torch.randn(4, 16))
     wide = dist.to(torch.float64)
     assert type(wide) is type(dist) and wide.dtype == torch.float64
-    assert wide.num_samples == dist.num_samples
     torch.testing.assert_close(wide.covariance.float(), dist.covariance, rtol=1e-4, atol=1e-7)

@@ -41,7 +41,7 @@ def test_registry_lists_the_five_kinds_and_rejects_unknown_ones():
 @pytest.mark.parametrize("kind", HEAD_KINDS)
 @pytest.mark.parametrize("out_dim", [63, 9])
 def test_forward_shapes_and_distribution_type(kind, out_dim):
-    head = make_head(kind, IN_FEATURES, num_samples=7, out_dim=out_dim)
+    head = make_head(kind, IN_FEATURES, out_dim=out_dim)
     assert isinstance(head, UncertaintyHead) and head.kind == kind
     mean, dist = head(torch.randn(5, IN_FEATURES))
     k = out_dim // 3
@@ -55,7 +55,6 @@ def test_forward_shapes_and_distribution_type(kind, out_dim):
     }[kind]
     assert isinstance(dist, expected)
     if dist is not None:
-        assert dist.num_samples == 7
         assert dist.covariance.shape == (5, out_dim, out_dim)
         assert dist.uncertainty.shape == (5, k)
         assert dist.mean is mean or torch.equal(dist.mean, mean)
@@ -88,8 +87,8 @@ def test_wrong_feature_shape_names_expected_and_received(kind):
 def test_invalid_constructor_arguments():
     with pytest.raises(ValueError, match="out_dim"):
         make_head("ours", IN_FEATURES, out_dim=64)
-    with pytest.raises(ValueError, match="num_samples"):
-        make_head("ours", IN_FEATURES, num_samples=0)
+    with pytest.raises(ValueError, match="in_features"):
+        make_head("ours", 0)
 
 
 @pytest.mark.parametrize("kind", ["diagonal", "full", "ours"])
@@ -144,9 +143,7 @@ class _ToyModel(nn.Module):
         super().__init__()
         self.backbone = nn.Sequential(nn.Linear(8, IN_FEATURES), nn.Tanh())
         self.pose_head = nn.Linear(IN_FEATURES, 63)
-        self.uncertainty_head = make_head(
-            kind, IN_FEATURES, num_samples=4, regress_mean=regress_mean
-        )
+        self.uncertainty_head = make_head(kind, IN_FEATURES, regress_mean=regress_mean)
 
     def forward(self, x):
         features = self.backbone(x)

@@ -25,7 +25,7 @@ def setup(tmp_path_factory):
     root = tmp_path_factory.mktemp("infer")
     data = generate_dataset(root / "data", n_train=0, n_eval=6, seed=1, size_px=64)
     torch.manual_seed(0)
-    model = build_model("tiny", head="ours", num_samples=4)
+    model = build_model("tiny", head="ours")
     ckpt = root / "ours.ckpt"
     save_model_checkpoint(model, ckpt)
     return root, data, ckpt, model
@@ -139,7 +139,7 @@ def test_a_run_stopped_between_its_two_writes_is_refused_by_evaluate(
     assert _infer(ckpt, data, out) == 0
     torch.manual_seed(1)
     other = tmp_path / "other.ckpt"
-    save_model_checkpoint(build_model("tiny", head="ours", num_samples=4), other)
+    save_model_checkpoint(build_model("tiny", head="ours"), other)
     replace, renamed = os.replace, []
 
     def stopped_at_the_second_file(src, dst):

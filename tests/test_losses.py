@@ -11,6 +11,7 @@ from handuq.uncertainty.heads import HEAD_KINDS, make_head
 from handuq.uncertainty.losses import (
     LAMBDA_MSE,
     LAMBDA_NLL,
+    NUM_SAMPLES,
     UncertaintyLoss,
     diagonal_nll,
     exact_nll,
@@ -99,8 +100,8 @@ def test_paper_nll_of_ours_ignores_w():
 def test_sample_mse_mc_matches_a_naive_loop_over_the_same_draws():
     gen_seed = 5
     mean, target, log_var, weight, mask = _data(torch.Generator().manual_seed(6), b=2, k=4)
-    dist = SharedLinearGaussian(mean, log_var, weight[:12, :12], num_samples=3)
-    got = sample_mse_mc(dist, target, mask, generator=torch.Generator().manual_seed(gen_seed))
+    dist = SharedLinearGaussian(mean, log_var, weight[:12, :12])
+    got = sample_mse_mc(dist, target, mask, 3, torch.Generator().manual_seed(gen_seed))
     draws = dist.rsample((3,), generator=torch.Generator().manual_seed(gen_seed))
     expected = torch.zeros(2, dtype=F64)
     for i in range(2):
@@ -162,7 +163,15 @@ def test_shrinkage_gradient_of_the_trace_term_is_2wd():
 def test_uncertainty_loss_defaults_and_sum_reduction():
     loss_fn = UncertaintyLoss()
     assert (loss_fn.lambda_nll, loss_fn.lambda_mse) == (LAMBDA_NLL, LAMBDA_MSE) == (5e-4, 5e-4)
-    assert (loss_fn.mse, loss_fn.nll) == ("mc", "paper")
+    assert (
+        (loss_fn.mse, loss_fn.nll, loss_fn.num_samples)
+        == ("mc", "paper", NUM_SAMPLES)
+        == (
+            "mc",
+            "paper",
+            25,
+        )
+    )
     mean, target, log_var, weight, mask = _data(torch.Generator().manual_seed(10))
     closed = UncertaintyLoss(mse="closed_form")
     batch = closed(SharedLinearGaussian(mean, log_var, weight), target, mask)
@@ -179,14 +188,21 @@ def test_uncertainty_loss_defaults_and_sum_reduction():
     torch.testing.assert_close(batch["loss"], 5e-4 * batch["nll"] + 5e-4 * batch["mse"])
 
 
-def test_uncertainty_loss_mc_uses_the_distribution_num_samples():
+def test_uncertainty_loss_mc_draws_its_num_samples():
     mean, target, log_var, weight, _ = _data(torch.Generator().manual_seed(11))
-    dist = SharedLinearGaussian(mean, log_var, weight, num_samples=5)
-    got = UncertaintyLoss()(dist, target, generator=torch.Generator().manual_seed(0))["mse"]
+    dist = SharedLinearGaussian(mean, log_var, weight)
+    loss_fn = UncertaintyLoss(num_samples=5)
+    got = loss_fn(dist, target, generator=torch.Generator().manual_seed(0))["mse"]
     expected = sample_mse_mc(
         dist, target, num_samples=5, generator=torch.Generator().manual_seed(0)
     )
     torch.testing.assert_close(got, expected.sum())
+
+
+@pytest.mark.parametrize("num_samples", [0, -1, 2.5, True])
+def test_uncertainty_loss_refuses_a_bad_num_samples(num_samples):
+    with pytest.raises(ValueError, match="num_samples: expected a positive integer"):
+        UncertaintyLoss(num_samples=num_samples)
 
 
 def test_uncertainty_loss_kinds_without_mse_and_deterministic():
@@ -212,7 +228,7 @@ def test_uncertainty_loss_rejects_bad_options_and_shapes():
 
 def _extreme_head(kind, w_scale):
     torch.manual_seed(0)
-    head = make_head(kind, 16, num_samples=4)
+    head = make_head(kind, 16)
     with torch.no_grad():
         for name in ("log_var", "precision_diag"):
             readout = getattr(head, name, None)
@@ -280,7 +296,7 @@ def test_mc_sample_mse_shrinks_w_even_when_errors_are_correlated():
     optimiser = torch.optim.SGD([w], lr=0.05)
     for _ in range(100):
         optimiser.zero_grad()
-        dist = SharedLinearGaussian(mean, log_var, w, num_samples=25)
+        dist = SharedLinearGaussian(mean, log_var, w)
         (sample_mse_mc(dist, target, generator=gen).mean()).backward()
         optimiser.step()
     assert w.detach().norm().item() < 0.01 * start

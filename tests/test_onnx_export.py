@@ -27,7 +27,7 @@ from handuq.models import build_model, load_model, save_model_checkpoint
 
 def _tiny(head, seed=0):
     torch.manual_seed(seed)
-    model = build_model("tiny", head=head, num_samples=4).eval()
+    model = build_model("tiny", head=head).eval()
     readout = model.uncertainty_head.readout
     with torch.no_grad():  # a shared W away from the identity: correlated joints
         if getattr(readout, "weight", None) is not None:

@@ -40,7 +40,7 @@ def _assert_close(actual, expected, rel=1e-5):
 
 def _tiny_model(head="ours", seed=0):
     torch.manual_seed(seed)
-    model = build_model("tiny", head=head, num_samples=4).eval()
+    model = build_model("tiny", head=head).eval()
     with torch.no_grad():  # a W far from the identity, so the covariance has correlations
         readout = model.uncertainty_head.readout if model.uncertainty_head is not None else None
         if readout is not None and getattr(readout, "weight", None) is not None:
@@ -69,7 +69,7 @@ def checkpoint(synth_root, tmp_path_factory):
     config = load_config(None, [
         f"data.train.0.root={synth_root}", "data.val=[]", "data.batch_size=4",
         "trainer.max_steps=8", "trainer.checkpoint_every_steps=8", "trainer.accelerator=cpu",
-        "trainer.progress_bar=false", "model.num_samples=4",
+        "trainer.progress_bar=false", "loss.num_samples=4",
     ])  # fmt: skip
     return train(config, tmp_path_factory.mktemp("run") / "run")
 

@@ -19,7 +19,7 @@ PATHS = [
 ]
 
 
-def _inputs(k, b, n, with_weight, with_mask, dtype=F64, seed=0):
+def _inputs(k, b, with_weight, with_mask, dtype=F64, seed=0):
     gen = torch.Generator().manual_seed(seed)
     d = 3 * k
     mean = 0.1 * torch.randn(b, k, 3, generator=gen, dtype=dtype)
@@ -30,16 +30,16 @@ def _inputs(k, b, n, with_weight, with_mask, dtype=F64, seed=0):
     params = [mean.requires_grad_(), log_var.requires_grad_()]
     if with_weight:
         params.append(weight.requires_grad_())
-    dist = SharedLinearGaussian(mean, log_var, weight if with_weight else None, num_samples=n)
+    dist = SharedLinearGaussian(mean, log_var, weight if with_weight else None)
     return dist, target, mask, params
 
 
 @pytest.mark.parametrize(("name", "k", "b", "n", "with_weight", "with_mask"), PATHS)
 def test_fused_matches_the_draws_in_value_and_gradient(name, k, b, n, with_weight, with_mask):
-    dist, target, mask, params = _inputs(k, b, n, with_weight, with_mask)
+    dist, target, mask, params = _inputs(k, b, with_weight, with_mask)
     expects_gram = name == "gram"
     assert _use_gram(3 * k, n * b, None if mask is None else mask) == expects_gram
-    fused = sample_mse_mc(dist, target, mask, generator=torch.Generator().manual_seed(1))
+    fused = sample_mse_mc(dist, target, mask, n, torch.Generator().manual_seed(1))
     full_mask = torch.ones(b, k, dtype=F64) if mask is None else mask
     direct = _sample_mse_of_draws(dist, target, full_mask, n, torch.Generator().manual_seed(1))
     torch.testing.assert_close(fused, direct, rtol=1e-12, atol=1e-15)
@@ -53,7 +53,7 @@ def test_fused_matches_the_draws_in_value_and_gradient(name, k, b, n, with_weigh
 
 @pytest.mark.parametrize(("name", "k", "b", "n", "with_weight", "with_mask"), PATHS)
 def test_gradcheck(name, k, b, n, with_weight, with_mask):
-    dist, target, mask, _ = _inputs(k, b, n, with_weight, with_mask)
+    dist, target, mask, _ = _inputs(k, b, with_weight, with_mask)
     residual = (target - dist.mean.detach()).reshape(b, 3 * k).requires_grad_()
     log_var = dist.log_var.detach().requires_grad_()
     weight = None if dist.weight is None else dist.weight.detach().requires_grad_()
@@ -69,7 +69,7 @@ def test_gradcheck(name, k, b, n, with_weight, with_mask):
 @pytest.mark.parametrize("with_mask", [False, True])
 def test_float32_agrees_with_float64_at_the_benchmark_shape(with_mask):
     """B 64, 21 joints, N 25 (the paper's default): float32 value and gradients to 1e-4."""
-    dist, target, mask, _ = _inputs(21, 64, 25, True, with_mask)
+    dist, target, mask, _ = _inputs(21, 64, True, with_mask)
     leaves = [
         (target - dist.mean.detach()).reshape(64, 63),
         dist.log_var.detach(),
@@ -95,16 +95,16 @@ def test_float32_agrees_with_float64_at_the_benchmark_shape(with_mask):
 
 def test_global_seed_gives_the_draws_rsample_takes():
     """Without a generator, ``torch.manual_seed`` fixes the same draws for both paths."""
-    dist, target, _, _ = _inputs(4, 8, 4, True, False)
+    dist, target, _, _ = _inputs(4, 8, True, False)
     torch.manual_seed(5)
-    fused = sample_mse_mc(dist, target)
+    fused = sample_mse_mc(dist, target, num_samples=4)
     torch.manual_seed(5)
     direct = _sample_mse_of_draws(dist, target, torch.ones(8, 4, dtype=F64), 4, None)
     torch.testing.assert_close(fused, direct, rtol=1e-12, atol=1e-15)
 
 
 def test_double_backward_raises_instead_of_dropping_the_second_order_terms():
-    dist, target, _, params = _inputs(4, 8, 4, True, False)
+    dist, target, _, params = _inputs(4, 8, True, False)
     loss = sample_mse_mc(dist, target, generator=torch.Generator().manual_seed(1)).sum()
     with pytest.raises(RuntimeError, match="double backward"):
         torch.autograd.grad(loss, params, create_graph=True)

@@ -167,7 +167,7 @@ def _release_covariance(release, model, img):
 @pytest.mark.parametrize("head", HEAD_KINDS)
 def test_release_import_round_trip_on_tiny(head, tmp_path, hand_layer, img):
     torch.manual_seed(5)
-    original = build_model("tiny", head=head, num_samples=7, hand_layer=hand_layer)
+    original = build_model("tiny", head=head, hand_layer=hand_layer)
     with torch.no_grad():  # scale the readouts down so the full head is well conditioned
         for name, param in original.named_parameters():
             if "readout" in name:
@@ -176,19 +176,14 @@ def test_release_import_round_trip_on_tiny(head, tmp_path, hand_layer, img):
     src, out = tmp_path / "release.ckpt", tmp_path / "model.ckpt"
     _save_lightning(release, src)
 
-    report = import_checkpoint(src, out, preset="tiny", num_samples=7)
+    report = import_checkpoint(src, out, preset="tiny")
     assert report.ok and report.head == head and not report.fresh
     assert report.discriminator == ["discriminator.betas_out.weight"]
     saved = torch.load(out, weights_only=True)
-    assert saved["handuq"]["model"] == {
-        "preset": "tiny",
-        "head": head,
-        "num_samples": 7,
-        "mano": None,
-    }
+    assert saved["handuq"]["model"] == {"preset": "tiny", "head": head, "mano": None}
     assert saved["discriminator_state_dict"].keys() == {"betas_out.weight"}
     loaded = load_model(out)
-    assert loaded.num_samples == 7 and loaded.head_kind == head
+    assert loaded.head_kind == head
     out_loaded = _assert_same_outputs(original, loaded, img)
     if head != "deterministic":
         expected = _release_covariance(release, loaded, img)

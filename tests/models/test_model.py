@@ -24,7 +24,7 @@ def hand_layer():
 @pytest.mark.parametrize("preset", CPU_PRESETS)
 def test_forward_every_preset_and_head(preset, head, hand_layer):
     torch.manual_seed(0)
-    model = build_model(preset, head=head, num_samples=4, hand_layer=hand_layer)
+    model = build_model(preset, head=head, hand_layer=hand_layer)
     crop = model.crop_size
     img = torch.randn(2, 3, crop, crop)
     out = model(img)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import yaml
 
@@ -11,10 +13,13 @@ from handuq.training.config import (
     DatasetConfig,
     config_from_dict,
     config_to_dict,
+    from_format_1,
     load_config,
     preset_config,
     save_config,
 )
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -33,7 +38,7 @@ def test_paper_preset_is_the_papers_recipe():
     assert paper.optim.betas == (0.9, 0.999)
     assert paper.data.batch_size == 64
     assert paper.trainer.max_steps == 550_000
-    assert paper.model.num_samples == 25
+    assert paper.loss.num_samples == 25
     assert paper.model.preset == "hamer"
     assert paper.loss.lambda_nll == 5e-4 and paper.loss.lambda_mse == 5e-4
     weights = (
@@ -155,6 +160,7 @@ def test_config_dict_is_plain_and_resolves_back():
         ("data.train.0.weight=nan", "data.train.0.weight must be a finite number > 0, got nan"),
         ("data.train.0.subset=0", "data.train.0.subset must be > 0 or null"),
         ("data.max_val_samples=0", "data.max_val_samples must be > 0 or null"),
+        ("loss.num_samples=0", "loss.num_samples must be > 0, got 0"),
     ],
 )
 def test_values_training_would_refuse_raise_input_error_naming_the_override(override, message):
@@ -184,3 +190,21 @@ def test_a_bad_value_names_the_file_unless_an_override_set_it(tmp_path):
     with pytest.raises(InputError, match=r"^override 'trainer.devices=4': data.batch_size \(6\)"):
         load_config(path, ["optim.lr=1e-3", "trainer.devices=4"])
     assert load_config(path, ["optim.lr=1e-3"]).optim.lr == 1e-3
+
+
+def test_format_1_configs_hold_num_samples_in_the_loss_section(tmp_path):
+    """A format 1 config (``model.num_samples``) reads as ``loss.num_samples``, from a file,
+    from a dict and from the committed pre-training run; a dict without the key is unchanged."""
+    old = {"preset": "tiny", "model": {"head": "ours", "num_samples": 3}}
+    assert from_format_1(old) == {"preset": "tiny", "model": {"head": "ours"},
+                                  "loss": {"num_samples": 3}}  # fmt: skip
+    assert old["model"]["num_samples"] == 3  # the argument is not changed
+    new = {"model": {"head": "ours"}, "loss": {"num_samples": 5}}
+    assert from_format_1(new) is new
+    assert config_from_dict(old).loss.num_samples == 3
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(old))
+    assert load_config(path).loss.num_samples == 3
+    assert load_config(path, ["loss.num_samples=7"]).loss.num_samples == 7
+    stage2 = load_config(REPO / "benchmarks/pretrain_runs/stage2/config.yaml")
+    assert stage2.preset == "pretrain" and stage2.loss.num_samples == 25

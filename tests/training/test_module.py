@@ -32,7 +32,7 @@ def _optimised(module: HandPoseLightning) -> set[int]:
 @pytest.mark.parametrize("head", HEAD_KINDS)
 def test_optimiser_holds_every_trainable_parameter(head):
     config = load_config(None, [f"model.head={head}"])
-    model = build_model("tiny", head=head, num_samples=4)
+    model = build_model("tiny", head=head)
     module = HandPoseLightning(model, config)
     trainable = {id(p) for p in module.parameters() if p.requires_grad}
     assert _optimised(module) == trainable
@@ -51,7 +51,7 @@ def test_optimiser_holds_every_trainable_parameter(head):
 
 def test_optimiser_includes_the_discriminator_when_adversarial():
     config = load_config(None, ["loss.adversarial=0.0005"])
-    module = HandPoseLightning(build_model("tiny", head="diagonal", num_samples=4), config)
+    module = HandPoseLightning(build_model("tiny", head="diagonal"), config)
     disc = {id(p) for p in module.discriminator.parameters()}
     assert disc and disc <= _optimised(module)
     optimiser = module.configure_optimizers()
@@ -92,7 +92,7 @@ def _tiny_config(root, *extra: str):
             "data.batch_size=4",
             "trainer.accelerator=cpu",
             "trainer.progress_bar=false",
-            "model.num_samples=4",
+            "loss.num_samples=4",
             *extra,
         ],
     )
@@ -184,7 +184,7 @@ def test_adversarial_training_updates_the_discriminator(synth_root, tmp_path):
     state = torch.load(last, map_location="cpu", weights_only=False)["state_dict"]
     # train() seeds, builds the model, then the module (and its discriminator): replay that
     pl.seed_everything(config.trainer.seed, verbose=False)
-    model = build_model("tiny", head="diagonal", num_samples=4)
+    model = build_model("tiny", head="diagonal")
     initial = HandPoseLightning(model, config).discriminator.state_dict()
     assert {k for k in state if k.startswith("discriminator.")} == {
         f"discriminator.{k}" for k in initial

@@ -27,7 +27,7 @@ def base_overrides(root: Path, **extra: object) -> list[str]:
         "trainer.log_every_steps": 1,
         "trainer.progress_bar": "false",
         "trainer.accelerator": "cpu",
-        "model.num_samples": 4,
+        "loss.num_samples": 4,
     }
     values.update(extra)
     return [f"{k}={v}" for k, v in values.items()]

@@ -10,10 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from handuq.errors import InputError
 from handuq.models.checkpoint import CheckpointImportError, import_checkpoint
 from handuq.models.presets import PRESETS
-from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
 from handuq.uncertainty.heads import HEAD_KINDS
 
 HELP = "import a HaMeR or paper-release checkpoint"
@@ -33,9 +31,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "a plain HaMeR checkpoint takes any head, freshly initialised",
     )
     parser.add_argument(
-        "--num-samples", type=int, default=DEFAULT_NUM_SAMPLES, help="Monte Carlo samples N"
-    )
-    parser.add_argument(
         "--no-strict",
         dest="strict",
         action="store_false",
@@ -44,15 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.num_samples is not None and args.num_samples < 1:
-        raise InputError(None, f"--num-samples must be at least 1, got {args.num_samples}")
     try:
         report = import_checkpoint(
             args.checkpoint,
             args.out,
             preset=args.preset,
             head=args.head,
-            num_samples=args.num_samples,
             strict=args.strict,
         )
     except CheckpointImportError as error:

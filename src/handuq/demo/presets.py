@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 from handuq.data.rendered import SCENES
 from handuq.data.synth import SceneConfig
+from handuq.uncertainty.losses import NUM_SAMPLES
 
 __all__ = [
     "DEMO_PRESETS",
@@ -33,7 +34,7 @@ class Variant:
 
     name: str
     head: str
-    num_samples: int = 25
+    num_samples: int = NUM_SAMPLES  # loss.num_samples of its run
     nll: str = "paper"
     mse: str = "mc"
     label: str = ""

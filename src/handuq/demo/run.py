@@ -150,7 +150,6 @@ def variant_config(
         model=ModelConfig(
             preset=backbone["preset"],
             head=variant.head,
-            num_samples=variant.num_samples,
             mano=mano,
             init_checkpoint=preset.backbone,
             freeze_backbone=preset.freeze_backbone,
@@ -163,7 +162,7 @@ def variant_config(
             augment=features is None,
         ),
         optim=OptimConfig(lr=preset.finetune_lr),
-        loss=LossConfig(nll=variant.nll, mse=variant.mse),
+        loss=LossConfig(num_samples=variant.num_samples, nll=variant.nll, mse=variant.mse),
         trainer=TrainerConfig(
             max_steps=steps,
             val_every_steps=steps,

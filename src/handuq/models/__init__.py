@@ -1,6 +1,6 @@
 """The HaMeR model with an uncertainty head, its presets, and checkpoints.
 
-``build_model(preset, head, num_samples, hand_layer)`` builds a :class:`HandPoseModel`, whose
+``build_model(preset, head, hand_layer)`` builds a :class:`HandPoseModel`, whose
 ``forward(img)`` returns one :class:`ModelOutput`; :func:`load_model` /
 :func:`save_model_checkpoint` read and write handuq checkpoints, and :func:`import_checkpoint`
 converts HaMeR's and the paper release's checkpoints. See ``docs/model.md``.

@@ -2,7 +2,8 @@
 
 A handuq checkpoint (``docs/ARCHITECTURE.md``, "Checkpoints") is a ``torch.save``'d dict with
 ``state_dict`` (the :class:`HandPoseModel`'s tensors, keys prefixed ``model.``) and ``handuq``
-``= {"format_version": 1, "model": {"preset", "head", "num_samples", "mano"}, "config": ...}``.
+``= {"format_version": 1, "model": {"preset", "head", "mano"}, "config": ...}``; a
+``num_samples`` entry in ``model`` is ignored.
 The hand layer's buffers (MANO itself) are never stored: the ``mano`` entry names the file
 they come from (``None``: the procedural hand).
 
@@ -52,7 +53,6 @@ from handuq.models.hamer import (
     build_uncertainty_head,
 )
 from handuq.models.presets import build_model, get_preset
-from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
 from handuq.uncertainty.heads import HEAD_KINDS
 from handuq.weights import resolve_checkpoint
 
@@ -225,7 +225,6 @@ def handuq_metadata(
         "model": {
             "preset": model.preset,
             "head": model.head_kind,
-            "num_samples": model.num_samples,
             "mano": model.mano_path,
         },
         "config": None if config is None else dict(config),
@@ -312,7 +311,7 @@ def read_checkpoint(path: str | PathLike[str], map_location: str | torch.device 
 
 
 def checkpoint_model_spec(path: str | PathLike[str]) -> dict[str, Any]:
-    """The ``model`` entry (``preset``, ``head``, ``num_samples``, ``mano``) of the handuq
+    """The ``model`` entry (``preset``, ``head``, ``mano``) of the handuq
     checkpoint ``path``, without building the model."""
     checkpoint = read_checkpoint(path)
     meta = checkpoint.get("handuq") if isinstance(checkpoint, Mapping) else None
@@ -354,7 +353,6 @@ def load_model(
         model = build_model(
             spec["preset"],
             head=spec["head"],
-            num_samples=spec["num_samples"],
             hand_layer=spec["mano"] if hand_layer is None else hand_layer,
         )
     except (KeyError, ValueError) as error:
@@ -422,16 +420,14 @@ def _ignored_reason(key: str) -> str | None:
     return None
 
 
-def expected_state_shapes(
-    config: ModelConfig, head: str, num_samples: int = DEFAULT_NUM_SAMPLES
-) -> dict[str, torch.Tensor]:
+def expected_state_shapes(config: ModelConfig, head: str) -> dict[str, torch.Tensor]:
     """The checkpointed tensors of a model of ``config`` and ``head``, on the meta device
     (names, shapes and dtypes only; nothing is allocated, even for the ``hamer`` preset)."""
     with torch.device("meta"):
         parts = nn.ModuleDict(
             {"backbone": build_backbone(config), "mano_head": build_mano_head(config)}
         )
-        uncertainty = build_uncertainty_head(config, head, num_samples)
+        uncertainty = build_uncertainty_head(config, head)
         if uncertainty is not None:
             parts["uncertainty_head"] = uncertainty
     return dict(parts.state_dict())
@@ -441,7 +437,6 @@ def map_state_dict(
     source: Mapping[str, torch.Tensor],
     config: ModelConfig,
     head: str | None = None,
-    num_samples: int = DEFAULT_NUM_SAMPLES,
     path: str | PathLike[str] | None = None,
 ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], ImportReport]:
     """Map a HaMeR / release ``source`` state dict onto handuq's names (no fresh values).
@@ -454,7 +449,6 @@ def map_state_dict(
         config: the sizes of the target model.
         head: target head kind; ``None`` takes the source's. A source with an uncertainty head
             must be imported as that kind; plain HaMeR takes any.
-        num_samples: the target head's Monte Carlo samples.
         path: named in errors.
 
     Returns:
@@ -473,7 +467,7 @@ def map_state_dict(
         raise InputError(
             path, f"holds a {source_head!r} uncertainty head, cannot import it as {target_head!r}"
         )
-    expected = expected_state_shapes(config, target_head, num_samples)
+    expected = expected_state_shapes(config, target_head)
     report = ImportReport(str(path), source_head, target_head)
     state: dict[str, torch.Tensor] = {}
     discriminator: dict[str, torch.Tensor] = {}
@@ -505,14 +499,12 @@ def map_state_dict(
     return state, discriminator, report
 
 
-def _fresh_values(
-    config: ModelConfig, head: str, num_samples: int, keys: Iterable[str]
-) -> dict[str, torch.Tensor]:
+def _fresh_values(config: ModelConfig, head: str, keys: Iterable[str]) -> dict[str, torch.Tensor]:
     """Freshly initialised values for ``keys``, building only the parts that hold them."""
     builders = {
         "backbone": lambda: build_backbone(config),
         "mano_head": lambda: build_mano_head(config),
-        "uncertainty_head": lambda: build_uncertainty_head(config, head, num_samples),
+        "uncertainty_head": lambda: build_uncertainty_head(config, head),
     }
     keys = list(keys)
     values: dict[str, torch.Tensor] = {}
@@ -528,7 +520,6 @@ def import_checkpoint(
     out: str | PathLike[str],
     preset: str = "hamer",
     head: str | None = None,
-    num_samples: int = DEFAULT_NUM_SAMPLES,
     strict: bool = True,
 ) -> ImportReport:
     """Convert a HaMeR or paper-release checkpoint into a handuq checkpoint at ``out``.
@@ -538,7 +529,6 @@ def import_checkpoint(
         out: the handuq checkpoint to write (atomically).
         preset: target model sizes (``hamer`` for the released weights).
         head: target head kind; ``None`` keeps the source's (plain HaMeR: ``deterministic``).
-        num_samples: the head's Monte Carlo samples.
         strict: refuse any missing, unexpected or shape-mismatched key. Without it, missing
             and mismatched tensors are freshly initialised and unexpected ones dropped, all
             listed in the report.
@@ -560,11 +550,11 @@ def import_checkpoint(
         isinstance(v, torch.Tensor) for v in source.values()
     ):
         raise InputError(src, "holds no state_dict of tensors")
-    state, discriminator, report = map_state_dict(source, config, head, num_samples, src)
+    state, discriminator, report = map_state_dict(source, config, head, src)
     if strict and not report.ok:
         raise CheckpointImportError(src, report)
     to_initialise = report.fresh + report.missing + [t for _, t, _, _ in report.mismatched]
-    state.update(_fresh_values(config, report.head, num_samples, to_initialise))
+    state.update(_fresh_values(config, report.head, to_initialise))
     output: dict[str, Any] = {
         "state_dict": {MODEL_PREFIX + k: v.contiguous() for k, v in state.items()},
         "handuq": {
@@ -572,7 +562,6 @@ def import_checkpoint(
             "model": {
                 "preset": preset,
                 "head": report.head,
-                "num_samples": num_samples,
                 "mano": None,
             },
             "config": None,

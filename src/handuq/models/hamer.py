@@ -34,7 +34,7 @@ from handuq.models.convnet import ConvNet
 from handuq.models.decoder import TransformerDecoder
 from handuq.models.mano_head import ManoHead, ManoParams, mean_pose_rot6d
 from handuq.models.vit import ViT
-from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES, JointGaussian
+from handuq.uncertainty.distributions import JointGaussian
 from handuq.uncertainty.heads import HEAD_KINDS, UncertaintyHead, make_head
 
 __all__ = [
@@ -130,15 +130,13 @@ def build_mano_head(config: ModelConfig, hands_mean: torch.Tensor | None = None)
     return ManoHead(_decoder(config), config.decoder_dim, mean_pose_rot6d(hands_mean))
 
 
-def build_uncertainty_head(
-    config: ModelConfig, head: str, num_samples: int = DEFAULT_NUM_SAMPLES
-) -> UncertaintyDecoderHead | None:
+def build_uncertainty_head(config: ModelConfig, head: str) -> UncertaintyDecoderHead | None:
     """The uncertainty decoder and readout of kind ``head``; ``None`` for ``deterministic``."""
     if head not in HEAD_KINDS:
         raise ValueError(f"unknown head kind {head!r}; valid kinds: {', '.join(HEAD_KINDS)}")
     if head == "deterministic":
         return None
-    readout = make_head(head, config.decoder_dim, num_samples=num_samples, regress_mean=False)
+    readout = make_head(head, config.decoder_dim, regress_mean=False)
     return UncertaintyDecoderHead(_decoder(config), readout)
 
 
@@ -148,7 +146,6 @@ class HandPoseModel(nn.Module):
     Args:
         config: the sizes.
         head: uncertainty head kind, one of :data:`handuq.uncertainty.heads.HEAD_KINDS`.
-        num_samples: Monte Carlo samples carried by the predicted distribution.
         hand_layer: a :class:`HandLayer`, a MANO file path, or ``None`` (procedural hand).
         preset: the preset name, recorded in checkpoints.
     """
@@ -157,7 +154,6 @@ class HandPoseModel(nn.Module):
         self,
         config: ModelConfig,
         head: str = "ours",
-        num_samples: int = DEFAULT_NUM_SAMPLES,
         hand_layer: HandLayer | str | PathLike[str] | None = None,
         preset: str | None = None,
     ) -> None:
@@ -165,13 +161,12 @@ class HandPoseModel(nn.Module):
         self.config = config
         self.preset = preset
         self.head_kind = head
-        self.num_samples = num_samples
         self.mano_path = None if isinstance(hand_layer, HandLayer | None) else str(hand_layer)
         if not isinstance(hand_layer, HandLayer):
             hand_layer = build_hand_layer(hand_layer)
         self.backbone = build_backbone(config)
         self.mano_head = build_mano_head(config, hand_layer.hands_mean)
-        self.uncertainty_head = build_uncertainty_head(config, head, num_samples)
+        self.uncertainty_head = build_uncertainty_head(config, head)
         self.hand_layer = hand_layer.requires_grad_(False)  # MANO is fixed, never trained
 
     @property

@@ -22,7 +22,6 @@ from os import PathLike
 
 from handuq.models.config import ModelConfig
 from handuq.models.hamer import HandPoseModel
-from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
 
 __all__ = ["PRESETS", "build_model", "get_preset"]
 
@@ -83,7 +82,6 @@ def get_preset(name: str) -> ModelConfig:
 def build_model(
     preset: str = "tiny",
     head: str = "ours",
-    num_samples: int = DEFAULT_NUM_SAMPLES,
     hand_layer: object | str | PathLike[str] | None = None,
 ) -> HandPoseModel:
     """Build a freshly initialised :class:`HandPoseModel` of size ``preset`` with ``head``.
@@ -91,10 +89,7 @@ def build_model(
     Args:
         preset: one of :data:`PRESETS`.
         head: an uncertainty head kind (:data:`handuq.uncertainty.heads.HEAD_KINDS`).
-        num_samples: Monte Carlo samples the head's distribution carries (the paper's N).
         hand_layer: a :class:`handuq.hand.HandLayer`, a path to a MANO file (recorded in saved
             checkpoints), or ``None`` for the procedural hand.
     """
-    return HandPoseModel(
-        get_preset(preset), head=head, num_samples=num_samples, hand_layer=hand_layer, preset=preset
-    )
+    return HandPoseModel(get_preset(preset), head=head, hand_layer=hand_layer, preset=preset)

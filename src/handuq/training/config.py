@@ -31,6 +31,7 @@ import yaml
 
 from handuq.errors import InputError
 from handuq.fileio import atomic_open
+from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL, NUM_SAMPLES
 
 __all__ = [
     "ACCELERATORS",
@@ -47,6 +48,7 @@ __all__ = [
     "apply_overrides",
     "config_from_dict",
     "config_to_dict",
+    "from_format_1",
     "load_config",
     "preset_config",
     "save_config",
@@ -69,7 +71,6 @@ class ModelConfig:
 
     preset: str = "tiny"
     head: str = "ours"
-    num_samples: int = 25
     mano: str | None = None  # MANO .pkl/.npz; None: the procedural hand
     init_checkpoint: str | None = None  # a handuq checkpoint or a shipped name (handuq.weights)
     freeze_backbone: bool = False  # train the decoders and heads only
@@ -133,7 +134,8 @@ class OptimConfig:
 class LossConfig:
     """HaMeR's deterministic loss weights (summed over the batch) and the uncertainty terms.
 
-    ``adversarial`` > 0 adds HaMeR's pose discriminator (off by default).
+    ``adversarial`` > 0 adds HaMeR's pose discriminator (off by default). ``num_samples`` is
+    ``N``, the Monte Carlo draws per hand of the sample MSE (``mse: mc``).
     """
 
     keypoints_3d: float = 0.05
@@ -142,8 +144,9 @@ class LossConfig:
     hand_pose: float = 0.001
     betas: float = 0.0005
     adversarial: float = 0.0
-    lambda_nll: float = 5e-4
-    lambda_mse: float = 5e-4
+    lambda_nll: float = LAMBDA_NLL
+    lambda_mse: float = LAMBDA_MSE
+    num_samples: int = NUM_SAMPLES
     mse: str = "mc"
     nll: str = "paper"
 
@@ -182,9 +185,10 @@ def _tiny() -> RunConfig:
     """A few minutes on a laptop CPU: the tiny model on a synthetic set (tests, smoke runs)."""
     return RunConfig(
         preset="tiny",
-        model=ModelConfig(preset="tiny", num_samples=8),
+        model=ModelConfig(preset="tiny"),
         data=DataConfig(batch_size=8, val_batch_size=16),
         optim=OptimConfig(lr=1e-3, weight_decay=1e-4),
+        loss=LossConfig(num_samples=8),
         trainer=TrainerConfig(max_steps=200, val_every_steps=100, checkpoint_every_steps=100),
     )
 
@@ -193,7 +197,7 @@ def _small() -> RunConfig:
     """The CPU demo: the small model, a longer schedule."""
     return RunConfig(
         preset="small",
-        model=ModelConfig(preset="small", num_samples=25),
+        model=ModelConfig(preset="small"),
         data=DataConfig(batch_size=16, val_batch_size=32),
         optim=OptimConfig(lr=3e-4, weight_decay=1e-4),
         trainer=TrainerConfig(max_steps=2000, val_every_steps=500, checkpoint_every_steps=500),
@@ -209,7 +213,7 @@ def _paper() -> RunConfig:
     """
     return RunConfig(
         preset="paper",
-        model=ModelConfig(preset="hamer", head="ours", num_samples=25),
+        model=ModelConfig(preset="hamer", head="ours"),
         data=DataConfig(
             train=[DatasetConfig(kind="freihand", root="", split="training")],
             val=[DatasetConfig(kind="freihand", root="", split="evaluation")],
@@ -401,14 +405,34 @@ def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
+def from_format_1(values: dict[str, Any]) -> dict[str, Any]:
+    """A config dict of format 1 in today's layout: ``model.num_samples`` is ``loss.num_samples``.
+
+    Format 1 is the layout of run configs (``config.yaml``, the ``config`` of checkpoints with
+    ``format_version`` 1) that held ``N`` in the model section; a dict without that key is
+    returned as it is.
+    """
+    model = values.get("model")
+    if not isinstance(model, dict) or "num_samples" not in model:
+        return values
+    upgraded = copy.deepcopy(values)
+    num_samples = upgraded["model"].pop("num_samples")
+    loss = upgraded.setdefault("loss", {})
+    if isinstance(loss, dict):
+        loss.setdefault("num_samples", num_samples)
+    return upgraded
+
+
 def config_from_dict(values: dict[str, Any], source: str | None = None) -> RunConfig:
     """Resolve a (partial) config dict: its ``preset`` (default ``tiny``) updated by the rest.
 
-    Unknown keys, values of the wrong type and values out of range (:func:`_validate`) raise
-    :class:`InputError` naming ``source`` and the key.
+    Format 1 dicts are read too (:func:`from_format_1`). Unknown keys, values of the wrong
+    type and values out of range (:func:`_validate`) raise :class:`InputError` naming
+    ``source`` and the key.
     """
     if not isinstance(values, dict):
         raise InputError(source, f"a run config must be a mapping, got {type(values).__name__}")
+    values = from_format_1(values)
     name = values.get("preset", "tiny")
     if name not in PRESETS:
         raise InputError(source, f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
@@ -494,7 +518,7 @@ def _validate_counts(config: RunConfig) -> None:
         "trainer.log_every_steps": trainer.log_every_steps,
         "trainer.devices": trainer.devices,
         "trainer.num_nodes": trainer.num_nodes,
-        "model.num_samples": config.model.num_samples,
+        "loss.num_samples": config.loss.num_samples,
     }
     for key, value in positive.items():
         if value <= 0:
@@ -625,6 +649,7 @@ def load_config(
             raise InputError(path, f"not valid YAML: {error}") from None
         if not isinstance(values, dict):
             raise InputError(path, "a run config must be a YAML mapping")
+        values = from_format_1(values)
     overrides = list(overrides or [])
     for text in [o for o in overrides if o.split("=", 1)[0].strip() == "preset"]:
         values["preset"] = _parse_override(text)[1]

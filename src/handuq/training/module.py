@@ -124,7 +124,11 @@ class HandPoseLightning(pl.LightningModule):
             adversarial=loss.adversarial,
         )
         self.uncertainty_loss = UncertaintyLoss(
-            lambda_nll=loss.lambda_nll, lambda_mse=loss.lambda_mse, mse=loss.mse, nll=loss.nll
+            lambda_nll=loss.lambda_nll,
+            lambda_mse=loss.lambda_mse,
+            num_samples=loss.num_samples,
+            mse=loss.mse,
+            nll=loss.nll,
         )
         self.discriminator = PoseDiscriminator() if loss.adversarial > 0 else None
         self._generator: torch.Generator | None = None

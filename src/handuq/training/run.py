@@ -299,7 +299,6 @@ def train(
     model = build_model(
         config.model.preset,
         head=config.model.head,
-        num_samples=config.model.num_samples,
         hand_layer=config.model.mano,
     )
     if config.model.init_checkpoint and not resume:

@@ -42,10 +42,8 @@ __all__ = [
     "DiagonalGaussian",
     "FullGaussian",
     "SharedLinearGaussian",
-    "DEFAULT_NUM_SAMPLES",
 ]
 
-DEFAULT_NUM_SAMPLES = 25  # the paper's N, Monte Carlo samples per hand in the sample MSE
 _LOG_2PI = math.log(2.0 * math.pi)
 
 _T = TypeVar("_T")
@@ -84,21 +82,16 @@ class JointGaussian:
 
     Args:
         mean: ``(B, K, 3)``, the predicted joints (m).
-        num_samples: Monte Carlo samples per hand used by the sample MSE
-            (:func:`handuq.uncertainty.losses.sample_mse_mc`); carried from the head that built it.
 
     Subclasses implement ``covariance``, ``variance``, ``log_prob``, ``_noise`` (zero-mean
     reparameterised draws, flat) and ``to_torch``; ``joint_covariance`` and ``uncertainty``
     are derived here and may be overridden where the structure gives them cheaper.
     """
 
-    def __init__(self, mean: Tensor, num_samples: int = DEFAULT_NUM_SAMPLES) -> None:
+    def __init__(self, mean: Tensor) -> None:
         if mean.dim() != 3 or mean.shape[-1] != JOINT_DIM:
             raise ValueError(f"mean: expected shape (B, K, {JOINT_DIM}), got {tuple(mean.shape)}")
-        if num_samples < 1:
-            raise ValueError(f"num_samples: expected a positive integer, got {num_samples}")
         self._mean = _promote(mean)
-        self.num_samples = int(num_samples)
 
     # --- shape -------------------------------------------------------------------------
     @property
@@ -200,7 +193,7 @@ class JointGaussian:
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(batch_size={self.batch_size}, num_joints={self.num_joints},"
-            f" dtype={self.dtype}, num_samples={self.num_samples})"
+            f" dtype={self.dtype})"
         )
 
     def _parameters(self) -> tuple[Tensor | None, ...]:
@@ -214,7 +207,7 @@ class JointGaussian:
         of condition number ``c`` gives a covariance accurate only to about ``c^2 * 6e-8``.
         """
         params = (None if p is None else p.to(dtype) for p in self._parameters())
-        return type(self)(*params, num_samples=self.num_samples)
+        return type(self)(*params)
 
 
 class DiagonalGaussian(JointGaussian):
@@ -223,7 +216,6 @@ class DiagonalGaussian(JointGaussian):
     Args:
         mean: ``(B, K, 3)`` (m).
         log_var: ``(B, 3K)`` log-variances (log m^2), joint-major.
-        num_samples: see :class:`JointGaussian`.
 
     Maths, with ``v = exp(l)`` and ``r = y - mu``::
 
@@ -231,10 +223,8 @@ class DiagonalGaussian(JointGaussian):
         y = mu + sqrt(v) * eps
     """
 
-    def __init__(
-        self, mean: Tensor, log_var: Tensor, num_samples: int = DEFAULT_NUM_SAMPLES
-    ) -> None:
-        super().__init__(mean, num_samples)
+    def __init__(self, mean: Tensor, log_var: Tensor) -> None:
+        super().__init__(mean)
         _check_shape("log_var", log_var, (self.batch_size, self.dim))
         self.log_var = _promote(log_var).to(self.dtype)
 
@@ -279,7 +269,6 @@ class FullGaussian(JointGaussian):
         precision_tril: ``(B, d, d)`` lower-triangular ``L`` with a positive diagonal
             (1/m). Only the lower triangle is read; positivity is the caller's contract
             (:class:`handuq.uncertainty.heads.FullHead` builds the diagonal as ``exp(-a)``).
-        num_samples: see :class:`JointGaussian`.
 
     Maths, with ``r = y - mu``::
 
@@ -288,10 +277,8 @@ class FullGaussian(JointGaussian):
         y        = mu + L^-T eps             (a triangular solve; Cov = L^-T L^-1)
     """
 
-    def __init__(
-        self, mean: Tensor, precision_tril: Tensor, num_samples: int = DEFAULT_NUM_SAMPLES
-    ) -> None:
-        super().__init__(mean, num_samples)
+    def __init__(self, mean: Tensor, precision_tril: Tensor) -> None:
+        super().__init__(mean)
         _check_shape("precision_tril", precision_tril, (self.batch_size, self.dim, self.dim))
         self.precision_tril = torch.tril(_promote(precision_tril).to(self.dtype))
 
@@ -356,7 +343,6 @@ class SharedLinearGaussian(JointGaussian):
         log_var: ``(B, d)`` log-variances of the latent ``z`` (log m^2).
         weight: ``(d, d)`` shared ``W`` (the paper release's ``out_layer_keypoints_3d.weight``,
             applied as ``W z``), or ``None``.
-        num_samples: see :class:`JointGaussian`.
 
     Maths (``r = y - mu``, ``u = W^-1 r``)::
 
@@ -380,9 +366,8 @@ class SharedLinearGaussian(JointGaussian):
         mean: Tensor,
         log_var: Tensor,
         weight: Tensor | None,
-        num_samples: int = DEFAULT_NUM_SAMPLES,
     ) -> None:
-        super().__init__(mean, num_samples)
+        super().__init__(mean)
         _check_shape("log_var", log_var, (self.batch_size, self.dim))
         self.log_var = _promote(log_var).to(self.dtype)
         if weight is not None:

@@ -43,7 +43,6 @@ from torch import Tensor, nn
 
 from handuq.topology import JOINT_DIM, OUT_DIM
 from handuq.uncertainty.distributions import (
-    DEFAULT_NUM_SAMPLES,
     DiagonalGaussian,
     FullGaussian,
     JointGaussian,
@@ -70,7 +69,6 @@ class UncertaintyHead(nn.Module):
 
     Args:
         in_features: ``F``, the feature size.
-        num_samples: Monte Carlo samples per hand carried by the returned distribution.
         regress_mean: regress the mean with ``mean_readout`` (``F -> d``); otherwise the
             caller passes ``mean`` to ``forward``.
         out_dim: ``d = 3 K`` (63 joints by default; 2334 for the 778 MANO vertices).
@@ -81,7 +79,6 @@ class UncertaintyHead(nn.Module):
     def __init__(
         self,
         in_features: int,
-        num_samples: int = DEFAULT_NUM_SAMPLES,
         regress_mean: bool = True,
         out_dim: int = OUT_DIM,
     ) -> None:
@@ -90,11 +87,8 @@ class UncertaintyHead(nn.Module):
             raise ValueError(f"in_features: expected a positive integer, got {in_features}")
         if out_dim < JOINT_DIM or out_dim % JOINT_DIM:
             raise ValueError(f"out_dim: expected a positive multiple of 3, got {out_dim}")
-        if num_samples < 1:
-            raise ValueError(f"num_samples: expected a positive integer, got {num_samples}")
         self.in_features = in_features
         self.out_dim = out_dim
-        self.num_samples = num_samples
         self.regress_mean = regress_mean
         self.mean_readout = nn.Linear(in_features, out_dim) if regress_mean else None
 
@@ -131,7 +125,7 @@ class UncertaintyHead(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"kind={self.kind!r}, in_features={self.in_features}, out_dim={self.out_dim},"
-            f" num_samples={self.num_samples}, regress_mean={self.regress_mean}"
+            f" regress_mean={self.regress_mean}"
         )
 
 
@@ -154,7 +148,7 @@ class DiagonalHead(UncertaintyHead):
         self.log_var = nn.Linear(in_features, self.out_dim)
 
     def distribution(self, features: Tensor, mean: Tensor) -> DiagonalGaussian:
-        return DiagonalGaussian(mean, self.log_var(features), num_samples=self.num_samples)
+        return DiagonalGaussian(mean, self.log_var(features))
 
 
 class FullHead(UncertaintyHead):
@@ -193,7 +187,7 @@ class FullHead(UncertaintyHead):
         return tril + torch.diag_embed(torch.exp(-log_std.to(offdiag.dtype)))
 
     def distribution(self, features: Tensor, mean: Tensor) -> FullGaussian:
-        return FullGaussian(mean, self.precision_tril(features), num_samples=self.num_samples)
+        return FullGaussian(mean, self.precision_tril(features))
 
 
 class SharedLinearHead(UncertaintyHead):
@@ -219,9 +213,7 @@ class SharedLinearHead(UncertaintyHead):
             self.kind = "ours_wo_linear"
 
     def distribution(self, features: Tensor, mean: Tensor) -> SharedLinearGaussian:
-        return SharedLinearGaussian(
-            mean, self.log_var(features), self.weight, num_samples=self.num_samples
-        )
+        return SharedLinearGaussian(mean, self.log_var(features), self.weight)
 
 
 _REGISTRY: dict[str, Callable[..., UncertaintyHead]] = {
@@ -236,7 +228,6 @@ _REGISTRY: dict[str, Callable[..., UncertaintyHead]] = {
 def make_head(
     kind: str,
     in_features: int,
-    num_samples: int = DEFAULT_NUM_SAMPLES,
     regress_mean: bool = True,
     out_dim: int = OUT_DIM,
 ) -> UncertaintyHead:
@@ -247,9 +238,7 @@ def make_head(
     """
     if kind not in _REGISTRY:
         raise ValueError(f"unknown head kind {kind!r}; valid kinds: {', '.join(HEAD_KINDS)}")
-    return _REGISTRY[kind](
-        in_features, num_samples=num_samples, regress_mean=regress_mean, out_dim=out_dim
-    )
+    return _REGISTRY[kind](in_features, regress_mean=regress_mean, out_dim=out_dim)
 
 
 def trainable_parameters(module: nn.Module) -> list[nn.Parameter]:

@@ -78,10 +78,12 @@ __all__ = [
     "UncertaintyLoss",
     "LAMBDA_NLL",
     "LAMBDA_MSE",
+    "NUM_SAMPLES",
 ]
 
 LAMBDA_NLL = 5e-4  # paper Sec. 4.1
 LAMBDA_MSE = 5e-4
+NUM_SAMPLES = 25  # N, Monte Carlo draws per hand of the sample MSE (paper Sec. 4.1)
 
 
 def _check_target(target: Tensor, mean: Tensor, joint_mask: Tensor | None) -> Tensor:
@@ -163,13 +165,13 @@ def sample_mse_mc(
     distribution: JointGaussian,
     target: Tensor,
     joint_mask: Tensor | None = None,
-    num_samples: int | None = None,
+    num_samples: int = NUM_SAMPLES,
     generator: torch.Generator | None = None,
 ) -> Tensor:
     """Paper Eq. 6 by Monte Carlo, per hand ``(B,)``.
 
-    ``1/N sum_n sum_j m_j ||y_j - s_nj||^2`` with ``s_n = distribution.rsample()``,
-    ``N = num_samples`` (default: the distribution's ``num_samples``, the head's N). For
+    ``1/N sum_n sum_j m_j ||y_j - s_nj||^2`` with ``s = distribution.rsample((N,))``,
+    ``N = num_samples``. For
     :class:`~handuq.uncertainty.distributions.SharedLinearGaussian` the same standard normal draws
     (the
     ones ``rsample`` would take from ``generator``) go through
@@ -177,9 +179,8 @@ def sample_mse_mc(
     z_n``.
     """
     mask = _check_target(target, distribution.mean, joint_mask)
-    n = distribution.num_samples if num_samples is None else num_samples
     if not isinstance(distribution, SharedLinearGaussian):
-        return _sample_mse_of_draws(distribution, target, mask, n, generator)
+        return _sample_mse_of_draws(distribution, target, mask, num_samples, generator)
     b, d = distribution.batch_size, distribution.dim
     coord_mask = None
     if joint_mask is not None:
@@ -187,7 +188,7 @@ def sample_mse_mc(
     with torch.autocast(device_type=distribution.device.type, enabled=False):
         residual = (target.to(distribution.dtype) - distribution.mean).reshape(b, d)
         return shared_linear_sample_mse(
-            residual, distribution.log_var, distribution.weight, n, coord_mask, generator
+            residual, distribution.log_var, distribution.weight, num_samples, coord_mask, generator
         )
 
 
@@ -238,8 +239,9 @@ class UncertaintyLoss(nn.Module):
 
     Args:
         lambda_nll, lambda_mse: the paper's weights (5e-4 each).
-        mse: ``"mc"`` (paper, N draws from the distribution, N = its ``num_samples``) or
-            ``"closed_form"`` (same expectation and expected gradient, no sampling).
+        num_samples: ``N``, the Monte Carlo draws per hand of ``mse="mc"`` (the paper's 25).
+        mse: ``"mc"`` (paper, ``N`` draws from the distribution) or ``"closed_form"`` (same
+            expectation and expected gradient, no sampling).
         nll: ``"paper"`` (see :func:`paper_nll`) or ``"exact"`` (:func:`exact_nll`).
 
     Called as ``loss(distribution, target_joints_m (B, K, 3), joint_mask (B, K) | None,
@@ -252,6 +254,7 @@ class UncertaintyLoss(nn.Module):
         self,
         lambda_nll: float = LAMBDA_NLL,
         lambda_mse: float = LAMBDA_MSE,
+        num_samples: int = NUM_SAMPLES,
         mse: Literal["mc", "closed_form"] = "mc",
         nll: Literal["paper", "exact"] = "paper",
     ) -> None:
@@ -262,8 +265,11 @@ class UncertaintyLoss(nn.Module):
             raise ValueError(f"nll: expected 'paper' or 'exact', got {nll!r}")
         if not (math.isfinite(lambda_nll) and math.isfinite(lambda_mse)):
             raise ValueError("lambda_nll, lambda_mse: expected finite weights")
+        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+            raise ValueError(f"num_samples: expected a positive integer, got {num_samples!r}")
         self.lambda_nll = lambda_nll
         self.lambda_mse = lambda_mse
+        self.num_samples = num_samples
         self.mse = mse
         self.nll = nll
 
@@ -286,7 +292,9 @@ class UncertaintyLoss(nn.Module):
             if not isinstance(distribution, SharedLinearGaussian):
                 mse = nll.new_zeros(())
             elif self.mse == "mc":
-                mse = sample_mse_mc(distribution, target, joint_mask, generator=generator).sum()
+                mse = sample_mse_mc(
+                    distribution, target, joint_mask, self.num_samples, generator
+                ).sum()
             else:
                 mse = sample_mse_closed_form(distribution, target, joint_mask).sum()
             loss = self.lambda_nll * nll + self.lambda_mse * mse
@@ -295,5 +303,5 @@ class UncertaintyLoss(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"lambda_nll={self.lambda_nll}, lambda_mse={self.lambda_mse},"
-            f" mse={self.mse!r}, nll={self.nll!r}"
+            f" num_samples={self.num_samples}, mse={self.mse!r}, nll={self.nll!r}"
         )
