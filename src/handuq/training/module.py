@@ -1,7 +1,7 @@
 """The LightningModule: a thin wrapper that trains a :class:`handuq.models.HandPoseModel`.
 
 ``L = L_DETER + lambda_NLL L_NLL + lambda_MSE L_MSE`` (paper Eq. 7): HaMeR's deterministic
-terms (:mod:`handuq.training.losses_deter`) plus
+terms (:mod:`handuq.training.pose_losses`) plus
 :class:`handuq.uncertainty.losses.UncertaintyLoss`, all
 summed over the batch. Train, validation and test share :meth:`HandPoseLightning.step`.
 
@@ -36,10 +36,10 @@ from torch.func import functional_call
 from handuq.errors import HandUQError
 from handuq.models.checkpoint import handuq_metadata
 from handuq.models.rotation import axis_angle_to_rotmat
+from handuq.topology import NUM_HAND_POSE_JOINTS
 from handuq.training import metrics
 from handuq.training.config import RunConfig, config_to_dict
-from handuq.training.losses_deter import (
-    DeterministicLossWeights,
+from handuq.training.pose_losses import (
     PoseDiscriminator,
     deterministic_losses,
     discriminator_loss,
@@ -56,8 +56,6 @@ __all__ = [
     "step_seed",
     "uncertainty_target",
 ]
-
-_MANO_POSE_JOINTS = 15
 
 
 class NonFiniteLossError(HandUQError):
@@ -115,14 +113,6 @@ class HandPoseLightning(pl.LightningModule):
         self.model = model
         self.config = config
         loss = config.loss
-        self.weights = DeterministicLossWeights(
-            keypoints_3d=loss.keypoints_3d,
-            keypoints_2d=loss.keypoints_2d,
-            global_orient=loss.global_orient,
-            hand_pose=loss.hand_pose,
-            betas=loss.betas,
-            adversarial=loss.adversarial,
-        )
         self.uncertainty_loss = UncertaintyLoss(
             lambda_nll=loss.lambda_nll,
             lambda_mse=loss.lambda_mse,
@@ -213,7 +203,7 @@ class HandPoseLightning(pl.LightningModule):
         """
         assert self.discriminator is not None
         batch_size = output.hand_pose.shape[0]
-        pose = output.hand_pose.reshape(batch_size, _MANO_POSE_JOINTS, 3, 3)
+        pose = output.hand_pose.reshape(batch_size, NUM_HAND_POSE_JOINTS, 3, 3)
         betas = output.betas.reshape(batch_size, -1)
         frozen = {name: p.detach() for name, p in self.discriminator.named_parameters()}
         generator = generator_adversarial_loss(
@@ -221,7 +211,7 @@ class HandPoseLightning(pl.LightningModule):
         )
         real = batch["has_mano"] > 0.5
         real_pose = axis_angle_to_rotmat(
-            batch["mano_hand_pose"][real].to(pose.dtype).reshape(-1, _MANO_POSE_JOINTS, 3)
+            batch["mano_hand_pose"][real].to(pose.dtype).reshape(-1, NUM_HAND_POSE_JOINTS, 3)
         )
         scores_fake = self.discriminator(pose.detach(), betas.detach())
         if real.any():
@@ -239,7 +229,7 @@ class HandPoseLightning(pl.LightningModule):
             output = self.model(batch["img"])
         terms = {
             f"deter/{name}": value
-            for name, value in deterministic_losses(output, batch, self.weights).items()
+            for name, value in deterministic_losses(output, batch, self.config.loss).items()
         }
         generator = None
         if stage == "train":
@@ -255,7 +245,7 @@ class HandPoseLightning(pl.LightningModule):
         if self.discriminator is not None and stage == "train":
             adversarial = self._adversarial(output, batch)
             terms.update({f"adv/{name}": value for name, value in adversarial.items()})
-            loss = loss + self.weights.adversarial * (
+            loss = loss + self.config.loss.adversarial * (
                 adversarial["adversarial"] + adversarial["discriminator"]
             )
         terms["loss"] = loss

@@ -11,8 +11,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from handuq.models import ModelOutput
-from handuq.training.losses_deter import (
-    DeterministicLossWeights,
+from handuq.training.config import LossConfig
+from handuq.training.pose_losses import (
     PoseDiscriminator,
     deterministic_losses,
     discriminator_loss,
@@ -50,7 +50,7 @@ def _case(batch_size: int = 3, seed: int = 0):
     return output, batch
 
 
-def _naive(output, batch, w: DeterministicLossWeights) -> dict[str, float]:
+def _naive(output, batch, w: LossConfig) -> dict[str, float]:
     """HaMeR's compute_loss written per hand, per joint, with scipy rotations."""
     terms = dict.fromkeys(
         ("keypoints_3d", "keypoints_2d", "global_orient", "hand_pose", "betas"), 0.0
@@ -78,7 +78,7 @@ def _naive(output, batch, w: DeterministicLossWeights) -> dict[str, float]:
 
 def test_matches_the_per_hand_reference():
     output, batch = _case()
-    weights = DeterministicLossWeights()
+    weights = LossConfig()
     got = deterministic_losses(output, batch, weights)
     expected = _naive(output, batch, weights)
     assert set(got) == set(expected)
@@ -88,14 +88,14 @@ def test_matches_the_per_hand_reference():
 
 def test_summed_over_the_batch_not_averaged():
     output, batch = _case(batch_size=3)
-    whole = deterministic_losses(output, batch, DeterministicLossWeights())["loss"]
+    whole = deterministic_losses(output, batch, LossConfig())["loss"]
     parts = 0.0
     for b in range(3):
         one = ModelOutput(
             **{k: None if v is None else v[b : b + 1] for k, v in vars(output).items()}
         )
         parts += deterministic_losses(
-            one, {k: v[b : b + 1] for k, v in batch.items()}, DeterministicLossWeights()
+            one, {k: v[b : b + 1] for k, v in batch.items()}, LossConfig()
         )["loss"]
     assert whole.item() == pytest.approx(parts.item(), rel=1e-12)
 
@@ -103,28 +103,16 @@ def test_summed_over_the_batch_not_averaged():
 def test_root_relative_3d_term_ignores_a_global_translation():
     output, batch = _case()
     shifted = dict(batch, joints_m=batch["joints_m"] + torch.tensor([0.3, -0.2, 1.0]))
-    a = deterministic_losses(output, batch, DeterministicLossWeights())["keypoints_3d"]
-    b = deterministic_losses(output, shifted, DeterministicLossWeights())["keypoints_3d"]
+    a = deterministic_losses(output, batch, LossConfig())["keypoints_3d"]
+    b = deterministic_losses(output, shifted, LossConfig())["keypoints_3d"]
     assert a.item() == pytest.approx(b.item(), rel=1e-12)
 
 
 def test_hamer_default_weights():
-    w = DeterministicLossWeights()
-    assert (
-        w.keypoints_3d,
-        w.keypoints_2d,
-        w.global_orient,
-        w.hand_pose,
-        w.betas,
-        w.adversarial,
-    ) == (
-        0.05,
-        0.01,
-        0.001,
-        0.001,
-        0.0005,
-        0.0005,
-    )
+    """HaMeR's LOSS_WEIGHTS, its adversarial term (0.0005 in HaMeR) off unless asked for."""
+    w = LossConfig()
+    got = (w.keypoints_3d, w.keypoints_2d, w.global_orient, w.hand_pose, w.betas, w.adversarial)
+    assert got == (0.05, 0.01, 0.001, 0.001, 0.0005, 0.0)
 
 
 def test_discriminator_names_and_shapes_match_hamer():

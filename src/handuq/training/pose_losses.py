@@ -12,26 +12,29 @@ Convention:
     - MANO parameters: squared error on rotation matrices (global orientation 1 x 3 x 3, hand
       pose 15 x 3 x 3; the targets are converted from axis-angle) and on the 10 betas, masked
       per hand by ``has_mano``; weights 0.001, 0.001, 0.0005.
-    - Adversarial (optional, weight 0.0005): least squares against a pose discriminator,
+    - Adversarial (optional; weight ``adversarial``, 0 by default, HaMeR's 0.0005): least
+      squares against a pose discriminator,
       ``sum_b sum_k (D(theta_b)_k - 1)^2 / B`` for the generator and
       ``sum (D(fake))^2 / B + sum (D(real) - 1)^2 / B`` for the discriminator.
 
-The targets come from the sample dict of :mod:`handuq.data` (``joints_m``,
+The weights are those of the run config's ``loss`` section
+(:class:`handuq.training.config.LossConfig`, HaMeR's ``LOSS_WEIGHTS``). The targets come from
+the sample dict of :mod:`handuq.data` (``joints_m``,
 ``joints_2d_crop``, ``mano_global_orient``, ``mano_hand_pose``, ``mano_betas`` and the masks).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
 from handuq.models.rotation import axis_angle_to_rotmat
+from handuq.topology import NUM_BETAS, NUM_HAND_POSE_JOINTS
+from handuq.training.config import LossConfig
 
 __all__ = [
-    "DeterministicLossWeights",
     "PoseDiscriminator",
     "deterministic_losses",
     "discriminator_loss",
@@ -40,21 +43,6 @@ __all__ = [
     "keypoint_3d_l1",
     "rotmat_parameter_l2",
 ]
-
-_MANO_POSE_JOINTS = 15  # articulated joints of MANO (the 16th is the global orientation)
-_NUM_BETAS = 10
-
-
-@dataclass(frozen=True)
-class DeterministicLossWeights:
-    """HaMeR's loss weights (``LOSS_WEIGHTS`` of its training config)."""
-
-    keypoints_3d: float = 0.05
-    keypoints_2d: float = 0.01
-    global_orient: float = 0.001
-    hand_pose: float = 0.001
-    betas: float = 0.0005
-    adversarial: float = 0.0005
 
 
 def keypoint_3d_l1(pred_joints_m: Tensor, gt_joints_m: Tensor, mask: Tensor) -> Tensor:
@@ -76,7 +64,7 @@ def rotmat_parameter_l2(pred: Tensor, gt: Tensor, has_param: Tensor) -> Tensor:
 
 
 def deterministic_losses(
-    output: object, batch: Mapping[str, Tensor], weights: DeterministicLossWeights
+    output: object, batch: Mapping[str, Tensor], weights: LossConfig
 ) -> dict[str, Tensor]:
     """HaMeR's supervised terms (without the adversarial one) for a model output and a batch.
 
@@ -90,7 +78,7 @@ def deterministic_losses(
     has_mano = batch["has_mano"].to(dtype)
     gt_orient = axis_angle_to_rotmat(batch["mano_global_orient"].to(dtype).reshape(-1, 1, 3))
     gt_pose = axis_angle_to_rotmat(
-        batch["mano_hand_pose"].to(dtype).reshape(-1, _MANO_POSE_JOINTS, 3)
+        batch["mano_hand_pose"].to(dtype).reshape(-1, NUM_HAND_POSE_JOINTS, 3)
     )
     terms = {
         "keypoints_3d": keypoint_3d_l1(
@@ -105,10 +93,10 @@ def deterministic_losses(
             output.global_orient.reshape(batch_size, 1, 3, 3), gt_orient, has_mano
         ),
         "hand_pose": rotmat_parameter_l2(
-            output.hand_pose.reshape(batch_size, _MANO_POSE_JOINTS, 3, 3), gt_pose, has_mano
+            output.hand_pose.reshape(batch_size, NUM_HAND_POSE_JOINTS, 3, 3), gt_pose, has_mano
         ),
         "betas": rotmat_parameter_l2(
-            output.betas.reshape(batch_size, _NUM_BETAS), batch["mano_betas"].to(dtype), has_mano
+            output.betas.reshape(batch_size, NUM_BETAS), batch["mano_betas"].to(dtype), has_mano
         ),
     }
     terms["loss"] = sum(getattr(weights, name) * value for name, value in terms.items())
@@ -125,13 +113,13 @@ class PoseDiscriminator(nn.Module):
     a 480 -> 1024 -> 1024 -> 1 branch over all joints' features.
     """
 
-    def __init__(self, num_joints: int = _MANO_POSE_JOINTS, width: int = 32) -> None:
+    def __init__(self, num_joints: int = NUM_HAND_POSE_JOINTS, width: int = 32) -> None:
         super().__init__()
         self.num_joints = num_joints
         self.D_conv1 = nn.Conv2d(9, width, kernel_size=1)
         self.D_conv2 = nn.Conv2d(width, width, kernel_size=1)
         self.pose_out = nn.ModuleList(nn.Linear(width, 1) for _ in range(num_joints))
-        self.betas_fc1 = nn.Linear(_NUM_BETAS, 10)
+        self.betas_fc1 = nn.Linear(NUM_BETAS, 10)
         self.betas_fc2 = nn.Linear(10, 5)
         self.betas_out = nn.Linear(5, 1)
         self.D_alljoints_fc1 = nn.Linear(width * num_joints, 1024)
