@@ -8,6 +8,7 @@ from torch import nn
 from handuq.uncertainty.distributions import DiagonalGaussian, FullGaussian, SharedLinearGaussian
 from handuq.uncertainty.heads import (
     HEAD_KINDS,
+    HEADS,
     FullHead,
     UncertaintyHead,
     make_head,
@@ -42,8 +43,9 @@ def test_registry_lists_the_five_kinds_and_rejects_unknown_ones():
 @pytest.mark.parametrize("out_dim", [63, 9])
 def test_forward_shapes_and_distribution_type(kind, out_dim):
     head = make_head(kind, IN_FEATURES, out_dim=out_dim)
-    assert isinstance(head, UncertaintyHead) and head.kind == kind
+    assert isinstance(head, UncertaintyHead) and type(head) is HEADS[kind] and head.kind == kind
     mean, dist = head(torch.randn(5, IN_FEATURES))
+    assert head.predicts_uncertainty == (dist is not None)
     k = out_dim // 3
     assert mean.shape == (5, k, 3)
     expected = {

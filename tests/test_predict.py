@@ -42,8 +42,8 @@ def _tiny_model(head="ours", seed=0):
     torch.manual_seed(seed)
     model = build_model("tiny", head=head).eval()
     with torch.no_grad():  # a W far from the identity, so the covariance has correlations
-        readout = model.uncertainty_head.readout if model.uncertainty_head is not None else None
-        if readout is not None and getattr(readout, "weight", None) is not None:
+        readout = model.uncertainty_head.readout
+        if getattr(readout, "weight", None) is not None:
             readout.weight.add_(0.3 * torch.randn_like(readout.weight))
     return model
 

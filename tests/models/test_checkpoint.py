@@ -102,7 +102,7 @@ def _to_release(model):
             layout = "dec3dkeypoint.0." if model.head_kind == "diagonal" else "dec3dkeypoint."
             key = key.replace("readout.log_var.", layout)
         release[key] = value.clone()
-    if model.uncertainty_head is not None:
+    if model.predicts_uncertainty:
         for name in ("init_hand_pose", "init_betas", "init_cam"):
             release[f"uncertainty_head.{name}"] = getattr(model.mano_head, name).clone()
     release.update({k: torch.zeros(s) for k, s in MANO_BUFFERS.items()})

@@ -6,13 +6,13 @@ from scipy.spatial.transform import Rotation
 
 from handuq.geometry import project_points
 from handuq.hand import HandLayer
-from handuq.models import PRESETS, ModelOutput, build_model
+from handuq.models import MODEL_PRESETS, ModelOutput, build_model
 from handuq.models.hamer import focal_length_px
 from handuq.topology import NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES, OUT_DIM
 from handuq.uncertainty.distributions import JointGaussian
 from handuq.uncertainty.heads import HEAD_KINDS
 
-CPU_PRESETS = [name for name in PRESETS if name != "hamer"]  # hamer: see test_checkpoint
+CPU_PRESETS = [name for name in MODEL_PRESETS if name != "hamer"]  # hamer: see test_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +52,7 @@ def test_forward_every_preset_and_head(preset, head, hand_layer):
     dist = out.distribution
     if head == "deterministic":
         assert dist is None
-        assert model.uncertainty_head is None
+        assert not model.predicts_uncertainty
     else:
         assert isinstance(dist, JointGaussian)
         assert torch.equal(dist.mean, out.joints_m)
@@ -117,9 +117,11 @@ def test_float64_and_bf16_autocast(hand_layer):
 
 
 def test_bad_names_and_shapes_are_refused(hand_layer):
-    with pytest.raises(ValueError, match="valid presets: hamer, small, tiny"):
+    with pytest.raises(ValueError, match="unknown model preset 'huge'; valid: hamer, small, tiny"):
         build_model("huge", hand_layer=hand_layer)
-    with pytest.raises(ValueError, match="valid kinds: deterministic, diagonal"):
+    with pytest.raises(
+        ValueError, match="unknown head kind 'gaussian'; valid: deterministic, diagonal"
+    ):
         build_model("tiny", head="gaussian", hand_layer=hand_layer)
     model = build_model("tiny", hand_layer=hand_layer)
     with pytest.raises(

@@ -9,7 +9,7 @@ import yaml
 
 from handuq.errors import InputError
 from handuq.training.config import (
-    PRESETS,
+    TRAINING_PRESETS,
     DatasetConfig,
     config_from_dict,
     config_to_dict,
@@ -22,7 +22,7 @@ from handuq.training.config import (
 REPO = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.parametrize("name", sorted(PRESETS))
+@pytest.mark.parametrize("name", sorted(TRAINING_PRESETS))
 def test_yaml_round_trip_of_every_preset(tmp_path, name):
     config = preset_config(name)
     save_config(config, tmp_path / "config.yaml")
@@ -109,7 +109,7 @@ def test_override_beats_file_and_preset_flag_beats_file(tmp_path):
         ("data.train.0.kind=coco", "unknown dataset kind 'coco'"),
         ("trainer.devices=3", "divisible by devices x num_nodes"),
         ("optim.lr", "key=value"),
-        ("preset=huge", "unknown preset 'huge'"),
+        ("preset=huge", "unknown training preset 'huge'; valid: tiny, small, paper, pretrain"),
     ],
 )
 def test_bad_overrides_raise_input_error_naming_the_key(override, message):

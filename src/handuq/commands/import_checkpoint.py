@@ -11,7 +11,7 @@ import argparse
 import sys
 
 from handuq.models.checkpoint import CheckpointImportError, import_checkpoint
-from handuq.models.presets import PRESETS
+from handuq.models.presets import MODEL_PRESETS
 from handuq.uncertainty.heads import HEAD_KINDS
 
 HELP = "import a HaMeR or paper-release checkpoint"
@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", metavar="FILE.ckpt", help="HaMeR or paper-release checkpoint")
     parser.add_argument("--out", required=True, metavar="MODEL.ckpt", help="handuq checkpoint")
     parser.add_argument(
-        "--preset", choices=list(PRESETS), default="hamer", help="target model sizes"
+        "--preset", choices=list(MODEL_PRESETS), default="hamer", help="target model sizes"
     )
     parser.add_argument(
         "--head",

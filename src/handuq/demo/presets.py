@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 from handuq.data.rendered import SCENES
 from handuq.data.synth import SceneConfig
+from handuq.registry import lookup
 from handuq.uncertainty.losses import NUM_SAMPLES
 
 __all__ = [
@@ -122,6 +123,4 @@ DEMO_PRESETS: dict[str, DemoPreset] = {
 
 def get_demo_preset(name: str) -> DemoPreset:
     """The preset called ``name``; ``ValueError`` lists the valid names."""
-    if name not in DEMO_PRESETS:
-        raise ValueError(f"unknown demo preset {name!r}; valid presets: {', '.join(DEMO_PRESETS)}")
-    return DEMO_PRESETS[name]
+    return lookup(DEMO_PRESETS, name, "demo preset")

@@ -249,7 +249,7 @@ class Predictor:
         from handuq.models import load_model
 
         model = load_model(path, map_location="cpu")
-        if model.uncertainty_head is None:
+        if not model.predicts_uncertainty:
             raise InputError(
                 path, "the checkpoint's head is deterministic: it predicts no uncertainty"
             )

@@ -281,7 +281,7 @@ def export_model(
     """Export ``model`` (a :class:`~handuq.models.HandPoseModel` with an uncertainty head),
     verify it (see the module docstring) and write ``out_path`` (plus ``out_path.data`` for
     graphs over 2 GB) only if it matches. ``opset`` must lie in :data:`SUPPORTED_OPSETS`."""
-    if getattr(model, "uncertainty_head", None) is None:
+    if not model.predicts_uncertainty:
         raise ValueError("the model has no uncertainty head (deterministic): nothing to export")
     if opset not in SUPPORTED_OPSETS:
         raise ValueError(f"opset {opset}: {supported_opsets_text()}")

@@ -13,16 +13,16 @@ from handuq.models.checkpoint import (
     load_model,
     save_model_checkpoint,
 )
-from handuq.models.config import ModelConfig
+from handuq.models.config import ArchitectureConfig
 from handuq.models.hamer import HandPoseModel, ModelOutput
-from handuq.models.presets import PRESETS, build_model, get_preset
+from handuq.models.presets import MODEL_PRESETS, build_model, get_preset
 
 __all__ = [
-    "PRESETS",
+    "MODEL_PRESETS",
     "CheckpointImportError",
     "HandPoseModel",
     "ImportReport",
-    "ModelConfig",
+    "ArchitectureConfig",
     "ModelOutput",
     "build_model",
     "get_preset",

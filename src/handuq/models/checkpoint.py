@@ -45,7 +45,7 @@ from torch import nn
 
 from handuq.errors import InputError
 from handuq.fileio import atomic_path
-from handuq.models.config import ModelConfig
+from handuq.models.config import ArchitectureConfig
 from handuq.models.hamer import (
     HandPoseModel,
     build_backbone,
@@ -420,22 +420,23 @@ def _ignored_reason(key: str) -> str | None:
     return None
 
 
-def expected_state_shapes(config: ModelConfig, head: str) -> dict[str, torch.Tensor]:
+def expected_state_shapes(config: ArchitectureConfig, head: str) -> dict[str, torch.Tensor]:
     """The checkpointed tensors of a model of ``config`` and ``head``, on the meta device
     (names, shapes and dtypes only; nothing is allocated, even for the ``hamer`` preset)."""
     with torch.device("meta"):
         parts = nn.ModuleDict(
-            {"backbone": build_backbone(config), "mano_head": build_mano_head(config)}
+            {
+                "backbone": build_backbone(config),
+                "mano_head": build_mano_head(config),
+                "uncertainty_head": build_uncertainty_head(config, head),
+            }
         )
-        uncertainty = build_uncertainty_head(config, head)
-        if uncertainty is not None:
-            parts["uncertainty_head"] = uncertainty
     return dict(parts.state_dict())
 
 
 def map_state_dict(
     source: Mapping[str, torch.Tensor],
-    config: ModelConfig,
+    config: ArchitectureConfig,
     head: str | None = None,
     path: str | PathLike[str] | None = None,
 ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], ImportReport]:
@@ -499,7 +500,9 @@ def map_state_dict(
     return state, discriminator, report
 
 
-def _fresh_values(config: ModelConfig, head: str, keys: Iterable[str]) -> dict[str, torch.Tensor]:
+def _fresh_values(
+    config: ArchitectureConfig, head: str, keys: Iterable[str]
+) -> dict[str, torch.Tensor]:
     """Freshly initialised values for ``keys``, building only the parts that hold them."""
     builders = {
         "backbone": lambda: build_backbone(config),

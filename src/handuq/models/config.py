@@ -4,13 +4,13 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-__all__ = ["BACKBONES", "ModelConfig"]
+__all__ = ["BACKBONES", "ArchitectureConfig"]
 
 BACKBONES = ("vit", "cnn")
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ArchitectureConfig:
     """Sizes of a :class:`~handuq.models.hamer.HandPoseModel`.
 
     Attributes:

@@ -29,13 +29,13 @@ from torch import nn
 
 from handuq.geometry import HAMER_FOCAL_PX, HAMER_IMAGE_SIZE_PX
 from handuq.hand import HandLayer, build_hand_layer
-from handuq.models.config import ModelConfig
+from handuq.models.config import ArchitectureConfig
 from handuq.models.convnet import ConvNet
 from handuq.models.decoder import TransformerDecoder
 from handuq.models.mano_head import ManoHead, ManoParams, mean_pose_rot6d
 from handuq.models.vit import ViT
 from handuq.uncertainty.distributions import JointGaussian
-from handuq.uncertainty.heads import HEAD_KINDS, UncertaintyHead, make_head
+from handuq.uncertainty.heads import UncertaintyHead, make_head
 
 __all__ = [
     "HandPoseModel",
@@ -82,22 +82,28 @@ class ModelOutput:
 
 
 class UncertaintyDecoderHead(nn.Module):
-    """A decoder of the pose decoder's shape whose token feeds an uncertainty ``readout``."""
+    """A decoder of the pose decoder's shape whose token feeds an uncertainty ``readout``.
 
-    def __init__(self, decoder: TransformerDecoder, readout: UncertaintyHead) -> None:
+    A readout that predicts no uncertainty (``deterministic``) gets no decoder (``decoder``
+    ``None``) and the head returns ``None``; it holds no tensors then.
+    """
+
+    def __init__(self, decoder: TransformerDecoder | None, readout: UncertaintyHead) -> None:
         super().__init__()
         self.transformer = decoder
         self.readout = readout
 
-    def forward(self, context: torch.Tensor, mean: torch.Tensor) -> JointGaussian:
+    def forward(self, context: torch.Tensor, mean: torch.Tensor) -> JointGaussian | None:
         """``context (B, N, C)``, ``mean (B, 21, 3)`` -> the distribution around ``mean``."""
+        if self.transformer is None:
+            return None
         token = self.transformer(context)
         with torch.autocast(device_type=mean.device.type, enabled=False):
             _, distribution = self.readout(token.to(mean.dtype), mean)
         return distribution
 
 
-def _decoder(config: ModelConfig) -> TransformerDecoder:
+def _decoder(config: ArchitectureConfig) -> TransformerDecoder:
     return TransformerDecoder(
         dim=config.decoder_dim,
         depth=config.decoder_depth,
@@ -109,7 +115,7 @@ def _decoder(config: ModelConfig) -> TransformerDecoder:
     )
 
 
-def build_backbone(config: ModelConfig) -> ViT | ConvNet:
+def build_backbone(config: ArchitectureConfig) -> ViT | ConvNet:
     """The backbone of ``config`` (the model's ``backbone``): its ViT or its ConvNet."""
     if config.backbone == "cnn":
         return ConvNet(config.embed_dim)
@@ -124,20 +130,18 @@ def build_backbone(config: ModelConfig) -> ViT | ConvNet:
     )
 
 
-def build_mano_head(config: ModelConfig, hands_mean: torch.Tensor | None = None) -> ManoHead:
+def build_mano_head(config: ArchitectureConfig, hands_mean: torch.Tensor | None = None) -> ManoHead:
     """The MANO regressor of ``config`` (the model's ``mano_head``), starting from the pose
     ``hands_mean (45,)`` (axis-angle; ``None``: flat hand)."""
     return ManoHead(_decoder(config), config.decoder_dim, mean_pose_rot6d(hands_mean))
 
 
-def build_uncertainty_head(config: ModelConfig, head: str) -> UncertaintyDecoderHead | None:
-    """The uncertainty decoder and readout of kind ``head``; ``None`` for ``deterministic``."""
-    if head not in HEAD_KINDS:
-        raise ValueError(f"unknown head kind {head!r}; valid kinds: {', '.join(HEAD_KINDS)}")
-    if head == "deterministic":
-        return None
+def build_uncertainty_head(config: ArchitectureConfig, head: str) -> UncertaintyDecoderHead:
+    """The uncertainty decoder and readout of kind ``head`` (no decoder for a readout that
+    predicts no uncertainty)."""
     readout = make_head(head, config.decoder_dim, regress_mean=False)
-    return UncertaintyDecoderHead(_decoder(config), readout)
+    decoder = _decoder(config) if readout.predicts_uncertainty else None
+    return UncertaintyDecoderHead(decoder, readout)
 
 
 class HandPoseModel(nn.Module):
@@ -152,7 +156,7 @@ class HandPoseModel(nn.Module):
 
     def __init__(
         self,
-        config: ModelConfig,
+        config: ArchitectureConfig,
         head: str = "ours",
         hand_layer: HandLayer | str | PathLike[str] | None = None,
         preset: str | None = None,
@@ -173,6 +177,11 @@ class HandPoseModel(nn.Module):
     def crop_size(self) -> int:
         return self.config.crop_size
 
+    @property
+    def predicts_uncertainty(self) -> bool:
+        """Whether ``forward`` returns a distribution (every head but ``deterministic``)."""
+        return self.uncertainty_head.readout.predicts_uncertainty
+
     def forward_features(self, img: torch.Tensor) -> torch.Tensor:
         """``img (B, 3, crop, crop)`` -> image feature tokens ``context (B, Hp * Wp, C)``."""
         crop = self.config.crop_size
@@ -192,9 +201,7 @@ class HandPoseModel(nn.Module):
                 params.global_orient.to(dtype), params.hand_pose.to(dtype), params.betas.to(dtype)
             )
             cam_t, joints_2d_crop = self._camera(cam, hand.joints_m)
-        distribution = None
-        if self.uncertainty_head is not None:
-            distribution = self.uncertainty_head(context, hand.joints_m)
+        distribution = self.uncertainty_head(context, hand.joints_m)
         return ModelOutput(
             joints_m=hand.joints_m,
             vertices_m=hand.vertices_m,

@@ -20,13 +20,14 @@ from __future__ import annotations
 import dataclasses
 from os import PathLike
 
-from handuq.models.config import ModelConfig
+from handuq.models.config import ArchitectureConfig
 from handuq.models.hamer import HandPoseModel
+from handuq.registry import lookup
 
-__all__ = ["PRESETS", "build_model", "get_preset"]
+__all__ = ["MODEL_PRESETS", "build_model", "get_preset"]
 
-PRESETS: dict[str, ModelConfig] = {
-    "hamer": ModelConfig(
+MODEL_PRESETS: dict[str, ArchitectureConfig] = {
+    "hamer": ArchitectureConfig(
         crop_size=256,
         patch_size=16,
         embed_dim=1280,
@@ -40,7 +41,7 @@ PRESETS: dict[str, ModelConfig] = {
         decoder_dim_head=64,
         decoder_mlp_dim=1024,
     ),
-    "small": ModelConfig(
+    "small": ArchitectureConfig(
         crop_size=128,
         patch_size=8,
         embed_dim=192,
@@ -54,7 +55,7 @@ PRESETS: dict[str, ModelConfig] = {
         decoder_dim_head=32,
         decoder_mlp_dim=512,
     ),
-    "tiny": ModelConfig(
+    "tiny": ArchitectureConfig(
         crop_size=128,
         patch_size=16,
         embed_dim=96,
@@ -69,14 +70,13 @@ PRESETS: dict[str, ModelConfig] = {
         decoder_mlp_dim=256,
     ),
 }
-PRESETS["tiny-cnn"] = dataclasses.replace(PRESETS["tiny"], backbone="cnn")
+MODEL_PRESETS["tiny-cnn"] = dataclasses.replace(MODEL_PRESETS["tiny"], backbone="cnn")
 
 
-def get_preset(name: str) -> ModelConfig:
-    """The :class:`ModelConfig` registered as ``name``; ``ValueError`` lists the valid names."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown model preset {name!r}; valid presets: {', '.join(PRESETS)}")
-    return PRESETS[name]
+def get_preset(name: str) -> ArchitectureConfig:
+    """The :class:`ArchitectureConfig` registered as ``name``; ``ValueError`` lists the valid
+    names."""
+    return lookup(MODEL_PRESETS, name, "model preset")
 
 
 def build_model(
@@ -87,7 +87,7 @@ def build_model(
     """Build a freshly initialised :class:`HandPoseModel` of size ``preset`` with ``head``.
 
     Args:
-        preset: one of :data:`PRESETS`.
+        preset: one of :data:`MODEL_PRESETS`.
         head: an uncertainty head kind (:data:`handuq.uncertainty.heads.HEAD_KINDS`).
         hand_layer: a :class:`handuq.hand.HandLayer`, a path to a MANO file (recorded in saved
             checkpoints), or ``None`` for the procedural hand.

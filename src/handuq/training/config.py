@@ -31,13 +31,14 @@ import yaml
 
 from handuq.errors import InputError
 from handuq.fileio import atomic_open
+from handuq.registry import lookup
 from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL, NUM_SAMPLES
 
 __all__ = [
     "ACCELERATORS",
     "DATASET_KINDS",
     "PRECISIONS",
-    "PRESETS",
+    "TRAINING_PRESETS",
     "DataConfig",
     "DatasetConfig",
     "LossConfig",
@@ -263,19 +264,17 @@ def _pretrain() -> RunConfig:
     )  # fmt: skip
 
 
-PRESETS: dict[str, typing.Callable[[], RunConfig]] = {
-    "tiny": _tiny,
-    "small": _small,
-    "paper": _paper,
-    "pretrain": _pretrain,
+TRAINING_PRESETS: dict[str, RunConfig] = {
+    "tiny": _tiny(),
+    "small": _small(),
+    "paper": _paper(),
+    "pretrain": _pretrain(),
 }
 
 
 def preset_config(name: str) -> RunConfig:
     """A fresh copy of preset ``name``; raises ``ValueError`` listing the valid names."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown training preset {name!r}; valid: {', '.join(PRESETS)}")
-    return PRESETS[name]()
+    return copy.deepcopy(lookup(TRAINING_PRESETS, name, "training preset"))
 
 
 def config_to_dict(config: RunConfig) -> dict[str, Any]:
@@ -433,10 +432,16 @@ def config_from_dict(values: dict[str, Any], source: str | None = None) -> RunCo
     if not isinstance(values, dict):
         raise InputError(source, f"a run config must be a mapping, got {type(values).__name__}")
     values = from_format_1(values)
-    name = values.get("preset", "tiny")
-    if name not in PRESETS:
-        raise InputError(source, f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
-    return _resolve(_merge(config_to_dict(preset_config(name)), values), _Origin(source))
+    return _resolve(_over_preset(values, source), _Origin(source))
+
+
+def _over_preset(values: dict[str, Any], source: str | None) -> dict[str, Any]:
+    """The full config dict of ``values``' preset (default ``tiny``) updated by ``values``."""
+    try:
+        preset = preset_config(values.get("preset", "tiny"))
+    except ValueError as error:
+        raise InputError(source, str(error)) from None
+    return _merge(config_to_dict(preset), values)
 
 
 def _resolve(values: dict[str, Any], origin: _Origin) -> RunConfig:
@@ -453,7 +458,7 @@ def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
     """``key -> (what it names, value, valid values)`` for every key with a fixed set of values."""
     from lightning.pytorch.strategies import StrategyRegistry
 
-    from handuq.models.presets import PRESETS as MODEL_PRESETS
+    from handuq.models.presets import MODEL_PRESETS
     from handuq.uncertainty.heads import HEAD_KINDS
 
     strategies = ("auto", *StrategyRegistry.available_strategies())
@@ -656,10 +661,7 @@ def load_config(
         overrides.remove(text)
     if preset is not None:
         values["preset"] = preset
-    name = values.get("preset", "tiny")
-    if name not in PRESETS:
-        raise InputError(source, f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
-    full = _merge(config_to_dict(preset_config(name)), values)
+    full = _over_preset(values, source)
     return _resolve(apply_overrides(full, overrides), _Origin(source, tuple(overrides)))
 
 

@@ -1,7 +1,8 @@
 """Uncertainty heads: linear readouts from features to a :class:`JointGaussian`.
 
-One base class, :class:`UncertaintyHead`, and one subclass per parameterisation, in the
-registry :data:`HEAD_KINDS` / :func:`make_head`. A head is called as
+One base class, :class:`UncertaintyHead`, and one subclass per kind, in the registry
+:data:`HEADS` (kind -> class; the kinds are :data:`HEAD_KINDS`) read by :func:`make_head`.
+A head is called as
 ``head(features (B, F), mean (B, K, 3) | None) -> (mean (B, K, 3), JointGaussian | None)``.
 With ``regress_mean=True`` the head also regresses the mean (``mean_readout``, the layout the
 paper's Table 1 counts); with ``regress_mean=False`` the pose model supplies it (HaMeR does,
@@ -34,13 +35,13 @@ Ours, as in the release: ``W`` is initialised like ``nn.Linear(d, d, bias=False)
 
 from __future__ import annotations
 
-import functools
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 
 import torch
 from torch import Tensor, nn
 
+from handuq.registry import lookup
 from handuq.topology import JOINT_DIM, OUT_DIM
 from handuq.uncertainty.distributions import (
     DiagonalGaussian,
@@ -50,18 +51,18 @@ from handuq.uncertainty.distributions import (
 )
 
 __all__ = [
+    "HEADS",
     "HEAD_KINDS",
     "UncertaintyHead",
     "DeterministicHead",
     "DiagonalHead",
     "FullHead",
-    "SharedLinearHead",
+    "OursHead",
+    "OursWoLinearHead",
     "make_head",
     "trainable_parameters",
     "parameter_count",
 ]
-
-HEAD_KINDS: tuple[str, ...] = ("deterministic", "diagonal", "full", "ours", "ours_wo_linear")
 
 
 class UncertaintyHead(nn.Module):
@@ -75,6 +76,7 @@ class UncertaintyHead(nn.Module):
     """
 
     kind: str = ""
+    predicts_uncertainty: bool = True  # False: the head returns (mean, None)
 
     def __init__(
         self,
@@ -133,6 +135,7 @@ class DeterministicHead(UncertaintyHead):
     """No uncertainty: returns ``(mean, None)`` (Table 1's ``d_f d_o`` row)."""
 
     kind = "deterministic"
+    predicts_uncertainty = False
 
     def distribution(self, features: Tensor, mean: Tensor) -> None:
         return None
@@ -190,12 +193,12 @@ class FullHead(UncertaintyHead):
         return FullGaussian(mean, self.precision_tril(features))
 
 
-class SharedLinearHead(UncertaintyHead):
+class OursHead(UncertaintyHead):
     """The paper's method: ``log_var = Linear(F, d)`` and one shared ``weight`` ``W (d, d)``.
 
     Args:
-        use_linear: ``False`` is the ablation without the linear layer (``ours_wo_linear``,
-            ``W = I``, no ``weight`` parameter).
+        use_linear: ``False`` is the ablation without the linear layer (``W = I``, no
+            ``weight`` parameter), registered as :class:`OursWoLinearHead`.
         Other arguments as :class:`UncertaintyHead`.
     """
 
@@ -210,19 +213,24 @@ class SharedLinearHead(UncertaintyHead):
             nn.init.uniform_(self.weight, -bound, bound)
         else:
             self.register_parameter("weight", None)
-            self.kind = "ours_wo_linear"
 
     def distribution(self, features: Tensor, mean: Tensor) -> SharedLinearGaussian:
         return SharedLinearGaussian(mean, self.log_var(features), self.weight)
 
 
-_REGISTRY: dict[str, Callable[..., UncertaintyHead]] = {
-    "deterministic": DeterministicHead,
-    "diagonal": DiagonalHead,
-    "full": FullHead,
-    "ours": functools.partial(SharedLinearHead, use_linear=True),
-    "ours_wo_linear": functools.partial(SharedLinearHead, use_linear=False),
+class OursWoLinearHead(OursHead):
+    """The ablation of :class:`OursHead` without the linear layer: ``W = I``."""
+
+    kind = "ours_wo_linear"
+
+    def __init__(self, in_features: int, **kwargs) -> None:
+        super().__init__(in_features, use_linear=False, **kwargs)
+
+
+HEADS: dict[str, type[UncertaintyHead]] = {
+    cls.kind: cls for cls in (DeterministicHead, DiagonalHead, FullHead, OursHead, OursWoLinearHead)
 }
+HEAD_KINDS: tuple[str, ...] = tuple(HEADS)
 
 
 def make_head(
@@ -236,9 +244,8 @@ def make_head(
     Raises:
         ValueError: unknown ``kind``; the message lists the valid ones.
     """
-    if kind not in _REGISTRY:
-        raise ValueError(f"unknown head kind {kind!r}; valid kinds: {', '.join(HEAD_KINDS)}")
-    return _REGISTRY[kind](in_features, regress_mean=regress_mean, out_dim=out_dim)
+    head = lookup(HEADS, kind, "head kind")
+    return head(in_features, regress_mean=regress_mean, out_dim=out_dim)
 
 
 def trainable_parameters(module: nn.Module) -> list[nn.Parameter]:

@@ -35,20 +35,9 @@ The sample MSE applies to :class:`~handuq.uncertainty.distributions.SharedLinear
 (ours and
 ours_wo_linear); for the other kinds ``mse`` is zero.
 
-What the MSE term does to ``W`` (and to ``v``): ``z`` is zero-mean and drawn independently
-of the data, so ``E||r - W z||^2 = ||r||^2 + tr(W D W^T)`` with ``D = diag(v)``: the only
-data-dependent part, ``||r||^2``, trains the mean, not ``W``. The rest has gradients
-``d/dW tr(W D W^T) = 2 W D`` and ``d/dv_k = ||W_:k||^2``, both positive-definite pulls toward
-zero: in expectation the sample MSE is a pure shrinkage of ``W`` (and a small downward push on
-``v``, which the NLL on ``l`` holds near the squared error). Nothing in the paper's expected
-objective fits ``W`` to the error correlations; with Adam, whose step size does not scale with
-the gradient's magnitude, ``W`` decays toward zero at roughly the learning rate per step, and
-``Sigma = W D W^T`` shrinks with it. Consequence: the absolute scale of the paper's predicted
-covariance is not calibrated and tends to fall with training time (over-confidence); only
-scale-invariant uses (ranking joints or hands by uncertainty: sparsification, AUSE, Pearson)
-are meaningful unless the covariance is recalibrated. The evaluation issue measures
-calibration. ``nll="exact"`` fits ``Sigma`` itself, with ``log det Sigma`` as the
-counter-force, and does not shrink.
+In expectation the sample MSE only shrinks ``W`` (and ``v``) toward zero, so the absolute scale
+of the paper's covariance is not calibrated; ``docs/uncertainty.md`` ("What the sample MSE
+does to W: shrinkage") derives it and says which uses stay meaningful.
 """
 
 from __future__ import annotations
