@@ -328,20 +328,11 @@ class _Origin:
 def _coerce(hint: Any, value: Any, where: str) -> Any:
     """Convert ``value`` to the type ``hint``; raise :class:`_BadValue` naming the key ``where``."""
     origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        options = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):  # ``X | None``, the config's only unions
+        (option,) = (t for t in typing.get_args(hint) if t is not type(None))
         if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
-            if type(None) in options:
-                return None
-        problems = []
-        for option in options:
-            if option is type(None):
-                continue
-            try:
-                return _coerce(option, value, where)
-            except _BadValue as error:
-                problems.append(error.problem)
-        raise _BadValue([where], "; ".join(problems))
+            return None
+        return _coerce(option, value, where)
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise _BadValue([where], f"{where}: expected a mapping, got {value!r}")
@@ -454,15 +445,24 @@ def _resolve(values: dict[str, Any], origin: _Origin) -> RunConfig:
     return config
 
 
+def _datasets(config: RunConfig) -> list[tuple[str, DatasetConfig]]:
+    """``(dotted key, dataset)`` of every training and validation dataset."""
+    data = config.data
+    return [(f"data.train.{i}", d) for i, d in enumerate(data.train)] + [
+        (f"data.val.{i}", d) for i, d in enumerate(data.val)
+    ]
+
+
 def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
     """``key -> (what it names, value, valid values)`` for every key with a fixed set of values."""
     from lightning.pytorch.strategies import StrategyRegistry
 
+    from handuq.data.rendered import SCENES
     from handuq.models.presets import MODEL_PRESETS
     from handuq.uncertainty.heads import HEAD_KINDS
 
     strategies = ("auto", *StrategyRegistry.available_strategies())
-    return {
+    choices = {
         "model.preset": ("model preset", config.model.preset, tuple(MODEL_PRESETS)),
         "model.head": ("head", config.model.head, HEAD_KINDS),
         "loss.mse": ("MSE estimator", config.loss.mse, ("mc", "closed_form")),
@@ -470,74 +470,73 @@ def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
         "trainer.precision": ("precision", config.trainer.precision, PRECISIONS),
         "trainer.accelerator": ("accelerator", config.trainer.accelerator, ACCELERATORS),
         "trainer.strategy": ("strategy", config.trainer.strategy, strategies),
+        "optim.schedule": ("schedule", config.optim.schedule, LR_SCHEDULES),
     }
+    for where, dataset in _datasets(config):
+        choices[f"{where}.kind"] = ("dataset kind", dataset.kind, DATASET_KINDS)
+        if dataset.kind == "rendered":
+            choices[f"{where}.scene"] = ("scene", dataset.scene, tuple(SCENES))
+    return choices
 
 
-def _validate_choices(config: RunConfig) -> None:
+def _ranges(config: RunConfig) -> list[tuple[str, Any, bool, str]]:
+    """``(key, value, whether it is in range, the range)`` for every number with a range."""
+    data, optim, trainer = config.data, config.optim, config.trainer
+    positive = [
+        ("data.batch_size", data.batch_size), ("data.val_batch_size", data.val_batch_size),
+        ("trainer.max_steps", trainer.max_steps),
+        ("trainer.val_every_steps", trainer.val_every_steps),
+        ("trainer.checkpoint_every_steps", trainer.checkpoint_every_steps),
+        ("trainer.log_every_steps", trainer.log_every_steps),
+        ("trainer.devices", trainer.devices), ("trainer.num_nodes", trainer.num_nodes),
+        ("loss.num_samples", config.loss.num_samples),
+    ]  # fmt: skip
+    optional = [("data.max_val_samples", data.max_val_samples)]
+    finite_positive = [("optim.lr", optim.lr)]
+    non_negative = [("data.num_workers", data.num_workers)]
+    non_negative += [("optim.warmup_steps", optim.warmup_steps)]
+    finite_non_negative = [
+        ("optim.weight_decay", optim.weight_decay), ("optim.grad_clip", optim.grad_clip),
+    ] + [
+        (f"loss.{name}", getattr(config.loss, name))
+        for name, hint in typing.get_type_hints(LossConfig).items() if hint is float
+    ]  # fmt: skip
+    for where, dataset in _datasets(config):
+        finite_positive.append((f"{where}.weight", dataset.weight))
+        optional.append((f"{where}.subset", dataset.subset))
+        if dataset.kind == "rendered":
+            non_negative.append((f"{where}.hands", dataset.hands))
+    rules = [(k, v, v > 0, "> 0") for k, v in positive]
+    rules += [(k, v, v is None or v > 0, "> 0 or null") for k, v in optional]
+    rules += [(k, v, v >= 0, ">= 0") for k, v in non_negative]
+    rules += [(k, v, math.isfinite(v) and v > 0, "a finite number > 0") for k, v in finite_positive]
+    rules += [
+        (k, v, math.isfinite(v) and v >= 0, "a finite number >= 0") for k, v in finite_non_negative
+    ]
+    rules += [(f"optim.betas.{i}", b, 0 <= b < 1, "in [0, 1)") for i, b in enumerate(optim.betas)]
+    rules += [
+        ("optim.min_lr_ratio", optim.min_lr_ratio, 0 <= optim.min_lr_ratio <= 1, "in [0, 1]"),
+        ("trainer.seed", trainer.seed, 0 <= trainer.seed < SEED_LIMIT,
+         f"in [0, {SEED_LIMIT - 1}]"),
+    ]  # fmt: skip
+    for where, dataset in _datasets(config):
+        if dataset.kind == "rendered":
+            rules.append((f"{where}.image_px", dataset.image_px, dataset.image_px >= 32, ">= 32"))
+    return rules
+
+
+def _validate(config: RunConfig) -> None:
+    """Raise :class:`_BadValue` for the first value of ``config`` that training would refuse
+    (or silently mistrain with), before any of it starts."""
     for key, (what, value, valid) in _choices(config).items():
         if value not in valid:
             raise _BadValue([key], f"{key}: unknown {what} {value!r}; valid: {', '.join(valid)}")
-
-
-def _validate_datasets(config: RunConfig) -> None:
-    for group in ("train", "val"):
-        for i, dataset in enumerate(getattr(config.data, group)):
-            where = f"data.{group}.{i}"
-            if dataset.kind not in DATASET_KINDS:
-                raise _BadValue(
-                    [f"{where}.kind"],
-                    f"{where}.kind: unknown dataset kind {dataset.kind!r}; "
-                    f"valid: {', '.join(DATASET_KINDS)}",
-                )
-            if not (math.isfinite(dataset.weight) and dataset.weight > 0):
-                problem = f"{where}.weight must be a finite number > 0, got {dataset.weight}"
-                raise _BadValue([f"{where}.weight"], problem)
-            if dataset.subset is not None and dataset.subset <= 0:
-                raise _BadValue([f"{where}.subset"], f"{where}.subset must be > 0 or null")
-            if dataset.kind == "rendered":
-                from handuq.data.rendered import SCENES
-
-                if dataset.scene not in SCENES:
-                    raise _BadValue(
-                        [f"{where}.scene"],
-                        f"{where}.scene: unknown scene {dataset.scene!r}; "
-                        f"valid: {', '.join(SCENES)}",
-                    )
-                if dataset.hands < 0 or dataset.image_px < 32:
-                    raise _BadValue(
-                        [f"{where}.hands", f"{where}.image_px"],
-                        f"{where}: need hands >= 0 and image_px >= 32",
-                    )
     if not config.data.train:
         raise _BadValue(["data.train"], "data.train: at least one training dataset is required")
-
-
-def _validate_counts(config: RunConfig) -> None:
+    for key, value, ok, requirement in _ranges(config):
+        if not ok:
+            raise _BadValue([key], f"{key} must be {requirement}, got {value}")
     data, trainer = config.data, config.trainer
-    positive = {
-        "data.batch_size": data.batch_size,
-        "data.val_batch_size": data.val_batch_size,
-        "trainer.max_steps": trainer.max_steps,
-        "trainer.val_every_steps": trainer.val_every_steps,
-        "trainer.checkpoint_every_steps": trainer.checkpoint_every_steps,
-        "trainer.log_every_steps": trainer.log_every_steps,
-        "trainer.devices": trainer.devices,
-        "trainer.num_nodes": trainer.num_nodes,
-        "loss.num_samples": config.loss.num_samples,
-    }
-    for key, value in positive.items():
-        if value <= 0:
-            raise _BadValue([key], f"{key} must be > 0, got {value}")
-    if data.num_workers < 0:
-        raise _BadValue(
-            ["data.num_workers"], f"data.num_workers must be >= 0, got {data.num_workers}"
-        )
-    if data.max_val_samples is not None and data.max_val_samples <= 0:
-        raise _BadValue(["data.max_val_samples"], "data.max_val_samples must be > 0 or null")
-    if not 0 <= trainer.seed < SEED_LIMIT:
-        raise _BadValue(
-            ["trainer.seed"], f"trainer.seed must be in [0, {SEED_LIMIT - 1}], got {trainer.seed}"
-        )
     world = trainer.devices * trainer.num_nodes
     if data.batch_size % world:
         raise _BadValue(
@@ -545,46 +544,6 @@ def _validate_counts(config: RunConfig) -> None:
             f"data.batch_size ({data.batch_size}) is the global batch and must be "
             f"divisible by devices x num_nodes ({world})",
         )
-
-
-def _validate_rates(config: RunConfig) -> None:
-    """The optimiser's settings and the loss weights: finite, and positive where they must be."""
-    optim = config.optim
-    if not (math.isfinite(optim.lr) and optim.lr > 0):
-        raise _BadValue(["optim.lr"], f"optim.lr must be a finite number > 0, got {optim.lr}")
-    non_negative = {"optim.weight_decay": optim.weight_decay, "optim.grad_clip": optim.grad_clip}
-    non_negative |= {
-        f"loss.{name}": getattr(config.loss, name)
-        for name, hint in typing.get_type_hints(LossConfig).items()
-        if hint is float
-    }
-    for key, value in non_negative.items():
-        if not (math.isfinite(value) and value >= 0):
-            raise _BadValue([key], f"{key} must be a finite number >= 0, got {value}")
-    for i, beta in enumerate(optim.betas):
-        if not 0 <= beta < 1:
-            raise _BadValue([f"optim.betas.{i}"], f"optim.betas.{i} must be in [0, 1), got {beta}")
-    if optim.schedule not in LR_SCHEDULES:
-        raise _BadValue(
-            ["optim.schedule"],
-            f"optim.schedule: unknown schedule {optim.schedule!r}; "
-            f"valid: {', '.join(LR_SCHEDULES)}",
-        )
-    if optim.warmup_steps < 0:
-        raise _BadValue(["optim.warmup_steps"], f"optim.warmup_steps must be >= 0, got "
-                        f"{optim.warmup_steps}")  # fmt: skip
-    if not 0 <= optim.min_lr_ratio <= 1:
-        raise _BadValue(["optim.min_lr_ratio"], f"optim.min_lr_ratio must be in [0, 1], got "
-                        f"{optim.min_lr_ratio}")  # fmt: skip
-
-
-def _validate(config: RunConfig) -> None:
-    """Raise :class:`_BadValue` for the first value of ``config`` that training would refuse
-    (or silently mistrain with), before any of it starts."""
-    _validate_choices(config)
-    _validate_datasets(config)
-    _validate_counts(config)
-    _validate_rates(config)
 
 
 def _parse_override(text: str) -> tuple[list[str], Any]:
