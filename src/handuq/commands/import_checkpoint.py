@@ -10,10 +10,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from handuq.errors import InputError
 from handuq.models.hamer_import import CheckpointImportError, import_checkpoint
-from handuq.models.presets import PRESETS
-from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
+from handuq.models.presets import MODEL_PRESETS
 from handuq.uncertainty.heads import HEAD_KINDS
 
 HELP = "import a HaMeR or paper-release checkpoint"
@@ -23,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("checkpoint", metavar="FILE.ckpt", help="HaMeR or paper-release checkpoint")
     parser.add_argument("--out", required=True, metavar="MODEL.ckpt", help="handuq checkpoint")
     parser.add_argument(
-        "--preset", choices=list(PRESETS), default="hamer", help="target model sizes"
+        "--preset", choices=list(MODEL_PRESETS), default="hamer", help="target model sizes"
     )
     parser.add_argument(
         "--head",
@@ -31,9 +29,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="uncertainty head; default: the one in FILE (plain HaMeR: deterministic); "
         "a plain HaMeR checkpoint takes any head, freshly initialised",
-    )
-    parser.add_argument(
-        "--num-samples", type=int, default=DEFAULT_NUM_SAMPLES, help="Monte Carlo samples N"
     )
     parser.add_argument(
         "--no-strict",
@@ -44,15 +39,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.num_samples is not None and args.num_samples < 1:
-        raise InputError(None, f"--num-samples must be at least 1, got {args.num_samples}")
     try:
         report = import_checkpoint(
             args.checkpoint,
             args.out,
             preset=args.preset,
             head=args.head,
-            num_samples=args.num_samples,
             strict=args.strict,
         )
     except CheckpointImportError as error:

@@ -21,6 +21,6 @@ def load_uncertainty_model(
     checkpoints of the deterministic head (no uncertainty to predict).
     """
     model = load_model(path, map_location=map_location)
-    if model.uncertainty_head is None:
+    if not model.predicts_uncertainty:
         raise InputError(path, "the checkpoint's head is deterministic: it predicts no uncertainty")
     return model

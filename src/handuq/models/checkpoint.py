@@ -2,7 +2,8 @@
 
 A handuq checkpoint (``docs/ARCHITECTURE.md``, "Checkpoints") is a ``torch.save``'d dict with
 ``state_dict`` (the :class:`HandPoseModel`'s tensors, keys prefixed ``model.``) and ``handuq``
-``= {"format_version": 1, "model": {"preset", "head", "num_samples", "mano"}, "config": ...}``.
+``= {"format_version": 1, "model": {"preset", "head", "mano"}, "config": ...}``; a
+``num_samples`` entry in ``model`` (older checkpoints) is ignored.
 The hand layer's buffers (MANO itself) are never stored: the ``mano`` entry names the file
 they come from (``None``: the procedural hand). A training run's checkpoints are Lightning's
 with that ``handuq`` entry added; :mod:`handuq.models.hamer_import` writes the format from
@@ -69,7 +70,6 @@ def model_spec(model: HandPoseModel) -> dict[str, Any]:
     return {
         "preset": model.preset,
         "head": model.head_kind,
-        "num_samples": model.num_samples,
         "mano": model.mano_path,
     }
 
@@ -138,7 +138,7 @@ def read_handuq_checkpoint(
 
 
 def checkpoint_model_spec(path: str | PathLike[str]) -> dict[str, Any]:
-    """The ``model`` entry (``preset``, ``head``, ``num_samples``, ``mano``) of the handuq
+    """The ``model`` entry (``preset``, ``head``, ``mano``) of the handuq
     checkpoint ``path``, without building the model."""
     return dict(read_handuq_checkpoint(path)["handuq"]["model"])
 
@@ -213,7 +213,6 @@ def load_model(
         model = build_model(
             spec["preset"],
             head=spec["head"],
-            num_samples=spec["num_samples"],
             hand_layer=spec["mano"] if hand_layer is None else hand_layer,
         )
     except (KeyError, ValueError) as error:

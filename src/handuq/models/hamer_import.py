@@ -38,11 +38,10 @@ from torch import nn
 
 from handuq.errors import InputError
 from handuq.models.checkpoint import abbreviate_keys, handuq_metadata, write_checkpoint
-from handuq.models.config import ModelConfig
+from handuq.models.config import ArchitectureConfig
 from handuq.models.hamer import build_backbone, build_mano_head, build_uncertainty_head
 from handuq.models.presets import get_preset
 from handuq.safe_load import read_checkpoint
-from handuq.uncertainty.distributions import DEFAULT_NUM_SAMPLES
 from handuq.uncertainty.heads import HEAD_KINDS
 from handuq.weights import resolve_checkpoint
 
@@ -212,26 +211,24 @@ def _ignored_reason(key: str) -> str | None:
     return None
 
 
-def expected_state_shapes(
-    config: ModelConfig, head: str, num_samples: int = DEFAULT_NUM_SAMPLES
-) -> dict[str, torch.Tensor]:
+def expected_state_shapes(config: ArchitectureConfig, head: str) -> dict[str, torch.Tensor]:
     """The checkpointed tensors of a model of ``config`` and ``head``, on the meta device
     (names, shapes and dtypes only; nothing is allocated, even for the ``hamer`` preset)."""
     with torch.device("meta"):
         parts = nn.ModuleDict(
-            {"backbone": build_backbone(config), "mano_head": build_mano_head(config)}
+            {
+                "backbone": build_backbone(config),
+                "mano_head": build_mano_head(config),
+                "uncertainty_head": build_uncertainty_head(config, head),
+            }
         )
-        uncertainty = build_uncertainty_head(config, head, num_samples)
-        if uncertainty is not None:
-            parts["uncertainty_head"] = uncertainty
     return dict(parts.state_dict())
 
 
 def map_state_dict(
     source: Mapping[str, torch.Tensor],
-    config: ModelConfig,
+    config: ArchitectureConfig,
     head: str | None = None,
-    num_samples: int = DEFAULT_NUM_SAMPLES,
     path: str | PathLike[str] | None = None,
 ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor], ImportReport]:
     """Map a HaMeR / release ``source`` state dict onto handuq's names (no fresh values).
@@ -244,7 +241,6 @@ def map_state_dict(
         config: the sizes of the target model.
         head: target head kind; ``None`` takes the source's. A source with an uncertainty head
             must be imported as that kind; plain HaMeR takes any.
-        num_samples: the target head's Monte Carlo samples.
         path: named in errors.
 
     Returns:
@@ -263,7 +259,7 @@ def map_state_dict(
         raise InputError(
             path, f"holds a {source_head!r} uncertainty head, cannot import it as {target_head!r}"
         )
-    expected = expected_state_shapes(config, target_head, num_samples)
+    expected = expected_state_shapes(config, target_head)
     report = ImportReport(str(path), source_head, target_head)
     state: dict[str, torch.Tensor] = {}
     discriminator: dict[str, torch.Tensor] = {}
@@ -296,13 +292,13 @@ def map_state_dict(
 
 
 def _fresh_values(
-    config: ModelConfig, head: str, num_samples: int, keys: Iterable[str]
+    config: ArchitectureConfig, head: str, keys: Iterable[str]
 ) -> dict[str, torch.Tensor]:
     """Freshly initialised values for ``keys``, building only the parts that hold them."""
     builders = {
         "backbone": lambda: build_backbone(config),
         "mano_head": lambda: build_mano_head(config),
-        "uncertainty_head": lambda: build_uncertainty_head(config, head, num_samples),
+        "uncertainty_head": lambda: build_uncertainty_head(config, head),
     }
     keys = list(keys)
     values: dict[str, torch.Tensor] = {}
@@ -318,7 +314,6 @@ def import_checkpoint(
     out: str | PathLike[str],
     preset: str = "hamer",
     head: str | None = None,
-    num_samples: int = DEFAULT_NUM_SAMPLES,
     strict: bool = True,
 ) -> ImportReport:
     """Convert a HaMeR or paper-release checkpoint into a handuq checkpoint at ``out``.
@@ -328,7 +323,6 @@ def import_checkpoint(
         out: the handuq checkpoint to write (atomically).
         preset: target model sizes (``hamer`` for the released weights).
         head: target head kind; ``None`` keeps the source's (plain HaMeR: ``deterministic``).
-        num_samples: the head's Monte Carlo samples.
         strict: refuse any missing, unexpected or shape-mismatched key. Without it, missing
             and mismatched tensors are freshly initialised and unexpected ones dropped, all
             listed in the report.
@@ -350,12 +344,12 @@ def import_checkpoint(
         isinstance(v, torch.Tensor) for v in source.values()
     ):
         raise InputError(src, "holds no state_dict of tensors")
-    state, discriminator, report = map_state_dict(source, config, head, num_samples, src)
+    state, discriminator, report = map_state_dict(source, config, head, src)
     if strict and not report.ok:
         raise CheckpointImportError(src, report)
     to_initialise = report.fresh + report.missing + [t for _, t, _, _ in report.mismatched]
-    state.update(_fresh_values(config, report.head, num_samples, to_initialise))
-    spec = {"preset": preset, "head": report.head, "num_samples": num_samples, "mano": None}
+    state.update(_fresh_values(config, report.head, to_initialise))
+    spec = {"preset": preset, "head": report.head, "mano": None}
     metadata = handuq_metadata(spec)
     metadata["import"] = report.to_dict()
     extra = {"discriminator_state_dict": discriminator} if discriminator else {}

@@ -31,12 +31,14 @@ import yaml
 
 from handuq.errors import InputError
 from handuq.fileio import atomic_open
+from handuq.registry import lookup
+from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL, NUM_SAMPLES
 
 __all__ = [
     "ACCELERATORS",
     "DATASET_KINDS",
     "PRECISIONS",
-    "PRESETS",
+    "TRAINING_PRESETS",
     "DataConfig",
     "DatasetConfig",
     "LossConfig",
@@ -47,6 +49,7 @@ __all__ = [
     "apply_overrides",
     "config_from_dict",
     "config_to_dict",
+    "from_format_1",
     "load_config",
     "preset_config",
     "save_config",
@@ -69,7 +72,6 @@ class ModelConfig:
 
     preset: str = "tiny"
     head: str = "ours"
-    num_samples: int = 25
     mano: str | None = None  # MANO .pkl/.npz; None: the procedural hand
     init_checkpoint: str | None = None  # a handuq checkpoint or a shipped name (handuq.weights)
     freeze_backbone: bool = False  # train the decoders and heads only
@@ -133,7 +135,8 @@ class OptimConfig:
 class LossConfig:
     """HaMeR's deterministic loss weights (summed over the batch) and the uncertainty terms.
 
-    ``adversarial`` > 0 adds HaMeR's pose discriminator (off by default).
+    ``adversarial`` > 0 adds HaMeR's pose discriminator (off by default). ``num_samples`` is
+    ``N``, the Monte Carlo draws per hand of the sample MSE (``mse: mc``).
     """
 
     keypoints_3d: float = 0.05
@@ -142,8 +145,9 @@ class LossConfig:
     hand_pose: float = 0.001
     betas: float = 0.0005
     adversarial: float = 0.0
-    lambda_nll: float = 5e-4
-    lambda_mse: float = 5e-4
+    lambda_nll: float = LAMBDA_NLL
+    lambda_mse: float = LAMBDA_MSE
+    num_samples: int = NUM_SAMPLES
     mse: str = "mc"
     nll: str = "paper"
 
@@ -182,9 +186,10 @@ def _tiny() -> RunConfig:
     """A few minutes on a laptop CPU: the tiny model on a synthetic set (tests, smoke runs)."""
     return RunConfig(
         preset="tiny",
-        model=ModelConfig(preset="tiny", num_samples=8),
+        model=ModelConfig(preset="tiny"),
         data=DataConfig(batch_size=8, val_batch_size=16),
         optim=OptimConfig(lr=1e-3, weight_decay=1e-4),
+        loss=LossConfig(num_samples=8),
         trainer=TrainerConfig(max_steps=200, val_every_steps=100, checkpoint_every_steps=100),
     )
 
@@ -193,7 +198,7 @@ def _small() -> RunConfig:
     """The CPU demo: the small model, a longer schedule."""
     return RunConfig(
         preset="small",
-        model=ModelConfig(preset="small", num_samples=25),
+        model=ModelConfig(preset="small"),
         data=DataConfig(batch_size=16, val_batch_size=32),
         optim=OptimConfig(lr=3e-4, weight_decay=1e-4),
         trainer=TrainerConfig(max_steps=2000, val_every_steps=500, checkpoint_every_steps=500),
@@ -209,7 +214,7 @@ def _paper() -> RunConfig:
     """
     return RunConfig(
         preset="paper",
-        model=ModelConfig(preset="hamer", head="ours", num_samples=25),
+        model=ModelConfig(preset="hamer", head="ours"),
         data=DataConfig(
             train=[DatasetConfig(kind="freihand", root="", split="training")],
             val=[DatasetConfig(kind="freihand", root="", split="evaluation")],
@@ -259,19 +264,17 @@ def _pretrain() -> RunConfig:
     )  # fmt: skip
 
 
-PRESETS: dict[str, typing.Callable[[], RunConfig]] = {
-    "tiny": _tiny,
-    "small": _small,
-    "paper": _paper,
-    "pretrain": _pretrain,
+TRAINING_PRESETS: dict[str, RunConfig] = {
+    "tiny": _tiny(),
+    "small": _small(),
+    "paper": _paper(),
+    "pretrain": _pretrain(),
 }
 
 
 def preset_config(name: str) -> RunConfig:
     """A fresh copy of preset ``name``; raises ``ValueError`` listing the valid names."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown training preset {name!r}; valid: {', '.join(PRESETS)}")
-    return PRESETS[name]()
+    return copy.deepcopy(lookup(TRAINING_PRESETS, name, "training preset"))
 
 
 def config_to_dict(config: RunConfig) -> dict[str, Any]:
@@ -325,20 +328,11 @@ class _Origin:
 def _coerce(hint: Any, value: Any, where: str) -> Any:
     """Convert ``value`` to the type ``hint``; raise :class:`_BadValue` naming the key ``where``."""
     origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        options = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):  # ``X | None``, the config's only unions
+        (option,) = (t for t in typing.get_args(hint) if t is not type(None))
         if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
-            if type(None) in options:
-                return None
-        problems = []
-        for option in options:
-            if option is type(None):
-                continue
-            try:
-                return _coerce(option, value, where)
-            except _BadValue as error:
-                problems.append(error.problem)
-        raise _BadValue([where], "; ".join(problems))
+            return None
+        return _coerce(option, value, where)
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise _BadValue([where], f"{where}: expected a mapping, got {value!r}")
@@ -401,18 +395,44 @@ def _merge(base: dict[str, Any], update: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
+def from_format_1(values: dict[str, Any]) -> dict[str, Any]:
+    """A config dict of format 1 in today's layout: ``model.num_samples`` is ``loss.num_samples``.
+
+    Format 1 is the layout of run configs (``config.yaml``, the ``config`` of checkpoints with
+    ``format_version`` 1) that held ``N`` in the model section; a dict without that key is
+    returned as it is.
+    """
+    model = values.get("model")
+    if not isinstance(model, dict) or "num_samples" not in model:
+        return values
+    upgraded = copy.deepcopy(values)
+    num_samples = upgraded["model"].pop("num_samples")
+    loss = upgraded.setdefault("loss", {})
+    if isinstance(loss, dict):
+        loss.setdefault("num_samples", num_samples)
+    return upgraded
+
+
 def config_from_dict(values: dict[str, Any], source: str | None = None) -> RunConfig:
     """Resolve a (partial) config dict: its ``preset`` (default ``tiny``) updated by the rest.
 
-    Unknown keys, values of the wrong type and values out of range (:func:`_validate`) raise
-    :class:`InputError` naming ``source`` and the key.
+    Format 1 dicts are read too (:func:`from_format_1`). Unknown keys, values of the wrong
+    type and values out of range (:func:`_validate`) raise :class:`InputError` naming
+    ``source`` and the key.
     """
     if not isinstance(values, dict):
         raise InputError(source, f"a run config must be a mapping, got {type(values).__name__}")
-    name = values.get("preset", "tiny")
-    if name not in PRESETS:
-        raise InputError(source, f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
-    return _resolve(_merge(config_to_dict(preset_config(name)), values), _Origin(source))
+    values = from_format_1(values)
+    return _resolve(_over_preset(values, source), _Origin(source))
+
+
+def _over_preset(values: dict[str, Any], source: str | None) -> dict[str, Any]:
+    """The full config dict of ``values``' preset (default ``tiny``) updated by ``values``."""
+    try:
+        preset = preset_config(values.get("preset", "tiny"))
+    except ValueError as error:
+        raise InputError(source, str(error)) from None
+    return _merge(config_to_dict(preset), values)
 
 
 def _resolve(values: dict[str, Any], origin: _Origin) -> RunConfig:
@@ -425,15 +445,24 @@ def _resolve(values: dict[str, Any], origin: _Origin) -> RunConfig:
     return config
 
 
+def _datasets(config: RunConfig) -> list[tuple[str, DatasetConfig]]:
+    """``(dotted key, dataset)`` of every training and validation dataset."""
+    data = config.data
+    return [(f"data.train.{i}", d) for i, d in enumerate(data.train)] + [
+        (f"data.val.{i}", d) for i, d in enumerate(data.val)
+    ]
+
+
 def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
     """``key -> (what it names, value, valid values)`` for every key with a fixed set of values."""
     from lightning.pytorch.strategies import StrategyRegistry
 
-    from handuq.models.presets import PRESETS as MODEL_PRESETS
+    from handuq.data.rendered import SCENES
+    from handuq.models.presets import MODEL_PRESETS
     from handuq.uncertainty.heads import HEAD_KINDS
 
     strategies = ("auto", *StrategyRegistry.available_strategies())
-    return {
+    choices = {
         "model.preset": ("model preset", config.model.preset, tuple(MODEL_PRESETS)),
         "model.head": ("head", config.model.head, HEAD_KINDS),
         "loss.mse": ("MSE estimator", config.loss.mse, ("mc", "closed_form")),
@@ -441,74 +470,73 @@ def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
         "trainer.precision": ("precision", config.trainer.precision, PRECISIONS),
         "trainer.accelerator": ("accelerator", config.trainer.accelerator, ACCELERATORS),
         "trainer.strategy": ("strategy", config.trainer.strategy, strategies),
+        "optim.schedule": ("schedule", config.optim.schedule, LR_SCHEDULES),
     }
+    for where, dataset in _datasets(config):
+        choices[f"{where}.kind"] = ("dataset kind", dataset.kind, DATASET_KINDS)
+        if dataset.kind == "rendered":
+            choices[f"{where}.scene"] = ("scene", dataset.scene, tuple(SCENES))
+    return choices
 
 
-def _validate_choices(config: RunConfig) -> None:
+def _ranges(config: RunConfig) -> list[tuple[str, Any, bool, str]]:
+    """``(key, value, whether it is in range, the range)`` for every number with a range."""
+    data, optim, trainer = config.data, config.optim, config.trainer
+    positive = [
+        ("data.batch_size", data.batch_size), ("data.val_batch_size", data.val_batch_size),
+        ("trainer.max_steps", trainer.max_steps),
+        ("trainer.val_every_steps", trainer.val_every_steps),
+        ("trainer.checkpoint_every_steps", trainer.checkpoint_every_steps),
+        ("trainer.log_every_steps", trainer.log_every_steps),
+        ("trainer.devices", trainer.devices), ("trainer.num_nodes", trainer.num_nodes),
+        ("loss.num_samples", config.loss.num_samples),
+    ]  # fmt: skip
+    optional = [("data.max_val_samples", data.max_val_samples)]
+    finite_positive = [("optim.lr", optim.lr)]
+    non_negative = [("data.num_workers", data.num_workers)]
+    non_negative += [("optim.warmup_steps", optim.warmup_steps)]
+    finite_non_negative = [
+        ("optim.weight_decay", optim.weight_decay), ("optim.grad_clip", optim.grad_clip),
+    ] + [
+        (f"loss.{name}", getattr(config.loss, name))
+        for name, hint in typing.get_type_hints(LossConfig).items() if hint is float
+    ]  # fmt: skip
+    for where, dataset in _datasets(config):
+        finite_positive.append((f"{where}.weight", dataset.weight))
+        optional.append((f"{where}.subset", dataset.subset))
+        if dataset.kind == "rendered":
+            non_negative.append((f"{where}.hands", dataset.hands))
+    rules = [(k, v, v > 0, "> 0") for k, v in positive]
+    rules += [(k, v, v is None or v > 0, "> 0 or null") for k, v in optional]
+    rules += [(k, v, v >= 0, ">= 0") for k, v in non_negative]
+    rules += [(k, v, math.isfinite(v) and v > 0, "a finite number > 0") for k, v in finite_positive]
+    rules += [
+        (k, v, math.isfinite(v) and v >= 0, "a finite number >= 0") for k, v in finite_non_negative
+    ]
+    rules += [(f"optim.betas.{i}", b, 0 <= b < 1, "in [0, 1)") for i, b in enumerate(optim.betas)]
+    rules += [
+        ("optim.min_lr_ratio", optim.min_lr_ratio, 0 <= optim.min_lr_ratio <= 1, "in [0, 1]"),
+        ("trainer.seed", trainer.seed, 0 <= trainer.seed < SEED_LIMIT,
+         f"in [0, {SEED_LIMIT - 1}]"),
+    ]  # fmt: skip
+    for where, dataset in _datasets(config):
+        if dataset.kind == "rendered":
+            rules.append((f"{where}.image_px", dataset.image_px, dataset.image_px >= 32, ">= 32"))
+    return rules
+
+
+def _validate(config: RunConfig) -> None:
+    """Raise :class:`_BadValue` for the first value of ``config`` that training would refuse
+    (or silently mistrain with), before any of it starts."""
     for key, (what, value, valid) in _choices(config).items():
         if value not in valid:
             raise _BadValue([key], f"{key}: unknown {what} {value!r}; valid: {', '.join(valid)}")
-
-
-def _validate_datasets(config: RunConfig) -> None:
-    for group in ("train", "val"):
-        for i, dataset in enumerate(getattr(config.data, group)):
-            where = f"data.{group}.{i}"
-            if dataset.kind not in DATASET_KINDS:
-                raise _BadValue(
-                    [f"{where}.kind"],
-                    f"{where}.kind: unknown dataset kind {dataset.kind!r}; "
-                    f"valid: {', '.join(DATASET_KINDS)}",
-                )
-            if not (math.isfinite(dataset.weight) and dataset.weight > 0):
-                problem = f"{where}.weight must be a finite number > 0, got {dataset.weight}"
-                raise _BadValue([f"{where}.weight"], problem)
-            if dataset.subset is not None and dataset.subset <= 0:
-                raise _BadValue([f"{where}.subset"], f"{where}.subset must be > 0 or null")
-            if dataset.kind == "rendered":
-                from handuq.data.rendered import SCENES
-
-                if dataset.scene not in SCENES:
-                    raise _BadValue(
-                        [f"{where}.scene"],
-                        f"{where}.scene: unknown scene {dataset.scene!r}; "
-                        f"valid: {', '.join(SCENES)}",
-                    )
-                if dataset.hands < 0 or dataset.image_px < 32:
-                    raise _BadValue(
-                        [f"{where}.hands", f"{where}.image_px"],
-                        f"{where}: need hands >= 0 and image_px >= 32",
-                    )
     if not config.data.train:
         raise _BadValue(["data.train"], "data.train: at least one training dataset is required")
-
-
-def _validate_counts(config: RunConfig) -> None:
+    for key, value, ok, requirement in _ranges(config):
+        if not ok:
+            raise _BadValue([key], f"{key} must be {requirement}, got {value}")
     data, trainer = config.data, config.trainer
-    positive = {
-        "data.batch_size": data.batch_size,
-        "data.val_batch_size": data.val_batch_size,
-        "trainer.max_steps": trainer.max_steps,
-        "trainer.val_every_steps": trainer.val_every_steps,
-        "trainer.checkpoint_every_steps": trainer.checkpoint_every_steps,
-        "trainer.log_every_steps": trainer.log_every_steps,
-        "trainer.devices": trainer.devices,
-        "trainer.num_nodes": trainer.num_nodes,
-        "model.num_samples": config.model.num_samples,
-    }
-    for key, value in positive.items():
-        if value <= 0:
-            raise _BadValue([key], f"{key} must be > 0, got {value}")
-    if data.num_workers < 0:
-        raise _BadValue(
-            ["data.num_workers"], f"data.num_workers must be >= 0, got {data.num_workers}"
-        )
-    if data.max_val_samples is not None and data.max_val_samples <= 0:
-        raise _BadValue(["data.max_val_samples"], "data.max_val_samples must be > 0 or null")
-    if not 0 <= trainer.seed < SEED_LIMIT:
-        raise _BadValue(
-            ["trainer.seed"], f"trainer.seed must be in [0, {SEED_LIMIT - 1}], got {trainer.seed}"
-        )
     world = trainer.devices * trainer.num_nodes
     if data.batch_size % world:
         raise _BadValue(
@@ -516,46 +544,6 @@ def _validate_counts(config: RunConfig) -> None:
             f"data.batch_size ({data.batch_size}) is the global batch and must be "
             f"divisible by devices x num_nodes ({world})",
         )
-
-
-def _validate_rates(config: RunConfig) -> None:
-    """The optimiser's settings and the loss weights: finite, and positive where they must be."""
-    optim = config.optim
-    if not (math.isfinite(optim.lr) and optim.lr > 0):
-        raise _BadValue(["optim.lr"], f"optim.lr must be a finite number > 0, got {optim.lr}")
-    non_negative = {"optim.weight_decay": optim.weight_decay, "optim.grad_clip": optim.grad_clip}
-    non_negative |= {
-        f"loss.{name}": getattr(config.loss, name)
-        for name, hint in typing.get_type_hints(LossConfig).items()
-        if hint is float
-    }
-    for key, value in non_negative.items():
-        if not (math.isfinite(value) and value >= 0):
-            raise _BadValue([key], f"{key} must be a finite number >= 0, got {value}")
-    for i, beta in enumerate(optim.betas):
-        if not 0 <= beta < 1:
-            raise _BadValue([f"optim.betas.{i}"], f"optim.betas.{i} must be in [0, 1), got {beta}")
-    if optim.schedule not in LR_SCHEDULES:
-        raise _BadValue(
-            ["optim.schedule"],
-            f"optim.schedule: unknown schedule {optim.schedule!r}; "
-            f"valid: {', '.join(LR_SCHEDULES)}",
-        )
-    if optim.warmup_steps < 0:
-        raise _BadValue(["optim.warmup_steps"], f"optim.warmup_steps must be >= 0, got "
-                        f"{optim.warmup_steps}")  # fmt: skip
-    if not 0 <= optim.min_lr_ratio <= 1:
-        raise _BadValue(["optim.min_lr_ratio"], f"optim.min_lr_ratio must be in [0, 1], got "
-                        f"{optim.min_lr_ratio}")  # fmt: skip
-
-
-def _validate(config: RunConfig) -> None:
-    """Raise :class:`_BadValue` for the first value of ``config`` that training would refuse
-    (or silently mistrain with), before any of it starts."""
-    _validate_choices(config)
-    _validate_datasets(config)
-    _validate_counts(config)
-    _validate_rates(config)
 
 
 def _parse_override(text: str) -> tuple[list[str], Any]:
@@ -625,16 +613,14 @@ def load_config(
             raise InputError(path, f"not valid YAML: {error}") from None
         if not isinstance(values, dict):
             raise InputError(path, "a run config must be a YAML mapping")
+        values = from_format_1(values)
     overrides = list(overrides or [])
     for text in [o for o in overrides if o.split("=", 1)[0].strip() == "preset"]:
         values["preset"] = _parse_override(text)[1]
         overrides.remove(text)
     if preset is not None:
         values["preset"] = preset
-    name = values.get("preset", "tiny")
-    if name not in PRESETS:
-        raise InputError(source, f"unknown preset {name!r}; valid: {', '.join(PRESETS)}")
-    full = _merge(config_to_dict(preset_config(name)), values)
+    full = _over_preset(values, source)
     return _resolve(apply_overrides(full, overrides), _Origin(source, tuple(overrides)))
 
 

@@ -1,7 +1,8 @@
 """Uncertainty heads: linear readouts from features to a :class:`JointGaussian`.
 
-One base class, :class:`UncertaintyHead`, and one subclass per parameterisation, in the
-registry :data:`HEAD_KINDS` / :func:`make_head`. A head is called as
+One base class, :class:`UncertaintyHead`, and one subclass per kind, in the registry
+:data:`HEADS` (kind -> class; the kinds are :data:`HEAD_KINDS`) read by :func:`make_head`.
+A head is called as
 ``head(features (B, F), mean (B, K, 3) | None) -> (mean (B, K, 3), JointGaussian | None)``.
 With ``regress_mean=True`` the head also regresses the mean (``mean_readout``, the layout the
 paper's Table 1 counts); with ``regress_mean=False`` the pose model supplies it (HaMeR does,
@@ -34,16 +35,15 @@ Ours, as in the release: ``W`` is initialised like ``nn.Linear(d, d, bias=False)
 
 from __future__ import annotations
 
-import functools
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 
 import torch
 from torch import Tensor, nn
 
+from handuq.registry import lookup
 from handuq.topology import JOINT_DIM, OUT_DIM
 from handuq.uncertainty.distributions import (
-    DEFAULT_NUM_SAMPLES,
     DiagonalGaussian,
     FullGaussian,
     JointGaussian,
@@ -51,18 +51,18 @@ from handuq.uncertainty.distributions import (
 )
 
 __all__ = [
+    "HEADS",
     "HEAD_KINDS",
     "UncertaintyHead",
     "DeterministicHead",
     "DiagonalHead",
     "FullHead",
-    "SharedLinearHead",
+    "OursHead",
+    "OursWoLinearHead",
     "make_head",
     "trainable_parameters",
     "parameter_count",
 ]
-
-HEAD_KINDS: tuple[str, ...] = ("deterministic", "diagonal", "full", "ours", "ours_wo_linear")
 
 
 class UncertaintyHead(nn.Module):
@@ -70,18 +70,17 @@ class UncertaintyHead(nn.Module):
 
     Args:
         in_features: ``F``, the feature size.
-        num_samples: Monte Carlo samples per hand carried by the returned distribution.
         regress_mean: regress the mean with ``mean_readout`` (``F -> d``); otherwise the
             caller passes ``mean`` to ``forward``.
         out_dim: ``d = 3 K`` (63 joints by default; 2334 for the 778 MANO vertices).
     """
 
     kind: str = ""
+    predicts_uncertainty: bool = True  # False: the head returns (mean, None)
 
     def __init__(
         self,
         in_features: int,
-        num_samples: int = DEFAULT_NUM_SAMPLES,
         regress_mean: bool = True,
         out_dim: int = OUT_DIM,
     ) -> None:
@@ -90,11 +89,8 @@ class UncertaintyHead(nn.Module):
             raise ValueError(f"in_features: expected a positive integer, got {in_features}")
         if out_dim < JOINT_DIM or out_dim % JOINT_DIM:
             raise ValueError(f"out_dim: expected a positive multiple of 3, got {out_dim}")
-        if num_samples < 1:
-            raise ValueError(f"num_samples: expected a positive integer, got {num_samples}")
         self.in_features = in_features
         self.out_dim = out_dim
-        self.num_samples = num_samples
         self.regress_mean = regress_mean
         self.mean_readout = nn.Linear(in_features, out_dim) if regress_mean else None
 
@@ -131,7 +127,7 @@ class UncertaintyHead(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"kind={self.kind!r}, in_features={self.in_features}, out_dim={self.out_dim},"
-            f" num_samples={self.num_samples}, regress_mean={self.regress_mean}"
+            f" regress_mean={self.regress_mean}"
         )
 
 
@@ -139,6 +135,7 @@ class DeterministicHead(UncertaintyHead):
     """No uncertainty: returns ``(mean, None)`` (Table 1's ``d_f d_o`` row)."""
 
     kind = "deterministic"
+    predicts_uncertainty = False
 
     def distribution(self, features: Tensor, mean: Tensor) -> None:
         return None
@@ -154,7 +151,7 @@ class DiagonalHead(UncertaintyHead):
         self.log_var = nn.Linear(in_features, self.out_dim)
 
     def distribution(self, features: Tensor, mean: Tensor) -> DiagonalGaussian:
-        return DiagonalGaussian(mean, self.log_var(features), num_samples=self.num_samples)
+        return DiagonalGaussian(mean, self.log_var(features))
 
 
 class FullHead(UncertaintyHead):
@@ -193,15 +190,15 @@ class FullHead(UncertaintyHead):
         return tril + torch.diag_embed(torch.exp(-log_std.to(offdiag.dtype)))
 
     def distribution(self, features: Tensor, mean: Tensor) -> FullGaussian:
-        return FullGaussian(mean, self.precision_tril(features), num_samples=self.num_samples)
+        return FullGaussian(mean, self.precision_tril(features))
 
 
-class SharedLinearHead(UncertaintyHead):
+class OursHead(UncertaintyHead):
     """The paper's method: ``log_var = Linear(F, d)`` and one shared ``weight`` ``W (d, d)``.
 
     Args:
-        use_linear: ``False`` is the ablation without the linear layer (``ours_wo_linear``,
-            ``W = I``, no ``weight`` parameter).
+        use_linear: ``False`` is the ablation without the linear layer (``W = I``, no
+            ``weight`` parameter), registered as :class:`OursWoLinearHead`.
         Other arguments as :class:`UncertaintyHead`.
     """
 
@@ -216,27 +213,29 @@ class SharedLinearHead(UncertaintyHead):
             nn.init.uniform_(self.weight, -bound, bound)
         else:
             self.register_parameter("weight", None)
-            self.kind = "ours_wo_linear"
 
     def distribution(self, features: Tensor, mean: Tensor) -> SharedLinearGaussian:
-        return SharedLinearGaussian(
-            mean, self.log_var(features), self.weight, num_samples=self.num_samples
-        )
+        return SharedLinearGaussian(mean, self.log_var(features), self.weight)
 
 
-_REGISTRY: dict[str, Callable[..., UncertaintyHead]] = {
-    "deterministic": DeterministicHead,
-    "diagonal": DiagonalHead,
-    "full": FullHead,
-    "ours": functools.partial(SharedLinearHead, use_linear=True),
-    "ours_wo_linear": functools.partial(SharedLinearHead, use_linear=False),
+class OursWoLinearHead(OursHead):
+    """The ablation of :class:`OursHead` without the linear layer: ``W = I``."""
+
+    kind = "ours_wo_linear"
+
+    def __init__(self, in_features: int, **kwargs) -> None:
+        super().__init__(in_features, use_linear=False, **kwargs)
+
+
+HEADS: dict[str, type[UncertaintyHead]] = {
+    cls.kind: cls for cls in (DeterministicHead, DiagonalHead, FullHead, OursHead, OursWoLinearHead)
 }
+HEAD_KINDS: tuple[str, ...] = tuple(HEADS)
 
 
 def make_head(
     kind: str,
     in_features: int,
-    num_samples: int = DEFAULT_NUM_SAMPLES,
     regress_mean: bool = True,
     out_dim: int = OUT_DIM,
 ) -> UncertaintyHead:
@@ -245,11 +244,8 @@ def make_head(
     Raises:
         ValueError: unknown ``kind``; the message lists the valid ones.
     """
-    if kind not in _REGISTRY:
-        raise ValueError(f"unknown head kind {kind!r}; valid kinds: {', '.join(HEAD_KINDS)}")
-    return _REGISTRY[kind](
-        in_features, num_samples=num_samples, regress_mean=regress_mean, out_dim=out_dim
-    )
+    head = lookup(HEADS, kind, "head kind")
+    return head(in_features, regress_mean=regress_mean, out_dim=out_dim)
 
 
 def trainable_parameters(module: nn.Module) -> list[nn.Parameter]:
