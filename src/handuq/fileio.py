@@ -1,20 +1,26 @@
-"""Atomic file writes: write to a temporary file beside the target, then rename over it.
+"""Atomic file writes, and the one JSON reader and writer.
 
-A crash or an error part-way leaves either the old file or none, never a half-written one; the
-temporary file is removed on every exception, :class:`BaseException` included (the CLI turns
-SIGTERM into one, ``handuq.cli.Terminated``). :func:`check_writable_folder` and
-:func:`check_writable_file` refuse an unwritable output before a command starts its work.
+A write goes to a temporary file beside the target, then is renamed over it: a crash or an
+error part-way leaves either the old file or none, never a half-written one; the temporary file
+is removed on every exception, :class:`BaseException` included (the CLI turns SIGTERM into one,
+``handuq.cli.Terminated``). :func:`check_writable_folder` and :func:`check_writable_file` refuse
+an unwritable output before a command starts its work. :func:`read_json` and
+:func:`write_json` are how every handuq file in JSON is read and written.
 """
 
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
+
+import numpy as np
+import orjson
 
 from handuq.errors import InputError
 
@@ -23,7 +29,9 @@ __all__ = [
     "atomic_path",
     "check_writable_file",
     "check_writable_folder",
-    "write_json_atomic",
+    "json_bytes",
+    "read_json",
+    "write_json",
 ]
 
 
@@ -66,11 +74,74 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
         os.fsync(handle.fileno())
 
 
-def write_json_atomic(path: str | os.PathLike[str], obj: Any, indent: int | None = 2) -> None:
-    """Write ``obj`` as JSON to ``path`` atomically."""
-    with atomic_open(path, "w") as handle:
-        json.dump(obj, handle, indent=indent)
-        handle.write("\n")
+def read_json(path: str | os.PathLike[str]) -> Any:
+    """Parse a JSON file; a missing, unreadable or malformed file raises :class:`InputError`
+    naming it.
+
+    orjson parses, with the garbage collector paused; ``NaN`` and ``Infinity`` (which Python's
+    :mod:`json` and :func:`write_json` write, orjson does not read) fall back to the standard
+    parser, so that a later finiteness check can name the sample.
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, "file not found") from None
+    except OSError as error:
+        raise InputError(path, f"cannot read: {error.strerror}") from None
+    with _no_garbage_collection():
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError as fast_error:
+            try:
+                return json.loads(data)
+            except (json.JSONDecodeError, UnicodeDecodeError):
+                raise InputError(path, f"malformed or truncated JSON ({fast_error})") from None
+
+
+@contextlib.contextmanager
+def _no_garbage_collection() -> Iterator[None]:
+    """Pause the cyclic garbage collector: parsing a challenge-size file creates millions of
+    lists, and the collections those allocations trigger (each walking the whole growing
+    heap) took about two thirds of the parse time. JSON cannot hold reference cycles, so
+    nothing is lost; the previous state is restored."""
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
+
+
+def write_json(path: str | os.PathLike[str], obj: Any, pretty: bool = False) -> None:
+    """Write ``obj`` (numpy arrays and scalars allowed) as JSON to ``path`` atomically.
+
+    ``pretty``, for files people read (metrics, settings, manifests): Python's :mod:`json`,
+    indented by two spaces, with a final newline; NaN and infinities are kept as ``NaN`` /
+    ``Infinity``, which :func:`read_json` reads back. Otherwise compact :func:`json_bytes`, for
+    data (fast on large arrays; a NaN becomes ``null``).
+    """
+    if pretty:
+        with atomic_open(path, "w") as handle:
+            json.dump(obj, handle, indent=2, default=_builtin)
+            handle.write("\n")
+    else:
+        with atomic_open(path, "wb") as handle:
+            handle.write(json_bytes(obj))
+
+
+def json_bytes(obj: Any) -> bytes:
+    """``obj`` as compact UTF-8 JSON by orjson: numpy arrays are serialised without Python
+    lists; a NaN or an infinity becomes ``null``."""
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def _builtin(obj: Any) -> Any:
+    """A numpy array or scalar as Python lists and numbers, for :mod:`json`."""
+    if isinstance(obj, (np.ndarray, np.generic)):
+        return obj.tolist()
+    raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
 
 
 def check_writable_folder(path: str | os.PathLike[str]) -> None:

@@ -74,7 +74,7 @@ def test_wrong_shape_and_bad_json_name_file(tmp_path):
     with pytest.raises(InputError, match="training_verts.json.*shape"):
         FreiHAND(tmp_path, hands_mean=MEAN)
     (tmp_path / "training_verts.json").write_text("[[1, 2")
-    with pytest.raises(InputError, match="training_verts.json.*not valid JSON"):
+    with pytest.raises(InputError, match="training_verts.json.*malformed or truncated JSON"):
         FreiHAND(tmp_path, hands_mean=MEAN)
 
 

@@ -217,21 +217,3 @@ def test_points_whose_lengths_only_add_up_are_rejected(tmp_path):
     )
     np.testing.assert_array_equal(joints, pred_j)
     np.testing.assert_array_equal(vertices, pred_v)
-
-
-@pytest.mark.parametrize("enabled", [True, False])
-def test_reading_restores_the_garbage_collector(tmp_path, enabled):
-    import gc
-
-    from handuq.evaluation.io import read_json
-
-    good = _bad(tmp_path, "ok.json", "[[1.0, 2.0]]")
-    bad = _bad(tmp_path, "bad.json", "[[1.0, 2.0")
-    (gc.enable if enabled else gc.disable)()
-    try:
-        assert read_json(good) == [[1.0, 2.0]]
-        assert gc.isenabled() == enabled
-        _expect("malformed", None, lambda: read_json(bad))
-        assert gc.isenabled() == enabled
-    finally:
-        gc.enable()

@@ -150,7 +150,7 @@ def _json_ready(value: object) -> object:
 def run(args: argparse.Namespace) -> int:
     from handuq.evaluation import evaluate_method, load_inputs, load_uncertainty, plots
     from handuq.evaluation.report import render_report
-    from handuq.fileio import atomic_open, check_writable_folder, write_json_atomic
+    from handuq.fileio import atomic_open, check_writable_folder, write_json
 
     preds = _named(args.pred, "--pred")
     uncertainties = _match_uncertainty(preds, args.uncertainty)
@@ -183,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
             bar.update()
         bar.set_postfix_str("writing")
         try:
-            _write(args, results, plots, render_report, atomic_open, write_json_atomic)
+            _write(args, results, plots, render_report, atomic_open, write_json)
         except OSError as error:  # a full disk, say: name the file that failed
             where = error.filename or args.out
             raise HandUQError(f"cannot write to {where}: {error.strerror or error}") from None
@@ -192,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write(args, results, plots, render_report, atomic_open, write_json_atomic) -> None:
+def _write(args, results, plots, render_report, atomic_open, write_json) -> None:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     curves = {name: result.curves for name, result in results.items()}
@@ -218,4 +218,4 @@ def _write(args, results, plots, render_report, atomic_open, write_json_atomic) 
     with atomic_open(out / "report.md") as handle:
         handle.write(render_report(metrics, settings) + "\n")
     single = next(iter(metrics.values())) if len(metrics) == 1 else metrics
-    write_json_atomic(out / "metrics.json", single)
+    write_json(out / "metrics.json", single, pretty=True)

@@ -101,14 +101,13 @@ def _write(out: Path, predictions: DatasetPredictions, ho3d: bool) -> None:
     import hashlib
 
     import numpy as np
-    import orjson
 
     from handuq.data.ho3d import (
         ho3d_prediction_lists,
         openpose_to_ho3d_covariance,
         write_ho3d_submission,
     )
-    from handuq.fileio import atomic_open
+    from handuq.fileio import atomic_open, json_bytes
 
     out.mkdir(parents=True, exist_ok=True)
     if ho3d:
@@ -118,7 +117,7 @@ def _write(out: Path, predictions: DatasetPredictions, ho3d: bool) -> None:
         )
     else:
         lists = [predictions.joints_m.tolist(), predictions.vertices_m.tolist()]
-    pred_bytes = orjson.dumps(lists)
+    pred_bytes = json_bytes(lists)
     if predictions.joint_cov_m2 is None:
         (out / "uncertainty.npz").unlink(missing_ok=True)  # it belonged to an earlier pred.json
     else:

@@ -127,7 +127,7 @@ def read_boxes(path: str | Path) -> dict[str, dict[str, Any]]:
     Returns ``{name: {"hands": [...], "K": array | None}}``; malformed files raise
     :class:`InputError` naming the file.
     """
-    from handuq.data.jsonio import read_json
+    from handuq.fileio import read_json
 
     data = read_json(path)
     if not isinstance(data, dict):
@@ -162,8 +162,7 @@ def _fail(failures: list[str], line: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handuq.data.jsonio import write_json
-    from handuq.fileio import check_writable_folder
+    from handuq.fileio import check_writable_folder, write_json
     from handuq.inference.images import Predictor, load_image
     from handuq.inference.overlay import OverlayHand, save_overlay
 

@@ -23,9 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from handuq.data.jsonio import read_array_list, read_json
+from handuq.data.jsonio import read_array_list
 from handuq.data.sample import RawSample
 from handuq.errors import InputError
+from handuq.fileio import read_json
 from handuq.topology import NUM_BETAS, NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES
 
 __all__ = [

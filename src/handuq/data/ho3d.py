@@ -25,12 +25,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import orjson
 from scipy.spatial.transform import Rotation
 
 from handuq.data.sample import RawSample
 from handuq.errors import InputError
-from handuq.fileio import atomic_path
+from handuq.fileio import atomic_path, json_bytes
 from handuq.hand.mano_io import restricted_load
 from handuq.topology import NUM_JOINTS, NUM_VERTICES, OPENGL_TO_OPENCV, OPENPOSE_TO_HO3D
 
@@ -211,7 +210,7 @@ def write_ho3d_submission(
     """
     if len(xyz_list) != len(verts_list):
         raise ValueError(f"xyz_list has {len(xyz_list)} frames but verts_list {len(verts_list)}")
-    payload = orjson.dumps(ho3d_prediction_lists(xyz_list, verts_list))
+    payload = json_bytes(ho3d_prediction_lists(xyz_list, verts_list))
     with atomic_path(path_zip) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
         archive.writestr("pred.json", payload)
     return Path(path_zip)

@@ -1,29 +1,15 @@
-"""JSON reading with errors that name the file, and compact numeric JSON writing."""
+"""Arrays from JSON files (FreiHAND's layout: a list of per-sample arrays), validated."""
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
-from typing import Any
 
 import numpy as np
-import orjson
 
 from handuq.errors import InputError
-from handuq.fileio import atomic_open
+from handuq.fileio import read_json
 
-__all__ = ["read_json", "read_array_list", "write_json"]
-
-
-def read_json(path: str | os.PathLike[str]) -> Any:
-    """Parse a JSON file; a missing or malformed file raises :class:`InputError`."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "file not found")
-    try:
-        return orjson.loads(path.read_bytes())
-    except orjson.JSONDecodeError as error:
-        raise InputError(path, f"not valid JSON ({error})") from None
+__all__ = ["read_array_list"]
 
 
 def read_array_list(
@@ -48,9 +34,3 @@ def read_array_list(
     if count is not None and len(array) != count:
         raise InputError(path, f"expected {count} entries, got {len(array)}")
     return array
-
-
-def write_json(path: str | os.PathLike[str], obj: Any) -> None:
-    """Write ``obj`` (numpy arrays allowed) as compact JSON, atomically."""
-    with atomic_open(path, "wb") as handle:
-        handle.write(orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY))

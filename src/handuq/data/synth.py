@@ -58,9 +58,9 @@ from handuq.data.corruption import (
     sample_corruption,
     tissue_tolerance,
 )
-from handuq.data.jsonio import write_json
 from handuq.data.render import SKIN_TONES_RGB, procedural_background, project_points, render_mesh
 from handuq.errors import InputError
+from handuq.fileio import write_json
 from handuq.hand.mano_io import ManoData
 from handuq.topology import NUM_BETAS
 

@@ -17,7 +17,7 @@ import torch
 
 from handuq.commands.params import table_rows
 from handuq.demo.presets import VARIANTS
-from handuq.fileio import atomic_open, write_json_atomic
+from handuq.fileio import atomic_open, write_json
 from handuq.topology import OUT_DIM
 from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL
 
@@ -408,7 +408,7 @@ def write_report(
     report = out / "report.md"
     with atomic_open(report) as handle:
         handle.write("\n".join(lines))
-    write_json_atomic(
+    write_json(
         out / "summary.json",
         {
             "command": command,
@@ -421,5 +421,6 @@ def write_report(
             "seconds": result.seconds,
             "claims": [{"claim": c, "numbers": n, "holds": h} for c, n, h in claims(metrics)],
         },
+        pretty=True,
     )
     return report

@@ -17,7 +17,6 @@ Output folder ``OUT`` (default ``runs/demo``)::
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import shutil
@@ -36,7 +35,7 @@ from handuq.demo.presets import VARIANTS, DemoPreset, Variant, get_demo_preset
 from handuq.errors import HandUQError
 from handuq.evaluation.baselines import constant_pose_baselines
 from handuq.evaluation.evaluate import evaluate_method
-from handuq.fileio import atomic_path, write_json_atomic
+from handuq.fileio import atomic_path, read_json, write_json
 from handuq.inference.datasets import DatasetPredictions, predict_dataset
 from handuq.models import load_model
 from handuq.models.checkpoint import checkpoint_model_spec
@@ -95,7 +94,7 @@ def check_settings(out: Path, settings: dict) -> None:
     """Record the run's settings in ``OUT``; refuse to reuse stages made with other ones."""
     path = out / SETTINGS_FILE
     if path.is_file():
-        previous = json.loads(path.read_text())
+        previous = read_json(path)
         if previous != settings:
             changed = sorted(k for k in settings if previous.get(k) != settings[k])
             raise HandUQError(
@@ -103,7 +102,7 @@ def check_settings(out: Path, settings: dict) -> None:
                 "choose another --out or remove it"
             )
         return
-    write_json_atomic(path, settings)
+    write_json(path, settings, pretty=True)
 
 
 def _data_complete(root: Path) -> bool:
@@ -209,7 +208,7 @@ def evaluate_stage(
     """Predict the held-out split with ``checkpoint`` and write its metrics, curves, arrays."""
     metrics_path = out_dir / "metrics.json"
     if metrics_path.is_file():
-        return json.loads(metrics_path.read_text())
+        return read_json(metrics_path)
     model = load_model(checkpoint)
     dataset = eval_dataset(data_root, model.crop_size)
     predictions = predict_dataset(
@@ -233,7 +232,7 @@ def evaluate_stage(
         with atomic_path(out_dir / name) as tmp:
             with open(tmp, "wb") as handle:
                 np.savez(handle, **payload)
-    write_json_atomic(metrics_path, result.metrics)
+    write_json(metrics_path, result.metrics, pretty=True)
     return result.metrics
 
 

@@ -18,22 +18,18 @@ Formats:
 
 from __future__ import annotations
 
-import gc
 import hashlib
-import json
 import os
 import zipfile
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 from itertools import chain
 from pathlib import Path
 
 import numpy as np
-import orjson
 
 from handuq.errors import InputError
 from handuq.evaluation.calibration import joint_blocks
+from handuq.fileio import read_json
 from handuq.topology import (
     JOINT_DIM,
     NUM_JOINTS,
@@ -54,7 +50,6 @@ __all__ = [
     "load_inputs",
     "load_predictions",
     "load_uncertainty",
-    "read_json",
 ]
 
 DATASETS = ("freihand", "ho3d")
@@ -81,42 +76,6 @@ class PredictedUncertainty:
     @property
     def has_distribution(self) -> bool:
         return self.joint_cov is not None
-
-
-def read_json(path: str | os.PathLike[str]) -> object:
-    """Parse a JSON file with orjson (the garbage collector paused); NaN/Infinity (which
-    Python's ``json`` writes) are read by the standard parser so that the later finiteness
-    check can name the sample."""
-    path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(path, "file not found") from None
-    except OSError as error:
-        raise InputError(path, f"cannot read: {error.strerror}") from None
-    with _no_garbage_collection():
-        try:
-            return orjson.loads(data)
-        except orjson.JSONDecodeError as fast_error:
-            try:
-                return json.loads(data)
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                raise InputError(path, f"malformed or truncated JSON ({fast_error})") from None
-
-
-@contextmanager
-def _no_garbage_collection() -> Iterator[None]:
-    """Pause the cyclic garbage collector: parsing a challenge-size file creates millions of
-    lists, and the collections those allocations trigger (each walking the whole growing
-    heap) took about two thirds of the parse time. JSON cannot hold reference cycles, so
-    nothing is lost; the previous state is restored."""
-    was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if was_enabled:
-            gc.enable()
 
 
 def _points(items: object, path: Path, count: int, what: str) -> np.ndarray:

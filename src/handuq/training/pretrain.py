@@ -111,7 +111,7 @@ def export_pretrained(
     The manifest's ``command`` reproduces the weights: the run's resolved ``config`` (also in
     the manifest) trained for ``steps`` steps; interruptions and resumes do not change them
     (the sample order, augmentation and every random draw are functions of seed and step)."""
-    from handuq.fileio import write_json_atomic
+    from handuq.fileio import write_json
     from handuq.models import load_model, save_model_checkpoint
     from handuq.models.checkpoint import read_checkpoint
     from handuq.training.config import config_to_dict, load_config
@@ -152,5 +152,5 @@ def export_pretrained(
         "heldout_freihand_views": freihand,
         "curve": rows[-1] if rows else None,
     }  # fmt: skip
-    write_json_atomic(out.with_suffix(".json"), manifest)
+    write_json(out.with_suffix(".json"), manifest, pretty=True)
     return manifest

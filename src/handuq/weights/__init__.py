@@ -13,12 +13,12 @@ with the hands it measured them on). Wherever handuq takes a checkpoint path
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from pathlib import Path
 from typing import Any
 
 from handuq.errors import InputError
+from handuq.fileio import read_json
 
 __all__ = ["SHIPPED_DIR", "manifest", "resolve_checkpoint", "sha256_file", "shipped_names"]
 
@@ -43,7 +43,7 @@ def manifest(name: str) -> dict[str, Any]:
     """The manifest of shipped checkpoint ``name``."""
     if name not in shipped_names():
         raise InputError(name, f"no shipped checkpoint of that name; shipped: {shipped_names()}")
-    return json.loads((SHIPPED_DIR / f"{name}.json").read_text())
+    return read_json(SHIPPED_DIR / f"{name}.json")
 
 
 def resolve_checkpoint(name_or_path: str | os.PathLike[str]) -> Path:
