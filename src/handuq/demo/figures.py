@@ -22,6 +22,7 @@ from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 
 from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD  # noqa: E402
+from handuq.demo.layout import DemoLayout, eval_dataset, load_curves, load_predictions  # noqa: E402
 from handuq.demo.presets import VARIANTS  # noqa: E402
 from handuq.evaluation.plots import (  # noqa: E402
     plot_calibration,
@@ -45,15 +46,12 @@ _LABELS = {v.name: v.display for v in VARIANTS}
 QUALITATIVE_VARIANTS = ("diagonal", "full", "ours")
 
 
-def _curves(out: Path, names: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
-    from handuq.demo.run import load_curves
-
-    found = {}
-    for name in names:
-        path = out / "eval" / name / "curves.npz"
-        if path.is_file():
-            found[_LABELS.get(name, name)] = load_curves(out, name)
-    return found
+def _curves(layout: DemoLayout, names: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
+    return {
+        _LABELS.get(name, name): load_curves(layout, name)
+        for name in names
+        if layout.curves(name).is_file()
+    }
 
 
 def crop_intrinsics(crop_size: int) -> torch.Tensor:
@@ -74,15 +72,14 @@ def _draw_skeleton(ax, joints_px: np.ndarray, colour: str) -> None:  # noqa: ANN
 @torch.no_grad()
 def qualitative_panel(out: Path, samples: Sequence[int], path: Path) -> Path | None:
     """Draw the panel for held-out ``samples`` with each variant in QUALITATIVE_VARIANTS."""
-    from handuq.demo.run import eval_dataset
-
-    checkpoints = [(n, out / "checkpoints" / f"{n}.ckpt") for n in QUALITATIVE_VARIANTS]
+    layout = DemoLayout(out)
+    checkpoints = [(n, layout.checkpoint(n)) for n in QUALITATIVE_VARIANTS]
     checkpoints = [(n, c) for n, c in checkpoints if c.is_file()]
     if not checkpoints or not samples:
         return None
     models = {name: load_model(ckpt).eval() for name, ckpt in checkpoints}
     crop = next(iter(models.values())).crop_size
-    dataset = eval_dataset(out / "data", crop)
+    dataset = eval_dataset(layout.data, crop)
     K = crop_intrinsics(crop)
     columns = 2 + len(models)
     figure, axes = plt.subplots(
@@ -144,12 +141,10 @@ def qualitative_panel(out: Path, samples: Sequence[int], path: Path) -> Path | N
     return path
 
 
-def _pick_samples(out: Path, count: int) -> list[int]:
+def _pick_samples(layout: DemoLayout, count: int) -> list[int]:
     """The most corrupted held-out hands and some clean ones (side labels of the data)."""
-    from handuq.demo.run import load_predictions
-
     try:
-        arrays = load_predictions(out, "ours")
+        arrays = load_predictions(layout, "ours")
     except FileNotFoundError:
         return list(range(count))
     severity = arrays.get("extra_severity")
@@ -163,36 +158,37 @@ def _pick_samples(out: Path, count: int) -> list[int]:
 
 def make_figures(out: Path, qualitative: int = 4) -> dict[str, str]:
     """Write every figure under ``OUT/figures``; returns ``{title: path relative to OUT}``."""
-    folder = out / "figures"
+    layout = DemoLayout(out)
+    folder = layout.figures
     folder.mkdir(parents=True, exist_ok=True)
     made: dict[str, str] = {}
 
     def record(title: str, path: Path) -> None:
         made[title] = str(path.relative_to(out))
 
-    main = _curves(out, ("diagonal", "full", "ours"))
+    main = _curves(layout, ("diagonal", "full", "ours"))
     if main:
         plot_sparsification(main, folder / "sparsification.png")
         record("Sparsification curves (oracles dashed)", folder / "sparsification.png")
-    ablation = _curves(out, ("ours_wo_linear", "ours"))
+    ablation = _curves(layout, ("ours_wo_linear", "ours"))
     if ablation:
         plot_sparsification(ablation, folder / "sparsification_ablation.png")
         record("Sparsification: with and without W", folder / "sparsification_ablation.png")
     for name in ("diagonal", "full", "ours"):
-        curves = _curves(out, (name,))
+        curves = _curves(layout, (name,))
         if curves:
             path = folder / f"histogram_{name}.png"
             plot_error_uncertainty_histogram(next(iter(curves.values())), path, _LABELS[name])
             record(f"Error against uncertainty: {_LABELS[name]}", path)
-    calibration = _curves(out, ("diagonal", "full", "ours", "ours_wo_linear", "ours_exact_nll"))
+    calibration = _curves(layout, ("diagonal", "full", "ours", "ours_wo_linear", "ours_exact_nll"))
     if calibration:
         plot_calibration(calibration, folder / "calibration.png")
         record("Calibration before recalibration", folder / "calibration.png")
-    pose = _curves(out, ("deterministic", "diagonal", "full", "ours"))
+    pose = _curves(layout, ("deterministic", "diagonal", "full", "ours"))
     if pose:
         plot_pck(pose, folder / "pck.png")
         record("PCK curves", folder / "pck.png")
-    panel = qualitative_panel(out, _pick_samples(out, qualitative), folder / "qualitative.png")
+    panel = qualitative_panel(out, _pick_samples(layout, qualitative), folder / "qualitative.png")
     if panel is not None:
         record("Qualitative results: ellipses are 95 % regions", panel)
     return made

@@ -2,6 +2,9 @@
 
 Every number is read from ``OUT/eval/<variant>/metrics.json`` of the same run; the report names
 the command and seed that produced it and compares each of the paper's claims with our result.
+Its text is the template ``report.md`` beside this module (``report_backbone.md`` for the
+shipped backbone's paragraph), filled by :class:`string.Template`: the tables and numbers are
+made here.
 """
 
 from __future__ import annotations
@@ -9,28 +12,35 @@ from __future__ import annotations
 import math
 import platform
 from collections.abc import Callable, Sequence
+from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING
+from string import Template
 
 import numpy as np
 import torch
 
-from handuq.commands.params import table_rows
+from handuq.demo.figures import make_figures
+from handuq.demo.layout import DemoLayout, DemoResult, load_predictions
 from handuq.demo.presets import VARIANTS
+from handuq.evaluation.uncertainty import joint_errors_mm, pearson
 from handuq.fileio import atomic_open, write_json
 from handuq.topology import OUT_DIM
 from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL
+from handuq.uncertainty.parameter_table import millions, table_rows
 
-if TYPE_CHECKING:
-    from handuq.demo.run import DemoResult
-
-__all__ = ["claims", "markdown_table", "write_report"]
+__all__ = ["claims", "markdown_table", "render_report", "write_report"]
 
 _BY_NAME = {v.name: v for v in VARIANTS}
 PAPER_TABLE_2 = {  # FreiHAND: AUSC, AUSE, Pearson (paper Table 2)
     "diagonal": (655, 54.6, 0.393),
     "full": (648, 47.6, 0.453),
     "ours": (642, 42.2, 0.569),
+}
+TABLE_1_FEATURES = 1024  # d_f of the paper's Table 1
+_TRAINING = {  # how the fine-tunes train, by ``preset.freeze_backbone``
+    True: "with the backbone frozen (its features of the training crops computed once; the pose"
+    " decoder, MANO head and uncertainty head trained on them, no augmentation)",
+    False: "with every weight trained (HaMeR's augmentation)",
 }
 
 
@@ -174,19 +184,16 @@ def claims(metrics: dict[str, dict]) -> list[tuple[str, str, bool | None]]:
 
 def _head_parameter_rows() -> list[list[str]]:
     return [
-        [r.kind, r.formula, f"{r.paper_count / 1e6:.3f}M", f"{r.measured_count / 1e6:.3f}M", r.note]
-        for r in table_rows(1024, OUT_DIM)
+        [r.kind, r.formula, millions(r.paper_count), millions(r.measured_count), r.note]
+        for r in table_rows(TABLE_1_FEATURES, OUT_DIM)
     ]
 
 
 def _errors_and_traces(out: Path, name: str) -> tuple[np.ndarray, np.ndarray, dict] | None:
     """``name``'s root-aligned joint errors ``(N, 21)`` mm, covariance traces ``(N, 21)`` m^2
     and its saved arrays; ``None`` without predictions or covariances."""
-    from handuq.demo.run import load_predictions
-    from handuq.evaluation.uncertainty import joint_errors_mm
-
     try:
-        arrays = load_predictions(out, name)
+        arrays = load_predictions(DemoLayout(out), name)
     except FileNotFoundError:
         return None
     if "joint_cov_m2" not in arrays:
@@ -216,8 +223,6 @@ def _slices(out: Path, names: Sequence[str]) -> list[list[str]]:
 def per_joint_constant_pearson(out: Path, name: str) -> float | None:
     """The paper's pooled rho of ``name``'s uncertainty replaced by its per-joint means over
     the held-out hands (what an uncertainty that depends only on the joint scores)."""
-    from handuq.evaluation.uncertainty import pearson
-
     loaded = _errors_and_traces(out, name)
     if loaded is None:
         return None
@@ -225,34 +230,16 @@ def per_joint_constant_pearson(out: Path, name: str) -> float | None:
     return pearson(error, np.broadcast_to(trace.mean(axis=0), trace.shape))
 
 
-def _protocol(result: DemoResult) -> str:
-    preset = result.preset
-    frozen = (
-        "with the backbone frozen (its features of the training crops computed once; the pose"
-        " decoder, MANO head and uncertainty head trained on them, no augmentation)"
-        if preset.freeze_backbone
-        else "with every weight trained (HaMeR's augmentation)"
-    )
-    return (
-        f"Protocol: every variant fine-tuned from the backbone `{preset.backbone}` {frozen} for"
-        f" {preset.finetune_steps} steps (batch {preset.batch_size}, AdamW lr"
-        f" {preset.finetune_lr:g}; lambda_NLL = {LAMBDA_NLL:g}, lambda_MSE = {LAMBDA_MSE:g})."
-    )
+def _template(name: str) -> Template:
+    return Template(resources.files("handuq.demo").joinpath(name).read_text(encoding="utf-8"))
 
 
-def _backbone_lines(result: DemoResult) -> list[str]:
+def _backbone_section(result: DemoResult) -> str:
     """What the backbone's manifest says it measured, on these views and on FreiHAND-like
     ones (empty for a backbone given as a path)."""
     manifest = result.backbone_manifest
     if manifest is None:
-        return []
-    lines = [
-        f"The backbone `{manifest['name']}` was pre-trained for {manifest['steps']} steps on"
-        f" {manifest['distinct_hands_seen']} distinct rendered hands (scene"
-        f" `{manifest['training_data']['scene']}`; `benchmarks/RESULTS_pretrain.md`). On"
-        " held-out rendered hands its manifest gives:",
-        "",
-    ]
+        return ""
     rows = []
     for key, label in (("heldout", "its training views"), ("heldout_freihand_views",
                                                               "FreiHAND-like views")):  # fmt: skip
@@ -264,7 +251,13 @@ def _backbone_lines(result: DemoResult) -> list[str]:
                          _fmt(m["mpjpe_ratio"], 2)])  # fmt: skip
     header = ("Views", "Hands", "PA-MPJPE", "Procrustes mean", "ratio", "RR-MPJPE",
               "mean pose", "ratio")  # fmt: skip
-    return [*lines, markdown_table(header, rows), ""]
+    return _template("report_backbone.md").substitute(
+        name=manifest["name"],
+        steps=manifest["steps"],
+        distinct_hands=manifest["distinct_hands_seen"],
+        scene=manifest["training_data"]["scene"],
+        table=markdown_table(header, rows),
+    )
 
 
 def _constant_row(label: str, prefix: str, baselines: dict[str, float]) -> list[str]:
@@ -276,63 +269,50 @@ def _constant_row(label: str, prefix: str, baselines: dict[str, float]) -> list[
     ]
 
 
-def write_report(
-    result: DemoResult,
-    seed: int,
-    command: str,
-    figures: Callable[[Path, int], dict[str, str]] | None = None,
-) -> Path:
-    """Write ``OUT/report.md``, the figures and ``OUT/summary.json``; returns the report path."""
-    from handuq.demo.figures import make_figures
-
+def render_report(result: DemoResult, seed: int, command: str, figure_paths: dict[str, str]) -> str:
+    """The text of ``report.md`` for ``result`` with figures ``{title: path relative to OUT}``."""
     out, metrics, preset = result.out, result.metrics, result.preset
-    figure_paths = (figures or make_figures)(out, preset.qualitative)
     names_unc = ("diagonal", "full", "ours", "ours_exact_nll")
-    lines = [
-        f"# handuq demo report (preset `{preset.name}`)",
-        "",
-        f"Produced by `{command or 'handuq demo'}` with seed {seed} on"
-        f" {platform.node() or 'this machine'} ({platform.machine()},"
-        f" {torch.get_num_threads()} torch threads), in {result.seconds.get('total', 0.0):.0f} s."
-        " Every number below comes from this run. Data: the synthetic FreiHAND-layout set"
-        f" ({preset.n_train} training, {preset.n_eval} held-out hands, {preset.image_px} px)"
-        f" rendered from the procedural hand, scene: {preset.scene.describe()}. "
-        + _protocol(result)
-        + " Brackets are bootstrap 95 % intervals over hands. These are synthetic-data numbers:"
-        " they test the method's behaviour, not the paper's FreiHAND values.",
-        "",
-        *_backbone_lines(result),
-        "## The paper's claims on this run",
-        "",
-        markdown_table(
+    pose_header = ("Method", *(label for _, label, _ in _POSE_KEYS))
+    return _template(
+        "report.md"
+    ).substitute(
+        preset=preset.name,
+        command=command or "handuq demo",
+        seed=seed,
+        machine=f"{platform.node() or 'this machine'} ({platform.machine()},"
+        f" {torch.get_num_threads()} torch threads)",
+        total_seconds=f"{result.seconds.get('total', 0.0):.0f}",
+        n_train=preset.n_train,
+        n_eval=preset.n_eval,
+        image_px=preset.image_px,
+        scene=preset.scene.describe(),
+        backbone=preset.backbone,
+        training=_TRAINING[preset.freeze_backbone],
+        finetune_steps=preset.finetune_steps,
+        batch_size=preset.batch_size,
+        finetune_lr=f"{preset.finetune_lr:g}",
+        lambda_nll=f"{LAMBDA_NLL:g}",
+        lambda_mse=f"{LAMBDA_MSE:g}",
+        backbone_section=_backbone_section(result),
+        claims_table=markdown_table(
             ("Claim", "Our numbers", "Holds here?"),
             [[c, n, {True: "yes", False: "**no**", None: "-"}[h]] for c, n, h in claims(metrics)],
         ),
-        "",
-        "## Table 1: parameters of each head (d_f = 1024, d_o = 63)",
-        "",
-        markdown_table(
+        d_f=TABLE_1_FEATURES,
+        d_o=OUT_DIM,
+        parameters_table=markdown_table(
             ("Head", "Formula", "Paper", "Ours (measured)", "Note"), _head_parameter_rows()
         ),
-        "",
-        "## Table 2: uncertainty estimation",
-        "",
-        markdown_table(_UNCERTAINTY_HEADER, _uncertainty_rows(metrics, names_unc)),
-        "",
-        "Paper (FreiHAND, for orientation only): "
-        + "; ".join(f"{_label(k)} {a} / {b} / {c}" for k, (a, b, c) in PAPER_TABLE_2.items())
-        + ". AUSC and AUSE are in mm x percent (Simpson's rule over x = 2..100 %)."
-        " Rho within joints (beyond the paper) is the mean over joints 1-20 of each joint's"
-        " Pearson rho across hands: the paper's rho pools the joints, so an uncertainty that"
-        " depends only on the joint (fingertips above knuckles, as their errors are) already"
-        " scores well on it; this one does not reward that. Diagonal's uncertainty replaced"
-        " by its per-joint means over the held-out hands scores a pooled rho of"
-        f" {_fmt(per_joint_constant_pearson(out, 'diagonal'), 3)}.",
-        "",
-        "## Table 3: 3D hand pose estimation",
-        "",
-        markdown_table(
-            ("Method", *(label for _, label, _ in _POSE_KEYS)),
+        uncertainty_table=markdown_table(
+            _UNCERTAINTY_HEADER, _uncertainty_rows(metrics, names_unc)
+        ),
+        paper_table_2="; ".join(
+            f"{_label(k)} {a} / {b} / {c}" for k, (a, b, c) in PAPER_TABLE_2.items()
+        ),
+        per_joint_constant_rho=_fmt(per_joint_constant_pearson(out, "diagonal"), 3),
+        pose_table=markdown_table(
+            pose_header,
             [
                 *_pose_rows(metrics, ("deterministic", "diagonal", "full", "ours")),
                 _constant_row("Mean training pose", "mean_pose", result.baselines),
@@ -341,25 +321,13 @@ def write_report(
                 ),  # fmt: skip
             ],
         ),
-        "",
-        "The two constant predictors: the mean training pose (root-relative, in the camera frame:"
-        " the root-relative gate's reference) and the Procrustes mean (each pose rotated and"
-        " scaled onto the mean before averaging), which is what a model that reads nothing of"
-        " the articulation from the image can reach under Procrustes alignment (the PA-MPJPE"
-        " gate's reference).",
-        "",
-        "## Tables 4 and 5: ablation without the linear layer",
-        "",
-        markdown_table(_UNCERTAINTY_HEADER, _uncertainty_rows(metrics, ("ours_wo_linear", "ours"))),
-        "",
-        markdown_table(
-            ("Method", *(label for _, label, _ in _POSE_KEYS)),
-            _pose_rows(metrics, ("ours_wo_linear", "ours")),
+        ablation_uncertainty_table=markdown_table(
+            _UNCERTAINTY_HEADER, _uncertainty_rows(metrics, ("ours_wo_linear", "ours"))
         ),
-        "",
-        "## Table 7: number of samples N",
-        "",
-        markdown_table(
+        ablation_pose_table=markdown_table(
+            pose_header, _pose_rows(metrics, ("ours_wo_linear", "ours"))
+        ),
+        samples_table=markdown_table(
             ("N", *_UNCERTAINTY_HEADER[1:]),
             [
                 [str(_BY_NAME[n].num_samples), *_uncertainty_rows(metrics, (n,))[0][1:]]
@@ -367,49 +335,38 @@ def write_report(
                 if n in metrics
             ],
         ),
-        "",
-        "## Calibration (beyond the paper)",
-        "",
-        "NLL of the ground truth (nats per hand, 20 joints relative to the wrist, mm units),"
-        " coverage of the per-joint 95 % / 68 % ellipsoids (chi-square, 3 dof) and the"
-        " calibration error (mean |observed - nominal| over 50/68/90/95/99 %), on a held-out half,"
-        " before and after scaling every covariance by one scalar s fitted by maximum likelihood"
-        " on the other half (and, last column, one s per joint).",
-        "",
-        markdown_table(_CALIBRATION_HEADER, _calibration_rows(metrics)),
-        "",
-        "## Visible and occluded joints (synthetic side labels)",
-        "",
-        "Mean error and mean predicted sigma = sqrt(trace Sigma_j), mm, joints 1-20.",
-        "",
-        markdown_table(
+        calibration_table=markdown_table(_CALIBRATION_HEADER, _calibration_rows(metrics)),
+        slices_table=markdown_table(
             ("Method", "error, visible", "sigma, visible", "error, occluded", "sigma, occluded"),
             _slices(out, ("diagonal", "full", "ours", "ours_wo_linear")),
         ),
-        "",
-        "## Quality gates",
-        "",
-        markdown_table(
+        gates_table=markdown_table(
             ("Gate", "Value", "Rule", "Result"),
             [
                 [g.name, _fmt(g.value, 3), g.rule, "pass" if g.passed else "**FAIL**"]
                 for g in result.gates
             ],
-        ),  # fmt: skip
-        "",
-        "## Figures",
-        "",
-        *[f"![{title}]({path})\n" for title, path in figure_paths.items()],
-        "## Stage times (s)",
-        "",
-        markdown_table(("Stage", "Seconds"), [[k, _fmt(v, 1)] for k, v in result.seconds.items()]),
-        "",
-    ]
-    report = out / "report.md"
-    with atomic_open(report) as handle:
-        handle.write("\n".join(lines))
+        ),
+        figures="".join(f"![{title}]({path})\n\n" for title, path in figure_paths.items()),
+        stage_times_table=markdown_table(
+            ("Stage", "Seconds"), [[k, _fmt(v, 1)] for k, v in result.seconds.items()]
+        ),
+    )
+
+
+def write_report(
+    result: DemoResult,
+    seed: int,
+    command: str,
+    figures: Callable[[Path, int], dict[str, str]] | None = None,
+) -> Path:
+    """Write the figures, ``OUT/report.md`` and ``OUT/summary.json``; returns the report path."""
+    layout, metrics, preset = result.layout, result.metrics, result.preset
+    figure_paths = (figures or make_figures)(result.out, preset.qualitative)
+    with atomic_open(layout.report) as handle:
+        handle.write(render_report(result, seed, command, figure_paths))
     write_json(
-        out / "summary.json",
+        layout.summary,
         {
             "command": command,
             "seed": seed,
@@ -423,4 +380,4 @@ def write_report(
         },
         pretty=True,
     )
-    return report
+    return layout.report

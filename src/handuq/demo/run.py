@@ -4,15 +4,7 @@ Every variant is fine-tuned from the preset's backbone (the shipped ``handuq-tin
 with ``freeze_backbone`` the backbone's features of the training crops are computed once and
 each variant trains its decoders and heads on them (:mod:`handuq.training.features`).
 
-Output folder ``OUT`` (default ``runs/demo``)::
-
-    OUT/data/                       synthetic FreiHAND-layout data (training + evaluation)
-    OUT/features/training.pt        the frozen backbone's features of the training crops
-    OUT/runs/<variant>/             Lightning run folders (logs, step checkpoints)
-    OUT/checkpoints/<variant>.ckpt  each fine-tuned model
-    OUT/eval/<variant>/metrics.json the evaluation toolkit's metrics (+ curves.npz, predictions.npz)
-    OUT/report.md, OUT/figures/     the paper's tables and figures from this run
-    OUT/summary.json                gates, constants and the command that made it
+The files a run writes are laid out in :mod:`handuq.demo.layout`.
 """
 
 from __future__ import annotations
@@ -22,7 +14,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +23,9 @@ from tqdm.auto import tqdm
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.synth import generate_dataset
+from handuq.demo.layout import DemoLayout, DemoResult, GateResult, eval_dataset
 from handuq.demo.presets import VARIANTS, DemoPreset, Variant, get_demo_preset
+from handuq.demo.report import write_report
 from handuq.errors import HandUQError
 from handuq.evaluation.baselines import constant_pose_baselines
 from handuq.evaluation.evaluate import evaluate_method
@@ -52,7 +46,7 @@ from handuq.training.features import extract_features
 from handuq.training.run import train
 from handuq.weights import manifest, shipped_names
 
-__all__ = ["DemoResult", "GateResult", "QualityGateError", "run_demo", "variant_config"]
+__all__ = ["QualityGateError", "check_gates", "run_demo", "variant_config"]
 
 RECALIBRATION_FRACTION = 0.5  # share of held-out hands that fit the covariance scale
 GATE_POSE_RATIO = 0.6  # a model that sees: at most 0.6 x each constant's error
@@ -63,42 +57,15 @@ class QualityGateError(HandUQError):
     """A quality gate of the demo failed (the report is still written)."""
 
 
-@dataclass(frozen=True)
-class GateResult:
-    name: str
-    value: float
-    threshold: float
-    passed: bool
-    rule: str
-
-
-@dataclass
-class DemoResult:
-    """A finished run: its metrics per variant, the constants (keys of
-    :func:`~handuq.evaluation.baselines.constant_pose_baselines`), gates and stage times, and
-    the backbone's manifest (``None`` for a backbone given as a path)."""
-
-    out: Path
-    preset: DemoPreset
-    metrics: dict[str, dict]
-    baselines: dict[str, float]
-    gates: list[GateResult]
-    seconds: dict[str, float] = field(default_factory=dict)
-    backbone_manifest: dict | None = None
-
-
-SETTINGS_FILE = "demo_settings.json"
-
-
-def check_settings(out: Path, settings: dict) -> None:
+def check_settings(layout: DemoLayout, settings: dict) -> None:
     """Record the run's settings in ``OUT``; refuse to reuse stages made with other ones."""
-    path = out / SETTINGS_FILE
+    path = layout.settings
     if path.is_file():
         previous = read_json(path)
         if previous != settings:
             changed = sorted(k for k in settings if previous.get(k) != settings[k])
             raise HandUQError(
-                f"{out}: holds a demo run with other settings ({', '.join(changed)}); "
+                f"{layout.out}: holds a demo run with other settings ({', '.join(changed)}); "
                 "choose another --out or remove it"
             )
         return
@@ -194,26 +161,23 @@ def train_stage(config: RunConfig, run_dir: Path, checkpoint: Path) -> Path:
     return checkpoint
 
 
-def eval_dataset(data_root: Path, crop_size: int) -> HandDataset:
-    return HandDataset(FreiHAND(data_root, split="evaluation"), crop_size=crop_size)
-
-
 def _uncertainty_input(predictions: DatasetPredictions) -> np.ndarray | None:
     return predictions.cov_m2 if predictions.cov_m2 is not None else predictions.joint_cov_m2
 
 
 def evaluate_stage(
-    checkpoint: Path, data_root: Path, out_dir: Path, preset: DemoPreset, seed: int, progress: bool
+    layout: DemoLayout, variant: str, preset: DemoPreset, seed: int, progress: bool
 ) -> dict:
-    """Predict the held-out split with ``checkpoint`` and write its metrics, curves, arrays."""
-    metrics_path = out_dir / "metrics.json"
+    """Predict the held-out split with ``variant``'s checkpoint and write its metrics, curves
+    and arrays."""
+    metrics_path = layout.metrics(variant)
     if metrics_path.is_file():
         return read_json(metrics_path)
-    model = load_model(checkpoint)
-    dataset = eval_dataset(data_root, model.crop_size)
+    model = load_model(layout.checkpoint(variant))
+    dataset = eval_dataset(layout.data, model.crop_size)
     predictions = predict_dataset(
         model, dataset, batch_size=64, full_covariance=True, progress=progress,
-        description=f"evaluate {out_dir.name}",
+        description=f"evaluate {variant}",
     )  # fmt: skip
     result = evaluate_method(
         predictions.gt_joints_m, predictions.gt_vertices_m, predictions.joints_m,
@@ -227,9 +191,11 @@ def evaluate_stage(
     }
     if predictions.joint_cov_m2 is not None:
         arrays["joint_cov_m2"] = predictions.joint_cov_m2
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for name, payload in (("predictions.npz", arrays), ("curves.npz", result.curves)):
-        with atomic_path(out_dir / name) as tmp:
+    for path, payload in (
+        (layout.predictions(variant), arrays),
+        (layout.curves(variant), result.curves),
+    ):
+        with atomic_path(path) as tmp:
             with open(tmp, "wb") as handle:
                 np.savez(handle, **payload)
     write_json(metrics_path, result.metrics, pretty=True)
@@ -303,12 +269,11 @@ def run_demo(
     Raises:
         QualityGateError: a gate failed with ``preset.enforce_gates`` (after the report).
     """
-    from handuq.demo.report import write_report
-
     preset = get_demo_preset(preset) if isinstance(preset, str) else preset
     out = Path(out)
+    layout = DemoLayout(out)
     out.mkdir(parents=True, exist_ok=True)
-    check_settings(out, {"preset": asdict(preset), "seed": seed, "mano": mano})
+    check_settings(layout, {"preset": asdict(preset), "seed": seed, "mano": mano})
     seconds: dict[str, float] = {}
     started = time.perf_counter()
 
@@ -318,24 +283,19 @@ def run_demo(
         return lambda: seconds.__setitem__(name, round(time.perf_counter() - begin, 1))
 
     done = stage("data")
-    data_root = ensure_data(out / "data", preset, seed, mano, progress)
+    data_root = ensure_data(layout.data, preset, seed, mano, progress)
     done()
     features = None
     if preset.freeze_backbone:
         done = stage("backbone features")
-        features = features_stage(preset, data_root, out / "features" / "training.pt")
+        features = features_stage(preset, data_root, layout.features)
         done()
-    checkpoints = out / "checkpoints"
     metrics: dict[str, dict] = {}
     for variant in VARIANTS:
         done = stage(f"fine-tune and evaluate {variant.name}")
         config = variant_config(variant, preset, data_root, features, seed, mano, progress)
-        checkpoint = train_stage(
-            config, out / "runs" / variant.name, checkpoints / f"{variant.name}.ckpt"
-        )
-        metrics[variant.name] = evaluate_stage(
-            checkpoint, data_root, out / "eval" / variant.name, preset, seed, progress
-        )
+        train_stage(config, layout.run_dir(variant.name), layout.checkpoint(variant.name))
+        metrics[variant.name] = evaluate_stage(layout, variant.name, preset, seed, progress)
         done()
     baselines = constant_baselines_mm(data_root)
     gates = check_gates(metrics, baselines)
@@ -350,26 +310,16 @@ def run_demo(
         verdict = "PASS" if gate.passed else "FAIL"
         log(f"[gate] {verdict} {gate.name} = {gate.value:.4g} ({gate.rule})")
     if any(not g.passed for g in gates if g.name.endswith("finite metrics")):
-        raise QualityGateError(f"a variant produced non-finite metrics (see {out / 'report.md'})")
+        raise QualityGateError(f"a variant produced non-finite metrics (see {layout.report})")
     failed = [g.name for g in gates if not g.passed]
     if failed and preset.enforce_gates:
         raise QualityGateError(
-            f"{len(failed)} quality gate(s) failed: {'; '.join(failed)} (see {out / 'report.md'})"
+            f"{len(failed)} quality gate(s) failed: {'; '.join(failed)} (see {layout.report})"
         )
-    log(f"[demo] report: {out / 'report.md'} ({seconds['total']:.0f} s)")
+    log(f"[demo] report: {layout.report} ({seconds['total']:.0f} s)")
     return result
 
 
 def backbone_manifest(backbone: str) -> dict | None:
     """The shipped backbone's manifest, or ``None`` for a backbone given as a path."""
     return manifest(backbone) if backbone in shipped_names() else None
-
-
-def load_predictions(out: Path, variant: str) -> dict[str, np.ndarray]:
-    with np.load(out / "eval" / variant / "predictions.npz") as data:
-        return {k: data[k] for k in data.files}
-
-
-def load_curves(out: Path, variant: str) -> dict[str, np.ndarray]:
-    with np.load(out / "eval" / variant / "curves.npz") as data:
-        return {k: data[k] for k in data.files}

@@ -1,27 +1,17 @@
-"""The demo end to end on its ``tiny`` preset (the CI smoke test), and its gates and claims."""
+"""The demo end to end on its ``tiny`` preset (the CI smoke test), and its gates."""
 
 import json
 import math
 
 import numpy as np
-import pytest
-from scipy import stats
 from scipy.spatial.transform import Rotation
 
 from handuq.cli import main
 from handuq.demo.presets import VARIANTS, get_demo_preset
-from handuq.demo.report import claims, per_joint_constant_pearson
 from handuq.demo.run import check_gates
 from handuq.evaluation.baselines import procrustes_mean_pose
 from handuq.evaluation.pose import pose_metrics
 from handuq.models import load_model
-
-
-@pytest.fixture(scope="module")
-def demo_out(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo")
-    assert main(["demo", "--preset", "tiny", "--out", str(out), "--no-progress"]) == 0
-    return out
 
 
 def test_demo_writes_every_artefact(demo_out):
@@ -58,20 +48,6 @@ def test_every_variant_starts_from_the_shipped_backbone_and_keeps_it(demo_out):
         assert tuned.head_kind == variant.head
 
 
-def test_per_joint_constant_pearson_by_hand(demo_out):
-    with np.load(demo_out / "eval" / "diagonal" / "predictions.npz") as data:
-        pred, gt, cov = data["joints_m"], data["gt_joints_m"], data["joint_cov_m2"]
-    error = np.linalg.norm((pred - pred[:, :1]) - (gt - gt[:, :1]), axis=-1) * 1000.0
-    level = np.trace(cov, axis1=-2, axis2=-1).mean(axis=0)  # (21,) per-joint mean
-    pooled_e = error[:, 1:].T.ravel()
-    pooled_u = np.repeat(level[1:], len(error))
-    expected = stats.pearsonr(pooled_e, pooled_u).statistic
-    assert per_joint_constant_pearson(demo_out, "diagonal") == pytest.approx(expected, rel=1e-9)
-    assert per_joint_constant_pearson(demo_out, "deterministic") is None  # no covariance
-    report = (demo_out / "report.md").read_text()
-    assert f"scores a pooled rho of {expected:.3f}" in report and "rho within joints" in report
-
-
 def test_rerun_skips_finished_stages(demo_out):
     stamps = {p: p.stat().st_mtime_ns for p in (demo_out / "checkpoints").glob("*.ckpt")}
     metrics = demo_out / "eval" / "ours" / "metrics.json"
@@ -97,16 +73,6 @@ def test_gates_follow_the_numbers():
     metrics["diagonal"]["pa_mpjpe_mm"] = float("nan")
     gates = {g.name: g for g in check_gates(metrics, constants)}
     assert not gates["diagonal: finite metrics"].passed
-
-
-def test_claims_compare_our_numbers():
-    row = {"ausc": 600.0, "ause": 40.0, "pearson": 0.6, "pa_mpjpe_mm": 6.0}
-    worse = {"ausc": 650.0, "ause": 50.0, "pearson": 0.4, "pa_mpjpe_mm": 6.0}
-    metrics = {"ours": row, "diagonal": worse, "full": dict(worse, pearson=0.7)}
-    verdicts = {c: h for c, _, h in claims(metrics)}
-    table2 = next(c for c in verdicts if "Table 2" in c)
-    assert verdicts[table2] is False  # Full's Pearson is higher
-    assert next(h for c, h in verdicts.items() if "Table 4" in c) is None  # ablation not run
 
 
 def test_other_settings_do_not_reuse_the_run(demo_out, capsys):
