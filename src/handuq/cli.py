@@ -1,40 +1,56 @@
 """The ``handuq`` command line: a thin dispatcher over one module per command.
 
-Each command module in :mod:`handuq.commands` defines ``HELP`` (one line),
-``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only when their
-command runs, so ``handuq --help`` stays fast.
+Each command module in :mod:`handuq.commands` defines ``HELP`` (one line, the command's help
+and description), ``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only
+when their command runs, so ``handuq --help`` stays fast: it reads each ``HELP`` from the
+module's source.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import importlib
+import importlib.util
 import signal
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NoReturn
 
 from handuq import __version__
 from handuq.errors import HandUQError
 
-# command name -> (module under handuq.commands, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {
-    "params": ("params", "print the paper's Table 1: parameters of each uncertainty head"),
-    "evaluate": ("evaluate", "pose and uncertainty metrics, calibration, report and figures"),
-    "convert-mano": ("convert_mano", "convert a MANO pickle into a pickle-free .npz"),
-    "synth": ("synth", "generate a synthetic dataset in FreiHAND's layout"),
-    "import-checkpoint": ("import_checkpoint", "import a HaMeR or paper-release checkpoint"),
-    "train": ("train", "train a model with Lightning"),
-    "pretrain": ("pretrain", "pre-train a CPU model on hands rendered on the fly"),
-    "demo": ("demo", "reproduce the paper's study end to end on the embedded defaults"),
-    "infer": ("infer", "predict a whole FreiHAND / HO3D / synthetic split for handuq evaluate"),
-    "predict": ("predict", "3-D hands with uncertainty for images: JSON and overlays"),
-    "export-onnx": ("export_onnx", "export a checkpoint with its uncertainty head to ONNX"),
+# command name -> its module under handuq.commands, in the order ``handuq --help`` lists them
+COMMANDS: dict[str, str] = {
+    "params": "params",
+    "evaluate": "evaluate",
+    "convert-mano": "convert_mano",
+    "synth": "synth",
+    "import-checkpoint": "import_checkpoint",
+    "train": "train",
+    "pretrain": "pretrain",
+    "demo": "demo",
+    "infer": "infer",
+    "predict": "predict",
+    "export-onnx": "export_onnx",
 }
 
 
 def _load(name: str):  # noqa: ANN202 - returns a module
-    return importlib.import_module(f"handuq.commands.{COMMANDS[name][0]}")
+    return importlib.import_module(f"handuq.commands.{COMMANDS[name]}")
+
+
+def command_help(name: str) -> str:
+    """The ``HELP`` string of command ``name``'s module, read from its source without importing
+    it (a command module may import torch)."""
+    spec = importlib.util.find_spec(f"handuq.commands.{COMMANDS[name]}")
+    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
+    for node in tree.body:
+        targets = node.targets if isinstance(node, ast.Assign) else []
+        if any(isinstance(target, ast.Name) and target.id == "HELP" for target in targets):
+            return ast.literal_eval(node.value)
+    raise LookupError(f"{spec.origin}: defines no HELP string")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -49,7 +65,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser = _Parser(prog="handuq", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"handuq {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
-    for name, (_, help_text) in COMMANDS.items():
+    for name in COMMANDS:
+        help_text = command_help(name)
         command_parser = sub.add_parser(name, help=help_text, description=help_text)
         if name == command:
             _load(name).add_arguments(command_parser)
