@@ -2,10 +2,11 @@
 
 The paper fine-tunes HaMeR's released weights for 550k steps at lr 1e-6 on 2.7M images. The
 demo fine-tunes handuq's shipped backbone (``handuq-tiny-synth``, pre-trained on rendered
-hands: ``benchmarks/RESULTS_pretrain.md``) instead: on a CPU with the backbone frozen and
-its features computed once, for a short schedule at a larger learning rate. The loss
-weights are the paper's (lambda_NLL = lambda_MSE = 5e-4, with HaMeR's batch-summed
-deterministic losses).
+hands: ``benchmarks/RESULTS_pretrain.md``) instead. ``tiny`` and ``quick`` run on a CPU with
+the backbone frozen and its features computed once, for a short schedule at a larger
+learning rate; ``full`` fine-tunes the whole model and is sized for one GPU. The loss weights
+are the paper's (lambda_NLL = lambda_MSE = 5e-4, with HaMeR's batch-summed deterministic
+losses).
 """
 
 from __future__ import annotations
@@ -75,7 +76,7 @@ class DemoPreset:
         bootstrap: bootstrap replicates for the confidence intervals.
         enforce_gates: fail the run when a quality gate fails (``tiny`` is too short to
             learn and only reports them).
-        expected: the documented wall time.
+        expected: the expected wall time, or the hardware the preset is sized for.
         workers: processes rendering the synthetic data; data_workers: loader processes
             feeding the training.
         qualitative: held-out hands in the qualitative panel.
@@ -113,7 +114,7 @@ DEMO_PRESETS: dict[str, DemoPreset] = {
     "full": DemoPreset(
         name="full", n_train=32560, n_eval=3960, image_px=128, batch_size=64,
         finetune_steps=20000, finetune_lr=5e-5, bootstrap=1000, enforce_gates=True,
-        expected="sized for one GPU (the whole model fine-tuned); not yet timed",
+        expected="sized for one GPU (the whole model fine-tuned)",
         freeze_backbone=False, workers=8, data_workers=4, qualitative=8,
     ),
 }  # fmt: skip
