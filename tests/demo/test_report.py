@@ -85,7 +85,7 @@ def test_per_joint_constant_pearson_by_hand(demo_out):
     assert per_joint_constant_pearson(demo_out, "diagonal") == pytest.approx(expected, rel=1e-9)
     assert per_joint_constant_pearson(demo_out, "deterministic") is None  # no covariance
     report = (demo_out / "report.md").read_text()
-    assert f"scores a pooled rho of {expected:.3f}" in report and "rho within joints" in report
+    assert f"scores a pooled rho of {expected:.3f}" in report and "ρ within joints ↑" in report
 
 
 def test_claims_compare_our_numbers():

@@ -9,7 +9,6 @@ made here.
 
 from __future__ import annotations
 
-import math
 import platform
 from collections.abc import Callable, Sequence
 from importlib import resources
@@ -22,13 +21,23 @@ import torch
 from handuq.demo.figures import make_figures
 from handuq.demo.layout import DemoLayout, DemoResult, load_predictions
 from handuq.demo.presets import VARIANTS
+from handuq.evaluation.table import (
+    CALIBRATION_ERROR,
+    COVERAGE_DIGITS,
+    NLL,
+    POSE_METRICS,
+    UNCERTAINTY_METRICS,
+    coverage_label,
+    format_number,
+    markdown_table,
+)
 from handuq.evaluation.uncertainty import joint_errors_mm, pearson
 from handuq.fileio import atomic_open, write_json
 from handuq.topology import OUT_DIM
 from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL
 from handuq.uncertainty.parameter_table import millions, table_rows
 
-__all__ = ["claims", "markdown_table", "render_report", "write_report"]
+__all__ = ["claims", "render_report", "write_report"]
 
 _BY_NAME = {v.name: v for v in VARIANTS}
 PAPER_TABLE_2 = {  # FreiHAND: AUSC, AUSE, Pearson (paper Table 2)
@@ -44,68 +53,25 @@ _TRAINING = {  # how the fine-tunes train, by ``preset.freeze_backbone``
 }
 
 
-def _fmt(value: object, digits: int = 3) -> str:
-    if value is None:
-        return "-"
-    if isinstance(value, float):
-        if not math.isfinite(value):
-            return str(value)
-        return f"{value:.{digits}f}"
-    return str(value)
-
-
-def _ci(metrics: dict, key: str, digits: int) -> str:
-    """``value [lo, hi]`` with the bootstrap interval when there is one."""
-    value = metrics.get(key)
-    interval = metrics.get("ci", {}).get(key)
-    text = _fmt(value, digits)
-    if isinstance(interval, list) and len(interval) == 2:
-        text += f" [{_fmt(interval[0], digits)}, {_fmt(interval[1], digits)}]"
-    return text
-
-
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    lines += ["| " + " | ".join(row) + " |" for row in rows]
-    return "\n".join(lines)
-
-
 def _label(name: str) -> str:
     return _BY_NAME[name].display if name in _BY_NAME else name
 
 
 def _uncertainty_rows(metrics: dict[str, dict], names: Sequence[str]) -> list[list[str]]:
     return [
-        [
-            _label(n),
-            _ci(metrics[n], "ausc", 1),
-            _ci(metrics[n], "ause", 2),
-            _ci(metrics[n], "pearson", 3),
-            _ci(metrics[n], "spearman", 3),
-            _ci(metrics[n], "pearson_within_joint", 3),
-        ]
+        [_label(n), *(c.cell(metrics[n]) for c in UNCERTAINTY_METRICS)]
         for n in names
         if n in metrics
     ]
 
 
-_UNCERTAINTY_HEADER = (
-    "Method", "AUSC (lower)", "AUSE (lower)", "Pearson rho", "Spearman rho", "rho within joints",
-)  # fmt: skip
-_POSE_KEYS = (
-    ("pa_mpjpe_mm", "PA-MPJPE (mm)", 2),
-    ("pa_mpvpe_mm", "PA-MPVPE (mm)", 2),
-    ("f_at_5mm", "F@5", 3),
-    ("f_at_15mm", "F@15", 3),
-    ("auc_j", "AUC_J", 3),
-    ("auc_v", "AUC_V", 3),
-    ("mpjpe_mm", "MPJPE (mm, root-rel.)", 2),
-)
+_UNCERTAINTY_HEADER = ("Method", *(c.header for c in UNCERTAINTY_METRICS))
+_POSE_HEADER = ("Method", *(c.header for c in POSE_METRICS))
 
 
 def _pose_rows(metrics: dict[str, dict], names: Sequence[str]) -> list[list[str]]:
     return [
-        [_label(n), *(_fmt(metrics[n].get(k), d) for k, _, d in _POSE_KEYS)]
+        [_label(n), *(format_number(metrics[n].get(c.key), c.digits) for c in POSE_METRICS)]
         for n in names
         if n in metrics
     ]
@@ -118,29 +84,35 @@ def _calibration_rows(metrics: dict[str, dict]) -> list[list[str]]:
         if not recal:
             continue
         before, after = recal["before"], recal["after_global"]
-        per_joint = recal["after_per_joint"]
         rows.append(
             [
                 _label(name),
-                _fmt(before["nll"], 1),
-                _fmt(before["coverage"].get("0.68"), 3),
-                _fmt(before["coverage"].get("0.95"), 3),
-                _fmt(before["calibration_error"], 3),
-                _fmt(recal["scale"], 3),
-                _fmt(after["nll"], 1),
-                _fmt(after["coverage"].get("0.68"), 3),
-                _fmt(after["coverage"].get("0.95"), 3),
-                _fmt(after["calibration_error"], 3),
-                _fmt(per_joint["calibration_error"], 3),
+                *_calibration_cells(before),
+                format_number(recal["scale"], 3),
+                *_calibration_cells(after),
+                format_number(
+                    recal["after_per_joint"]["calibration_error"], CALIBRATION_ERROR.digits
+                ),
             ]
         )
     return rows
 
 
+_LEVELS = ("0.68", "0.95")  # the coverage levels the table shows
+
+
+def _calibration_cells(block: dict) -> list[str]:
+    return [
+        format_number(block["nll"], NLL.digits),
+        *(format_number(block["coverage"].get(level), COVERAGE_DIGITS) for level in _LEVELS),
+        format_number(block["calibration_error"], CALIBRATION_ERROR.digits),
+    ]
+
+
 _CALIBRATION_HEADER = (
-    "Method", "NLL (nats/hand)", "cov@68%", "cov@95%", "cal. error", "fitted scale s",
-    "NLL after", "cov@68% after", "cov@95% after", "cal. error after",
-    "cal. error after (per joint)",
+    "Method", NLL.header, *map(coverage_label, _LEVELS), CALIBRATION_ERROR.header,
+    "fitted scale s", f"{NLL.name} after", *(f"{coverage_label(v)} after" for v in _LEVELS),
+    f"{CALIBRATION_ERROR.name} after", f"{CALIBRATION_ERROR.name} after (per joint)",
 )  # fmt: skip
 
 
@@ -214,8 +186,8 @@ def _slices(out: Path, names: Sequence[str]) -> list[list[str]]:
         visible = arrays["extra_visibility"][:, 1:] > 0.5
         cells = [_label(name)]
         for mask in (visible, ~visible):
-            cells += [_fmt(float(error[mask].mean()) if mask.any() else None, 2),
-                      _fmt(float(sigma[mask].mean()) if mask.any() else None, 2)]  # fmt: skip
+            for values in (error[mask], sigma[mask]):
+                cells.append(format_number(float(values.mean()) if mask.any() else None, 2))
         rows.append(cells)
     return rows
 
@@ -245,10 +217,9 @@ def _backbone_section(result: DemoResult) -> str:
                                                               "FreiHAND-like views")):  # fmt: skip
         m = manifest.get(key)
         if m:
-            rows.append([label, str(m["hands"]), _fmt(m["pa_mpjpe_mm"], 2),
-                         _fmt(m["procrustes_mean_pa_mpjpe_mm"], 2), _fmt(m["pa_ratio"], 2),
-                         _fmt(m["mpjpe_mm"], 2), _fmt(m["mean_pose_mpjpe_mm"], 2),
-                         _fmt(m["mpjpe_ratio"], 2)])  # fmt: skip
+            keys = ("pa_mpjpe_mm", "procrustes_mean_pa_mpjpe_mm", "pa_ratio", "mpjpe_mm",
+                    "mean_pose_mpjpe_mm", "mpjpe_ratio")  # fmt: skip
+            rows.append([label, str(m["hands"]), *(format_number(m[k], 2) for k in keys)])
     header = ("Views", "Hands", "PA-MPJPE", "Procrustes mean", "ratio", "RR-MPJPE",
               "mean pose", "ratio")  # fmt: skip
     return _template("report_backbone.md").substitute(
@@ -264,16 +235,13 @@ def _constant_row(label: str, prefix: str, baselines: dict[str, float]) -> list[
     values = {"pa_mpjpe_mm": baselines.get(f"{prefix}_pa_mpjpe_mm")}
     if prefix == "mean_pose":
         values["mpjpe_mm"] = baselines.get("mean_pose_mpjpe_mm")
-    return [label] + [
-        "-" if values.get(key) is None else _fmt(values[key], 2) for key, _, _ in _POSE_KEYS
-    ]
+    return [label] + [format_number(values.get(c.key), c.digits) for c in POSE_METRICS]
 
 
 def render_report(result: DemoResult, seed: int, command: str, figure_paths: dict[str, str]) -> str:
     """The text of ``report.md`` for ``result`` with figures ``{title: path relative to OUT}``."""
     out, metrics, preset = result.out, result.metrics, result.preset
     names_unc = ("diagonal", "full", "ours", "ours_exact_nll")
-    pose_header = ("Method", *(label for _, label, _ in _POSE_KEYS))
     return _template(
         "report.md"
     ).substitute(
@@ -310,9 +278,9 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
         paper_table_2="; ".join(
             f"{_label(k)} {a} / {b} / {c}" for k, (a, b, c) in PAPER_TABLE_2.items()
         ),
-        per_joint_constant_rho=_fmt(per_joint_constant_pearson(out, "diagonal"), 3),
+        per_joint_constant_rho=format_number(per_joint_constant_pearson(out, "diagonal"), 3),
         pose_table=markdown_table(
-            pose_header,
+            _POSE_HEADER,
             [
                 *_pose_rows(metrics, ("deterministic", "diagonal", "full", "ours")),
                 _constant_row("Mean training pose", "mean_pose", result.baselines),
@@ -325,7 +293,7 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
             _UNCERTAINTY_HEADER, _uncertainty_rows(metrics, ("ours_wo_linear", "ours"))
         ),
         ablation_pose_table=markdown_table(
-            pose_header, _pose_rows(metrics, ("ours_wo_linear", "ours"))
+            _POSE_HEADER, _pose_rows(metrics, ("ours_wo_linear", "ours"))
         ),
         samples_table=markdown_table(
             ("N", *_UNCERTAINTY_HEADER[1:]),
@@ -343,13 +311,13 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
         gates_table=markdown_table(
             ("Gate", "Value", "Rule", "Result"),
             [
-                [g.name, _fmt(g.value, 3), g.rule, "pass" if g.passed else "**FAIL**"]
+                [g.name, format_number(g.value, 3), g.rule, "pass" if g.passed else "**FAIL**"]
                 for g in result.gates
             ],
         ),
         figures="".join(f"![{title}]({path})\n\n" for title, path in figure_paths.items()),
         stage_times_table=markdown_table(
-            ("Stage", "Seconds"), [[k, _fmt(v, 1)] for k, v in result.seconds.items()]
+            ("Stage", "Seconds"), [[k, format_number(v, 1)] for k, v in result.seconds.items()]
         ),
     )
 
