@@ -212,13 +212,13 @@ def _backbone_section(result: DemoResult) -> str:
     manifest = result.backbone_manifest
     if manifest is None:
         return ""
+    keys = ("pa_mpjpe_mm", "procrustes_mean_pa_mpjpe_mm", "pa_ratio", "mpjpe_mm",
+            "mean_pose_mpjpe_mm", "mpjpe_ratio")  # fmt: skip
     rows = []
     for key, label in (("heldout", "its training views"), ("heldout_freihand_views",
                                                               "FreiHAND-like views")):  # fmt: skip
         m = manifest.get(key)
         if m:
-            keys = ("pa_mpjpe_mm", "procrustes_mean_pa_mpjpe_mm", "pa_ratio", "mpjpe_mm",
-                    "mean_pose_mpjpe_mm", "mpjpe_ratio")  # fmt: skip
             rows.append([label, str(m["hands"]), *(format_number(m[k], 2) for k in keys)])
     header = ("Views", "Hands", "PA-MPJPE", "Procrustes mean", "ratio", "RR-MPJPE",
               "mean pose", "ratio")  # fmt: skip
@@ -242,9 +242,8 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
     """The text of ``report.md`` for ``result`` with figures ``{title: path relative to OUT}``."""
     out, metrics, preset = result.out, result.metrics, result.preset
     names_unc = ("diagonal", "full", "ours", "ours_exact_nll")
-    return _template(
-        "report.md"
-    ).substitute(
+    template = _template("report.md")
+    return template.substitute(
         preset=preset.name,
         command=command or "handuq demo",
         seed=seed,
