@@ -24,12 +24,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import orjson
 from scipy.spatial.transform import Rotation
 
 from handuq.data.sample import RawSample
 from handuq.errors import InputError
-from handuq.fileio import atomic_path
+from handuq.fileio import atomic_path, json_bytes
 from handuq.geometry import OPENGL_TO_OPENCV, handuq_to_ho3d_points, ho3d_to_handuq_points
 from handuq.safe_load import unpickle
 from handuq.topology import NUM_JOINTS, NUM_VERTICES
@@ -178,7 +177,7 @@ def write_ho3d_submission(
     """
     if len(xyz_list) != len(verts_list):
         raise ValueError(f"xyz_list has {len(xyz_list)} frames but verts_list {len(verts_list)}")
-    payload = orjson.dumps(ho3d_prediction_lists(xyz_list, verts_list))
+    payload = json_bytes(ho3d_prediction_lists(xyz_list, verts_list))
     with atomic_path(path_zip) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_DEFLATED) as archive:
         archive.writestr("pred.json", payload)
     return Path(path_zip)
