@@ -29,7 +29,7 @@ LAYERS: tuple[frozenset[str], ...] = tuple(
         "data evaluation uncertainty",
         "hand weights geometry",
         "fileio safe_load",
-        "errors topology compiled",
+        "errors topology compiled registry",
     )
 )
 
