@@ -82,8 +82,9 @@ def main() -> None:
             f" {manifest['steps']} of {stages[-1][0]} (batch {manifest['batch_size']}, seed"
             f" {manifest['seed']}, {manifest['wall_hours']} wall-clock hours of that stage on the"
             " 2-core development machine, shared with other jobs); its command:"
-            f" `{manifest['command']}`. The stages, and how to reproduce them, are in the notes"
-            " below. A run may be interrupted and continued with `--resume` any number of times:"
+            f" `{manifest.get('stages', [manifest])[-1]['command']}`. The stages, and how to"
+            " reproduce them, are in the notes below. A run may be interrupted and continued"
+            " with `--resume` any number of times:"
             " the sample order, augmentation and random draws are functions of seed and step.",
             "",
             "## Held-out metrics in the manifest",
