@@ -46,6 +46,15 @@ def test_the_curve_has_a_row_per_validation_with_both_constants(run):
     assert (run / "curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_the_preset_trains_on_unaugmented_hands(run):
+    """Every pre-training hand is new, so the preset leaves HaMeR's augmentation off (it slowed
+    learning in the side by side of benchmarks/pretrain_notes.md); the run records it."""
+    from handuq.training.config import load_config
+    from handuq.training.run import CONFIG_FILE
+
+    assert load_config(run / CONFIG_FILE, []).data.augment is False
+
+
 def test_a_resumed_run_continues_the_curve_and_its_hours(run, tmp_path):
     """Resuming keeps the rows before the checkpoint and adds to the hours (a resume that
     restarted the curve or the clock fails here)."""

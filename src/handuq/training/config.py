@@ -241,8 +241,11 @@ def _pretrain() -> RunConfig:
 
     The deterministic ``tiny-cnn`` model, HaMeR's losses with the MANO rotation terms ten
     times HaMeR's weight (the rendered hands carry exact MANO parameters), AdamW at a constant
-    lr, batch 32 of distinct hands of the ``front`` scene rendered by two loader workers,
-    validated on 500 held-out rendered hands every 1,000 steps, checkpointed every 500 steps.
+    lr, batch 32 of distinct hands of the ``front`` scene rendered by two loader workers and
+    not augmented (every hand is new, so augmentation only adds views the held-out hands never
+    show: with it the held-out PA-MPJPE ratio stalled, without it fell, in a measured side by
+    side, ``benchmarks/pretrain_notes.md``), validated on 500 held-out rendered hands every
+    1,000 steps, checkpointed every 500 steps.
     """
     return RunConfig(
         preset="pretrain",
@@ -254,6 +257,7 @@ def _pretrain() -> RunConfig:
             batch_size=32,
             val_batch_size=50,
             num_workers=2,
+            augment=False,
         ),
         optim=OptimConfig(lr=5e-4, weight_decay=1e-4),
         loss=LossConfig(global_orient=0.01, hand_pose=0.01),
