@@ -110,7 +110,7 @@ DEMO_PRESETS: dict[str, DemoPreset] = {
     ),
     "quick": DemoPreset(
         name="quick", n_train=6000, n_eval=600, image_px=128, batch_size=32,
-        finetune_steps=800, finetune_lr=3e-4, bootstrap=500, enforce_gates=True,
+        finetune_steps=800, finetune_lr=1e-4, bootstrap=500, enforce_gates=True,
         expected="at most 15 minutes on 2 CPU cores",
     ),
     "full": DemoPreset(
