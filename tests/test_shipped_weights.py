@@ -1,7 +1,7 @@
 """Checkpoints kept in the repository still load: the shipped backbone (its file matches its
 manifest, and it still scores what the manifest says on freshly rendered held-out hands: a
-corrupted, truncated or swapped file fails) and the committed resumable pre-training run
-``benchmarks/pretrain_runs/stage2`` (read only, never written)."""
+corrupted, truncated or swapped file fails) and the committed resumable pre-training runs
+``benchmarks/pretrain_runs/stage2`` and ``stage4`` (read only, never written)."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ from handuq.training.run import check_resumable, check_resumed_config
 from handuq.weights import SHIPPED_DIR, manifest, sha256_file, shipped_names
 
 NAME = "handuq-tiny-synth"
-STAGE2 = Path(__file__).resolve().parents[1] / "benchmarks" / "pretrain_runs" / "stage2"
+RUNS = Path(__file__).resolve().parents[1] / "benchmarks" / "pretrain_runs"
 
 
 def test_the_backbone_is_shipped_with_a_complete_manifest():
@@ -54,11 +54,13 @@ def test_a_training_config_loads_it_by_name():
         assert torch.equal(value, shipped[f"backbone.{key}"])
 
 
-def test_the_committed_pretraining_run_is_accepted_by_the_resume_reader():
-    last = STAGE2 / "last.ckpt"
+@pytest.mark.parametrize("stage", ["stage2", "stage4"])
+def test_the_committed_pretraining_run_is_accepted_by_the_resume_reader(stage):
+    folder = RUNS / stage
+    last = folder / "last.ckpt"
     check_resumable(last)
-    config = load_config(STAGE2 / "config.yaml", [])
-    check_resumed_config(config, STAGE2, last)
+    config = load_config(folder / "config.yaml", [])
+    check_resumed_config(config, folder, last)
     checkpoint = AtomicCheckpointIO().load_checkpoint(last)
     assert checkpoint["global_step"] > 0 and checkpoint["optimizer_states"]
     assert checkpoint["handuq"]["config"] is not None
