@@ -157,6 +157,7 @@ def test_every_command_refuses_without_running_the_payload(
     assert code == 2
     assert not marker.exists()
     assert len(err.splitlines()) == 1 and str(evil) in err, err
+    assert not (tmp_path / "run").exists()  # a refused run leaves no run folder
 
 
 @pytest.mark.parametrize("kind", FORMATS)

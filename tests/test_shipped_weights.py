@@ -30,6 +30,11 @@ def test_the_backbone_is_shipped_with_a_complete_manifest():
     for key in ("command", "config", "seed", "steps", "wall_hours", "cpu_hours", "heldout"):
         assert key in m, key
     assert m["model"] == {"preset": "tiny-cnn", "head": "deterministic"}
+    stages = m["stages"]
+    assert [s["stage"] for s in stages] == list(range(1, len(stages) + 1))
+    assert (stages[-1]["steps"], stages[-1]["seed"]) == (m["steps"], m["seed"])
+    assert m["total_steps"] == sum(s["steps"] for s in stages)
+    assert m["total_cpu_hours"] == pytest.approx(sum(s["cpu_hours"] for s in stages), abs=2e-3)
 
 
 def test_it_scores_its_manifests_pa_mpjpe_on_200_fresh_held_out_hands():

@@ -66,6 +66,32 @@ def test_a_resumed_run_continues_the_curve_and_its_hours(run, tmp_path):
     assert rows[2]["hours"] > rows[1]["hours"]
 
 
+def test_a_resume_counts_the_hours_after_the_last_row(tmp_path, monkeypatch):
+    """The hours continue from the moment the checkpoint was written, not from the last
+    validation row before it, and rows after the checkpoint's step are dropped (those steps are
+    trained again). The first sitting runs on a clock where a second is an hour; its
+    ``last.ckpt`` is removed, as a crash after the step-2 checkpoint would leave the run."""
+    import time
+    from types import SimpleNamespace
+
+    import handuq.training.curve as curve
+
+    out = tmp_path / "run"
+    small = [*SMALL, "--set", "trainer.val_every_steps=4"]
+    with monkeypatch.context() as patch:
+        patch.setattr(curve, "time", SimpleNamespace(monotonic=lambda: time.monotonic() * 3600))
+        assert main(["pretrain", "--out", str(out), "--max-steps", "3", *small]) == 0
+    assert [r["step"] for r in read_curve(out / "curve.csv")] == [3]
+    (out / "checkpoints" / "last.ckpt").unlink()
+    state = torch.load(out / "checkpoints" / "step-000002.ckpt", weights_only=True)
+    hours = state["callbacks"]["LearningCurve"]["hours"]
+    assert hours > 0.01
+    assert main(["pretrain", "--out", str(out), "--resume", "--max-steps", "4"]) == 0
+    (row,) = read_curve(out / "curve.csv")
+    assert row["step"] == 4
+    assert hours <= row["hours"] < hours + 0.01
+
+
 def test_a_moved_run_resumes_into_its_own_last_ckpt(run, tmp_path):
     """A run folder copied elsewhere (the checkpoint remembers the old folder) and resumed
     overwrites its ``last.ckpt``; a ``last-v1.ckpt`` beside it would leave ``--resume`` reading
@@ -111,3 +137,41 @@ def test_a_shipped_name_resolves_and_a_damaged_file_is_refused(run, tmp_path, mo
     (tmp_path / "mine.ckpt").write_bytes(bytes(data))
     with pytest.raises(Exception, match="sha256 differs"):
         load_model("mine")
+
+
+def test_an_export_lists_every_stage_even_after_its_start_was_replaced(run, tmp_path):
+    """A run from an exported checkpoint records that file (sha256 and its manifest's stages)
+    when it starts; its export lists both stages with the totals, also when it is written over
+    the file the run started from, and a resume or a second export adds no stage."""
+    first = tmp_path / "weights.ckpt"
+    assert main(["pretrain", "--out", str(run), "--export", str(first)]) == 0
+    before = json.loads(first.with_suffix(".json").read_text())
+    assert [s["stage"] for s in before["stages"]] == [1]
+    second = tmp_path / "second"
+    start = ["--set", f"model.init_checkpoint={first}", "--set", "trainer.seed=1"]
+    assert main(["pretrain", "--out", str(second), "--max-steps", "2", *start, *SMALL]) == 0
+    assert json.loads((second / "lineage.json").read_text())["sha256"] == before["sha256"]
+    for _ in range(2):  # the second export reads the same lineage, not the replaced file
+        assert main(["pretrain", "--out", str(second), "--export", str(first)]) == 0
+        after = json.loads(first.with_suffix(".json").read_text())
+        assert [s["stage"] for s in after["stages"]] == [1, 2]
+    assert main(["pretrain", "--out", str(second), "--resume", "--max-steps", "4"]) == 0
+    assert json.loads((second / "lineage.json").read_text())["sha256"] == before["sha256"]
+    one, two = after["stages"]
+    assert {k: one[k] for k in ("seed", "steps", "config")} == {
+        k: before[k] for k in ("seed", "steps", "config")
+    }
+    assert (two["seed"], two["steps"], two["init_checkpoint_sha256"]) == (1, 2, before["sha256"])
+    assert two["config"]["model"]["init_checkpoint"] == str(first)
+    assert after["total_steps"] == before["steps"] + 2
+    assert after["total_cpu_hours"] == pytest.approx(one["cpu_hours"] + two["cpu_hours"], abs=2e-3)
+
+
+def test_a_missing_start_checkpoint_is_refused_before_any_folder_is_made(tmp_path, capsys):
+    out = tmp_path / "run"
+    missing = tmp_path / "nothing.ckpt"
+    code = main(["pretrain", "--out", str(out), "--set", f"model.init_checkpoint={missing}",
+                 *SMALL])  # fmt: skip
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and str(missing) in err, err
+    assert not out.exists()

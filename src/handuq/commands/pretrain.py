@@ -15,7 +15,8 @@ the constants). ``--resume`` continues from ``OUT/checkpoints/last.ckpt`` with
 ``trainer.progress_bar`` is refused). SIGTERM saves ``last.ckpt`` and exits 143, printing
 the step and the ``--resume`` command. ``--export FILE.ckpt`` trains nothing: it writes the
 run's latest checkpoint (or ``--checkpoint``) as a weights-only checkpoint with its manifest
-``FILE.json`` (sha256, the command, seed, steps, hours, held-out metrics; see
+``FILE.json`` (sha256, the command, seed, steps, hours, held-out metrics, and the stages
+behind the weights when the run started from ``model.init_checkpoint``; see
 :mod:`handuq.weights`). See ``benchmarks/RESULTS_pretrain.md``.
 """
 

@@ -7,7 +7,9 @@ redraws ``RUN/curve.png``. Columns: ``step``, ``samples`` (training samples seen
 ``procrustes_mean_pa_mpjpe_mm`` and ``mean_pose_mpjpe_mm``
 (:func:`handuq.evaluation.baselines.constant_pose_baselines`), and the ratios ``pa_ratio``
 (model / Procrustes mean) and ``mpjpe_ratio`` (model / mean pose). A resumed run keeps the
-rows before its checkpoint's step and continues the hours from there.
+rows up to its checkpoint's step (it drops later ones: it trains those steps again) and
+continues the hours from the moment the checkpoint was written (the callback's state in it;
+a checkpoint without that state continues from its last row's hours).
 """
 
 from __future__ import annotations
@@ -88,12 +90,29 @@ class LearningCurve(pl.Callback):
         self.batch_size = batch_size
         self.title = title
         self._hours_before = 0.0
+        self._restored_hours: float | None = None
         self._started = time.monotonic()
 
+    def hours(self) -> float:
+        """Wall-clock training hours of the run so far, over every launch."""
+        return self._hours_before + (time.monotonic() - self._started) / 3600.0
+
+    def state_dict(self) -> dict[str, float]:
+        return {"hours": self.hours()}
+
+    def load_state_dict(self, state_dict: dict[str, float]) -> None:
+        self._restored_hours = float(state_dict["hours"])
+
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        # after a resume's restore: global_step is the checkpoint's here
-        rows = [r for r in read_curve(self.csv_path) if r["step"] <= trainer.global_step]
-        self._hours_before = rows[-1]["hours"] if rows else 0.0
+        # after a resume's restore: global_step and the restored state are the checkpoint's
+        rows = read_curve(self.csv_path)
+        kept = [r for r in rows if r["step"] <= trainer.global_step]
+        if trainer.is_global_zero and len(kept) < len(rows):
+            self._write(kept)  # rows of steps the resumed run will train again
+        if self._restored_hours is not None:
+            self._hours_before = self._restored_hours
+        else:
+            self._hours_before = kept[-1]["hours"] if kept else 0.0
         self._started = time.monotonic()
 
     def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
@@ -104,7 +123,7 @@ class LearningCurve(pl.Callback):
             return
         step = trainer.global_step
         pa, rr = float(metrics["val/pa_mpjpe_mm"]), float(metrics["val/mpjpe_mm"])
-        hours = self._hours_before + (time.monotonic() - self._started) / 3600.0
+        hours = self.hours()
         row = {
             "step": step,
             "samples": step * self.batch_size,
@@ -116,7 +135,9 @@ class LearningCurve(pl.Callback):
             "pa_ratio": round(pa / self.baselines["procrustes_mean_pa_mpjpe_mm"], 4),
             "mpjpe_ratio": round(rr / self.baselines["mean_pose_mpjpe_mm"], 4),
         }
-        rows = [r for r in read_curve(self.csv_path) if r["step"] < step] + [row]
+        self._write([r for r in read_curve(self.csv_path) if r["step"] < step] + [row])
+
+    def _write(self, rows: list[dict[str, float]]) -> None:
         text = io.StringIO()
         writer = csv.DictWriter(text, fieldnames=CURVE_COLUMNS, lineterminator="\n")
         writer.writeheader()
@@ -124,7 +145,8 @@ class LearningCurve(pl.Callback):
             writer.writerow({k: _plain(r[k]) for k in CURVE_COLUMNS})
         with atomic_open(self.csv_path, "w") as handle:
             handle.write(text.getvalue())
-        plot_curve(rows, self.png_path, self.title)
+        if rows:
+            plot_curve(rows, self.png_path, self.title)
 
 
 def _plain(value: float) -> int | float:

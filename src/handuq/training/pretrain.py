@@ -8,6 +8,12 @@ is rendered for them) and scored on its validation hands.
 :func:`export_pretrained` writes a run's checkpoint as a weights-only handuq checkpoint with
 its manifest (what ``handuq.weights`` ships), measuring :func:`heldout_metrics` on hands
 drawn with :data:`HELDOUT_SEED`, a seed no training or validation set of the run uses.
+
+A run that starts from ``model.init_checkpoint`` records, when it starts, what it starts
+from in ``RUN/lineage.json`` (:func:`init_lineage`: the file's sha256 and, where a manifest
+describes it, the stages that made it), so that the export lists every stage behind the
+weights even when the starting file has been replaced since (as when a stage continues the
+shipped weights and is exported over them).
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import lightning.pytorch as pl
 import torch
 
 from handuq.data.rendered import RenderedHands
@@ -29,14 +36,21 @@ from handuq.training.run import train
 __all__ = [
     "BASELINE_HANDS",
     "HELDOUT_SEED",
+    "LINEAGE_FILE",
     "export_pretrained",
     "heldout_metrics",
+    "init_lineage",
     "pretrain",
     "rendered_baselines",
 ]
 
 BASELINE_HANDS = 4096
 HELDOUT_SEED = 20_261_217  # held-out hands of a manifest: a seed no run trains on
+LINEAGE_FILE = "lineage.json"
+STAGE_KEYS = (
+    "command", "init_checkpoint_sha256", "seed", "steps", "distinct_hands_seen", "wall_hours",
+    "cpu_hours", "config",
+)  # fmt: skip
 
 
 def _rendered(config: RunConfig, group: str) -> RenderedHands:
@@ -58,14 +72,63 @@ def rendered_baselines(config: RunConfig) -> dict[str, float]:
 
 
 def pretrain(config: RunConfig, out_dir: str | os.PathLike[str], resume: bool = False) -> Path:
-    """Train ``config`` into ``out_dir`` with the learning curve; returns ``last.ckpt``."""
+    """Train ``config`` into ``out_dir`` with the learning curve; returns ``last.ckpt``.
+
+    A fresh run with ``model.init_checkpoint`` writes ``out_dir/lineage.json``
+    (:func:`init_lineage`) when training starts."""
+    callbacks: list[pl.Callback] = []
+    if config.model.init_checkpoint and not resume:
+        lineage = init_lineage(config.model.init_checkpoint)
+        callbacks.append(_WriteOnFitStart(Path(out_dir) / LINEAGE_FILE, lineage))
     baselines = rendered_baselines(config)
-    curve = LearningCurve(
+    callbacks.append(LearningCurve(
         out_dir, baselines, config.data.batch_size,
         title=f"{config.model.preset}, scene {config.data.train[0].scene}, "
         f"batch {config.data.batch_size}, lr {config.optim.lr:g}",
-    )  # fmt: skip
-    return train(config, Path(out_dir), resume=resume, callbacks=[curve])
+    ))  # fmt: skip
+    return train(config, Path(out_dir), resume=resume, callbacks=callbacks)
+
+
+class _WriteOnFitStart(pl.Callback):
+    """Writes ``obj`` as JSON to ``path`` when a fit starts, after the run's checks passed."""
+
+    def __init__(self, path: Path, obj: Any) -> None:
+        self.path, self.obj = path, obj
+
+    def on_fit_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        from handuq.fileio import write_json
+
+        if trainer.is_global_zero:
+            write_json(self.path, self.obj, pretty=True)
+
+
+def init_lineage(init_checkpoint: str | os.PathLike[str]) -> dict[str, Any]:
+    """What a run starting from ``init_checkpoint`` (a path or a shipped name) starts from:
+    ``{"init_checkpoint", "sha256", "stages"}``. ``stages`` are the stages of the manifest
+    beside the file (``X.json`` for ``X.ckpt``; a shipped name's manifest) when its ``sha256``
+    is the file's (a manifest without ``stages`` is one stage), else ``None``: a history
+    handuq does not know."""
+    from handuq.fileio import read_json
+    from handuq.weights import resolve_checkpoint, sha256_file
+
+    path = resolve_checkpoint(init_checkpoint)
+    if not path.is_file():
+        raise InputError(path, "no such checkpoint (model.init_checkpoint)")
+    sha256 = sha256_file(path)
+    stages = None
+    manifest_path = path.with_suffix(".json")
+    if manifest_path.is_file():
+        try:
+            described = read_json(manifest_path)
+        except InputError:  # not a manifest: the history is unknown
+            described = None
+        if isinstance(described, dict) and described.get("sha256") == sha256:
+            stages = described.get("stages") or [_stage(described, 1)]
+    return {"init_checkpoint": str(init_checkpoint), "sha256": sha256, "stages": stages}
+
+
+def _stage(manifest: dict[str, Any], number: int) -> dict[str, Any]:
+    return {"stage": number, **{k: manifest[k] for k in STAGE_KEYS if k in manifest}}
 
 
 def heldout_metrics(
@@ -107,12 +170,17 @@ def export_pretrained(
 ) -> dict[str, Any]:
     """Write ``out`` (weights only) and ``out`` with ``.json`` (its manifest) from a run's
     ``checkpoint``; returns the manifest. The run folder is the checkpoint's grandparent
-    (``RUN/checkpoints/x.ckpt``): its ``config.yaml`` and ``curve.csv`` fill the manifest.
+    (``RUN/checkpoints/x.ckpt``): its ``config.yaml``, ``curve.csv`` and ``lineage.json``
+    fill the manifest.
 
     The manifest's ``command`` reproduces the weights: the run's resolved ``config`` (also in
     the manifest) trained for ``steps`` steps; interruptions and resumes do not change them
-    (the sample order, augmentation and every random draw are functions of seed and step)."""
-    from handuq.fileio import write_json
+    (the sample order, augmentation and every random draw are functions of seed and step).
+    ``stages`` lists every run behind the weights, this one last, each with its command,
+    config, seed, steps and hours; a stage's ``model.init_checkpoint`` is the file of sha256
+    ``init_checkpoint_sha256``, the export of the stage before it. ``total_steps`` and
+    ``total_cpu_hours`` sum them."""
+    from handuq.fileio import read_json, write_json
     from handuq.models import load_model, save_model_checkpoint
     from handuq.safe_load import read_checkpoint
     from handuq.training.config import config_to_dict, load_config
@@ -123,6 +191,7 @@ def export_pretrained(
     checkpoint, out = Path(checkpoint), Path(out)
     run_dir = checkpoint.parent.parent
     config = load_config(run_dir / CONFIG_FILE, [])
+    lineage = read_json(run_dir / LINEAGE_FILE) if (run_dir / LINEAGE_FILE).is_file() else None
     step = int(read_checkpoint(checkpoint)["global_step"])
     model = load_model(checkpoint).eval()
     save_model_checkpoint(model, out, config=config_to_dict(config))
@@ -139,6 +208,7 @@ def export_pretrained(
         "sha256": sha256_file(out),
         "bytes": out.stat().st_size,
         "command": f"handuq pretrain --config CONFIG --out RUN --max-steps {step}",
+        **({"init_checkpoint_sha256": lineage["sha256"]} if lineage else {}),
         "config": config_to_dict(config),
         "model": {"preset": config.model.preset, "head": config.model.head},
         "seed": config.trainer.seed,
@@ -153,5 +223,10 @@ def export_pretrained(
         "heldout_freihand_views": freihand,
         "curve": rows[-1] if rows else None,
     }  # fmt: skip
+    stages = list(lineage["stages"] or []) if lineage else []
+    manifest["stages"] = [*stages, _stage(manifest, len(stages) + 1)]
+    manifest["total_steps"] = sum(int(stage["steps"]) for stage in manifest["stages"])
+    hours = [stage.get("cpu_hours") for stage in manifest["stages"]]
+    manifest["total_cpu_hours"] = None if None in hours else round(sum(hours), 3)
     write_json(out.with_suffix(".json"), manifest, pretty=True)
     return manifest

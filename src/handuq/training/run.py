@@ -239,10 +239,6 @@ def train(
         SIGTERMException: SIGTERM stopped the run after a step; ``last.ckpt`` holds that step.
     """
     out = Path(out_dir)
-    try:
-        checkpoint_folder(out).mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise InputError(out, f"cannot create the run folder ({error.strerror})") from None
     last = checkpoint_folder(out) / LAST_CHECKPOINT
     start = resume_checkpoint(out) if resume else None
     if start is not None:
@@ -261,6 +257,10 @@ def train(
         init_from_checkpoint(model, config.model.init_checkpoint)
     if config.model.freeze_backbone:
         model.backbone.requires_grad_(False)  # out of the optimiser; its weights stay as loaded
+    try:  # after every check, so that a refused run leaves no folder behind
+        checkpoint_folder(out).mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(out, f"cannot create the run folder ({error.strerror})") from None
     module = HandPoseLightning(model, config)
     if datamodule is None:
         datamodule = HandDataModule.from_config(config, crop_size=model.crop_size)

@@ -5,7 +5,8 @@ weights only) and ``NAME.json``, its manifest: ``sha256`` of the checkpoint, the
 ``command`` that made it, ``seed``, ``steps``, ``wall_hours`` and ``cpu_hours`` (wall hours
 times the machine's cores: an upper bound), the data it saw, and its
 held-out metrics (``heldout``: what :func:`handuq.training.pretrain.heldout_metrics` measured,
-with the hands it measured them on). Wherever handuq takes a checkpoint path
+with the hands it measured them on), and ``stages``: every run behind the weights, in order
+(:func:`handuq.training.pretrain.export_pretrained`). Wherever handuq takes a checkpoint path
 (``model.init_checkpoint`` of a training config, ``--checkpoint``), a shipped name works too:
 :func:`resolve_checkpoint`.
 """
