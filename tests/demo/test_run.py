@@ -48,6 +48,26 @@ def test_every_variant_starts_from_the_shipped_backbone_and_keeps_it(demo_out):
         assert tuned.head_kind == variant.head
 
 
+def test_the_fine_tunes_run_the_presets_head_protocol(demo_out):
+    """Each uncertainty head starts from the pose decoder and learns at the preset's scaled
+    rate; the run configs and the report say so."""
+    import yaml
+
+    from handuq.demo.layout import DemoLayout
+    from handuq.training.run import CONFIG_FILE
+
+    preset = get_demo_preset("tiny")
+    assert (preset.uncertainty_init, preset.head_lr_scale) == ("pose_decoder", 10.0)
+    for variant in VARIANTS:
+        path = DemoLayout(demo_out).run_dir(variant.name) / CONFIG_FILE
+        config = yaml.safe_load(path.read_text())
+        assert config["model"]["uncertainty_init"] == "pose_decoder"
+        assert config["optim"]["head_lr_scale"] == 10.0
+    report = (demo_out / "report.md").read_text()
+    assert "AdamW lr 0.0003, the uncertainty head at 10 times that;" in report
+    assert "each uncertainty decoder starts as a copy of the backbone's pose decoder." in report
+
+
 def test_rerun_skips_finished_stages(demo_out):
     stamps = {p: p.stat().st_mtime_ns for p in (demo_out / "checkpoints").glob("*.ckpt")}
     metrics = demo_out / "eval" / "ours" / "metrics.json"

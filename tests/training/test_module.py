@@ -62,6 +62,57 @@ def test_optimiser_includes_the_discriminator_when_adversarial():
     )
 
 
+def test_the_uncertainty_head_learns_at_its_scaled_rate():
+    config = load_config(None, ["optim.lr=1e-3", "optim.head_lr_scale=10"])
+    module = HandPoseLightning(build_model("tiny", head="ours"), config)
+    rest, head = module.configure_optimizers().param_groups
+    in_head = {id(p) for p in module.model.uncertainty_head.parameters()}
+    assert {id(p) for p in head["params"]} == in_head
+    assert not in_head & {id(p) for p in rest["params"]}
+    assert (rest["lr"], head["lr"]) == pytest.approx((1e-3, 1e-2))
+
+
+@pytest.mark.parametrize("start", ["fresh", "pose_decoder"])
+def test_the_uncertainty_decoder_starts_as_configured(synth_root, tmp_path, start):
+    """From a deterministic checkpoint (no uncertainty decoder), ``pose_decoder`` starts the
+    uncertainty decoder as a copy of the loaded pose decoder, ``fresh`` leaves it random."""
+    from handuq.models import save_model_checkpoint
+
+    init = tmp_path / "deterministic.ckpt"
+    save_model_checkpoint(build_model("tiny", head="deterministic"), init)
+    seen = {}
+
+    class Look(pl.Callback):
+        def on_fit_start(self, trainer, pl_module):  # noqa: ANN001
+            model = pl_module.model
+            pose = model.mano_head.transformer.state_dict()
+            seen["copied"] = all(
+                torch.equal(value, pose[key])
+                for key, value in model.uncertainty_head.transformer.state_dict().items()
+            )
+
+    config = load_config(None, [f"data.train.0.root={synth_root}", "model.head=diagonal",
+                                f"model.init_checkpoint={init}",
+                                f"model.uncertainty_init={start}", "trainer.max_steps=1",
+                                "data.batch_size=2", "trainer.progress_bar=false"])  # fmt: skip
+    train(config, tmp_path / "run", callbacks=[Look()])
+    assert seen["copied"] == (start == "pose_decoder")
+
+
+def test_a_checkpoints_own_uncertainty_decoder_is_kept(tmp_path):
+    from handuq.models import save_model_checkpoint
+    from handuq.models.checkpoint import init_from_checkpoint
+    from handuq.training.run import start_uncertainty_decoder_from_pose_decoder
+
+    trained = build_model("tiny", head="diagonal")
+    save_model_checkpoint(trained, tmp_path / "diagonal.ckpt")
+    model = build_model("tiny", head="diagonal")
+    missing = init_from_checkpoint(model, tmp_path / "diagonal.ckpt")
+    assert not start_uncertainty_decoder_from_pose_decoder(model, missing)
+    for key, value in trained.uncertainty_head.state_dict().items():
+        torch.testing.assert_close(model.uncertainty_head.state_dict()[key], value)
+
+
 class _NaNFromSecondPass(Dataset):
     """The wrapped set, with NaN images from the second pass over it on."""
 
@@ -274,10 +325,12 @@ def test_a_cosine_run_sets_each_steps_learning_rate(synth_root, tmp_path):
 
     class Record(pl.Callback):
         def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):  # noqa: ANN001
-            seen.append(trainer.optimizers[0].param_groups[0]["lr"])
+            seen.extend(group["lr"] for group in trainer.optimizers[0].param_groups)
 
     config = load_config(None, [f"data.train.0.root={synth_root}", "trainer.max_steps=6",
                                 "optim.schedule=cosine", "optim.warmup_steps=2", "optim.lr=1e-3",
-                                "data.batch_size=2", "trainer.progress_bar=false"])  # fmt: skip
+                                "optim.head_lr_scale=10", "data.batch_size=2",
+                                "trainer.progress_bar=false"])  # fmt: skip
     train(config, tmp_path / "run", callbacks=[Record()])
-    assert seen == pytest.approx([1e-3 * lr_factor(k, 6, 2, 0.0) for k in range(6)])
+    expected = [1e-3 * lr_factor(k, 6, 2, 0.0) for k in range(6)]
+    assert seen == pytest.approx([lr for f in expected for lr in (f, 10 * f)])

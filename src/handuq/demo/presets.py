@@ -4,7 +4,10 @@ The paper fine-tunes HaMeR's released weights for 550k steps at lr 1e-6 on 2.7M 
 demo fine-tunes handuq's shipped backbone (``handuq-tiny-synth``, pre-trained on rendered
 hands: ``benchmarks/RESULTS_pretrain.md``) instead. ``tiny`` and ``quick`` run on a CPU with
 the backbone frozen and its features computed once, for a short schedule at a larger
-learning rate; ``full`` fine-tunes the whole model and is sized for one GPU. The loss weights
+learning rate, each uncertainty decoder starting as a copy of the backbone's pose decoder
+and the uncertainty heads learning at 10 times the rate (measured side by side:
+``benchmarks/demo_heads.py``, ``BENCHMARKS.md``); ``full`` fine-tunes the whole model and is
+sized for one GPU, with the paper's fresh uncertainty decoders at one rate. The loss weights
 are the paper's (lambda_NLL = lambda_MSE = 5e-4, with HaMeR's batch-summed deterministic
 losses).
 """
@@ -74,7 +77,10 @@ class DemoPreset:
         freeze_backbone: keep the backbone fixed; its features are then computed once per
             image and the fine-tunes train only the decoders and heads on them.
         batch_size: the training batch; finetune_steps: optimiser steps per variant;
-        finetune_lr: AdamW learning rate.
+        finetune_lr: AdamW learning rate; head_lr_scale: the uncertainty head's rate over it
+            (``optim.head_lr_scale``).
+        uncertainty_init: where each head's uncertainty decoder starts
+            (``model.uncertainty_init``: ``fresh`` or ``pose_decoder``).
         bootstrap: bootstrap replicates for the confidence intervals.
         enforce_gates: fail the run when a quality gate fails (``tiny`` is too short to
             learn and only reports them).
@@ -96,6 +102,8 @@ class DemoPreset:
     expected: str
     backbone: str = SHIPPED_BACKBONE
     freeze_backbone: bool = True
+    head_lr_scale: float = 1.0
+    uncertainty_init: str = "fresh"
     workers: int = 2
     data_workers: int = 0
     qualitative: int = 4
@@ -107,11 +115,13 @@ DEMO_PRESETS: dict[str, DemoPreset] = {
         name="tiny", n_train=128, n_eval=64, image_px=128, batch_size=16, finetune_steps=10,
         finetune_lr=3e-4, bootstrap=50, enforce_gates=False,
         expected="about 1 minute on 2 CPU cores", qualitative=2,
+        head_lr_scale=10.0, uncertainty_init="pose_decoder",
     ),
     "quick": DemoPreset(
         name="quick", n_train=6000, n_eval=600, image_px=128, batch_size=32,
         finetune_steps=800, finetune_lr=1e-4, bootstrap=500, enforce_gates=True,
         expected="at most 15 minutes on 2 CPU cores",
+        head_lr_scale=10.0, uncertainty_init="pose_decoder",
     ),
     "full": DemoPreset(
         name="full", n_train=32560, n_eval=3960, image_px=128, batch_size=64,

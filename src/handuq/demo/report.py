@@ -51,6 +51,11 @@ _TRAINING = {  # how the fine-tunes train, by ``preset.freeze_backbone``
     " decoder, MANO head and uncertainty head trained on them, no augmentation)",
     False: "with every weight trained (HaMeR's augmentation)",
 }
+_UNCERTAINTY_START = {  # where the heads' uncertainty decoders start, by ``uncertainty_init``
+    "fresh": "each uncertainty decoder starts from a random initialisation (as the paper's"
+    " release)",
+    "pose_decoder": "each uncertainty decoder starts as a copy of the backbone's pose decoder",
+}
 
 
 def _label(name: str) -> str:
@@ -259,6 +264,10 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
         finetune_steps=preset.finetune_steps,
         batch_size=preset.batch_size,
         finetune_lr=f"{preset.finetune_lr:g}",
+        head_lr=""
+        if preset.head_lr_scale == 1
+        else f", the uncertainty head at {preset.head_lr_scale:g} times that",
+        uncertainty_start=_UNCERTAINTY_START[preset.uncertainty_init],
         lambda_nll=f"{LAMBDA_NLL:g}",
         lambda_mse=f"{LAMBDA_MSE:g}",
         backbone_section=_backbone_section(result),
@@ -340,6 +349,8 @@ def write_report(
             "preset": preset.name,
             "backbone": preset.backbone,
             "freeze_backbone": preset.freeze_backbone,
+            "head_lr_scale": preset.head_lr_scale,
+            "uncertainty_init": preset.uncertainty_init,
             "constants_mm": result.baselines,
             "gates": [vars(g) for g in result.gates],
             "seconds": result.seconds,

@@ -119,6 +119,7 @@ def variant_config(
             mano=mano,
             init_checkpoint=preset.backbone,
             freeze_backbone=preset.freeze_backbone,
+            uncertainty_init=preset.uncertainty_init,
         ),
         data=DataConfig(
             train=[train_set],
@@ -127,7 +128,7 @@ def variant_config(
             num_workers=preset.data_workers,
             augment=features is None,
         ),
-        optim=OptimConfig(lr=preset.finetune_lr),
+        optim=OptimConfig(lr=preset.finetune_lr, head_lr_scale=preset.head_lr_scale),
         loss=LossConfig(num_samples=variant.num_samples, nll=variant.nll, mse=variant.mse),
         trainer=TrainerConfig(
             max_steps=steps,

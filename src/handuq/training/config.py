@@ -57,6 +57,7 @@ __all__ = [
 
 DATASET_KINDS = ("freihand", "ho3d", "synthetic", "rendered", "features")
 LR_SCHEDULES = ("constant", "cosine")
+UNCERTAINTY_INITS = ("fresh", "pose_decoder")
 # Lightning's precisions (and its aliases 32, 16, bf16, 64); auto: bf16-mixed on GPUs
 PRECISIONS = (
     "auto", "32-true", "bf16-mixed", "16-mixed", "bf16-true", "16-true", "64-true",
@@ -75,6 +76,9 @@ class ModelConfig:
     mano: str | None = None  # MANO .pkl/.npz; None: the procedural hand
     init_checkpoint: str | None = None  # a handuq checkpoint or a shipped name (handuq.weights)
     freeze_backbone: bool = False  # train the decoders and heads only
+    # where an uncertainty decoder that init_checkpoint lacks starts: "fresh" (the paper's
+    # release) or "pose_decoder" (a copy of the pose decoder's weights)
+    uncertainty_init: str = "fresh"
 
 
 @dataclass
@@ -119,7 +123,8 @@ class OptimConfig:
 
     ``schedule``: ``constant`` (``lr`` throughout) or ``cosine`` (``lr`` after a linear warm-up
     of ``warmup_steps``, then down to ``lr * min_lr_ratio`` at ``trainer.max_steps``); both are
-    functions of the step alone, so a resumed run follows them exactly.
+    functions of the step alone, so a resumed run follows them exactly. The uncertainty head
+    (its decoder, readout and ``W``) learns at ``lr * head_lr_scale``, under the same schedule.
     """
 
     lr: float = 1e-4
@@ -129,6 +134,7 @@ class OptimConfig:
     schedule: str = "constant"
     warmup_steps: int = 0
     min_lr_ratio: float = 0.0
+    head_lr_scale: float = 1.0
 
 
 @dataclass
@@ -475,6 +481,11 @@ def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
         "trainer.accelerator": ("accelerator", config.trainer.accelerator, ACCELERATORS),
         "trainer.strategy": ("strategy", config.trainer.strategy, strategies),
         "optim.schedule": ("schedule", config.optim.schedule, LR_SCHEDULES),
+        "model.uncertainty_init": (
+            "uncertainty decoder start",
+            config.model.uncertainty_init,
+            UNCERTAINTY_INITS,
+        ),
     }
     for where, dataset in _datasets(config):
         choices[f"{where}.kind"] = ("dataset kind", dataset.kind, DATASET_KINDS)
@@ -496,7 +507,7 @@ def _ranges(config: RunConfig) -> list[tuple[str, Any, bool, str]]:
         ("loss.num_samples", config.loss.num_samples),
     ]  # fmt: skip
     optional = [("data.max_val_samples", data.max_val_samples)]
-    finite_positive = [("optim.lr", optim.lr)]
+    finite_positive = [("optim.lr", optim.lr), ("optim.head_lr_scale", optim.head_lr_scale)]
     non_negative = [("data.num_workers", data.num_workers)]
     non_negative += [("optim.warmup_steps", optim.warmup_steps)]
     finite_non_negative = [

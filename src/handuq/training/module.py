@@ -126,15 +126,18 @@ class HandPoseLightning(pl.LightningModule):
 
     # ----------------------------------------------------------------- optimisation
     def configure_optimizers(self) -> Any:
-        """AdamW over every trainable parameter: backbone, pose head, uncertainty head, W;
-        with ``optim.schedule: cosine``, its per-step learning-rate factor
-        (:func:`lr_factor`)."""
+        """AdamW over every trainable parameter: backbone, pose head, uncertainty head, W
+        (the uncertainty head at ``optim.head_lr_scale`` times the rate); with
+        ``optim.schedule: cosine``, its per-step learning-rate factor (:func:`lr_factor`)."""
         optim = self.config.optim
+        head = trainable_parameters(self.model.uncertainty_head)
+        in_head = {id(p) for p in head}
+        rest = [p for p in trainable_parameters(self) if id(p) not in in_head]
+        groups = [{"params": rest}]
+        if head:
+            groups.append({"params": head, "lr": optim.lr * optim.head_lr_scale})
         optimizer = torch.optim.AdamW(
-            trainable_parameters(self),
-            lr=optim.lr,
-            weight_decay=optim.weight_decay,
-            betas=tuple(optim.betas),
+            groups, lr=optim.lr, weight_decay=optim.weight_decay, betas=tuple(optim.betas)
         )
         if optim.schedule == "constant":
             return optimizer

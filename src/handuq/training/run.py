@@ -27,7 +27,7 @@ import torch
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
 from handuq.errors import InputError
-from handuq.models import build_model
+from handuq.models import HandPoseModel, build_model
 from handuq.models.checkpoint import init_from_checkpoint, read_handuq_checkpoint
 from handuq.safe_load import read_checkpoint
 from handuq.training.callbacks import (
@@ -56,6 +56,7 @@ __all__ = [
     "check_resumable",
     "resume_checkpoint",
     "sigterm_report",
+    "start_uncertainty_decoder_from_pose_decoder",
     "train",
 ]
 
@@ -213,6 +214,20 @@ def build_trainer(
     )
 
 
+def start_uncertainty_decoder_from_pose_decoder(model: HandPoseModel, missing: list[str]) -> bool:
+    """Copy the pose decoder's weights into the uncertainty decoder when the checkpoint the
+    model was initialised from lacked it (``missing``: the keys it lacked, ``model.*``-less);
+    returns whether it copied. The two decoders have one shape."""
+    decoder = model.uncertainty_head.transformer
+    if decoder is None:
+        return False
+    keys = {f"uncertainty_head.transformer.{name}" for name in decoder.state_dict()}
+    if not keys <= set(missing):
+        return False
+    decoder.load_state_dict(model.mano_head.transformer.state_dict())
+    return True
+
+
 def train(
     config: RunConfig,
     out_dir: str | os.PathLike[str],
@@ -254,7 +269,9 @@ def train(
         hand_layer=config.model.mano,
     )
     if config.model.init_checkpoint and not resume:
-        init_from_checkpoint(model, config.model.init_checkpoint)
+        missing = init_from_checkpoint(model, config.model.init_checkpoint)
+        if config.model.uncertainty_init == "pose_decoder":
+            start_uncertainty_decoder_from_pose_decoder(model, missing)
     if config.model.freeze_backbone:
         model.backbone.requires_grad_(False)  # out of the optimiser; its weights stay as loaded
     try:  # after every check, so that a refused run leaves no folder behind

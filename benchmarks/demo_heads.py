@@ -1,0 +1,79 @@
+"""How the quick demo's uncertainty heads learn in its short fine-tune: side by side settings.
+
+Run from the repository root (it renders the quick preset's data and the shipped backbone's
+features into OUT once, then fine-tunes one head per setting on them, as ``make demo`` does)::
+
+    .venv/bin/python benchmarks/demo_heads.py --out runs/demo_heads \
+        --setting fresh:1 --setting pose_decoder:1 --setting fresh:10 --setting pose_decoder:10
+
+A setting is ``UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS]`` (``model.uncertainty_init``,
+``optim.head_lr_scale``, the steps; default the preset's). Everything else is the quick
+preset's (its learning rate, batch, seed, data). Prints one Markdown row per setting: the
+head's PA-MPJPE, Pearson's rho pooled and within joints, NLL, AUSC and AUSE on the held-out
+hands, and the fine-tune's wall seconds. Settings already run in OUT are read back, not rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from handuq.demo.layout import DemoLayout
+from handuq.demo.presets import VARIANTS, get_demo_preset
+from handuq.demo.run import (
+    ensure_data,
+    evaluate_stage,
+    features_stage,
+    train_stage,
+    variant_config,
+)
+
+COLUMNS = (
+    ("pa_mpjpe_mm", "PA-MPJPE (mm)", 2), ("pearson", "rho", 3),
+    ("pearson_within_joint", "rho within joints", 3), ("nll", "NLL", 1), ("ausc", "AUSC", 0),
+    ("ause", "AUSE", 0),
+)  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="a folder for data and runs")
+    parser.add_argument("--setting", action="append", required=True,
+                        help="UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS] (repeatable)")  # fmt: skip
+    parser.add_argument("--head", default="diagonal", help="the variant to fine-tune")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    base = replace(get_demo_preset("quick"), uncertainty_init="fresh", head_lr_scale=1.0)
+    layout = DemoLayout(args.out)
+    args.out.mkdir(parents=True, exist_ok=True)
+    data_root = ensure_data(layout.data, base, 0, None, False)
+    features = features_stage(base, data_root, layout.features)
+    variant = next(v for v in VARIANTS if v.name == args.head)
+    print(
+        f"| {args.head}: uncertainty decoder start | head lr scale | steps | "
+        + " | ".join(label for _, label, _ in COLUMNS) + " | seconds |"
+    )  # fmt: skip
+    print("|---" * (len(COLUMNS) + 4) + "|")
+    for setting in args.setting:
+        start, scale, *rest = setting.split(":")
+        steps = int(rest[0]) if rest else base.finetune_steps
+        preset = replace(
+            base, uncertainty_init=start, head_lr_scale=float(scale), finetune_steps=steps
+        )
+        name = f"{args.head}-{start}-{float(scale):g}-{preset.finetune_steps}"
+        config = variant_config(variant, preset, data_root, features, 0, None, False)
+        began = time.perf_counter()
+        train_stage(config, layout.run_dir(name), layout.checkpoint(name))
+        metrics = evaluate_stage(layout, name, preset, 0, False)
+        cells = [f"{float(metrics[key]):.{digits}f}" for key, _, digits in COLUMNS]
+        print(f"| {start} | {float(scale):g} | {preset.finetune_steps} | " + " | ".join(cells)
+              + f" | {time.perf_counter() - began:.0f} |", flush=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
