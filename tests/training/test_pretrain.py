@@ -113,6 +113,7 @@ def test_export_writes_weights_and_a_manifest_that_describe_each_other(run, tmp_
     assert manifest["sha256"] == sha256_file(out)
     assert manifest["steps"] == 6 and manifest["seed"] == 0
     assert manifest["command"].endswith("--max-steps 6")
+    assert manifest["checkpoint"] == "RUN/checkpoints/last.ckpt"
     assert manifest["training_data"]["scene"] == "front"
     held_out = manifest["heldout"]
     assert held_out["hands"] == 200 and held_out["split"] == "evaluation"
@@ -165,6 +166,15 @@ def test_an_export_lists_every_stage_even_after_its_start_was_replaced(run, tmp_
     assert two["config"]["model"]["init_checkpoint"] == str(first)
     assert after["total_steps"] == before["steps"] + 2
     assert after["total_cpu_hours"] == pytest.approx(one["cpu_hours"] + two["cpu_hours"], abs=2e-3)
+    # an earlier checkpoint: the run's whole command, and which of its checkpoints
+    early = tmp_path / "early.ckpt"
+    step_2 = second / "checkpoints" / "step-000002.ckpt"
+    assert main(["pretrain", "--out", str(second), "--export", str(early), "--checkpoint",
+                 str(step_2)]) == 0  # fmt: skip
+    manifest = json.loads(early.with_suffix(".json").read_text())
+    assert manifest["steps"] == 2 and manifest["command"].endswith("--max-steps 4")
+    assert manifest["checkpoint"] == manifest["stages"][-1]["checkpoint"]
+    assert manifest["checkpoint"] == "RUN/checkpoints/step-000002.ckpt"
 
 
 def test_a_missing_start_checkpoint_is_refused_before_any_folder_is_made(tmp_path, capsys):

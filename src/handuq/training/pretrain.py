@@ -48,8 +48,8 @@ BASELINE_HANDS = 4096
 HELDOUT_SEED = 20_261_217  # held-out hands of a manifest: a seed no run trains on
 LINEAGE_FILE = "lineage.json"
 STAGE_KEYS = (
-    "command", "init_checkpoint_sha256", "seed", "steps", "distinct_hands_seen", "wall_hours",
-    "cpu_hours", "config",
+    "command", "checkpoint", "init_checkpoint_sha256", "seed", "steps", "distinct_hands_seen",
+    "wall_hours", "cpu_hours", "config",
 )  # fmt: skip
 
 
@@ -127,6 +127,11 @@ def init_lineage(init_checkpoint: str | os.PathLike[str]) -> dict[str, Any]:
     return {"init_checkpoint": str(init_checkpoint), "sha256": sha256, "stages": stages}
 
 
+def _step_checkpoint_name(step: int, max_steps: int) -> str:
+    """The run's checkpoint of ``step``: ``last.ckpt`` at the end, else ``step-NNNNNN.ckpt``."""
+    return "last.ckpt" if step == max_steps else f"step-{step:06d}.ckpt"
+
+
 def _stage(manifest: dict[str, Any], number: int) -> dict[str, Any]:
     return {"stage": number, **{k: manifest[k] for k in STAGE_KEYS if k in manifest}}
 
@@ -174,7 +179,8 @@ def export_pretrained(
     fill the manifest.
 
     The manifest's ``command`` reproduces the weights: the run's resolved ``config`` (also in
-    the manifest) trained for ``steps`` steps; interruptions and resumes do not change them
+    the manifest) with its ``trainer.max_steps`` (the length of its schedule), whose
+    ``checkpoint`` of step ``steps`` they are; interruptions and resumes do not change them
     (the sample order, augmentation and every random draw are functions of seed and step).
     ``stages`` lists every run behind the weights, this one last, each with its command,
     config, seed, steps and hours; a stage's ``model.init_checkpoint`` is the file of sha256
@@ -192,6 +198,7 @@ def export_pretrained(
     run_dir = checkpoint.parent.parent
     config = load_config(run_dir / CONFIG_FILE, [])
     lineage = read_json(run_dir / LINEAGE_FILE) if (run_dir / LINEAGE_FILE).is_file() else None
+    max_steps = config.trainer.max_steps  # the schedule's length, whatever step is exported
     step = int(read_checkpoint(checkpoint)["global_step"])
     model = load_model(checkpoint).eval()
     save_model_checkpoint(model, out, config=config_to_dict(config))
@@ -207,7 +214,8 @@ def export_pretrained(
         "file": out.name,
         "sha256": sha256_file(out),
         "bytes": out.stat().st_size,
-        "command": f"handuq pretrain --config CONFIG --out RUN --max-steps {step}",
+        "command": f"handuq pretrain --config CONFIG --out RUN --max-steps {max_steps}",
+        "checkpoint": f"RUN/checkpoints/{_step_checkpoint_name(step, max_steps)}",
         **({"init_checkpoint_sha256": lineage["sha256"]} if lineage else {}),
         "config": config_to_dict(config),
         "model": {"preset": config.model.preset, "head": config.model.head},
