@@ -73,6 +73,9 @@ def main() -> None:
             f" {m['procrustes_mean_pa_mpjpe_mm']:.2f} | {m['pa_ratio']:.3f} | {m['mpjpe_mm']:.2f}"
             f" | {m['mean_pose_mpjpe_mm']:.2f} | {m['mpjpe_ratio']:.3f} |"
         )
+    chain = manifest.get("stages", [manifest])
+    last = chain[-1]
+    checkpoint = f", its checkpoint `{last['checkpoint']}`" if "checkpoint" in last else ""
     text = "\n".join(
         [
             "# Pre-training the shipped backbone (`handuq-tiny-synth`)",
@@ -82,7 +85,10 @@ def main() -> None:
             f" {manifest['steps']} of {stages[-1][0]} (batch {manifest['batch_size']}, seed"
             f" {manifest['seed']}, {manifest['wall_hours']} wall-clock hours of that stage on the"
             " 2-core development machine, shared with other jobs); its command:"
-            f" `{manifest.get('stages', [manifest])[-1]['command']}`. The stages, and how to"
+            f" `{last['command']}`{checkpoint}. All {len(chain)} stages:"
+            f" {manifest.get('total_steps', manifest['steps'])} steps,"
+            f" {manifest.get('total_cpu_hours', manifest['cpu_hours'])} CPU-hours (wall hours"
+            " times the 2 cores: an upper bound). The stages, and how to"
             " reproduce them, are in the notes below. A run may be interrupted and continued"
             " with `--resume` any number of times:"
             " the sample order, augmentation and random draws are functions of seed and step.",
