@@ -6,11 +6,13 @@ features into OUT once, then fine-tunes one head per setting on them, as ``make 
     .venv/bin/python benchmarks/demo_heads.py --out runs/demo_heads \
         --setting fresh:1 --setting pose_decoder:1 --setting fresh:10 --setting pose_decoder:10
 
-A setting is ``UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS]`` (``model.uncertainty_init``,
-``optim.head_lr_scale``, the steps; default the preset's). Everything else is the quick
-preset's (its learning rate, batch, seed, data). Prints one Markdown row per setting: the
-head's PA-MPJPE, Pearson's rho pooled and within joints, NLL, AUSC and AUSE on the held-out
-hands, and the fine-tune's wall seconds. Settings already run in OUT are read back, not rerun.
+OUT's data and features belong to one backbone (``--backbone``, default the shipped one): use
+a new OUT for another. A setting is ``UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS]``
+(``model.uncertainty_init``, ``optim.head_lr_scale``, the steps; default the preset's).
+Everything else is the quick preset's (its learning rate, batch, seed, data). Prints one
+Markdown row per setting: the head's PA-MPJPE, Pearson's rho pooled and within joints, NLL,
+AUSC and AUSE on the held-out hands, and the fine-tune's wall seconds. Settings already run
+in OUT are read back, not rerun.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 import torch
 
 from handuq.demo.layout import DemoLayout
-from handuq.demo.presets import VARIANTS, get_demo_preset
+from handuq.demo.presets import SHIPPED_BACKBONE, VARIANTS, get_demo_preset
 from handuq.demo.run import (
     ensure_data,
     evaluate_stage,
@@ -31,6 +33,7 @@ from handuq.demo.run import (
     train_stage,
     variant_config,
 )
+from handuq.training.module import NonFiniteLossError
 
 COLUMNS = (
     ("pa_mpjpe_mm", "PA-MPJPE (mm)", 2), ("pearson", "rho", 3),
@@ -45,10 +48,16 @@ def main() -> None:
     parser.add_argument("--setting", action="append", required=True,
                         help="UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS] (repeatable)")  # fmt: skip
     parser.add_argument("--head", default="diagonal", help="the variant to fine-tune")
+    parser.add_argument(
+        "--backbone", default=SHIPPED_BACKBONE, help="the checkpoint to fine-tune from"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    base = replace(get_demo_preset("quick"), uncertainty_init="fresh", head_lr_scale=1.0)
+    base = replace(
+        get_demo_preset("quick"), uncertainty_init="fresh", head_lr_scale=1.0,
+        backbone=args.backbone,
+    )  # fmt: skip
     layout = DemoLayout(args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     data_root = ensure_data(layout.data, base, 0, None, False)
@@ -68,7 +77,11 @@ def main() -> None:
         name = f"{args.head}-{start}-{float(scale):g}-{preset.finetune_steps}"
         config = variant_config(variant, preset, data_root, features, 0, None, False)
         began = time.perf_counter()
-        train_stage(config, layout.run_dir(name), layout.checkpoint(name))
+        try:
+            train_stage(config, layout.run_dir(name), layout.checkpoint(name))
+        except NonFiniteLossError as error:
+            print(f"| {start} | {float(scale):g} | {steps} | {str(error).split(' (')[0]} |")
+            continue
         metrics = evaluate_stage(layout, name, preset, 0, False)
         cells = [f"{float(metrics[key]):.{digits}f}" for key, _, digits in COLUMNS]
         print(f"| {start} | {float(scale):g} | {preset.finetune_steps} | " + " | ".join(cells)
