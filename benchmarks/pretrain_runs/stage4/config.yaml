@@ -5,6 +5,7 @@ model:
   mano: null
   init_checkpoint: handuq-tiny-synth
   freeze_backbone: false
+  uncertainty_init: fresh
 data:
   train:
   - kind: rendered
@@ -39,6 +40,7 @@ optim:
   schedule: cosine
   warmup_steps: 0
   min_lr_ratio: 0.02
+  head_lr_scale: 1.0
 loss:
   keypoints_3d: 0.05
   keypoints_2d: 0.01
