@@ -127,11 +127,6 @@ def init_lineage(init_checkpoint: str | os.PathLike[str]) -> dict[str, Any]:
     return {"init_checkpoint": str(init_checkpoint), "sha256": sha256, "stages": stages}
 
 
-def _step_checkpoint_name(step: int, max_steps: int) -> str:
-    """The run's checkpoint of ``step``: ``last.ckpt`` at the end, else ``step-NNNNNN.ckpt``."""
-    return "last.ckpt" if step == max_steps else f"step-{step:06d}.ckpt"
-
-
 def _stage(manifest: dict[str, Any], number: int) -> dict[str, Any]:
     return {"stage": number, **{k: manifest[k] for k in STAGE_KEYS if k in manifest}}
 
@@ -215,7 +210,7 @@ def export_pretrained(
         "sha256": sha256_file(out),
         "bytes": out.stat().st_size,
         "command": f"handuq pretrain --config CONFIG --out RUN --max-steps {max_steps}",
-        "checkpoint": f"RUN/checkpoints/{_step_checkpoint_name(step, max_steps)}",
+        "checkpoint": f"RUN/checkpoints/{checkpoint.name}",
         **({"init_checkpoint_sha256": lineage["sha256"]} if lineage else {}),
         "config": config_to_dict(config),
         "model": {"preset": config.model.preset, "head": config.model.head},
