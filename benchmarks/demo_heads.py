@@ -6,13 +6,14 @@ features into OUT once, then fine-tunes one head per setting on them, as ``make 
     .venv/bin/python benchmarks/demo_heads.py --out runs/demo_heads \
         --setting fresh:1 --setting pose_decoder:1 --setting fresh:10 --setting pose_decoder:10
 
-OUT's data and features belong to one backbone (``--backbone``, default the shipped one): use
-a new OUT for another. A setting is ``UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS]``
-(``model.uncertainty_init``, ``optim.head_lr_scale``, the steps; default the preset's).
-Everything else is the quick preset's (its learning rate, batch, seed, data). Prints one
-Markdown row per setting: the head's PA-MPJPE, Pearson's rho pooled and within joints, NLL,
-AUSC and AUSE on the held-out hands, and the fine-tune's wall seconds. Settings already run
-in OUT are read back, not rerun.
+OUT's data and features belong to one backbone (``--backbone``, default the shipped one) and
+one training-set size (``--n-train``, default the preset's 6,000): use a new OUT for another.
+A setting is ``UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS]`` (``model.uncertainty_init``,
+``optim.head_lr_scale``, the steps; default the preset's). Everything else is the quick
+preset's (its learning rate, batch, seed, data); ``--unfreeze`` trains the backbone as well,
+on the images. Prints one Markdown row per setting: the head's PA-MPJPE, Pearson's rho pooled
+and within joints, NLL, AUSC and AUSE on the held-out hands, and the fine-tune's wall seconds.
+Settings already run in OUT are read back, not rerun (their seconds then read 0).
 """
 
 from __future__ import annotations
@@ -51,6 +52,14 @@ def main() -> None:
     parser.add_argument(
         "--backbone", default=SHIPPED_BACKBONE, help="the checkpoint to fine-tune from"
     )
+    parser.add_argument(
+        "--n-train", type=int, default=None, help="training hands (default the preset's)"
+    )
+    parser.add_argument(
+        "--unfreeze", action="store_true",
+        help="fine-tune the backbone too, on the un-augmented images (the quick preset keeps "
+        "it frozen and trains on its cached features of the same crops)",
+    )  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -58,6 +67,8 @@ def main() -> None:
         get_demo_preset("quick"), uncertainty_init="fresh", head_lr_scale=1.0,
         backbone=args.backbone,
     )  # fmt: skip
+    if args.n_train is not None:
+        base = replace(base, n_train=args.n_train)
     layout = DemoLayout(args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     data_root = ensure_data(layout.data, base, 0, None, False)
@@ -72,10 +83,16 @@ def main() -> None:
         start, scale, *rest = setting.split(":")
         steps = int(rest[0]) if rest else base.finetune_steps
         preset = replace(
-            base, uncertainty_init=start, head_lr_scale=float(scale), finetune_steps=steps
-        )
+            base, uncertainty_init=start, head_lr_scale=float(scale), finetune_steps=steps,
+            freeze_backbone=not args.unfreeze,
+        )  # fmt: skip
         name = f"{args.head}-{start}-{float(scale):g}-{preset.finetune_steps}"
-        config = variant_config(variant, preset, data_root, features, 0, None, False)
+        if args.unfreeze:
+            name += "-unfrozen"
+            config = variant_config(variant, preset, data_root, None, 0, None, False)
+            config.data.augment = False
+        else:
+            config = variant_config(variant, preset, data_root, features, 0, None, False)
         began = time.perf_counter()
         try:
             train_stage(config, layout.run_dir(name), layout.checkpoint(name))

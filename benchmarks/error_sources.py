@@ -11,7 +11,11 @@ its Procrustes-aligned error along the camera's x, y and z axes next to the Proc
 constant's; then Pearson's rho within joints (root-aligned error, the demo's uncertainty
 metric) of Diagonal's predicted uncertainty and of three oracle scores that read the ground
 truth: the joint's occlusion (1 - visibility), the image's corruption severity, and the
-distance of the true root-relative joint from its mean over the held-out hands.
+distance of the true root-relative joint from its mean over the held-out hands; last, the same
+rho of Diagonal's predicted uncertainty with its error under three alignments: the wrists
+matched (the protocol's), the centroids matched (the translation the uncertainty loss takes
+out, :func:`handuq.training.module.uncertainty_target`), and the wrists matched and then the
+best rotation about the wrist.
 """
 
 from __future__ import annotations
@@ -67,6 +71,38 @@ def main() -> None:
     print("|---|---|")
     for label, score in scores.items():
         print(f"| {label} | {pearson_within_joint(error_mm, score):.3f} |")
+
+    trace = scores["Diagonal's predicted uncertainty (trace)"]
+    gt_d, pred_d = diag["gt_joints_m"], diag["joints_m"]
+    errors_mm = {
+        "wrists matched (the protocol's root alignment)": error_mm,
+        "centroids matched (the target of the uncertainty loss)": _distance_mm(
+            gt_d - gt_d.mean(1, keepdims=True), pred_d - pred_d.mean(1, keepdims=True)
+        ),
+        "wrists matched, then the best rotation about the wrist": _distance_mm(
+            gt_d - gt_d[:, :1], _rotated_onto(gt_d - gt_d[:, :1], pred_d - pred_d[:, :1])
+        ),
+    }
+    print("\n| Diagonal's error, aligned with | mean error, joints 1-20 (mm) "
+          "| rho within joints with its predicted uncertainty |")  # fmt: skip
+    print("|---|---|---|")
+    for label, error in errors_mm.items():
+        print(f"| {label} | {error[:, 1:].mean():.2f} | {pearson_within_joint(error, trace):.3f} |")
+
+
+def _distance_mm(gt_m: np.ndarray, pred_m: np.ndarray) -> np.ndarray:
+    """``(N, 21)`` Euclidean distances in mm of ``(N, 21, 3)`` joints in metres."""
+    return np.linalg.norm(pred_m - gt_m, axis=-1) * M_TO_MM
+
+
+def _rotated_onto(gt_m: np.ndarray, pred_m: np.ndarray) -> np.ndarray:
+    """``pred_m (N, 21, 3)`` turned about the origin by the rotation (no reflection) that
+    brings it closest to ``gt_m`` in the least-squares sense (Kabsch)."""
+    u, _, vt = np.linalg.svd(np.einsum("nki,nkj->nij", pred_m, gt_m))
+    sign = np.sign(np.linalg.det(np.einsum("nij,njk->nik", u, vt)))
+    vt[:, -1] *= sign[:, None]
+    rotation = np.einsum("nij,njk->nik", u, vt)  # pred @ rotation ~ gt
+    return pred_m @ rotation
 
 
 if __name__ == "__main__":

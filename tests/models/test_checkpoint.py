@@ -35,6 +35,17 @@ def test_save_load_round_trip_gives_identical_outputs(tmp_path, hand_layer, img)
     assert [p.name for p in path.parent.iterdir()] == ["model.ckpt"]  # no temporary left
 
 
+def test_the_same_model_saves_to_the_same_bytes(tmp_path, hand_layer):
+    """Two saves of one model, under different names and temporary files, are byte-identical
+    (a re-export reproduces the shipped file's sha256)."""
+    torch.manual_seed(6)
+    model = build_model("tiny", head="diagonal", hand_layer=hand_layer)
+    first, second = tmp_path / "a" / "model.ckpt", tmp_path / "b" / "other.ckpt"
+    save_model_checkpoint(model, first)
+    save_model_checkpoint(model, second)
+    assert first.read_bytes() == second.read_bytes()
+
+
 def test_foreign_files_are_refused_by_name(tmp_path, hand_layer):
     hamer = tmp_path / "hamer.ckpt"
     hyper = {"cfg": FakeCfgNode(MODEL={"IMAGE_SIZE": 256}), "path": Path("/data")}

@@ -22,7 +22,7 @@ import torch
 from torch import nn
 
 from handuq.errors import InputError
-from handuq.fileio import atomic_path
+from handuq.fileio import atomic_open
 from handuq.models.hamer import HandPoseModel
 from handuq.models.presets import build_model
 from handuq.safe_load import read_checkpoint
@@ -93,14 +93,17 @@ def write_checkpoint(
     **extra: Any,
 ) -> None:
     """Write a handuq checkpoint at ``path``, atomically: the model tensors ``state`` (keys
-    without the ``model.`` prefix), the ``handuq`` entry ``metadata`` and ``extra`` entries."""
+    without the ``model.`` prefix), the ``handuq`` entry ``metadata`` and ``extra`` entries.
+
+    The same contents give the same bytes (and sha256): saved through a file handle, the zip
+    archive's folder is torch's fixed ``archive``, not the temporary file's random name."""
     checkpoint = {
         "state_dict": {MODEL_PREFIX + k: v for k, v in state.items()},
         "handuq": dict(metadata),
         **extra,
     }
-    with atomic_path(path) as tmp:
-        torch.save(checkpoint, tmp)
+    with atomic_open(path, "wb") as handle:
+        torch.save(checkpoint, handle)
 
 
 def save_model_checkpoint(
