@@ -143,3 +143,36 @@ def test_fresh_model_starts_at_hamers_mean_parameters(hand_layer):
     torch.testing.assert_close(out.global_orient[0, 0], torch.eye(3))
     assert torch.equal(out.betas, torch.zeros(1, 10))
     assert out.cam.tolist() == [[4.0, 0.0, 0.0]]
+
+
+def test_wide_cnn_doubles_the_convnet_and_survives_a_checkpoint(tmp_path, hand_layer):
+    """``wide-cnn`` is ``tiny-cnn`` with every ConvNet width doubled (hand-counted widths and
+    parameters); a saved ``wide-cnn`` loads back at its width with the same outputs."""
+    from checkpoint_helpers import assert_same_outputs
+
+    from handuq.models import load_model, save_model_checkpoint
+    from handuq.models.config import ArchitectureConfig
+
+    def conv_widths(model):
+        return [m.out_channels for m in model.backbone.features if isinstance(m, torch.nn.Conv2d)]
+
+    narrow = build_model("tiny-cnn", hand_layer=hand_layer)
+    wide = build_model("wide-cnn", hand_layer=hand_layer)
+    assert conv_widths(narrow) == [32, 32, 64, 64, 128, 128]
+    assert conv_widths(wide) == [64, 64, 128, 128, 256, 256]
+
+    def count(model):
+        return sum(p.numel() for p in model.backbone.parameters())
+
+    def convnet(w):  # convolutions without bias, batch-norm scale and shift, 1 x 1 projection
+        convs = [(3, w, 4), (w, w, 3), (w, 2 * w, 3), (2 * w, 2 * w, 3), (2 * w, 4 * w, 3)]
+        convs.append((4 * w, 4 * w, 3))
+        return sum(i * o * k * k + 2 * o for i, o, k in convs) + 4 * w * 96 + 96
+
+    assert (count(narrow), count(wide)) == (convnet(32), convnet(64))
+    torch.manual_seed(0)
+    path = tmp_path / "wide.ckpt"
+    save_model_checkpoint(wide, path)
+    assert_same_outputs(wide, load_model(path, hand_layer=hand_layer), torch.rand(2, 3, 128, 128))
+    with pytest.raises(ValueError, match="cnn_width: expected a positive integer, got 0"):
+        ArchitectureConfig(**{**narrow.config.to_dict(), "cnn_width": 0})

@@ -25,6 +25,7 @@ class ArchitectureConfig:
         backbone: ``"vit"`` (HaMeR's ViT) or ``"cnn"`` (:class:`~handuq.models.convnet.ConvNet`,
             ``embed_dim`` channels on the same stride-16 grid; ``depth``, ``num_heads``,
             ``mlp_dim`` and ``patch_size`` are the ViT's and unused by it).
+        cnn_width: the ConvNet's first stage width (its stages: ``cnn_width * (1, 2, 4)``).
     """
 
     crop_size: int
@@ -41,12 +42,15 @@ class ArchitectureConfig:
     decoder_mlp_dim: int
     decoder_dropout: float = 0.0
     backbone: str = "vit"
+    cnn_width: int = 32
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
             raise ValueError(
                 f"backbone: expected one of {', '.join(BACKBONES)}, got {self.backbone!r}"
             )
+        if self.cnn_width < 1:
+            raise ValueError(f"cnn_width: expected a positive integer, got {self.cnn_width}")
         if self.crop_size % 8:
             raise ValueError(f"crop_size: expected a multiple of 8, got {self.crop_size}")
         if self.embed_dim % self.num_heads:

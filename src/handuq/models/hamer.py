@@ -111,7 +111,7 @@ def _decoder(config: ArchitectureConfig) -> TransformerDecoder:
 def build_backbone(config: ArchitectureConfig) -> ViT | ConvNet:
     """The backbone of ``config`` (the model's ``backbone``): its ViT or its ConvNet."""
     if config.backbone == "cnn":
-        return ConvNet(config.embed_dim)
+        return ConvNet(config.embed_dim, width=config.cnn_width)
     return ViT(
         config.image_hw,
         config.patch_size,

@@ -7,10 +7,12 @@ hamer       256    16     1280  32     16     5120    6 / 1024 / 8 x 64, 1024   
 small       128    8      192   6      3      768     3 / 256 / 4 x 32, 512     CPU studies
 tiny        128    16     96    3      3      384     2 / 128 / 4 x 32, 256     CPU demo, tests
 tiny-cnn    128    -      96    -      -      -       2 / 128 / 4 x 32, 256     CPU pre-training
+wide-cnn    128    -      96    -      -      -       2 / 128 / 4 x 32, 256     CPU pre-training
 ==========  =====  =====  ====  =====  =====  ======  ========================  ============
 
-``tiny-cnn`` is ``tiny`` with the convolutional backbone (:mod:`handuq.models.convnet`) in
-the ViT's place: the same decoders, heads and output, about 3x the ViT's step time on a CPU.
+``tiny-cnn`` is ``tiny`` with the convolutional backbone (:mod:`handuq.models.convnet`,
+stage widths 32 / 64 / 128) in the ViT's place: the same decoders, heads and output, about 3x
+the ViT's step time on a CPU. ``wide-cnn`` doubles the ConvNet's widths (64 / 128 / 256).
 
 Parameter counts are in ``docs/model.md``.
 """
@@ -71,6 +73,7 @@ MODEL_PRESETS: dict[str, ArchitectureConfig] = {
     ),
 }
 MODEL_PRESETS["tiny-cnn"] = dataclasses.replace(MODEL_PRESETS["tiny"], backbone="cnn")
+MODEL_PRESETS["wide-cnn"] = dataclasses.replace(MODEL_PRESETS["tiny-cnn"], cnn_width=64)
 
 
 def get_preset(name: str) -> ArchitectureConfig:
