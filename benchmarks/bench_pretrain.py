@@ -10,8 +10,9 @@ Measured side by side in one process, each figure the median over ``--rounds`` r
 * rendering: :class:`handuq.data.rendered.RenderedHands` items read one by one (``ds[i]``)
   against the same items read as one batch (``ds.__getitems__``, what the loader calls:
   the hand model posed once per batch), ms per hand;
-* the model: one AdamW step (forward, MANO, backward) of the deterministic ``tiny`` (ViT)
-  and ``tiny-cnn`` (ConvNet) presets on a batch of 32 crops of 128 px, ms per step.
+* the model: one AdamW step (forward, MANO, backward) of the deterministic ``tiny`` (ViT),
+  ``tiny-cnn`` (ConvNet) and ``wide-cnn`` (the ConvNet at twice the widths) presets on a
+  batch of 32 crops of 128 px, ms per step.
 """
 
 from __future__ import annotations
@@ -74,10 +75,11 @@ def main() -> None:
     single, batched = render_ms(args.batch, args.rounds)
     print(f"rendered hand, read one by one: {single:.2f} ms CPU; as a batch: {batched:.2f} ms"
           f" ({single / batched:.2f}x)")  # fmt: skip
-    vit, cnn = (step_ms(p, args.batch, args.rounds) for p in ("tiny", "tiny-cnn"))
+    vit, cnn, wide = (step_ms(p, args.batch, args.rounds) for p in ("tiny", "tiny-cnn", "wide-cnn"))
     print(
         f"training step, batch {args.batch}: tiny {vit:.0f} ms CPU, tiny-cnn {cnn:.0f} ms"
-        f" ({cnn / vit:.2f}x); rendering its batch: {batched * args.batch:.0f} ms"
+        f" ({cnn / vit:.2f}x), wide-cnn {wide:.0f} ms ({wide / cnn:.2f}x tiny-cnn's);"
+        f" rendering its batch: {batched * args.batch:.0f} ms"
     )
     print(f"load {os.getloadavg()[0]:.1f} at the end")
 
