@@ -145,9 +145,11 @@ def test_fresh_model_starts_at_hamers_mean_parameters(hand_layer):
     assert out.cam.tolist() == [[4.0, 0.0, 0.0]]
 
 
-def test_wide_cnn_doubles_the_convnet_and_survives_a_checkpoint(tmp_path, hand_layer):
+def test_wide_cnn_doubles_the_convnet_and_survives_a_checkpoint(tmp_path):
     """``wide-cnn`` is ``tiny-cnn`` with every ConvNet width doubled (hand-counted widths and
-    parameters); a saved ``wide-cnn`` loads back at its width with the same outputs."""
+    parameters); a saved ``wide-cnn`` loads back at its width with the same outputs. (Its own
+    float32 hand layer: the module's is made float64 by the autocast test.)"""
+    hand_layer = HandLayer()
     from checkpoint_helpers import assert_same_outputs
 
     from handuq.models import load_model, save_model_checkpoint
