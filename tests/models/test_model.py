@@ -2,11 +2,19 @@
 
 import pytest
 import torch
+from checkpoint_helpers import assert_same_outputs
 from scipy.spatial.transform import Rotation
 
 from handuq.geometry import focal_length_px, project_points
 from handuq.hand import HandLayer
-from handuq.models import MODEL_PRESETS, ModelOutput, build_model
+from handuq.models import (
+    MODEL_PRESETS,
+    ModelOutput,
+    build_model,
+    load_model,
+    save_model_checkpoint,
+)
+from handuq.models.config import ArchitectureConfig
 from handuq.topology import NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES, OUT_DIM
 from handuq.uncertainty.distributions import JointGaussian
 from handuq.uncertainty.heads import HEAD_KINDS
@@ -150,10 +158,6 @@ def test_wide_cnn_doubles_the_convnet_and_survives_a_checkpoint(tmp_path):
     parameters); a saved ``wide-cnn`` loads back at its width with the same outputs. (Its own
     float32 hand layer: the module's is made float64 by the autocast test.)"""
     hand_layer = HandLayer()
-    from checkpoint_helpers import assert_same_outputs
-
-    from handuq.models import load_model, save_model_checkpoint
-    from handuq.models.config import ArchitectureConfig
 
     def conv_widths(model):
         return [m.out_channels for m in model.backbone.features if isinstance(m, torch.nn.Conv2d)]
