@@ -6,8 +6,11 @@ features into OUT once, then fine-tunes one head per setting on them, as ``make 
     .venv/bin/python benchmarks/demo_heads.py --out runs/demo_heads \
         --setting fresh:1 --setting pose_decoder:1 --setting fresh:10 --setting pose_decoder:10
 
-OUT's data and features belong to one backbone (``--backbone``, default the shipped one) and
-one training-set size (``--n-train``, default the preset's 6,000): use a new OUT for another.
+OUT's data and features belong to one backbone (``--backbone``, default the shipped one), one
+training-set size (``--n-train``, default the preset's 6,000) and one scene (``--scene``, a
+name of :data:`handuq.data.rendered.SCENES`, default the preset's ``front-occluded``, with
+its ``clean_fraction`` and ``occluder_scale`` replaced by ``--clean-fraction`` and
+``--occluder-scale`` when given): use a new OUT for another.
 A setting is ``UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS]`` (``model.uncertainty_init``,
 ``optim.head_lr_scale``, the steps; default the preset's). Everything else is the quick
 preset's (its learning rate, batch, seed, data); ``--unfreeze`` trains the backbone as well,
@@ -25,6 +28,7 @@ from pathlib import Path
 
 import torch
 
+from handuq.data.rendered import SCENES
 from handuq.demo.layout import DemoLayout
 from handuq.demo.presets import SHIPPED_BACKBONE, VARIANTS, get_demo_preset
 from handuq.demo.run import (
@@ -60,6 +64,14 @@ def main() -> None:
         help="fine-tune the backbone too, on the un-augmented images (the quick preset keeps "
         "it frozen and trains on its cached features of the same crops)",
     )  # fmt: skip
+    parser.add_argument(
+        "--scene", choices=sorted(SCENES), default=None,
+        help="the data's scene (default the preset's)",
+    )  # fmt: skip
+    parser.add_argument("--clean-fraction", type=float, default=None,
+                        help="the scene's share of clean images")  # fmt: skip
+    parser.add_argument("--occluder-scale", type=float, default=None,
+                        help="the scene's multiple of the occluders' radii")  # fmt: skip
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -69,6 +81,11 @@ def main() -> None:
     )  # fmt: skip
     if args.n_train is not None:
         base = replace(base, n_train=args.n_train)
+    scene = SCENES[args.scene] if args.scene is not None else base.scene
+    for name in ("clean_fraction", "occluder_scale"):
+        if getattr(args, name) is not None:
+            scene = replace(scene, **{name: getattr(args, name)})
+    base = replace(base, scene=scene)
     layout = DemoLayout(args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     data_root = ensure_data(layout.data, base, 0, None, False)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from handuq.data.corruption import (
     Corruption,
@@ -113,3 +114,38 @@ def test_severity_draws_scale_the_components():
             if o["kind"] == "finger":  # a finger occluder always reaches the tip
                 finger = next(ids for ids in FINGER_JOINTS.values() if o["joints"][-1] in ids)
                 assert o["joints"] == list(finger[finger.index(o["joints"][0]) :])
+
+
+def test_occluder_scale_multiplies_the_radii_and_keeps_every_other_draw():
+    for i in range(200):
+        base = sample_corruption(np.random.default_rng([3, i]), 224)
+        scaled = sample_corruption(np.random.default_rng([3, i]), 224, occluder_scale=2.5)
+        assert [o["width_px"] * 2.5 for o in base.occluders] == pytest.approx(
+            [o["width_px"] for o in scaled.occluders], rel=1e-12
+        )
+        for o in base.occluders:
+            o.pop("width_px")
+        for o in scaled.occluders:
+            o.pop("width_px")
+        assert base == scaled
+
+
+def test_a_larger_occluder_hides_the_neighbouring_finger():
+    joints_2d = _spread_hand()
+    index, middle, ring = FINGER_JOINTS["index"], FINGER_JOINTS["middle"], FINGER_JOINTS["ring"]
+    occ = {"kind": "finger", "joints": list(index[1:]), "width_px": 15.0, "colour": [0.1, 0.2, 0.3]}
+    joints_m = np.column_stack([joints_2d, np.full(NUM_JOINTS, 0.5)])
+    depth = np.full((SIZE, SIZE), 0.49)
+    hidden = {}
+    for scale in (1.0, 2.0):
+        drawn = {**occ, "width_px": occ["width_px"] * scale}
+        image = np.full((SIZE, SIZE, 3), 0.5, np.float32)
+        _, mask = apply_corruption(
+            image, Corruption(0.5, [drawn]), joints_2d, np.random.default_rng(0)
+        )
+        hidden[scale] = ~joint_visibility(joints_m, joints_2d, depth, mask, 0.02)
+    assert hidden[1.0][list(index[1:])].all() and hidden[2.0][list(index[1:])].all()
+    # middle's PIP lies 26.9 px from the index polyline, its other joints over 30 px
+    assert not hidden[1.0][list(middle)].any()
+    assert hidden[2.0][list(middle)].tolist() == [False, True, False, False]
+    assert not hidden[2.0][list(ring)].any()

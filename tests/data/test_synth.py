@@ -220,6 +220,26 @@ def test_scene_is_recorded_and_clean_fraction_one_gives_clean_images(tmp_path):
     assert scene.describe() == "in_plane_deg=10, clean_fraction=1"
 
 
+def test_occluder_scale_hides_more_joints_of_the_same_hands(tmp_path):
+    sides, joints = {}, {}
+    for scale in (1.0, 2.0):
+        scene = SceneConfig(clean_fraction=0.0, occluder_scale=scale)
+        out = generate_dataset(
+            tmp_path / f"s{scale:g}", n_train=16, seed=4, size_px=64, scene=scene
+        )
+        sides[scale] = json.loads((out / "training_synth.json").read_text())
+        joints[scale] = json.loads((out / "training_xyz.json").read_text())
+    assert joints[1.0] == joints[2.0]
+    assert sides[2.0]["scene"]["occluder_scale"] == 2.0
+    assert sides[1.0]["severity"] == sides[2.0]["severity"]
+    visible = {scale: np.asarray(side["visibility"], bool) for scale, side in sides.items()}
+    assert not (visible[2.0] & ~visible[1.0]).any()  # what the small occluders hide stays hidden
+    assert visible[2.0].sum() < visible[1.0].sum() - 16
+    with pytest.raises(ValueError, match="occluder_scale must be >= 0"):
+        SceneConfig(occluder_scale=-1.0)
+    assert SceneConfig(occluder_scale=2.0).describe() == "occluder_scale=2"
+
+
 def test_cli_scene_options(tmp_path, capsys):
     out = tmp_path / "e"
     args = ["synth", "--out", str(out), "--n", "3", "--size", "48", "--quiet"]

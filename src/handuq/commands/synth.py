@@ -25,6 +25,7 @@ SCENE_HELP = {
     "tilt_std_deg": "std of the tilt out of the image plane",
     "back_view_rate": "share of hands seen from the back",
     "clean_fraction": "share of images without aleatoric corruption",
+    "occluder_scale": "multiplies the occluders' radii",
 }
 
 

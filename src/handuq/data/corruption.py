@@ -80,8 +80,13 @@ def sample_corruption(
     size_px: int,
     clean_fraction: float = 0.25,
     max_severity: float = 1.0,
+    occluder_scale: float = 1.0,
 ) -> Corruption:
-    """Draw the corruption of one sample (severity, then each component given it)."""
+    """Draw the corruption of one sample (severity, then each component given it).
+
+    ``occluder_scale`` multiplies every occluder's radius (the draws are the same whatever its
+    value): at 1 a finger occluder about covers the finger, at 2 its neighbours too.
+    """
     if rng.random() < clean_fraction:
         return Corruption(severity=0.0)
     severity = float(max_severity * rng.beta(1.3, 1.3))
@@ -94,13 +99,13 @@ def sample_corruption(
             finger = FINGER_JOINTS[tuple(FINGER_JOINTS)[rng.integers(0, 5)]]
             start = int(rng.integers(0, 4))
             joints = list(finger[start:])
-            width = float(rng.uniform(6, 16) * scale * (0.6 + severity))
+            width = float(rng.uniform(6, 16) * scale * (0.6 + severity) * occluder_scale)
             occluders.append(
                 {"kind": "finger", "joints": joints, "width_px": width, "colour": colour}
             )
         else:
             joints = list(PALM_PARTS[rng.integers(0, len(PALM_PARTS))])
-            width = float(rng.uniform(10, 24) * scale * (0.6 + severity))
+            width = float(rng.uniform(10, 24) * scale * (0.6 + severity) * occluder_scale)
             occluders.append(
                 {"kind": "palm", "joints": joints, "width_px": width, "colour": colour}
             )

@@ -8,14 +8,18 @@ So item ``i`` is the same hand, view and corruption as image ``i`` of
 ``handuq synth --seed SEED`` with the same scene and size; nothing is written to disk, and
 a pre-training can draw millions of hands without reusing one.
 
-Named scenes (:data:`SCENES`): ``freihand`` (the generator's FreiHAND-like defaults) and
-``front`` (hands seen from the front, fingers up: no in-plane turn, no tilt, no back views).
+Named scenes (:data:`SCENES`): ``freihand`` (the generator's FreiHAND-like defaults),
+``front`` (hands seen from the front, fingers up: no in-plane turn, no tilt, no back views)
+and ``front-occluded`` (those views, 70 % of the images clean and the rest behind occluders of
+twice the default radius: the demo's data, where the corruption is what makes a hand hard;
+``benchmarks/RESULTS_demo_heads.md``).
 """
 
 from __future__ import annotations
 
 import io
 import os
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -30,9 +34,11 @@ from handuq.data.synth import JPEG_QUALITY, SPLIT_CODES, SceneConfig, render_sce
 
 __all__ = ["SCENES", "RenderedHands", "get_scene"]
 
+_FRONT = SceneConfig(in_plane_deg=0.0, tilt_std_deg=0.0, back_view_rate=0.0)
 SCENES: dict[str, SceneConfig] = {
     "freihand": SceneConfig(),
-    "front": SceneConfig(in_plane_deg=0.0, tilt_std_deg=0.0, back_view_rate=0.0),
+    "front": _FRONT,
+    "front-occluded": replace(_FRONT, clean_fraction=0.7, occluder_scale=2.0),
 }
 
 

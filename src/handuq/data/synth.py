@@ -17,9 +17,10 @@ Each sample draws, from its own seed ``(seed, split, index)``:
 * skin tone, light direction, a textured background and an aleatoric corruption
   (:mod:`handuq.data.corruption`) with its severity and per-joint visibility.
 
-:class:`SceneConfig` sets the size of the pose prior, the range of views and the share of
-clean images; its defaults are the distributions above. Narrower settings make easier data
-(``benchmarks/probe_learnability.py`` measures how much each one costs a small learner).
+:class:`SceneConfig` sets the size of the pose prior, the range of views, the share of
+clean images and the occluders' size; its defaults are the distributions above. Narrower
+settings make easier data (``benchmarks/probe_learnability.py`` measures how much each one
+costs a small learner).
 
 Output (FreiHAND v2 names, ``split`` = ``training`` / ``evaluation``)::
 
@@ -97,7 +98,8 @@ class SceneConfig:
     ``in_plane_deg``: turn about the optical axis, uniform in +-this; ``tilt_std_deg``: std of
     the tilt about a random axis in the image plane (clipped at 2.2 std); ``back_view_rate``:
     share of hands seen from the back; ``clean_fraction``: share of images without aleatoric
-    corruption.
+    corruption; ``occluder_scale``: multiplies the occluders' radii
+    (:func:`handuq.data.corruption.sample_corruption`).
     """
 
     pose_scale: float = 1.0
@@ -105,17 +107,17 @@ class SceneConfig:
     tilt_std_deg: float = 35.0
     back_view_rate: float = 0.3
     clean_fraction: float = 0.25
+    occluder_scale: float = 1.0
 
     def __post_init__(self) -> None:
         for item in fields(self):
             if not np.isfinite(getattr(self, item.name)):
                 raise ValueError(f"{item.name} must be finite, got {getattr(self, item.name)}")
-        if not self.pose_scale >= 0:
-            raise ValueError(f"pose_scale must be >= 0, got {self.pose_scale}")
+        for name in ("pose_scale", "tilt_std_deg", "occluder_scale"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0 <= self.in_plane_deg <= 180:
             raise ValueError(f"in_plane_deg must be in [0, 180], got {self.in_plane_deg}")
-        if not self.tilt_std_deg >= 0:
-            raise ValueError(f"tilt_std_deg must be >= 0, got {self.tilt_std_deg}")
         for name in ("back_view_rate", "clean_fraction"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
@@ -281,7 +283,9 @@ def render_scenes(
         background = procedural_background(rng, (size_px, size_px))
         albedo = np.clip(scene.tone * (1.0 + 0.04 * rng.standard_normal((len(verts), 1))), 0, 1)
         image, raster = render_mesh(verts, faces, scene.K, background, albedo, scene.light_dir)
-        corruption = sample_corruption(rng, size_px, clean_fraction=config.clean_fraction)
+        corruption = sample_corruption(
+            rng, size_px, clean_fraction=config.clean_fraction, occluder_scale=config.occluder_scale
+        )
         image, occluders = apply_corruption(image, corruption, joints_2d, rng)
         tolerance = tissue_tolerance(joints, verts)
         visibility = joint_visibility(joints, joints_2d, raster.depth_m, occluders, tolerance)

@@ -72,7 +72,9 @@ class DemoPreset:
 
     Attributes:
         n_train, n_eval: synthetic training and held-out samples; image_px: their size.
-        scene: what the synthetic data draws (views, pose prior, clean share).
+        scene: what the synthetic data draws (views, pose prior, clean share, occluders):
+            the backbone's training views (``front``) with larger occluders over 30 % of
+            the images (``front-occluded``).
         backbone: the checkpoint every variant is fine-tuned from.
         freeze_backbone: keep the backbone fixed; its features are then computed once per
             image and the fine-tunes train only the decoders and heads on them.
@@ -107,7 +109,7 @@ class DemoPreset:
     workers: int = 2
     data_workers: int = 0
     qualitative: int = 4
-    scene: SceneConfig = field(default_factory=lambda: SCENES["front"])
+    scene: SceneConfig = field(default_factory=lambda: SCENES["front-occluded"])
 
 
 DEMO_PRESETS: dict[str, DemoPreset] = {
