@@ -14,8 +14,9 @@ its ``clean_fraction`` and ``occluder_scale`` replaced by ``--clean-fraction`` a
 A setting is ``UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS]`` (``model.uncertainty_init``,
 ``optim.head_lr_scale``, the steps; default the preset's). Everything else is the quick
 preset's (its learning rate, batch, seed, data); ``--unfreeze`` trains the backbone as well,
-on the images. Prints one Markdown row per setting: the head's PA-MPJPE, Pearson's rho pooled
-and within joints, NLL, AUSC and AUSE on the held-out hands, and the fine-tune's wall seconds.
+on the images. Prints one Markdown row per setting: the head's PA-MPJPE (on all held-out hands,
+then on the clean and on the corrupted images), Pearson's rho pooled and within joints, NLL,
+AUSC and AUSE on the held-out hands, and the fine-tune's wall seconds.
 Settings already run in OUT are read back, not rerun (their seconds then read 0).
 """
 
@@ -26,10 +27,11 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from handuq.data.rendered import SCENES
-from handuq.demo.layout import DemoLayout
+from handuq.demo.layout import DemoLayout, load_predictions
 from handuq.demo.presets import SHIPPED_BACKBONE, VARIANTS, get_demo_preset
 from handuq.demo.run import (
     ensure_data,
@@ -38,6 +40,8 @@ from handuq.demo.run import (
     train_stage,
     variant_config,
 )
+from handuq.evaluation.align import procrustes_align
+from handuq.evaluation.pose import M_TO_MM
 from handuq.training.module import NonFiniteLossError
 
 COLUMNS = (
@@ -45,6 +49,16 @@ COLUMNS = (
     ("pearson_within_joint", "rho within joints", 3), ("nll", "NLL", 1), ("ausc", "AUSC", 0),
     ("ause", "AUSE", 0),
 )  # fmt: skip
+
+
+def clean_and_corrupted_pa_mpjpe_mm(layout: DemoLayout, name: str) -> tuple[float, float]:
+    """Mean PA-MPJPE (mm) of ``name``'s held-out predictions on the images without corruption
+    (severity 0) and on the others."""
+    arrays = load_predictions(layout, name)
+    gt_m = arrays["gt_joints_m"]
+    pa_mm = np.linalg.norm(procrustes_align(gt_m, arrays["joints_m"]) - gt_m, axis=-1).mean(1)
+    clean = arrays["extra_severity"] == 0
+    return float(pa_mm[clean].mean() * M_TO_MM), float(pa_mm[~clean].mean() * M_TO_MM)
 
 
 def main() -> None:
@@ -93,9 +107,11 @@ def main() -> None:
     variant = next(v for v in VARIANTS if v.name == args.head)
     print(
         f"| {args.head}: uncertainty decoder start | head lr scale | steps | "
-        + " | ".join(label for _, label, _ in COLUMNS) + " | seconds |"
+        + " | ".join(label for _, label, _ in COLUMNS[:1])
+        + " | PA-MPJPE clean | PA-MPJPE corrupted | "
+        + " | ".join(label for _, label, _ in COLUMNS[1:]) + " | seconds |"
     )  # fmt: skip
-    print("|---" * (len(COLUMNS) + 4) + "|")
+    print("|---" * (len(COLUMNS) + 6) + "|")
     for setting in args.setting:
         start, scale, *rest = setting.split(":")
         steps = int(rest[0]) if rest else base.finetune_steps
@@ -118,6 +134,7 @@ def main() -> None:
             continue
         metrics = evaluate_stage(layout, name, preset, 0, False)
         cells = [f"{float(metrics[key]):.{digits}f}" for key, _, digits in COLUMNS]
+        cells[1:1] = [f"{pa:.2f}" for pa in clean_and_corrupted_pa_mpjpe_mm(layout, name)]
         print(f"| {start} | {float(scale):g} | {preset.finetune_steps} | " + " | ".join(cells)
               + f" | {time.perf_counter() - began:.0f} |", flush=True)  # fmt: skip
 
