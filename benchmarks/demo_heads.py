@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +42,7 @@ from handuq.demo.run import (
 )
 from handuq.evaluation.align import procrustes_align
 from handuq.evaluation.pose import M_TO_MM
+from handuq.fileio import read_json
 from handuq.training.module import NonFiniteLossError
 
 COLUMNS = (
@@ -51,14 +52,14 @@ COLUMNS = (
 )  # fmt: skip
 
 
-def clean_and_corrupted_pa_mpjpe_mm(layout: DemoLayout, name: str) -> tuple[float, float]:
+def clean_and_corrupted_pa_mpjpe_mm(layout: DemoLayout, name: str) -> list[str]:
     """Mean PA-MPJPE (mm) of ``name``'s held-out predictions on the images without corruption
-    (severity 0) and on the others."""
+    (severity 0) and on the others, as table cells (``-`` for an empty group)."""
     arrays = load_predictions(layout, name)
     gt_m = arrays["gt_joints_m"]
     pa_mm = np.linalg.norm(procrustes_align(gt_m, arrays["joints_m"]) - gt_m, axis=-1).mean(1)
     clean = arrays["extra_severity"] == 0
-    return float(pa_mm[clean].mean() * M_TO_MM), float(pa_mm[~clean].mean() * M_TO_MM)
+    return [f"{pa_mm[g].mean() * M_TO_MM:.2f}" if g.any() else "-" for g in (clean, ~clean)]
 
 
 def main() -> None:
@@ -96,19 +97,22 @@ def main() -> None:
     if args.n_train is not None:
         base = replace(base, n_train=args.n_train)
     scene = SCENES[args.scene] if args.scene is not None else base.scene
-    for name in ("clean_fraction", "occluder_scale"):
-        if getattr(args, name) is not None:
-            scene = replace(scene, **{name: getattr(args, name)})
+    for field_name in ("clean_fraction", "occluder_scale"):
+        if getattr(args, field_name) is not None:
+            scene = replace(scene, **{field_name: getattr(args, field_name)})
     base = replace(base, scene=scene)
     layout = DemoLayout(args.out)
     args.out.mkdir(parents=True, exist_ok=True)
     data_root = ensure_data(layout.data, base, 0, None, False)
+    drawn = read_json(data_root / "training_synth.json")["scene"]
+    if drawn != asdict(scene):
+        parser.error(f"{args.out} holds data of another scene ({drawn}); use a new --out")
     features = features_stage(base, data_root, layout.features)
     variant = next(v for v in VARIANTS if v.name == args.head)
     print(
         f"| {args.head}: uncertainty decoder start | head lr scale | steps | "
         + " | ".join(label for _, label, _ in COLUMNS[:1])
-        + " | PA-MPJPE clean | PA-MPJPE corrupted | "
+        + " | PA-MPJPE clean (mm) | PA-MPJPE corrupted (mm) | "
         + " | ".join(label for _, label, _ in COLUMNS[1:]) + " | seconds |"
     )  # fmt: skip
     print("|---" * (len(COLUMNS) + 6) + "|")
@@ -134,7 +138,7 @@ def main() -> None:
             continue
         metrics = evaluate_stage(layout, name, preset, 0, False)
         cells = [f"{float(metrics[key]):.{digits}f}" for key, _, digits in COLUMNS]
-        cells[1:1] = [f"{pa:.2f}" for pa in clean_and_corrupted_pa_mpjpe_mm(layout, name)]
+        cells[1:1] = clean_and_corrupted_pa_mpjpe_mm(layout, name)
         print(f"| {start} | {float(scale):g} | {preset.finetune_steps} | " + " | ".join(cells)
               + f" | {time.perf_counter() - began:.0f} |", flush=True)  # fmt: skip
 

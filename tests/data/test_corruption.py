@@ -130,7 +130,7 @@ def test_occluder_scale_multiplies_the_radii_and_keeps_every_other_draw():
         assert base == scaled
 
 
-def test_a_larger_occluder_hides_the_neighbouring_finger():
+def test_a_larger_occluder_reaches_the_neighbouring_finger():
     joints_2d = _spread_hand()
     index, middle, ring = FINGER_JOINTS["index"], FINGER_JOINTS["middle"], FINGER_JOINTS["ring"]
     occ = {"kind": "finger", "joints": list(index[1:]), "width_px": 15.0, "colour": [0.1, 0.2, 0.3]}

@@ -254,3 +254,14 @@ def test_cli_scene_options(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--clean-fraction must be in [0, 1], got 1.5" in err[0]
     assert not (tmp_path / "f").exists()
+
+
+def test_cli_occluder_scale(tmp_path, capsys):
+    args = ["synth", "--n", "2", "--size", "48", "--quiet"]
+    assert main([*args, "--out", str(tmp_path / "g"), "--occluder-scale", "2"]) == 0
+    side = json.loads((tmp_path / "g" / "training_synth.json").read_text())
+    assert side["scene"]["occluder_scale"] == 2.0
+    assert main([*args, "--out", str(tmp_path / "h"), "--occluder-scale", "-1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--occluder-scale must be >= 0, got -1.0" in err[0]
+    assert not (tmp_path / "h").exists()

@@ -2,13 +2,18 @@
 
 import json
 import math
+from dataclasses import asdict, replace
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from handuq.cli import main
+from handuq.data.rendered import SCENES
+from handuq.demo.layout import DemoLayout
 from handuq.demo.presets import VARIANTS, get_demo_preset
-from handuq.demo.run import check_gates
+from handuq.demo.run import check_gates, check_settings
+from handuq.errors import HandUQError
 from handuq.evaluation.baselines import procrustes_mean_pose
 from handuq.evaluation.pose import pose_metrics
 from handuq.models import load_model
@@ -102,6 +107,27 @@ def test_other_settings_do_not_reuse_the_run(demo_out, capsys):
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "seed" in err[0]
+
+
+def test_a_changed_scene_is_named_in_the_refusal(tmp_path):
+    layout = DemoLayout(tmp_path)
+    settings = {"preset": asdict(get_demo_preset("quick")), "seed": 0, "mano": None}
+    check_settings(layout, settings)
+    check_settings(layout, settings)  # the same settings: reused
+    settings["preset"]["scene"]["occluder_scale"] = 1.0
+    settings["seed"] = 1
+    with pytest.raises(
+        HandUQError, match=r"other settings \(preset\.scene\.occluder_scale, seed\)"
+    ):
+        check_settings(layout, settings)
+
+
+def test_the_demo_draws_the_front_occluded_scene():
+    assert SCENES["front-occluded"] == replace(
+        SCENES["front"], clean_fraction=0.7, occluder_scale=2.0
+    )
+    for name in ("tiny", "quick", "full"):
+        assert get_demo_preset(name).scene == SCENES["front-occluded"]
 
 
 def test_the_procrustes_mean_recovers_a_pose_seen_in_every_orientation():

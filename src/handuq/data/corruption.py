@@ -53,9 +53,9 @@ class Corruption:
     """The drawn corruption of one sample.
 
     ``occluders``: list of dicts with ``kind`` ("finger" | "palm"), ``joints`` (the joints it
-    targets), ``width_px`` and ``colour``; ``blur_px`` kernel length (0: none) at
-    ``blur_angle_rad``; ``noise_sigma`` in image units; ``light_gain`` (1: none) and
-    ``gamma``.
+    targets), ``width_px`` (the capsule's radius, px) and ``colour``; ``blur_px`` kernel
+    length (0: none) at ``blur_angle_rad``; ``noise_sigma`` in image units; ``light_gain``
+    (1: none) and ``gamma``.
     """
 
     severity: float
@@ -85,7 +85,8 @@ def sample_corruption(
     """Draw the corruption of one sample (severity, then each component given it).
 
     ``occluder_scale`` multiplies every occluder's radius (the draws are the same whatever its
-    value): at 1 a finger occluder about covers the finger, at 2 its neighbours too.
+    value): at 1 a finger occluder about covers the finger, at 2 it often reaches the
+    neighbouring finger too.
     """
     if rng.random() < clean_fraction:
         return Corruption(severity=0.0)

@@ -10,9 +10,9 @@ a pre-training can draw millions of hands without reusing one.
 
 Named scenes (:data:`SCENES`): ``freihand`` (the generator's FreiHAND-like defaults),
 ``front`` (hands seen from the front, fingers up: no in-plane turn, no tilt, no back views)
-and ``front-occluded`` (those views, 70 % of the images clean and the rest behind occluders of
-twice the default radius: the demo's data, where the corruption is what makes a hand hard;
-``benchmarks/RESULTS_demo_heads.md``).
+and ``front-occluded`` (those views, 70 % of the images clean and the rest corrupted with
+occluders of twice the default radius: the demo's data, where the corruption is what makes a
+hand hard; ``benchmarks/RESULTS_demo_heads.md``).
 """
 
 from __future__ import annotations

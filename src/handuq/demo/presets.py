@@ -73,8 +73,8 @@ class DemoPreset:
     Attributes:
         n_train, n_eval: synthetic training and held-out samples; image_px: their size.
         scene: what the synthetic data draws (views, pose prior, clean share, occluders):
-            the backbone's training views (``front``) with larger occluders over 30 % of
-            the images (``front-occluded``).
+            the backbone's training views (``front``), 30 % of the images corrupted with
+            occluders of twice the radius (``front-occluded``).
         backbone: the checkpoint every variant is fine-tuned from.
         freeze_backbone: keep the backbone fixed; its features are then computed once per
             image and the fine-tunes train only the decoders and heads on them.

@@ -57,13 +57,26 @@ class QualityGateError(HandUQError):
     """A quality gate of the demo failed (the report is still written)."""
 
 
+def _changed_keys(previous: dict, settings: dict, prefix: str = "") -> list[str]:
+    """The dotted names of the entries of ``settings`` that differ from ``previous``, down to
+    the innermost dictionaries (``preset.scene.clean_fraction``)."""
+    changed = []
+    for key in sorted(settings.keys() | previous.keys()):
+        old, new = previous.get(key), settings.get(key)
+        if isinstance(old, dict) and isinstance(new, dict):
+            changed += _changed_keys(old, new, f"{prefix}{key}.")
+        elif old != new:
+            changed.append(prefix + key)
+    return changed
+
+
 def check_settings(layout: DemoLayout, settings: dict) -> None:
     """Record the run's settings in ``OUT``; refuse to reuse stages made with other ones."""
     path = layout.settings
     if path.is_file():
         previous = read_json(path)
         if previous != settings:
-            changed = sorted(k for k in settings if previous.get(k) != settings[k])
+            changed = _changed_keys(previous, settings)
             raise HandUQError(
                 f"{layout.out}: holds a demo run with other settings ({', '.join(changed)}); "
                 "choose another --out or remove it"
