@@ -10,10 +10,11 @@ OUT's data and features belong to one backbone (``--backbone``, default the ship
 training-set size (``--n-train``, default the preset's 6,000) and one scene (``--scene``, a
 name of :data:`handuq.data.rendered.SCENES`, default the preset's ``front-occluded``, with
 its ``clean_fraction`` and ``occluder_scale`` replaced by ``--clean-fraction`` and
-``--occluder-scale`` when given): use a new OUT for another.
+``--occluder-scale`` when given) and one seed (``--seed``, the data's and the fine-tunes',
+default the demo's 0): use a new OUT for another.
 A setting is ``UNCERTAINTY_INIT:HEAD_LR_SCALE[:STEPS]`` (``model.uncertainty_init``,
 ``optim.head_lr_scale``, the steps; default the preset's). Everything else is the quick
-preset's (its learning rate, batch, seed, data); ``--unfreeze`` trains the backbone as well,
+preset's (its learning rate, batch, data sizes); ``--unfreeze`` trains the backbone as well,
 on the images. Prints one Markdown row per setting: the head's PA-MPJPE (on all held-out hands,
 then on the clean and on the corrupted images), Pearson's rho pooled and within joints, NLL,
 AUSC and AUSE on the held-out hands, and the fine-tune's wall seconds.
@@ -87,6 +88,9 @@ def main() -> None:
                         help="the scene's share of clean images")  # fmt: skip
     parser.add_argument("--occluder-scale", type=float, default=None,
                         help="the scene's multiple of the occluders' radii")  # fmt: skip
+    parser.add_argument(
+        "--seed", type=int, default=0, help="the data's and the fine-tune's seed (the demo's)"
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -103,7 +107,7 @@ def main() -> None:
     base = replace(base, scene=scene)
     layout = DemoLayout(args.out)
     args.out.mkdir(parents=True, exist_ok=True)
-    data_root = ensure_data(layout.data, base, 0, None, False)
+    data_root = ensure_data(layout.data, base, args.seed, None, False)
     drawn = read_json(data_root / "training_synth.json")["scene"]
     if drawn != asdict(scene):
         parser.error(f"{args.out} holds data of another scene ({drawn}); use a new --out")
@@ -126,17 +130,17 @@ def main() -> None:
         name = f"{args.head}-{start}-{float(scale):g}-{preset.finetune_steps}"
         if args.unfreeze:
             name += "-unfrozen"
-            config = variant_config(variant, preset, data_root, None, 0, None, False)
+            config = variant_config(variant, preset, data_root, None, args.seed, None, False)
             config.data.augment = False
         else:
-            config = variant_config(variant, preset, data_root, features, 0, None, False)
+            config = variant_config(variant, preset, data_root, features, args.seed, None, False)
         began = time.perf_counter()
         try:
             train_stage(config, layout.run_dir(name), layout.checkpoint(name))
         except NonFiniteLossError as error:
             print(f"| {start} | {float(scale):g} | {steps} | {str(error).split(' (')[0]} |")
             continue
-        metrics = evaluate_stage(layout, name, preset, 0, False)
+        metrics = evaluate_stage(layout, name, preset, args.seed, False)
         cells = [f"{float(metrics[key]):.{digits}f}" for key, _, digits in COLUMNS]
         cells[1:1] = clean_and_corrupted_pa_mpjpe_mm(layout, name)
         print(f"| {start} | {float(scale):g} | {preset.finetune_steps} | " + " | ".join(cells)
