@@ -28,7 +28,6 @@ import time
 from dataclasses import asdict, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from handuq.data.rendered import SCENES
@@ -41,8 +40,7 @@ from handuq.demo.run import (
     train_stage,
     variant_config,
 )
-from handuq.evaluation.align import procrustes_align
-from handuq.evaluation.pose import M_TO_MM
+from handuq.evaluation.uncertainty import joint_errors_mm
 from handuq.fileio import read_json
 from handuq.training.module import NonFiniteLossError
 
@@ -57,10 +55,9 @@ def clean_and_corrupted_pa_mpjpe_mm(layout: DemoLayout, name: str) -> list[str]:
     """Mean PA-MPJPE (mm) of ``name``'s held-out predictions on the images without corruption
     (severity 0) and on the others, as table cells (``-`` for an empty group)."""
     arrays = load_predictions(layout, name)
-    gt_m = arrays["gt_joints_m"]
-    pa_mm = np.linalg.norm(procrustes_align(gt_m, arrays["joints_m"]) - gt_m, axis=-1).mean(1)
+    pa_mm = joint_errors_mm(arrays["gt_joints_m"], arrays["joints_m"], "procrustes").mean(1)
     clean = arrays["extra_severity"] == 0
-    return [f"{pa_mm[g].mean() * M_TO_MM:.2f}" if g.any() else "-" for g in (clean, ~clean)]
+    return [f"{pa_mm[g].mean():.2f}" if g.any() else "-" for g in (clean, ~clean)]
 
 
 def main() -> None:

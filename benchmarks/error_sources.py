@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from handuq.evaluation.align import procrustes_align
-from handuq.evaluation.pose import M_TO_MM
+from handuq.evaluation.pose import M_TO_MM, point_errors
 from handuq.evaluation.uncertainty import joint_errors_mm, pearson_within_joint
 
 
@@ -74,25 +74,23 @@ def main() -> None:
 
     trace = scores["Diagonal's predicted uncertainty (trace)"]
     gt_d, pred_d = diag["gt_joints_m"], diag["joints_m"]
+    gt_centred, pred_centred = (
+        gt_d - gt_d.mean(1, keepdims=True),
+        pred_d - pred_d.mean(1, keepdims=True),
+    )
+    gt_rooted, pred_rooted = gt_d - gt_d[:, :1], pred_d - pred_d[:, :1]
     errors_mm = {
         "wrists matched (the protocol's root alignment)": error_mm,
-        "centroids matched (the target of the uncertainty loss)": _distance_mm(
-            gt_d - gt_d.mean(1, keepdims=True), pred_d - pred_d.mean(1, keepdims=True)
-        ),
-        "wrists matched, then the best rotation about the wrist": _distance_mm(
-            gt_d - gt_d[:, :1], _rotated_onto(gt_d - gt_d[:, :1], pred_d - pred_d[:, :1])
-        ),
+        "centroids matched (the target of the uncertainty loss)": M_TO_MM
+        * point_errors(gt_centred, pred_centred),
+        "wrists matched, then the best rotation about the wrist": M_TO_MM
+        * point_errors(gt_rooted, _rotated_onto(gt_rooted, pred_rooted)),
     }
     print("\n| Diagonal's error, aligned with | mean error, joints 1-20 (mm) "
           "| rho within joints with its predicted uncertainty |")  # fmt: skip
     print("|---|---|---|")
     for label, error in errors_mm.items():
         print(f"| {label} | {error[:, 1:].mean():.2f} | {pearson_within_joint(error, trace):.3f} |")
-
-
-def _distance_mm(gt_m: np.ndarray, pred_m: np.ndarray) -> np.ndarray:
-    """``(N, 21)`` Euclidean distances in mm of ``(N, 21, 3)`` joints in metres."""
-    return np.linalg.norm(pred_m - gt_m, axis=-1) * M_TO_MM
 
 
 def _rotated_onto(gt_m: np.ndarray, pred_m: np.ndarray) -> np.ndarray:
