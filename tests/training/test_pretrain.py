@@ -66,21 +66,27 @@ def test_a_resumed_run_continues_the_curve_and_its_hours(run, tmp_path):
     assert rows[2]["hours"] > rows[1]["hours"]
 
 
-def test_a_resume_counts_the_hours_after_the_last_row(tmp_path, monkeypatch):
-    """The hours continue from the moment the checkpoint was written, not from the last
-    validation row before it, and rows after the checkpoint's step are dropped (those steps are
-    trained again). The first sitting runs on a clock where a second is an hour; its
-    ``last.ckpt`` is removed, as a crash after the step-2 checkpoint would leave the run."""
+def _three_steps_on_a_fast_clock(out, monkeypatch):
+    """``out``, a run of 3 steps (checkpoints at steps 2 and 3, one validation row at step 3)
+    trained on a clock where a second is an hour."""
     import time
     from types import SimpleNamespace
 
     import handuq.training.curve as curve
 
-    out = tmp_path / "run"
-    small = [*SMALL, "--set", "trainer.val_every_steps=4"]
     with monkeypatch.context() as patch:
         patch.setattr(curve, "time", SimpleNamespace(monotonic=lambda: time.monotonic() * 3600))
-        assert main(["pretrain", "--out", str(out), "--max-steps", "3", *small]) == 0
+        args = ["--max-steps", "3", *SMALL, "--set", "trainer.val_every_steps=4"]
+        assert main(["pretrain", "--out", str(out), *args]) == 0
+    return out
+
+
+def test_a_resume_counts_the_hours_after_the_last_row(tmp_path, monkeypatch):
+    """The hours continue from the moment the checkpoint was written, not from the last
+    validation row before it, and rows after the checkpoint's step are dropped (those steps are
+    trained again). The first sitting runs on a clock where a second is an hour; its
+    ``last.ckpt`` is removed, as a crash after the step-2 checkpoint would leave the run."""
+    out = _three_steps_on_a_fast_clock(tmp_path / "run", monkeypatch)
     assert [r["step"] for r in read_curve(out / "curve.csv")] == [3]
     (out / "checkpoints" / "last.ckpt").unlink()
     state = torch.load(out / "checkpoints" / "step-000002.ckpt", weights_only=True)
@@ -90,6 +96,22 @@ def test_a_resume_counts_the_hours_after_the_last_row(tmp_path, monkeypatch):
     (row,) = read_curve(out / "curve.csv")
     assert row["step"] == 4
     assert hours <= row["hours"] < hours + 0.01
+
+
+def test_an_export_between_validations_gives_the_checkpoints_hours(tmp_path, monkeypatch):
+    """The manifest's hours are those the exported checkpoint was written at, not the last
+    validation row's before it (here there is none: the only row is at step 3, after the
+    step-2 checkpoint). The run's clock counts a second as an hour."""
+    out = _three_steps_on_a_fast_clock(tmp_path / "run", monkeypatch)
+    checkpoint = out / "checkpoints" / "step-000002.ckpt"
+    hours = torch.load(checkpoint, weights_only=True)["callbacks"]["LearningCurve"]["hours"]
+    weights = tmp_path / "early.ckpt"
+    assert main(["pretrain", "--out", str(out), "--export", str(weights),
+                 "--checkpoint", str(checkpoint)]) == 0  # fmt: skip
+    manifest = json.loads(weights.with_suffix(".json").read_text())
+    assert manifest["steps"] == 2
+    assert manifest["wall_hours"] == pytest.approx(hours, abs=1e-4)
+    assert manifest["wall_hours"] < read_curve(out / "curve.csv")[-1]["hours"]
 
 
 def test_a_moved_run_resumes_into_its_own_last_ckpt(run, tmp_path):

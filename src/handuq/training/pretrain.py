@@ -163,6 +163,18 @@ def heldout_metrics(
     }  # fmt: skip
 
 
+def _checkpoint_hours(state: dict[str, Any], rows: list[dict[str, float]]) -> float | None:
+    """The run's wall-clock training hours when ``state`` (a Lightning checkpoint) was written:
+    its learning curve's clock where the checkpoint carries it, else the hours of the last
+    curve row at or before its step (``rows``), else ``None``."""
+    from handuq.training.curve import LearningCurve
+
+    curve_state = (state.get("callbacks") or {}).get(LearningCurve.__qualname__)
+    if isinstance(curve_state, dict) and "hours" in curve_state:
+        return round(float(curve_state["hours"]), 4)
+    return rows[-1]["hours"] if rows else None
+
+
 def export_pretrained(
     checkpoint: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -194,10 +206,12 @@ def export_pretrained(
     config = load_config(run_dir / CONFIG_FILE, [])
     lineage = read_json(run_dir / LINEAGE_FILE) if (run_dir / LINEAGE_FILE).is_file() else None
     max_steps = config.trainer.max_steps  # the schedule's length, whatever step is exported
-    step = int(read_checkpoint(checkpoint)["global_step"])
+    state = read_checkpoint(checkpoint)
+    step = int(state["global_step"])
     model = load_model(checkpoint).eval()
     save_model_checkpoint(model, out, config=config_to_dict(config))
     rows = [r for r in read_curve(run_dir / "curve.csv") if r["step"] <= step]
+    hours = _checkpoint_hours(state, rows)
     train_data = config.data.train[0]
     with torch.no_grad():
         heldout = heldout_metrics(model, heldout_hands, scene=train_data.scene,
@@ -220,8 +234,8 @@ def export_pretrained(
         "distinct_hands_seen": step * config.data.batch_size,
         "training_data": {"kind": train_data.kind, "scene": train_data.scene,
                           "image_px": train_data.image_px, "split": train_data.split},
-        "wall_hours": rows[-1]["hours"] if rows else None,
-        "cpu_hours": None if not rows else round(rows[-1]["hours"] * (os.cpu_count() or 1), 3),
+        "wall_hours": hours,
+        "cpu_hours": None if hours is None else round(hours * (os.cpu_count() or 1), 3),
         "heldout": heldout,
         "heldout_freihand_views": freihand,
         "curve": rows[-1] if rows else None,
