@@ -7,7 +7,8 @@ its ``curve.csv``; the last one made the shipped weights)::
         --stage "stage 1=benchmarks/pretrain_runs/stage1" --stage "stage 2=runs/pretrain-stage2" \\
         --manifest src/handuq/weights/handuq-tiny-synth.json --notes benchmarks/pretrain_notes.md
 
-It copies the last stage's ``curve.png`` to ``benchmarks/images/pretrain_curve.png`` and writes
+It copies the last stage's ``curve.png`` to ``images/pretrain_curve.png`` beside ``--out`` (its
+name from ``--out``'s: ``RESULTS_X.md`` gets ``X_curve.png``) and writes
 each stage's learning curve (every row of its ``curve.csv``), the shipped weights' manifest
 (the command, seed, steps, hours and held-out metrics) and the hand-written ``--notes`` (the
 stages' commands, what was measured to choose the recipe) into one file.
@@ -54,7 +55,7 @@ def main() -> None:
     args = parser.parse_args()
     manifest = json.loads(args.manifest.read_text())
     stages = [tuple(item.split("=", 1)) for item in args.stage]
-    image = Path("benchmarks/images/pretrain_curve.png")
+    image = args.out.parent / "images" / f"{args.out.stem.removeprefix('RESULTS_')}_curve.png"
     image.parent.mkdir(parents=True, exist_ok=True)
     shutil.copyfile(Path(stages[-1][1]) / "curve.png", image)
     curves: list[str] = []
@@ -78,7 +79,7 @@ def main() -> None:
     checkpoint = f", its checkpoint `{last['checkpoint']}`" if "checkpoint" in last else ""
     text = "\n".join(
         [
-            "# Pre-training the shipped backbone (`handuq-tiny-synth`)",
+            f"# Pre-training the shipped backbone (`{manifest['name']}`)",
             "",
             f"The shipped weights: `src/handuq/weights/{manifest['file']}`"
             f" ({manifest['bytes']} bytes, sha256 `{manifest['sha256']}`), step"
@@ -99,7 +100,7 @@ def main() -> None:
             "",
             "## Learning curves (500 held-out rendered hands of the training views per stage)",
             "",
-            f"![learning curve of {stages[-1][0]}](images/pretrain_curve.png)",
+            f"![learning curve of {stages[-1][0]}](images/{image.name})",
             "",
             *curves,
             "",

@@ -1,4 +1,4 @@
-"""Checkpoints kept in the repository still load: the shipped backbone (its file matches its
+"""Checkpoints kept in the repository still load: every shipped backbone (its file matches its
 manifest, and it still scores what the manifest says on freshly rendered held-out hands: a
 corrupted, truncated or swapped file fails) and the committed resumable pre-training runs
 ``benchmarks/pretrain_runs/stage2`` and ``stage4`` (read only, never written)."""
@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from handuq.demo.presets import SHIPPED_BACKBONE
 from handuq.models import build_model, load_model
 from handuq.models.checkpoint import init_from_checkpoint
 from handuq.training.callbacks import AtomicCheckpointIO
@@ -18,18 +19,23 @@ from handuq.training.pretrain import heldout_metrics
 from handuq.training.run import check_resumable, check_resumed_config
 from handuq.weights import SHIPPED_DIR, manifest, sha256_file, shipped_names
 
-NAME = "handuq-tiny-synth"
+PRESETS = {"handuq-tiny-synth": "tiny-cnn", "handuq-wide-synth": "wide-cnn"}
 RUNS = Path(__file__).resolve().parents[1] / "benchmarks" / "pretrain_runs"
 
 
-def test_the_backbone_is_shipped_with_a_complete_manifest():
-    assert NAME in shipped_names()
-    m = manifest(NAME)
+def test_the_demos_backbone_and_no_unknown_one_is_shipped():
+    assert SHIPPED_BACKBONE in shipped_names()
+    assert set(shipped_names()) <= set(PRESETS)
+
+
+@pytest.mark.parametrize("name", shipped_names())
+def test_the_backbone_is_shipped_with_a_complete_manifest(name):
+    m = manifest(name)
     assert m["sha256"] == sha256_file(SHIPPED_DIR / m["file"])
     assert (SHIPPED_DIR / m["file"]).stat().st_size == m["bytes"] <= 25 * 2**20
     for key in ("command", "config", "seed", "steps", "wall_hours", "cpu_hours", "heldout"):
         assert key in m, key
-    assert m["model"] == {"preset": "tiny-cnn", "head": "deterministic"}
+    assert m["model"] == {"preset": PRESETS[name], "head": "deterministic"}
     stages = m["stages"]
     assert [s["stage"] for s in stages] == list(range(1, len(stages) + 1))
     assert (stages[-1]["steps"], stages[-1]["seed"]) == (m["steps"], m["seed"])
@@ -37,9 +43,10 @@ def test_the_backbone_is_shipped_with_a_complete_manifest():
     assert m["total_cpu_hours"] == pytest.approx(sum(s["cpu_hours"] for s in stages), abs=2e-3)
 
 
-def test_it_scores_its_manifests_pa_mpjpe_on_200_fresh_held_out_hands():
-    m = manifest(NAME)["heldout"]
-    model = load_model(NAME).eval()
+@pytest.mark.parametrize("name", shipped_names())
+def test_it_scores_its_manifests_pa_mpjpe_on_200_fresh_held_out_hands(name):
+    m = manifest(name)["heldout"]
+    model = load_model(name).eval()
     with torch.no_grad():
         fresh = heldout_metrics(model, 200, seed=m["seed"], scene=m["scene"],
                                 image_px=m["image_px"])  # fmt: skip
@@ -48,13 +55,14 @@ def test_it_scores_its_manifests_pa_mpjpe_on_200_fresh_held_out_hands():
     assert fresh["mpjpe_mm"] == pytest.approx(m["mpjpe_mm"], rel=0.10)
 
 
-def test_a_training_config_loads_it_by_name():
-    config = load_config(None, [f"model.init_checkpoint={NAME}", "model.preset=tiny-cnn"])
-    assert config.model.init_checkpoint == NAME
-    model = build_model("tiny-cnn", head="diagonal")
-    missing = init_from_checkpoint(model, NAME)
+@pytest.mark.parametrize("name", shipped_names())
+def test_a_training_config_loads_it_by_name(name):
+    config = load_config(None, [f"model.init_checkpoint={name}", f"model.preset={PRESETS[name]}"])
+    assert config.model.init_checkpoint == name
+    model = build_model(PRESETS[name], head="diagonal")
+    missing = init_from_checkpoint(model, name)
     assert missing and all(k.startswith("uncertainty_head.") for k in missing)
-    shipped = load_model(NAME).state_dict()
+    shipped = load_model(name).state_dict()
     for key, value in model.backbone.state_dict().items():
         assert torch.equal(value, shipped[f"backbone.{key}"])
 
@@ -71,3 +79,13 @@ def test_the_committed_pretraining_run_is_accepted_by_the_resume_reader(stage):
     assert checkpoint["handuq"]["config"] is not None
     model = load_model(last)
     assert (model.preset, model.head_kind) == (config.model.preset, config.model.head)
+
+
+def test_the_committed_start_of_the_wide_backbones_last_stage_is_the_file_it_started_from():
+    """``benchmarks/pretrain_runs/wide-cnn/step-007500-export.ckpt`` is what stage 2 of
+    ``handuq-wide-synth`` started from (its manifest's ``init_checkpoint_sha256``), so that
+    stage can be rerun from the repository."""
+    start = RUNS / "wide-cnn" / "step-007500-export.ckpt"
+    shipped = manifest("handuq-wide-synth")
+    assert sha256_file(start) == shipped["init_checkpoint_sha256"]
+    assert [s["steps"] for s in shipped["stages"]] == [7500, 10000]

@@ -8,7 +8,7 @@ import pytest
 from scipy import stats
 
 from handuq.demo.layout import DemoResult, GateResult
-from handuq.demo.presets import VARIANTS, get_demo_preset
+from handuq.demo.presets import SHIPPED_BACKBONE, VARIANTS, get_demo_preset
 from handuq.demo.report import claims, per_joint_constant_pearson, render_report
 from handuq.weights import manifest
 
@@ -51,7 +51,7 @@ def _result(out: Path, with_manifest: bool = True) -> DemoResult:
     gates = [GateResult("diagonal rho within joints", 0.04, 0.3, False, ">= 0.3")]
     return DemoResult(out, get_demo_preset("tiny"), metrics, baselines, gates,
                       {"data": 2.0, "total": 148.5},
-                      manifest("handuq-tiny-synth") if with_manifest else None)  # fmt: skip
+                      manifest(SHIPPED_BACKBONE) if with_manifest else None)  # fmt: skip
 
 
 def test_the_report_template_fills_every_section(tmp_path):
@@ -62,8 +62,11 @@ def test_the_report_template_fills_every_section(tmp_path):
     assert "$" not in report and report.endswith("| total | 148.5 |\n")
     assert report.startswith("# handuq demo report (preset `tiny`)\n\nProduced by `handuq demo")
     assert "with seed 3 on" in report and "in 148 s." in report
-    assert "fine-tuned from the backbone `handuq-tiny-synth` with the backbone frozen" in report
-    assert "The backbone `handuq-tiny-synth` was pre-trained for" in report
+    assert f"fine-tuned from the backbone `{SHIPPED_BACKBONE}` with the backbone frozen" in report
+    shipped = manifest(SHIPPED_BACKBONE)
+    hands = sum(stage["distinct_hands_seen"] for stage in shipped["stages"])
+    assert (f"The backbone `{SHIPPED_BACKBONE}` was pre-trained for {shipped['total_steps']} steps"
+            f" in {len(shipped['stages'])} stage(s) on {hands} distinct") in report  # fmt: skip
     assert "| FreiHAND-like views |" in report
     assert "\n\n![PCK curves](figures/pck.png)\n\n## Stage times (s)\n" in report
     for variant in VARIANTS:

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from handuq.cli import main
 from handuq.data.rendered import SCENES
 from handuq.demo.layout import DemoLayout
-from handuq.demo.presets import VARIANTS, get_demo_preset
+from handuq.demo.presets import SHIPPED_BACKBONE, VARIANTS, get_demo_preset
 from handuq.demo.run import check_gates, check_settings
 from handuq.errors import HandUQError
 from handuq.evaluation.baselines import procrustes_mean_pose
@@ -34,10 +34,10 @@ def test_demo_writes_every_artefact(demo_out):
         assert (demo_out / "figures" / figure).stat().st_size > 1000
     summary = json.loads((demo_out / "summary.json").read_text())
     assert summary["preset"] == "tiny" and summary["gates"]
-    assert summary["backbone"] == "handuq-tiny-synth" and summary["freeze_backbone"]
+    assert summary["backbone"] == SHIPPED_BACKBONE and summary["freeze_backbone"]
     assert all(math.isfinite(v) for v in summary["constants_mm"].values())
     assert "Procrustes mean of the training poses" in report
-    assert "fine-tuned from the backbone `handuq-tiny-synth` with the backbone frozen" in report
+    assert f"fine-tuned from the backbone `{SHIPPED_BACKBONE}` with the backbone frozen" in report
     assert "FreiHAND-like views" in report  # the shipped backbone's ratio there
     assert (demo_out / "features" / "training.pt").is_file()
 
@@ -45,7 +45,7 @@ def test_demo_writes_every_artefact(demo_out):
 def test_every_variant_starts_from_the_shipped_backbone_and_keeps_it(demo_out):
     """The backbone is frozen: every fine-tuned checkpoint holds the shipped backbone's
     weights unchanged (a fine-tune that trained it, or started from scratch, fails)."""
-    shipped = load_model("handuq-tiny-synth").backbone.state_dict()
+    shipped = load_model(SHIPPED_BACKBONE).backbone.state_dict()
     for variant in VARIANTS:
         tuned = load_model(demo_out / "checkpoints" / f"{variant.name}.ckpt")
         for key, value in tuned.backbone.state_dict().items():

@@ -1,7 +1,7 @@
 """The demo's presets (sizes and schedules) and the variants it trains.
 
 The paper fine-tunes HaMeR's released weights for 550k steps at lr 1e-6 on 2.7M images. The
-demo fine-tunes handuq's shipped backbone (``handuq-tiny-synth``, pre-trained on rendered
+demo fine-tunes handuq's shipped backbone (``handuq-wide-synth``, pre-trained on rendered
 hands: ``benchmarks/RESULTS_pretrain.md``) instead. ``tiny`` and ``quick`` run on a CPU with
 the backbone frozen and its features computed once, for a short schedule at a larger
 learning rate, each uncertainty decoder starting as a copy of the backbone's pose decoder
@@ -30,7 +30,7 @@ __all__ = [
     "get_demo_preset",
 ]
 
-SHIPPED_BACKBONE = "handuq-tiny-synth"
+SHIPPED_BACKBONE = "handuq-wide-synth"
 
 
 @dataclass(frozen=True)

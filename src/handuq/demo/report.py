@@ -227,10 +227,12 @@ def _backbone_section(result: DemoResult) -> str:
             rows.append([label, str(m["hands"]), *(format_number(m[k], 2) for k in keys)])
     header = ("Views", "Hands", "PA-MPJPE", "Procrustes mean", "ratio", "RR-MPJPE",
               "mean pose", "ratio")  # fmt: skip
+    stages = manifest.get("stages") or [manifest]
     return _template("report_backbone.md").substitute(
         name=manifest["name"],
-        steps=manifest["steps"],
-        distinct_hands=manifest["distinct_hands_seen"],
+        steps=sum(int(stage["steps"]) for stage in stages),
+        stages=len(stages),
+        distinct_hands=sum(int(stage["distinct_hands_seen"]) for stage in stages),
         scene=manifest["training_data"]["scene"],
         table=markdown_table(header, rows),
     )

@@ -1,6 +1,6 @@
 """The demo's stages. Every stage writes atomically and is skipped when its output exists.
 
-Every variant is fine-tuned from the preset's backbone (the shipped ``handuq-tiny-synth``):
+Every variant is fine-tuned from the preset's backbone (the shipped ``handuq-wide-synth``):
 with ``freeze_backbone`` the backbone's features of the training crops are computed once and
 each variant trains its decoders and heads on them (:mod:`handuq.training.features`).
 
