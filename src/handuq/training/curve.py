@@ -18,13 +18,15 @@ import csv
 import io
 import os
 import time
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import lightning.pytorch as pl
 
 from handuq.fileio import atomic_open, atomic_path
 
-__all__ = ["CURVE_COLUMNS", "LearningCurve", "plot_curve", "read_curve"]
+__all__ = ["CURVE_COLUMNS", "LearningCurve", "checkpoint_hours", "plot_curve", "read_curve"]
 
 CURVE_COLUMNS = (
     "step", "samples", "hours", "pa_mpjpe_mm", "mpjpe_mm", "procrustes_mean_pa_mpjpe_mm",
@@ -151,3 +153,13 @@ class LearningCurve(pl.Callback):
 
 def _plain(value: float) -> int | float:
     return int(value) if float(value).is_integer() else value
+
+
+def checkpoint_hours(checkpoint: Mapping[str, Any], rows: list[dict[str, float]]) -> float | None:
+    """The run's wall-clock training hours when ``checkpoint`` (a read Lightning checkpoint) was
+    written: the :class:`LearningCurve` state it carries, else the hours of the last of ``rows``
+    (the curve's rows at or before its step), else ``None``."""
+    state = (checkpoint.get("callbacks") or {}).get(LearningCurve.__qualname__)
+    if isinstance(state, dict) and "hours" in state:
+        return round(float(state["hours"]), 4)
+    return rows[-1]["hours"] if rows else None

@@ -28,10 +28,10 @@ import torch
 from handuq.data.rendered import RenderedHands
 from handuq.errors import InputError
 from handuq.evaluation.baselines import constant_pose_baselines
-from handuq.training.config import RunConfig
-from handuq.training.curve import LearningCurve
+from handuq.training.config import RunConfig, config_to_dict, load_config
+from handuq.training.curve import LearningCurve, checkpoint_hours, read_curve
 from handuq.training.datamodule import build_dataset
-from handuq.training.run import train
+from handuq.training.run import CONFIG_FILE, train
 
 __all__ = [
     "BASELINE_HANDS",
@@ -163,18 +163,6 @@ def heldout_metrics(
     }  # fmt: skip
 
 
-def _checkpoint_hours(state: dict[str, Any], rows: list[dict[str, float]]) -> float | None:
-    """The run's wall-clock training hours when ``state`` (a Lightning checkpoint) was written:
-    its learning curve's clock where the checkpoint carries it, else the hours of the last
-    curve row at or before its step (``rows``), else ``None``."""
-    from handuq.training.curve import LearningCurve
-
-    curve_state = (state.get("callbacks") or {}).get(LearningCurve.__qualname__)
-    if isinstance(curve_state, dict) and "hours" in curve_state:
-        return round(float(curve_state["hours"]), 4)
-    return rows[-1]["hours"] if rows else None
-
-
 def export_pretrained(
     checkpoint: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -196,9 +184,6 @@ def export_pretrained(
     from handuq.fileio import read_json, write_json
     from handuq.models import load_model, save_model_checkpoint
     from handuq.safe_load import read_checkpoint
-    from handuq.training.config import config_to_dict, load_config
-    from handuq.training.curve import read_curve
-    from handuq.training.run import CONFIG_FILE
     from handuq.weights import sha256_file
 
     checkpoint, out = Path(checkpoint), Path(out)
@@ -211,7 +196,7 @@ def export_pretrained(
     model = load_model(checkpoint).eval()
     save_model_checkpoint(model, out, config=config_to_dict(config))
     rows = [r for r in read_curve(run_dir / "curve.csv") if r["step"] <= step]
-    hours = _checkpoint_hours(state, rows)
+    hours = checkpoint_hours(state, rows)
     train_data = config.data.train[0]
     with torch.no_grad():
         heldout = heldout_metrics(model, heldout_hands, scene=train_data.scene,
