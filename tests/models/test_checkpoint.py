@@ -105,5 +105,6 @@ def test_init_from_checkpoint_copies_weights_and_rejects_another_preset(tmp_path
     for name, value in source.state_dict().items():
         if not name.startswith(("uncertainty_head.", "hand_layer.")):
             assert torch.equal(target.state_dict()[name], value), name
-    with pytest.raises(InputError, match="tensors do not fit a small/ours model: .*mismatched"):
+    with pytest.raises(InputError, match="tensors do not fit a small/ours model: .*mismatched"
+                       r".*; it holds a tiny model \(model.preset=tiny\)$"):  # fmt: skip
         init_from_checkpoint(build_model("small", head="ours"), tmp_path / "init.ckpt")

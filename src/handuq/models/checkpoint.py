@@ -185,6 +185,11 @@ def _fit_state_dict(
         if keys
     ]
     if problems:
+        entry = checkpoint.get("handuq")
+        spec = entry.get("model") if isinstance(entry, Mapping) else None
+        saved = spec.get("preset") if isinstance(spec, Mapping) else None
+        if isinstance(saved, str) and saved != model.preset:
+            problems.append(f"it holds a {saved} model (model.preset={saved})")
         raise InputError(
             path,
             f"tensors do not fit a {model.preset}/{model.head_kind} model: " + "; ".join(problems),
