@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 
 from handuq.data.freihand import FreiHAND, split_mano_params
+from handuq.data.ho3d import HO3D
 from handuq.errors import InputError
 
 from .fixtures import write_freihand
@@ -84,3 +86,15 @@ def test_expected_count_and_missing_images(tmp_path):
         FreiHAND(tmp_path, hands_mean=MEAN, expected_count=32560)
     with pytest.raises(InputError, match="rgb.*need 4 images, found 2"):
         FreiHAND(tmp_path, hands_mean=MEAN, versions=(1,))
+
+
+@pytest.mark.parametrize(
+    ("make", "expected"),
+    [
+        (lambda: FreiHAND("unused", split="train"), "('training', 'evaluation'), got 'train'"),
+        (lambda: HO3D("unused", split="training"), "('train', 'evaluation'), got 'training'"),
+    ],
+)
+def test_unknown_split_is_refused_before_any_file_is_read(make, expected):
+    with pytest.raises(ValueError, match=re.escape(f"split must be one of {expected}")):
+        make()

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,18 +28,24 @@ HELP = "3-D hands with uncertainty for images: JSON and overlays"
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".gif")
 
 
-def _positive(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
-    return value
+def _float_type(
+    name: str, accepts: Callable[[float], bool], expected: str
+) -> Callable[[str], float]:
+    """An argparse ``type`` (``name`` in argparse's messages): the float of the text if
+    ``accepts`` it, else an error saying it ``expected`` something else."""
+
+    def parse(text: str) -> float:
+        value = float(text)
+        if not accepts(value):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text}")
+        return value
+
+    parse.__name__ = name
+    return parse
 
 
-def _probability(text: str) -> float:
-    value = float(text)
-    if not 0 < value < 1:
-        raise argparse.ArgumentTypeError(f"expected a probability in (0, 1), got {text}")
-    return value
+_positive = _float_type("_positive", lambda value: value > 0, "a positive number")
+_probability = _float_type("_probability", lambda value: 0 < value < 1, "a probability in (0, 1)")
 
 
 def check_device(name: str) -> None:

@@ -11,7 +11,7 @@ The scene options (defaults: :class:`handuq.data.synth.SceneConfig`) set how har
 from __future__ import annotations
 
 import argparse
-from dataclasses import fields
+from dataclasses import dataclass, fields
 
 from tqdm import tqdm
 
@@ -19,6 +19,32 @@ from handuq.data.synth import SceneConfig, generate_dataset
 from handuq.errors import HandUQError
 
 HELP = "generate a synthetic dataset in FreiHAND's layout"
+
+
+@dataclass(frozen=True)
+class _Number:
+    """An integer option: ``flag``, its :func:`generate_dataset` ``keyword``, ``default``
+    (``None``: required), the ``least`` value accepted and its help."""
+
+    flag: str
+    keyword: str
+    default: int | None
+    least: int
+    help: str
+
+    @property
+    def dest(self) -> str:
+        """The option's name in the parsed arguments."""
+        return self.flag.removeprefix("--").replace("-", "_")
+
+
+_NUMBERS = (
+    _Number("--n", "n_train", None, 0, "number of training samples"),
+    _Number("--n-eval", "n_eval", 0, 0, "number of evaluation samples"),
+    _Number("--seed", "seed", 0, 0, "random seed (same seed, same bytes)"),
+    _Number("--size", "size_px", 224, 32, "image side in pixels"),
+    _Number("--workers", "workers", 1, 1, "processes to render with"),
+)
 SCENE_HELP = {
     "pose_scale": "size of the pose prior",
     "in_plane_deg": "turn about the optical axis, uniform in +- this",
@@ -32,11 +58,11 @@ SCENE_HELP = {
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options."""
     parser.add_argument("--out", required=True, help="output folder (must not exist or be empty)")
-    parser.add_argument("--n", type=int, required=True, help="number of training samples")
-    parser.add_argument("--n-eval", type=int, default=0, help="number of evaluation samples")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
-    parser.add_argument("--size", type=int, default=224, help="image side in pixels")
-    parser.add_argument("--workers", type=int, default=1, help="processes to render with")
+    for option in _NUMBERS:
+        parser.add_argument(
+            option.flag, type=int, required=option.default is None, default=option.default,
+            help=option.help,
+        )  # fmt: skip
     parser.add_argument("--mano", default=None, help="MANO .pkl/.npz (default: procedural hand)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     options = parser.add_argument_group("scene (how hard the data is)")
@@ -49,11 +75,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Render the dataset and print where it is."""
-    for flag, value, least in (("--n", args.n, 0), ("--n-eval", args.n_eval, 0),
-                               ("--size", args.size, 32), ("--workers", args.workers, 1),
-                               ("--seed", args.seed, 0)):  # fmt: skip
-        if value < least:
-            raise HandUQError(f"{flag} must be at least {least}, got {value}")
+    for option in _NUMBERS:
+        value = getattr(args, option.dest)
+        if value < option.least:
+            raise HandUQError(f"{option.flag} must be at least {option.least}, got {value}")
     if args.n + args.n_eval == 0:
         raise HandUQError("--n and --n-eval are both 0: nothing to render")
     try:
@@ -63,11 +88,7 @@ def run(args: argparse.Namespace) -> int:
     with tqdm(total=args.n + args.n_eval, unit="img", disable=args.quiet) as bar:
         out = generate_dataset(
             args.out,
-            n_train=args.n,
-            n_eval=args.n_eval,
-            seed=args.seed,
-            size_px=args.size,
-            workers=args.workers,
+            **{option.keyword: getattr(args, option.dest) for option in _NUMBERS},
             mano=args.mano,
             progress=bar.update,
             scene=scene,

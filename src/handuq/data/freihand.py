@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from handuq.data.jsonio import read_array_list
-from handuq.data.sample import RawSample
+from handuq.data.sample import RawSample, check_split
 from handuq.errors import InputError
 from handuq.fileio import read_json
 from handuq.topology import NUM_BETAS, NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES
@@ -92,10 +92,8 @@ class FreiHAND(Sequence[RawSample]):
         expected_count: int | None = None,
         with_vertices: bool = True,
     ) -> None:
-        if split not in SPLITS:
-            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        self.split = check_split(split, SPLITS)
         self.root = Path(root)
-        self.split = split
         xyz_path = self.root / f"{split}_xyz.json"
         self.joints_m = read_array_list(xyz_path, (NUM_JOINTS, 3), expected_count)
         n = len(self.joints_m)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from handuq.data.sample import RawSample
+from handuq.data.sample import RawSample, check_split
 from handuq.errors import InputError
 from handuq.fileio import atomic_path, json_bytes
 from handuq.geometry import OPENGL_TO_OPENCV, handuq_to_ho3d_points, ho3d_to_handuq_points
@@ -79,10 +79,8 @@ class HO3D(Sequence[RawSample]):
         split: str = "train",
         subset: int | Sequence[int] | None = None,
     ) -> None:
-        if split not in HO3D_SPLITS:
-            raise ValueError(f"split must be one of {HO3D_SPLITS}, got {split!r}")
+        self.split = check_split(split, HO3D_SPLITS)
         self.root = Path(root)
-        self.split = split
         list_path = self.root / f"{split}.txt"
         if not list_path.is_file():
             raise InputError(list_path, "split list not found")

@@ -29,7 +29,7 @@ from torch.utils.data import Dataset
 from handuq.data.augment import AugmentConfig, sample_augmentation
 from handuq.data.dataset import DEFAULT_AUGMENT, NO_AUGMENTATION, make_sample
 from handuq.data.freihand import split_mano_params
-from handuq.data.sample import RawSample
+from handuq.data.sample import RawSample, check_split
 from handuq.data.synth import JPEG_QUALITY, SPLIT_CODES, SceneConfig, render_scenes, scene_joints
 
 __all__ = ["SCENES", "RenderedHands", "get_scene"]
@@ -77,8 +77,7 @@ class RenderedHands(Dataset):
     ) -> None:
         if num_hands <= 0:
             raise ValueError(f"num_hands must be positive, got {num_hands}")
-        if split not in SPLIT_CODES:
-            raise ValueError(f"split must be one of {tuple(SPLIT_CODES)}, got {split!r}")
+        check_split(split, SPLIT_CODES)
         if image_px < 32:
             raise ValueError(f"image_px must be at least 32, got {image_px}")
         self.num_hands = int(num_hands)

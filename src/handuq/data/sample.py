@@ -9,12 +9,13 @@ MANO's mean pose already added), right-hand MANO for ``is_right`` and left-hand 
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RawSample"]
+__all__ = ["RawSample", "check_split"]
 
 
 @dataclass
@@ -39,3 +40,10 @@ class RawSample:
     box_xyxy: np.ndarray | None = None
     visibility: np.ndarray | None = None
     severity: float | None = None
+
+
+def check_split(split: str, splits: Collection[str]) -> str:
+    """``split`` if it is one of a loader's ``splits``; ``ValueError`` naming them otherwise."""
+    if split not in splits:
+        raise ValueError(f"split must be one of {tuple(splits)}, got {split!r}")
+    return split

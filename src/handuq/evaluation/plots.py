@@ -36,6 +36,26 @@ def _save(figure, path: str | os.PathLike[str]) -> None:
     plt.close(figure)
 
 
+def _finish(
+    figure,
+    ax,
+    path: str | os.PathLike[str],
+    labels: tuple[str, str],
+    xlim: tuple[float, float] | None = None,
+    ylim: tuple[float, float] | None = None,
+) -> None:
+    """Label the axes (x, y), set the limits given, add the grid and the legend, and save."""
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
+    if xlim is not None:
+        ax.set_xlim(*xlim)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    _save(figure, path)
+
+
 def plot_sparsification(methods: dict[str, Curves], path: str | os.PathLike[str]) -> None:
     """Sparsification curves of every method (solid), each with its oracle (dashed, same
     colour): mean error of the kept joints against the percentage kept."""
@@ -44,12 +64,8 @@ def plot_sparsification(methods: dict[str, Curves], path: str | os.PathLike[str]
         colour = f"C{index}"
         ax.plot(curves["percent"], curves["sparsification"], color=colour, label=name)
         ax.plot(curves["percent"], curves["oracle"], color=colour, ls="--", label=f"{name} oracle")
-    ax.set_xlabel("joints kept (%), least uncertain first")
-    ax.set_ylabel("mean joint error (mm)")
-    ax.set_xlim(100, 0)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    _save(figure, path)
+    labels = ("joints kept (%), least uncertain first", "mean joint error (mm)")
+    _finish(figure, ax, path, labels, xlim=(100, 0))
 
 
 def plot_error_uncertainty_histogram(
@@ -90,13 +106,7 @@ def plot_calibration(methods: dict[str, Curves], path: str | os.PathLike[str]) -
                 color=f"C{index}",
                 label=name,
             )
-    ax.set_xlabel("nominal coverage")
-    ax.set_ylabel("observed coverage")
-    ax.set_xlim(0, 1)
-    ax.set_ylim(0, 1)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    _save(figure, path)
+    _finish(figure, ax, path, ("nominal coverage", "observed coverage"), xlim=(0, 1), ylim=(0, 1))
 
 
 def plot_pck(methods: dict[str, Curves], path: str | os.PathLike[str]) -> None:
@@ -113,9 +123,4 @@ def plot_pck(methods: dict[str, Curves], path: str | os.PathLike[str]) -> None:
                 ls="--",
                 label=f"{name} vertices",
             )
-    ax.set_xlabel("threshold (mm)")
-    ax.set_ylabel("fraction within threshold")
-    ax.set_ylim(0, 1)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    _save(figure, path)
+    _finish(figure, ax, path, ("threshold (mm)", "fraction within threshold"), ylim=(0, 1))

@@ -17,6 +17,8 @@ Convention:
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -102,30 +104,25 @@ class FeedForward(nn.Module):
         return self.net(x)
 
 
-class CrossAttentionStack(nn.Module):
-    """``depth`` layers of [self-attention, cross-attention, feed-forward], pre-norm residual."""
+def _decoder_layer(
+    dim: int, context_dim: int, heads: int, dim_head: int, mlp_dim: int, dropout: float
+) -> nn.ModuleList:
+    """One layer of the decoder: [self-attention, cross-attention, feed-forward], each pre-norm."""
+    return nn.ModuleList(
+        [
+            PreNorm(dim, SelfAttention(dim, heads, dim_head, dropout)),
+            PreNorm(dim, CrossAttention(dim, context_dim, heads, dim_head, dropout)),
+            PreNorm(dim, FeedForward(dim, mlp_dim, dropout)),
+        ]
+    )
 
-    def __init__(
-        self,
-        dim: int,
-        depth: int,
-        heads: int,
-        dim_head: int,
-        mlp_dim: int,
-        context_dim: int,
-        dropout: float,
-    ) -> None:
+
+class CrossAttentionStack(nn.Module):
+    """``layers`` (each of :func:`_decoder_layer`) in turn, every sub-layer residual."""
+
+    def __init__(self, layers: Iterable[nn.ModuleList]) -> None:
         super().__init__()
-        self.layers = nn.ModuleList(
-            nn.ModuleList(
-                [
-                    PreNorm(dim, SelfAttention(dim, heads, dim_head, dropout)),
-                    PreNorm(dim, CrossAttention(dim, context_dim, heads, dim_head, dropout)),
-                    PreNorm(dim, FeedForward(dim, mlp_dim, dropout)),
-                ]
-            )
-            for _ in range(depth)
-        )
+        self.layers = nn.ModuleList(layers)
 
     def forward(self, x: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         for self_attn, cross_attn, feed_forward in self.layers:
@@ -159,7 +156,8 @@ class TransformerDecoder(nn.Module):
         self.to_token_embedding = nn.Linear(1, dim)
         self.pos_embedding = nn.Parameter(torch.randn(1, 1, dim))
         self.transformer = CrossAttentionStack(
-            dim, depth, heads, dim_head, mlp_dim, context_dim, dropout
+            _decoder_layer(dim, context_dim, heads, dim_head, mlp_dim, dropout)
+            for _ in range(depth)
         )
 
     def forward(self, context: torch.Tensor) -> torch.Tensor:

@@ -11,10 +11,10 @@ wide-cnn    128    -      96    -      -      -       2 / 128 / 4 x 32, 256     
 ==========  =====  =====  ====  =====  =====  ======  ========================  ============
 
 ``tiny-cnn`` is ``tiny`` with the convolutional backbone (:mod:`handuq.models.convnet`,
-stage widths 32 / 64 / 128) in the ViT's place: the same decoders, heads and output, about 3x
-the ViT's step time on a CPU. ``wide-cnn`` doubles the ConvNet's widths (64 / 128 / 256).
+stage widths 32 / 64 / 128) in the ViT's place: the same decoders, heads and output.
+``wide-cnn`` doubles the ConvNet's widths (64 / 128 / 256).
 
-Parameter counts are in ``docs/model.md``.
+Parameter counts and step times are in ``docs/model.md``.
 """
 
 from __future__ import annotations
@@ -28,49 +28,20 @@ from handuq.registry import lookup
 
 __all__ = ["MODEL_PRESETS", "build_model", "get_preset"]
 
+# The ViT presets of the module docstring's table: one row a preset, values of these fields.
+_SIZE_FIELDS = (
+    "crop_size", "patch_size", "embed_dim", "depth", "num_heads", "mlp_dim", "drop_path_rate",
+    "decoder_dim", "decoder_depth", "decoder_heads", "decoder_dim_head", "decoder_mlp_dim",
+)  # fmt: skip
+_VIT_PRESETS: dict[str, tuple[int | float, ...]] = {
+    "hamer": (256, 16, 1280, 32, 16, 5120, 0.55, 1024, 6, 8, 64, 1024),
+    "small": (128, 8, 192, 6, 3, 768, 0.0, 256, 3, 4, 32, 512),
+    "tiny": (128, 16, 96, 3, 3, 384, 0.0, 128, 2, 4, 32, 256),
+}
+
 MODEL_PRESETS: dict[str, ArchitectureConfig] = {
-    "hamer": ArchitectureConfig(
-        crop_size=256,
-        patch_size=16,
-        embed_dim=1280,
-        depth=32,
-        num_heads=16,
-        mlp_dim=5120,
-        drop_path_rate=0.55,
-        decoder_dim=1024,
-        decoder_depth=6,
-        decoder_heads=8,
-        decoder_dim_head=64,
-        decoder_mlp_dim=1024,
-    ),
-    "small": ArchitectureConfig(
-        crop_size=128,
-        patch_size=8,
-        embed_dim=192,
-        depth=6,
-        num_heads=3,
-        mlp_dim=768,
-        drop_path_rate=0.0,
-        decoder_dim=256,
-        decoder_depth=3,
-        decoder_heads=4,
-        decoder_dim_head=32,
-        decoder_mlp_dim=512,
-    ),
-    "tiny": ArchitectureConfig(
-        crop_size=128,
-        patch_size=16,
-        embed_dim=96,
-        depth=3,
-        num_heads=3,
-        mlp_dim=384,
-        drop_path_rate=0.0,
-        decoder_dim=128,
-        decoder_depth=2,
-        decoder_heads=4,
-        decoder_dim_head=32,
-        decoder_mlp_dim=256,
-    ),
+    name: ArchitectureConfig(**dict(zip(_SIZE_FIELDS, row, strict=True)))  # type: ignore[arg-type]
+    for name, row in _VIT_PRESETS.items()
 }
 MODEL_PRESETS["tiny-cnn"] = dataclasses.replace(MODEL_PRESETS["tiny"], backbone="cnn")
 MODEL_PRESETS["wide-cnn"] = dataclasses.replace(MODEL_PRESETS["tiny-cnn"], cnn_width=64)
