@@ -11,7 +11,7 @@ from .reference import nll_reference, pose_reference, uncertainty_reference
 POSE_KEYS = {"n_samples", "mpjpe_mm", "pa_mpjpe_mm", "pa_mpvpe_mm", "auc_j", "auc_v",
              "f_at_5mm", "f_at_15mm"}  # fmt: skip
 SORTING_KEYS = {"ausc", "ause", "pearson", "spearman", "pearson_within_joint"}
-CALIBRATION_KEYS = {"nll", "coverage", "calibration_error"}
+CALIBRATION_KEYS = {"nll", "coverage", "calibration_error", "correlation"}
 
 
 @pytest.fixture(scope="module")

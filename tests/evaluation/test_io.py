@@ -207,3 +207,38 @@ def test_points_whose_lengths_only_add_up_are_rejected(tmp_path):
     )
     np.testing.assert_array_equal(joints, pred_j)
     np.testing.assert_array_equal(vertices, pred_v)
+
+
+def test_cholesky_factors_of_the_covariance_or_the_precision(tmp_path):
+    """``cov_tril`` (C = L L^T) and ``precision_tril`` (C^-1 = L L^T) give the covariance they
+    factor, with the pairing digest still checked. Catches: the precision read as a covariance,
+    the factor's transpose used, a factor with entries above the diagonal or a non-positive
+    diagonal accepted."""
+    _, _, pred_j, pred_v = make_hands(3)
+    ours = write_pred(tmp_path / "pred.json", pred_j, pred_v)
+    other = write_pred(tmp_path / "other.json", pred_j + 1e-3, pred_v)
+    cov = random_full_cov(3, seed=4)
+    factors = {"cov_tril": np.linalg.cholesky(cov),
+               "precision_tril": np.linalg.cholesky(np.linalg.inv(cov))}  # fmt: skip
+    for key, factor in factors.items():
+        path = tmp_path / f"{key}.npz"
+        np.savez(path, **{key: factor}, pred_sha256=file_sha256(ours))
+        u = load_uncertainty(path, num_hands=3, pred_path=ours)
+        np.testing.assert_allclose(u.cov, cov, rtol=1e-9, atol=1e-18)
+        np.testing.assert_allclose(u.scalar, np.trace(u.joint_cov, axis1=2, axis2=3))
+        _expect("pred_sha256 does not match", None,
+                lambda p=path: load_uncertainty(p, pred_path=other))  # fmt: skip
+        bad = factor.copy()
+        bad[1, 2, 40] = 1e-2 * np.abs(factor[1]).max()
+        np.savez(path, **{key: bad})
+        _expect(f"{key}: not lower triangular", 1, lambda p=path: load_uncertainty(p))
+        bad = factor.copy()
+        bad[2, 17, 17] = 0.0
+        np.savez(path, **{key: bad})
+        _expect(f"{key}: diagonal entry 17 is not positive", 2, lambda p=path: load_uncertainty(p))
+        bad = factor.copy()
+        bad[0, 5, 1] = np.inf
+        np.savez(path, **{key: bad})
+        _expect(f"{key}: NaN or infinite", 0, lambda p=path: load_uncertainty(p))
+    np.savez(tmp_path / "w.npz", cov_tril=np.ones((3, 62, 62)))
+    _expect("cov_tril: expected shape", None, lambda: load_uncertainty(tmp_path / "w.npz"))

@@ -6,6 +6,7 @@ from handuq.evaluation.table import (
     NLL,
     POSE_METRICS,
     UNCERTAINTY_METRICS,
+    correlation_table,
     coverage_label,
     format_number,
     format_with_interval,
@@ -37,3 +38,33 @@ def test_cells():
 
 def test_markdown_table():
     assert markdown_table(("a", "b"), [["1", "2"]]) == "| a | b |\n|---|---|\n| 1 | 2 |"
+
+
+def _correlation_block(nll_full, sqrt_det, assumed=False):
+    derived = {"group": 3, "coverage": {"0.68": 0.6, "0.95": 0.9}, "calibration_error": 0.05,
+               "sharpness_sqrt_det": sqrt_det,
+               "ci": {"coverage": {"0.95": [0.85, 0.93]}}}  # fmt: skip
+    samples = {"sample_bone_length_std_mm": 1.5, "gt_bone_length_std_mm": 2.25}
+    block = {"cross_covariance": "assumed zero" if assumed else "predicted", "nll_blocks": 80.0,
+             "derived": {"bones": derived}, "samples": samples}  # fmt: skip
+    if nll_full is not None:
+        block.update(nll_full=70.0, ci={"nll_full": [69.0, 71.0]})
+    return {"correlation": block}
+
+
+def test_correlation_table():
+    by_label = {"full": _correlation_block(70.0, 50.0), "scalar": {"nll": 1.0},
+                "diagonal": _correlation_block(None, 200.0, assumed=True)}  # fmt: skip
+    header, rows = correlation_table(by_label, "diagonal")
+    assert header[:3] == ["Method", "NLL full (nats/hand, 20 joints) ↓",
+                          "NLL blocks (nats/hand, 20 joints) ↓"]  # fmt: skip
+    assert header[3:8] == ["bones cov@68%", "bones cov@95%", "bones cal. error ↓",
+                           "bones √det (mm^3)", "bones √det / diagonal"]  # fmt: skip
+    assert rows == [
+        ["full", "70.0 [69.0, 71.0]", "80.0", "0.600", "0.900 [0.850, 0.930]", "0.050", "50.0",
+         "0.250", "1.50", "2.25"],
+        ["diagonal (cross-cov. assumed zero)", "-", "80.0", "0.600", "0.900 [0.850, 0.930]",
+         "0.050", "200.0", "1.000", "1.50", "2.25"],
+    ]  # fmt: skip
+    header, rows = correlation_table(by_label)
+    assert len(header) == 9 and all(len(row) == 9 for row in rows)

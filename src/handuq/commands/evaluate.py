@@ -14,7 +14,10 @@ anything is computed. An ``.npz`` uncertainty that records the SHA-256 of its pr
 With several ``--pred NAME=FILE``, ``metrics.json`` maps each name to its metrics.
 ``--recalibrate-fraction F`` splits the hands at random (``--seed``) into a calibration share
 ``F``, on which a covariance scale is fitted by maximum likelihood, and a test share on which
-the metrics are reported before and after (key ``recalibration``).
+the metrics are reported before and after (key ``recalibration``). ``--map NAME=FILE`` adds a
+linear map of the joints (``(M, 63)`` rows, ``--map-group`` rows per quantity) to the
+cross-joint metrics of every method with a distribution (key ``correlation``), e.g.
+``--map palm=palm.csv``.
 """
 
 from __future__ import annotations
@@ -38,6 +41,13 @@ def _fraction(text: str) -> float:
     value = float(text)
     if not 0.0 < value < 1.0:
         raise argparse.ArgumentTypeError(f"must lie strictly between 0 and 1, got {text}")
+    return value
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text}")
     return value
 
 
@@ -66,8 +76,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="*",
         default=[],
         metavar="[NAME=]FILE",
-        help="release JSON ([[21 numbers per sample]]) or .npz with cov "
-        "(N,63,63) or joint_cov (N,21,3,3) in m^2; names match --pred",
+        help="release JSON ([[21 numbers per sample]]) or .npz with cov, cov_tril or "
+        "precision_tril (N,63,63) or joint_cov (N,21,3,3) in m^2; names match --pred",
     )
     parser.add_argument(
         "--alignment",
@@ -96,12 +106,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="share of hands used to fit the covariance scale; the rest is "
         "the test split reported before and after",
     )
+    parser.add_argument(
+        "--map",
+        action="append",
+        default=[],
+        metavar="NAME=FILE",
+        help="a linear map of the 63 joint coordinates for the cross-joint metrics: .npy, "
+        ".npz (array 'map'), .txt or .csv with (M, 63) rows; repeatable",
+    )
+    parser.add_argument(
+        "--map-group",
+        type=_positive,
+        default=3,
+        metavar="G",
+        help="rows of a --map file per quantity (default 3: 3-D vectors)",
+    )
     parser.add_argument("--out", required=True, type=Path, help="output folder")  # fmt: skip
 
 
-def _named(values: list[str], option: str) -> dict[str, Path]:
+def _named(values: list[str], option: str, what: str = "method") -> dict[str, Path]:
     """``[NAME=]FILE`` arguments as ``{name: path}``; an unnamed single file is named by its
-    stem (``pred`` for ``pred.json``)."""
+    stem (``pred`` for ``pred.json``). ``what`` the names stand for, in the errors."""
     named: dict[str, Path] = {}
     for value in values:
         name, sep, path = value.partition("=")
@@ -110,9 +135,9 @@ def _named(values: list[str], option: str) -> dict[str, Path]:
                 raise InputError(None, f"{option}: give NAME=FILE for each of several files")
             name, path = Path(value).stem, value
         if not _NAME.match(name):
-            raise InputError(None, f"{option}: invalid method name {name!r} (letters, digits, _.-)")
+            raise InputError(None, f"{option}: invalid {what} name {name!r} (letters, digits, _.-)")
         if name in named:
-            raise InputError(None, f"{option}: method {name!r} given twice")
+            raise InputError(None, f"{option}: {what} {name!r} given twice")
         named[name] = Path(path)
     return named
 
@@ -127,6 +152,19 @@ def _match_uncertainty(preds: dict[str, Path], values: list[str]) -> dict[str, P
         if name not in preds:
             raise InputError(named[name], f"--uncertainty name {name!r} matches no --pred")
     return named
+
+
+def _load_maps(values: list[str], group: int) -> dict:
+    """``--map`` files as ``{name: (Q, group, 63)}``, read and checked before any metric."""
+    from handuq.evaluation.correlation import DERIVED_MAPS, load_map
+
+    named = _named(values, "--map", "map")
+    for name in named:
+        if name in DERIVED_MAPS:
+            raise InputError(
+                named[name], f"--map: {name!r} is a built-in map ({', '.join(DERIVED_MAPS)})"
+            )
+    return {name: load_map(path, group) for name, path in named.items()}
 
 
 def _check_split(fraction: float | None, n: int) -> None:
@@ -154,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
 
     preds = _named(args.pred, "--pred")
     uncertainties = _match_uncertainty(preds, args.uncertainty)
+    maps = _load_maps(args.map, args.map_group)
     if args.bootstrap < 0:
         raise InputError(None, f"--bootstrap must be >= 0, got {args.bootstrap}")
     check_writable_folder(args.out)  # before the metrics are computed, not after
@@ -178,7 +217,7 @@ def run(args: argparse.Namespace) -> int:
             results[name] = evaluate_method(
                 gt_joints, gt_vertices, joints, vertices, uncertainty,
                 dataset=args.dataset, alignment=args.alignment, bootstrap=args.bootstrap,
-                seed=args.seed, recalibrate_fraction=args.recalibrate_fraction,
+                seed=args.seed, recalibrate_fraction=args.recalibrate_fraction, maps=maps,
             )  # fmt: skip
             bar.update()
         bar.set_postfix_str("writing")
@@ -215,6 +254,8 @@ def _write(args, results, plots, render_report, atomic_open, write_json) -> None
     }
     if args.recalibrate_fraction is not None:
         settings["recalibration fraction"] = args.recalibrate_fraction
+    if args.map:
+        settings["user maps"] = ", ".join(args.map)
     with atomic_open(out / "report.md") as handle:
         handle.write(render_report(metrics, settings) + "\n")
     single = next(iter(metrics.values())) if len(metrics) == 1 else metrics

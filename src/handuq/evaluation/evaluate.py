@@ -2,9 +2,11 @@
 
 ``metrics.json`` keys (where the inputs allow them): ``n_samples, mpjpe_mm, pa_mpjpe_mm,
 pa_mpvpe_mm, auc_j, auc_v, f_at_5mm, f_at_15mm, ausc, ause, pearson, spearman, nll, coverage
-(nominal level -> observed), calibration_error, ci``; HO3D adds ``sc_tr_mpjpe_mm``, and a
-requested recalibration adds ``recalibration``. Scalar uncertainties give only the sorting
-metrics (``ausc`` to ``spearman``); NLL and coverage need a distribution.
+(nominal level -> observed), calibration_error, correlation, ci``; HO3D adds
+``sc_tr_mpjpe_mm``, and a requested recalibration adds ``recalibration``. Scalar uncertainties
+give only the sorting metrics (``ausc`` to ``spearman``); NLL, coverage and the
+cross-joint metrics of ``correlation`` (:mod:`handuq.evaluation.correlation`) need a
+distribution.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from handuq.evaluation.calibration import (
     joint_blocks,
     joint_mahalanobis_sq,
 )
+from handuq.evaluation.correlation import block_diagonal, correlation_metrics
 from handuq.evaluation.io import DATASETS, PredictedUncertainty
 from handuq.evaluation.pose import M_TO_MM, pose_metrics
 from handuq.evaluation.uncertainty import (
@@ -196,6 +199,7 @@ def evaluate_method(
     seed: int = 0,
     levels: tuple[float, ...] = COVERAGE_LEVELS,
     recalibrate_fraction: float | None = None,
+    maps: dict[str, np.ndarray] | None = None,
 ) -> MethodResult:
     """All metrics of one method (see the module docstring) and the curves for the figures.
 
@@ -204,7 +208,10 @@ def evaluate_method(
     joint blocks or full covariances (see :func:`as_uncertainty`). ``alignment`` is the
     per-joint error frame of the uncertainty metrics. ``bootstrap`` replicates (0: no ``ci``)
     and the random sparsification curve use ``seed``; so does the calibration/test split of
-    ``recalibrate_fraction`` (the share of hands used to fit the covariance scale).
+    ``recalibrate_fraction`` (the share of hands used to fit the covariance scale), and so do
+    the bone-length samples of ``correlation``. ``maps``: the user's own linear maps
+    ``{name: (Q, g, 63)}``, evaluated in ``correlation["derived"]`` beside the built-in ones
+    (always in the root-relative frame, whatever ``alignment``).
     """
     if dataset not in DATASETS:
         raise ValueError(f"dataset must be one of {DATASETS}, got {dataset!r}")
@@ -222,8 +229,14 @@ def evaluate_method(
     sorting = uncertainty_metrics(error_mm, u.scalar, seed)
     metrics.update(sorting["metrics"])
     curves.update(sorting["curves"], error_mm=error_mm, uncertainty=u.scalar)
+    counts = bootstrap_counts(len(error_mm), bootstrap, seed) if bootstrap > 0 else None
     nll = covered = None
     if u.has_distribution:
+        full = u.cov is not None
+        metrics["correlation"] = correlation_metrics(
+            gt_joints_m, pred_joints_m, u.cov if full else block_diagonal(u.joint_cov),
+            cross_covariance=full, maps=maps, levels=levels, counts=counts, seed=seed,
+        )  # fmt: skip
         joints = calibration_joints(alignment)
         gt, pred = align(gt_joints_m, pred_joints_m, alignment)
         residual_m = pred - gt
@@ -246,8 +259,7 @@ def evaluate_method(
             metrics["recalibration"] = _recalibration(
                 error_mm, residual_m, u, joints, levels, recalibrate_fraction, seed
             )
-    if bootstrap > 0:
-        counts = bootstrap_counts(len(error_mm), bootstrap, seed)
+    if counts is not None:
         ci = bootstrap_intervals(counts, error_mm, u.scalar, nll, covered)
         if "coverage" in ci:
             ci["coverage"] = {_level_key(k): v for k, v in ci["coverage"].items()}

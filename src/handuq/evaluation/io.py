@@ -11,9 +11,11 @@ Formats:
     ground truth ``DIR/evaluation_xyz.json`` (list of 21 x 3) and ``DIR/evaluation_verts.json``
     (list of 778 x 3); predictions ``pred.json`` = ``[xyz_list, verts_list]``; uncertainty as the
     paper release's JSON (``[[u_0, u_1, ...]]``, a list holding one list with 21 numbers per
-    sample) or ``.npz`` with ``cov (N, 63, 63)`` or ``joint_cov (N, 21, 3, 3)``, and
-    optionally ``pred_sha256``: the SHA-256 (hex) of the bytes of the ``pred.json`` the
-    covariances belong to (``handuq infer`` writes it; a different prediction file is refused).
+    sample) or ``.npz`` with ``cov (N, 63, 63)``, a lower Cholesky factor of it
+    ``cov_tril`` (``C = L L^T``) or of the precision ``precision_tril`` (``C^-1 = L L^T``),
+    or ``joint_cov (N, 21, 3, 3)``, and optionally ``pred_sha256``: the SHA-256 (hex) of the
+    bytes of the ``pred.json`` the covariances belong to (``handuq infer`` writes it; a
+    different prediction file is refused).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from itertools import chain
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from handuq.errors import InputError
 from handuq.evaluation.calibration import joint_blocks
@@ -35,6 +38,7 @@ from handuq.topology import HO3D_TO_OPENPOSE, JOINT_DIM, NUM_JOINTS, NUM_VERTICE
 
 __all__ = [
     "DATASETS",
+    "FULL_KEYS",
     "GT_JOINTS_FILE",
     "GT_VERTICES_FILE",
     "PRED_SHA256_KEY",
@@ -50,6 +54,9 @@ DATASETS = ("freihand", "ho3d")
 GT_JOINTS_FILE = "evaluation_xyz.json"
 GT_VERTICES_FILE = "evaluation_verts.json"
 _SYMMETRY_RTOL = 1e-6
+# the .npz entries of a full distribution, (N, 63, 63) each, in order of preference: the
+# covariance, its lower Cholesky factor, the lower Cholesky factor of the precision
+FULL_KEYS = ("cov", "cov_tril", "precision_tril")
 # the .npz entry naming, by its SHA-256, the pred.json file the covariances belong to
 PRED_SHA256_KEY = "pred_sha256"
 
@@ -225,6 +232,35 @@ def _check_covariance(cov: np.ndarray, path: Path, key: str, group: int = 1) -> 
     return cov
 
 
+def _covariance_from_factor(factor: np.ndarray, path: Path, key: str) -> np.ndarray:
+    """``C (N, 63, 63)`` from lower Cholesky factors ``L``: ``L L^T`` for ``cov_tril``,
+    ``(L L^T)^-1 = L^-T L^-1`` for ``precision_tril`` (``solve_triangular``). ``L`` must be
+    finite, lower triangular up to ``1e-6 max|L|`` (the rest is dropped) with a positive
+    diagonal; errors name the sample."""
+    _check_finite(factor, path, key)
+    upper = np.abs(np.triu(factor, 1)).max(axis=(1, 2))
+    bad = upper > _SYMMETRY_RTOL * np.abs(factor).max(axis=(1, 2))
+    if bad.any():
+        index = int(np.argmax(bad))
+        problem = (
+            f"{key}: not lower triangular (max |L_ij| above the diagonal = {upper[index]:.3g})"
+        )
+        raise InputError(path, problem, index)
+    diagonal = np.diagonal(factor, axis1=-2, axis2=-1)
+    bad = (diagonal <= 0).any(axis=1)
+    if bad.any():
+        index = int(np.argmax(bad))
+        dim = int(np.argmax(diagonal[index] <= 0))
+        raise InputError(path, f"{key}: diagonal entry {dim} is not positive", index)
+    low = np.tril(factor)
+    if key == "cov_tril":
+        return low @ np.swapaxes(low, -1, -2)
+    inverse = np.empty_like(low)  # L^-1, hand by hand
+    for index, one in enumerate(low):
+        inverse[index] = solve_triangular(one, np.eye(len(one)), lower=True)
+    return np.swapaxes(inverse, -1, -2) @ inverse
+
+
 def file_sha256(path: str | os.PathLike[str]) -> str:
     """The SHA-256 (hex) of a file's bytes, read in 1 MiB chunks."""
     digest = hashlib.sha256()
@@ -251,7 +287,7 @@ def _check_pairing(path: Path, recorded: np.ndarray, pred_path: Path) -> None:
 def _distribution_uncertainty(
     path: Path, dataset: str, pred_path: Path | None
 ) -> PredictedUncertainty:
-    keys = ("cov", "joint_cov", PRED_SHA256_KEY)
+    keys = (*FULL_KEYS, "joint_cov", PRED_SHA256_KEY)
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {key: archive[key] for key in keys if key in archive.files}
@@ -261,14 +297,14 @@ def _distribution_uncertainty(
         raise InputError(path, f"not a readable .npz archive ({error})") from None
     if pred_path is not None and PRED_SHA256_KEY in arrays:
         _check_pairing(path, arrays[PRED_SHA256_KEY], pred_path)
-    if "cov" in arrays:
-        key, expected = "cov", (OUT_DIM, OUT_DIM)
-    elif "joint_cov" in arrays:
-        key, expected = "joint_cov", (NUM_JOINTS, JOINT_DIM, JOINT_DIM)
-    else:
+    key = next((k for k in (*FULL_KEYS, "joint_cov") if k in arrays), None)
+    if key is None:
         raise InputError(
-            path, "expected an array named 'cov' (N, 63, 63) or 'joint_cov' (N, 21, 3, 3)"
+            path,
+            "expected an array named 'cov', 'cov_tril' or 'precision_tril' (N, 63, 63) or "
+            "'joint_cov' (N, 21, 3, 3)",
         )
+    expected = (NUM_JOINTS, JOINT_DIM, JOINT_DIM) if key == "joint_cov" else (OUT_DIM, OUT_DIM)
     try:
         values = np.asarray(arrays[key], dtype=np.float64)
     except (ValueError, TypeError):
@@ -278,7 +314,9 @@ def _distribution_uncertainty(
         raise InputError(
             path, f"{key}: expected shape (N, {shape.replace('x', ', ')}), got {values.shape}"
         )
-    if key == "cov":
+    if key in FULL_KEYS:
+        if key != "cov":
+            values = _covariance_from_factor(values, path, key)
         cov = _check_covariance(values, path, key)
         if dataset == "ho3d":
             cov = ho3d_to_handuq_covariance(cov)
@@ -341,11 +379,9 @@ def load_inputs(
 ) -> tuple[tuple[np.ndarray, np.ndarray], list[tuple[np.ndarray, np.ndarray]]]:
     """Ground truth and every prediction file, in this process or in worker processes.
 
-    Parsing JSON into Python objects dominates the run time on challenge-size files. With
-    ``processes > 1`` each file set goes to its own worker process (at most one per file set);
-    the default (``None`` or 1) parses in this process, which measured faster on the 2-core
-    shared machine (benchmarks/RESULTS_evaluation.md: the workers compete with the machine's
-    other load and ship the arrays back). Same results and errors as
+    With ``processes > 1`` each file set goes to its own worker process (at most one per file
+    set); the default (``None`` or 1) parses in this process (why: the parse timings in
+    ``benchmarks/RESULTS_evaluation.md``). Same results and errors as
     :func:`load_ground_truth` and :func:`load_predictions` (sample counts checked against the
     ground truth).
     """

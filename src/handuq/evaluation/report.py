@@ -11,12 +11,15 @@ from handuq.evaluation.table import (
     POSE_METRICS,
     ST_MPJPE,
     UNCERTAINTY_METRICS,
+    correlation_table,
     coverage_label,
     format_number,
     markdown_table,
 )
 
 __all__ = ["render_report"]
+
+REFERENCE_NAME = "diagonal"  # the method the correlation table's sqrt det ratios refer to
 
 
 def _calibration_cells(name: str, block: dict, levels: list[str]) -> list[str]:
@@ -28,10 +31,31 @@ def _calibration_cells(name: str, block: dict, levels: list[str]) -> list[str]:
     ]
 
 
+def _correlation_section(results: dict[str, dict]) -> list[str]:
+    """The section "where correlation pays": :func:`correlation_table`, with ratios to the
+    first method named ``diagonal`` (any case) when there is one."""
+    reference = next((name for name in results if name.lower() == REFERENCE_NAME), None)
+    header, rows = correlation_table(results, reference)
+    return [
+        "## Where correlation pays (root-relative joints; 95 % bootstrap intervals in brackets)",
+        "",
+        markdown_table(header, rows),
+        "",
+        "NLL full: the 20 root-relative joints under their full covariance; NLL blocks: the "
+        "same joints with the cross-joint covariances dropped. Per map: coverage of each "
+        "quantity's ellipsoid (χ²(g), g = 3 for the built-in maps), its calibration error, "
+        "and the mean √det of a quantity's covariance (lower is sharper; for g = 3 the 95 % "
+        "ellipsoid's volume is 4/3 π χ²₃(0.95)^1.5 ≈ 91.5 times it). Bone-length std: of "
+        "hands sampled from the prediction, beside the ground truth's across hands.",
+        "",
+    ]
+
+
 def render_report(results: dict[str, dict], settings: dict[str, object]) -> str:
     """Markdown for ``{method name: metrics dict}`` evaluated with ``settings`` (dataset,
     alignment, bootstrap, seed, ...): pose table (paper Table 2), uncertainty table (Table 3),
-    calibration table, and recalibration before/after where requested."""
+    calibration table, recalibration before/after where requested, and "where correlation
+    pays" (cross-joint metrics) for methods with a predicted distribution."""
     lines = ["# handuq evaluation", ""]
     lines += [f"- {key}: `{value}`" for key, value in settings.items()]
     n = {m.get("n_samples") for m in results.values()}
@@ -90,4 +114,6 @@ def render_report(results: dict[str, dict], settings: dict[str, object]) -> str:
                 for label, key in stages
             ]
             lines += [markdown_table(header, rows), ""]
+    if any("correlation" in m for m in results.values()):
+        lines += _correlation_section(results)
     return "\n".join(lines)

@@ -14,15 +14,20 @@ from dataclasses import dataclass
 __all__ = [
     "AUSE",
     "CALIBRATION_ERROR",
+    "CORRELATION_LEVELS",
     "COVERAGE_DIGITS",
     "NLL",
+    "NLL_BLOCKS",
+    "NLL_FULL",
     "PEARSON",
     "POSE_METRICS",
     "ST_MPJPE",
     "UNCERTAINTY_METRICS",
     "Metric",
+    "correlation_table",
     "coverage_label",
     "format_number",
+    "format_value_interval",
     "format_with_interval",
     "markdown_table",
 ]
@@ -76,6 +81,12 @@ NLL = Metric("nll", "NLL", "nats/hand", 1, True)
 CALIBRATION_ERROR = Metric("calibration_error", "cal. error", "", 3, True)
 COVERAGE_DIGITS = 3
 
+# the correlation block (handuq.evaluation.correlation): NLLs of the 20 root-relative joints
+NLL_FULL = Metric("nll_full", "NLL full", "nats/hand, 20 joints", 1, True)
+NLL_BLOCKS = Metric("nll_blocks", "NLL blocks", "nats/hand, 20 joints", 1, True)
+CORRELATION_LEVELS = ("0.68", "0.95")  # the coverage columns of correlation_table
+_SQRT_DET_DIGITS, _RATIO_DIGITS, _BONE_DIGITS = 1, 3, 2
+
 
 def coverage_label(level: str) -> str:
     """The column of the coverage at nominal ``level`` (a key of ``metrics["coverage"]``,
@@ -91,15 +102,18 @@ def format_number(value: float | None, digits: int) -> str:
     return f"{value:.{digits}f}" if math.isfinite(value) else str(value)
 
 
-def format_with_interval(metrics: dict, key: str, digits: int) -> str:
-    """``value [lo, hi]``: ``metrics[key]`` with its bootstrap interval ``metrics["ci"][key]``
-    when there is one."""
-    value = metrics.get(key)
+def format_value_interval(value: float | None, interval: Sequence | None, digits: int) -> str:
+    """``value [lo, hi]``; ``value`` alone without an interval, ``-`` without a value."""
     text = format_number(value, digits)
-    interval = metrics.get("ci", {}).get(key)
     if value is not None and interval is not None and len(interval) == 2:
         text += f" [{format_number(interval[0], digits)}, {format_number(interval[1], digits)}]"
     return text
+
+
+def format_with_interval(metrics: dict, key: str, digits: int) -> str:
+    """``value [lo, hi]``: ``metrics[key]`` with its bootstrap interval ``metrics["ci"][key]``
+    when there is one."""
+    return format_value_interval(metrics.get(key), metrics.get("ci", {}).get(key), digits)
 
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
@@ -107,3 +121,70 @@ def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(row) + " |" for row in rows]
     return "\n".join(lines)
+
+
+def _map_cells(block: dict | None, reference: dict | None, with_ratio: bool) -> list[str]:
+    """One map's cells: cov@68, cov@95 (with its interval), calibration error, sqrt det and,
+    ``with_ratio``, the ratio of sqrt dets to the ``reference`` method's; ``-`` where missing."""
+    block = block or {}
+    coverage = block.get("coverage", {})
+    ci = block.get("ci", {}).get("coverage", {})
+    cells = [format_number(coverage.get(level), COVERAGE_DIGITS) for level in CORRELATION_LEVELS]
+    level = CORRELATION_LEVELS[-1]
+    cells[-1] = format_value_interval(coverage.get(level), ci.get(level), COVERAGE_DIGITS)
+    sqrt_det = block.get("sharpness_sqrt_det")
+    cells += [
+        format_number(block.get("calibration_error"), CALIBRATION_ERROR.digits),
+        format_number(sqrt_det, _SQRT_DET_DIGITS),
+    ]
+    if with_ratio:
+        base = (reference or {}).get("sharpness_sqrt_det")
+        ratio = sqrt_det / base if sqrt_det is not None and base else None
+        cells.append(format_number(ratio, _RATIO_DIGITS))
+    return cells
+
+
+def correlation_table(
+    metrics_by_label: dict[str, dict], reference_label: str | None = None
+) -> tuple[list[str], list[list[str]]]:
+    """``(header, rows)`` of "where correlation pays" for ``{label: metrics dict}``.
+
+    One row per label whose metrics hold a ``correlation`` block (labels of block-diagonal
+    predictions are marked "cross-cov. assumed zero"): the NLL of the 20 root-relative joints
+    under the full covariance and under its per-joint blocks (with bootstrap intervals where
+    present), then for each derived map (in the order they first appear) the coverage at 68 %
+    and 95 %, the calibration error, the mean ``sqrt det`` of a quantity's covariance
+    (``mm^g``) and, when ``reference_label`` has a block, its ratio to that method's; last the
+    bone-length std of samples from the prediction beside the ground truth's across hands.
+    Feed the result to :func:`markdown_table`.
+    """
+    blocks = {
+        label: m["correlation"] for label, m in metrics_by_label.items() if "correlation" in m
+    }
+    groups: dict[str, int] = {}  # map name -> dimension of its quantities, in first-seen order
+    for block in blocks.values():
+        for name, derived in block["derived"].items():
+            groups.setdefault(name, derived["group"])
+    reference = blocks.get(reference_label) if reference_label is not None else None
+    with_ratio = reference is not None
+    header = ["Method", NLL_FULL.header, NLL_BLOCKS.header]
+    for name, group in groups.items():
+        header += [f"{name} {coverage_label(level)}" for level in CORRELATION_LEVELS]
+        header += [f"{name} {CALIBRATION_ERROR.header}", f"{name} √det (mm^{group})"]
+        header += [f"{name} √det / {reference_label}"] if with_ratio else []
+    header += ["bone-length std, samples (mm)", "bone-length std, GT (mm)"]
+    rows = []
+    for label, block in blocks.items():
+        assumed = block["cross_covariance"] == "assumed zero"
+        row = [f"{label} (cross-cov. assumed zero)" if assumed else label]
+        row += [format_with_interval(block, m.key, m.digits) for m in (NLL_FULL, NLL_BLOCKS)]
+        for name in groups:
+            ref = reference["derived"].get(name) if with_ratio else None
+            row += _map_cells(block["derived"].get(name), ref, with_ratio)
+        samples = block["samples"]
+        row += [
+            format_number(samples[key], _BONE_DIGITS)
+            for key in ("sample_bone_length_std_mm", "gt_bone_length_std_mm")
+        ]
+        rows.append(row)
+    return header, rows
