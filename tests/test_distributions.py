@@ -271,25 +271,18 @@ def test_log_prob_gradcheck(kind):
     gen = torch.Generator().manual_seed(21)
     dist, _ = _make(kind, 2, 2, gen)
     y = dist.mean + 0.05 * torch.randn(2, 2, 3, generator=gen, dtype=F64)
-    if kind == "full":
-        params = (dist.mean, dist.precision_tril)
+    given = dist._parameters()
 
-        def fn(mean, tril):
-            return FullGaussian(mean, tril).log_prob(y)
-    else:
-        weight = getattr(dist, "weight", None)
-        params = (dist.mean, dist.log_var) + (() if weight is None else (weight,))
+    def fn(*params):
+        it = iter(params)
+        args = [None if p is None else next(it) for p in given]
+        return type(dist)(*args, **dist._options()).log_prob(y)
 
-        def fn(mean, log_var, *weight):
-            if kind == "diagonal":
-                return DiagonalGaussian(mean, log_var).log_prob(y)
-            return SharedLinearGaussian(mean, log_var, weight[0] if weight else None).log_prob(y)
-
-    inputs = tuple(p.detach().clone().requires_grad_(True) for p in params)
+    inputs = tuple(p.detach().clone().requires_grad_(True) for p in given if p is not None)
     assert torch.autograd.gradcheck(fn, inputs)
 
 
-@pytest.mark.parametrize("kind", ["diagonal", "full", "ours", "ours_wo_linear"])
+@pytest.mark.parametrize("kind", KINDS)
 def test_to_float64_keeps_the_distribution(kind):
     torch.manual_seed(3)
     head = make_head(kind, 16, regress_mean=True)
@@ -297,3 +290,27 @@ def test_to_float64_keeps_the_distribution(kind):
     wide = dist.to(torch.float64)
     assert type(wide) is type(dist) and wide.dtype == torch.float64
     torch.testing.assert_close(wide.covariance.float(), dist.covariance, rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_export_terms_equal_the_distribution(kind):
+    gen = torch.Generator().manual_seed(2)
+    dist, _ = _make(kind, 2, 21, gen)
+    joint_cov, uncertainty, cov = dist.export_terms(full_covariance=True)
+    torch.testing.assert_close(cov, dist.covariance)
+    torch.testing.assert_close(joint_cov, dist.joint_covariance)
+    torch.testing.assert_close(uncertainty, dist.uncertainty)
+    assert len(dist.export_terms(full_covariance=False)) == 2
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_detach_mean_stops_only_the_mean_gradient(kind):
+    gen = torch.Generator().manual_seed(4)
+    dist, _ = _make(kind, 2, 4, gen)
+    params = [p.detach().clone().requires_grad_(True) if p is not None else None
+              for p in dist._parameters()]  # fmt: skip
+    rebuilt = type(dist)(*params, **dist._options()).detach_mean()
+    y = params[0].detach() + 0.01
+    rebuilt.log_prob(y).sum().backward()
+    assert params[0].grad is None
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in params[1:] if p is not None)

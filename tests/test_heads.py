@@ -13,6 +13,7 @@ from handuq.uncertainty.heads import (
     UncertaintyHead,
     make_head,
     parameter_count,
+    recommended_kind,
     trainable_parameters,
 )
 from handuq.uncertainty.losses import UncertaintyLoss
@@ -31,8 +32,10 @@ RELEASE_READOUTS = {
 }
 
 
-def test_registry_lists_the_five_kinds_and_rejects_unknown_ones():
+def test_registry_lists_the_kinds_and_rejects_unknown_ones():
     assert HEAD_KINDS == ("deterministic", "diagonal", "full", "ours", "ours_wo_linear")
+    assert recommended_kind() == "full"
+    assert all(HEADS[kind].label for kind in HEAD_KINDS)
     with pytest.raises(ValueError) as info:
         make_head("diag", IN_FEATURES)
     for kind in HEAD_KINDS:
@@ -223,3 +226,19 @@ def test_fresh_full_head_is_well_conditioned():
     eigenvalues = torch.linalg.eigvalsh(dist.to(torch.float64).covariance)
     assert (eigenvalues > 0).all()
     assert (eigenvalues.amax(-1) / eigenvalues.amin(-1)).max() < 1e3
+
+
+def test_pose_gradient_false_keeps_the_pose_out_of_the_uncertainty_loss():
+    torch.manual_seed(0)
+    head = make_head("full", 16, regress_mean=False)
+    features = torch.randn(4, 16)
+    mean = (0.01 * torch.randn(4, 21, 3)).requires_grad_(True)
+    target = mean.detach() + 0.01 * torch.randn(4, 21, 3)
+    for pose_gradient in (True, False):
+        mean.grad = None
+        head.zero_grad()
+        _, dist = head(features, mean=mean)
+        loss = UncertaintyLoss(nll="exact", pose_gradient=pose_gradient)(dist, target)["loss"]
+        loss.backward()
+        assert (mean.grad is not None and mean.grad.abs().sum() > 0) == pose_gradient
+        assert head.precision_offdiag.weight.grad.abs().sum() > 0

@@ -20,6 +20,7 @@ SECTIONS = [
     "Tables 4 and 5: ablation without the linear layer",
     "Table 7: number of samples N",
     "Calibration (beyond the paper)",
+    "Where correlation pays (beyond the paper)",
     "Visible and occluded joints (synthetic side labels)",
     "Quality gates",
     "Figures",

@@ -144,3 +144,60 @@ def test_the_procrustes_mean_recovers_a_pose_seen_in_every_orientation():
     assert constant_error_mm(procrustes_mean_pose(poses)) < 0.2  # noise averages out
     # the plain mean of root-relative poses blurs the hand over its orientations
     assert constant_error_mm((poses - poses[:, :1]).mean(axis=0)) > 10.0
+
+
+def _correlation(nll_full: float, bone_coverage: float) -> dict:
+    return {"nll_full": nll_full, "derived": {"bones": {"coverage": {"0.95": bone_coverage}}}}
+
+
+def test_correlation_gates_read_the_recommended_head():
+    from handuq.demo.presets import RECOMMENDED
+
+    constants = {"procrustes_mean_pa_mpjpe_mm": 10.0, "mean_pose_mpjpe_mm": 20.0}
+    metrics = {
+        "diagonal": {"pearson_within_joint": 0.4, "correlation": _correlation(190.0, 0.99)},
+        RECOMMENDED: {"correlation": _correlation(150.0, 0.95)},
+    }
+    gates = {g.name: g for g in check_gates(metrics, constants)}
+    nll, bones = (f"{RECOMMENDED} full-covariance NLL",
+                  f"{RECOMMENDED} bone-vector coverage at 95 %")  # fmt: skip
+    assert gates[nll].passed and gates[bones].passed
+    metrics[RECOMMENDED]["correlation"] = _correlation(195.0, 0.985)
+    gates = {g.name: g for g in check_gates(metrics, constants)}
+    assert not gates[nll].passed and not gates[bones].passed  # 195 > 190; 0.985 > 0.98
+    metrics[RECOMMENDED]["correlation"] = _correlation(150.0, 0.89)
+    assert not {g.name: g for g in check_gates(metrics, constants)}[bones].passed
+
+
+def test_shared_weight_report_by_hand():
+    from handuq.demo.shared_weight import joint_traces_through, relative_change
+
+    rng = np.random.default_rng(0)
+    weight = rng.normal(size=(63, 63))
+    variance = rng.uniform(1e-6, 1e-4, size=(5, 63))
+    traces = joint_traces_through(weight, variance)
+    for n in range(5):
+        cov = weight @ np.diag(variance[n]) @ weight.T
+        expected = [np.trace(cov[3 * j : 3 * j + 3, 3 * j : 3 * j + 3]) for j in range(21)]
+        np.testing.assert_allclose(traces[n], expected, rtol=1e-12)
+    assert relative_change(weight, weight) == 0.0
+    assert relative_change(2 * weight, weight) == pytest.approx(1.0)
+
+
+def test_the_shared_weight_control_is_in_the_run_and_the_report(demo_out):
+    from handuq.demo.presets import RECOMMENDED
+
+    """The paper's W against the run's own initial value, replayed from the run's config: a
+    tiny fine-tune moves it (a replay of another seed or no replay would give a change near
+    sqrt(2) or 0)."""
+    report = json.loads(DemoLayout(demo_out).shared_weight("ours").read_text())
+    assert 0.0 < report["relative_change"] < 1.0
+    assert set(report["controls"]) == {
+        "diagonal_through_trained_w", "diagonal_through_initial_w", "diagonal_per_hand_mean"
+    }  # fmt: skip
+    text = (demo_out / "report.md").read_text()
+    assert "## Where correlation pays (beyond the paper)" in text
+    assert "Diagonal's v through W: rho" in text
+    assert (demo_out / "figures" / "sampled_skeletons.png").stat().st_size > 1000
+    arrays = np.load(DemoLayout(demo_out).predictions(RECOMMENDED))
+    assert arrays["cov_m2"].shape == (get_demo_preset("tiny").n_eval, 63, 63)

@@ -31,6 +31,8 @@ from handuq.uncertainty.heads import HEAD_KINDS
 # every parameter's name and shape), kept beside the test so that it runs on any clone.
 REFERENCE = Path(__file__).with_name("hamer_state_dict_shapes.json")
 RELEASE_HEADS = {"diagonal": "diag", "full": "full", "ours": "ours", "ours_wo_linear": "ours"}
+# the heads a HaMeR or release checkpoint can hold (the others are handuq's own)
+RELEASE_KINDS = tuple(k for k in HEAD_KINDS if k == "deterministic" or k in RELEASE_HEADS)
 MANO_BUFFERS = {"mano.shapedirs": (778, 3, 10), "mano.faces_tensor": (1538, 3)}
 
 
@@ -56,7 +58,7 @@ def _release_shapes(kind):
     return shapes
 
 
-@pytest.mark.parametrize("kind", HEAD_KINDS)
+@pytest.mark.parametrize("kind", RELEASE_KINDS)
 def test_release_names_and_shapes_map_completely(kind):
     source = {k: torch.empty(s, device="meta") for k, s in _release_shapes(kind).items()}
     state, discriminator, report = map_state_dict(source, get_preset("hamer"), path="x.ckpt")
@@ -141,7 +143,7 @@ def _release_covariance(release, model, img):
     return torch.linalg.inv(tril @ tril.transpose(1, 2))
 
 
-@pytest.mark.parametrize("head", HEAD_KINDS)
+@pytest.mark.parametrize("head", RELEASE_KINDS)
 def test_release_import_round_trip_on_tiny(head, tmp_path, hand_layer, img):
     torch.manual_seed(5)
     original = build_model("tiny", head=head, hand_layer=hand_layer)

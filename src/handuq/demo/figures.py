@@ -4,6 +4,11 @@ A qualitative panel (paper Fig. 4) shows, for a few held-out hands, the input cr
 ground-truth skeleton, then for each uncertainty variant its predicted skeleton with every
 joint's 95 % ellipse (the linearised projection of its 3-D Gaussian through the crop camera)
 coloured by sigma = sqrt(trace Sigma_j), and last the per-joint error against sigma.
+
+The sampled-skeleton figure shows what the per-joint ellipses cannot: whole hands drawn from
+each variant's full Gaussian, projected on the image. Independent coordinates (Diagonal) give
+skeletons whose bones stretch and shrink; a covariance that links each joint to its parent
+gives draws that still look like hands.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from matplotlib.patches import Polygon  # noqa: E402
 
 from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD  # noqa: E402
 from handuq.demo.layout import DemoLayout, eval_dataset, load_curves, load_predictions  # noqa: E402
-from handuq.demo.presets import VARIANTS  # noqa: E402
+from handuq.demo.presets import RECOMMENDED, VARIANTS  # noqa: E402
 from handuq.evaluation.plots import (  # noqa: E402
     plot_calibration,
     plot_error_uncertainty_histogram,
@@ -40,10 +45,12 @@ from handuq.inference.overlay import ellipse_polygon  # noqa: E402
 from handuq.models import load_model  # noqa: E402
 from handuq.topology import BONES, JOINT_NAMES  # noqa: E402
 
-__all__ = ["crop_intrinsics", "make_figures", "qualitative_panel"]
+__all__ = ["crop_intrinsics", "make_figures", "qualitative_panel", "sampled_skeletons"]
 
 _LABELS = {v.name: v.display for v in VARIANTS}
-QUALITATIVE_VARIANTS = ("diagonal", "full", "ours")
+QUALITATIVE_VARIANTS = ("diagonal", "full", "ours", RECOMMENDED)
+MAIN_VARIANTS = ("diagonal", "full", "ours", RECOMMENDED)  # the sparsification figure's
+SAMPLED_VARIANTS = ("diagonal", RECOMMENDED)  # the sampled-skeleton figure's
 
 
 def _curves(layout: DemoLayout, names: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
@@ -141,6 +148,45 @@ def qualitative_panel(out: Path, samples: Sequence[int], path: Path) -> Path | N
     return path
 
 
+@torch.no_grad()
+def sampled_skeletons(
+    out: Path, index: int, path: Path, variants: Sequence[str] = SAMPLED_VARIANTS, count: int = 20
+) -> Path | None:
+    """Draw ``count`` skeletons sampled from each of ``variants`` for held-out hand ``index``,
+    projected on its crop, beside the ground truth (white) and the mean prediction (black)."""
+    layout = DemoLayout(out)
+    names = [n for n in variants if layout.checkpoint(n).is_file()]
+    if not names:
+        return None
+    figure, axes = plt.subplots(1, len(names), figsize=(3.4 * len(names), 3.6), squeeze=False)
+    for ax, name in zip(axes[0], names, strict=True):
+        model = load_model(layout.checkpoint(name)).eval()
+        crop = model.crop_size
+        sample = eval_dataset(layout.data, crop)[index]
+        K = crop_intrinsics(crop)
+        output = model(sample["img"][None])
+        generator = torch.Generator().manual_seed(index)
+        draws = output.distribution.to(torch.float64).rsample((count,), generator=generator)
+        offset = output.cam_t[0].double()
+        ax.imshow(_crop_rgb(sample["img"]))
+        for draw in draws[:, 0]:
+            joints_px = project_points(draw + offset, K).numpy()
+            for parent, child in BONES:
+                ax.plot(*joints_px[[parent, child]].T, color="tab:orange", linewidth=0.6,
+                        alpha=0.5)  # fmt: skip
+        mean_px = project_points(output.joints_m[0].double() + offset, K).numpy()
+        _draw_skeleton(ax, mean_px, "black")
+        _draw_skeleton(ax, (sample["joints_2d_crop"].numpy() + 0.5) * crop - 0.5, "white")
+        ax.set_xlim(-0.5, crop - 0.5)
+        ax.set_ylim(crop - 0.5, -0.5)
+        ax.set_title(f"{_LABELS.get(name, name)}: {count} draws", fontsize=8)
+        ax.set_axis_off()
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png", dpi=130, bbox_inches="tight")
+    plt.close(figure)
+    return path
+
+
 def _pick_samples(layout: DemoLayout, count: int) -> list[int]:
     """The most corrupted held-out hands and some clean ones (side labels of the data)."""
     try:
@@ -166,7 +212,7 @@ def make_figures(out: Path, qualitative: int = 4) -> dict[str, str]:
     def record(title: str, path: Path) -> None:
         made[title] = str(path.relative_to(out))
 
-    main = _curves(layout, ("diagonal", "full", "ours"))
+    main = _curves(layout, MAIN_VARIANTS)
     if main:
         plot_sparsification(main, folder / "sparsification.png")
         record("Sparsification curves (oracles dashed)", folder / "sparsification.png")
@@ -174,13 +220,13 @@ def make_figures(out: Path, qualitative: int = 4) -> dict[str, str]:
     if ablation:
         plot_sparsification(ablation, folder / "sparsification_ablation.png")
         record("Sparsification: with and without W", folder / "sparsification_ablation.png")
-    for name in ("diagonal", "full", "ours"):
+    for name in MAIN_VARIANTS:
         curves = _curves(layout, (name,))
         if curves:
             path = folder / f"histogram_{name}.png"
             plot_error_uncertainty_histogram(next(iter(curves.values())), path, _LABELS[name])
             record(f"Error against uncertainty: {_LABELS[name]}", path)
-    calibration = _curves(layout, ("diagonal", "full", "ours", "ours_wo_linear", "ours_exact_nll"))
+    calibration = _curves(layout, (*MAIN_VARIANTS, "ours_wo_linear", "ours_exact_nll"))
     if calibration:
         plot_calibration(calibration, folder / "calibration.png")
         record("Calibration before recalibration", folder / "calibration.png")
@@ -188,7 +234,11 @@ def make_figures(out: Path, qualitative: int = 4) -> dict[str, str]:
     if pose:
         plot_pck(pose, folder / "pck.png")
         record("PCK curves", folder / "pck.png")
-    panel = qualitative_panel(out, _pick_samples(layout, qualitative), folder / "qualitative.png")
+    picked = _pick_samples(layout, qualitative)
+    panel = qualitative_panel(out, picked, folder / "qualitative.png")
     if panel is not None:
         record("Qualitative results: ellipses are 95 % regions", panel)
+    skeletons = sampled_skeletons(out, picked[0] if picked else 0, folder / "sampled_skeletons.png")
+    if skeletons is not None:
+        record("Skeletons sampled from the full covariance (hardest held-out hand)", skeletons)
     return made

@@ -10,6 +10,7 @@ Output folder ``OUT`` (default ``runs/demo``)::
     OUT/eval/<variant>/metrics.json     the evaluation toolkit's metrics of the held-out split,
     OUT/eval/<variant>/curves.npz       its curves (sparsification, PCK, calibration),
     OUT/eval/<variant>/predictions.npz  and the predicted and true joints (+ covariances)
+    OUT/eval/ours/shared_weight.json    whether the paper's W learnt anything (its controls)
     OUT/report.md, OUT/figures/         the paper's tables and figures from this run
     OUT/summary.json                    gates, constants and the command that made it
 """
@@ -71,6 +72,9 @@ class DemoLayout:
     def predictions(self, variant: str) -> Path:
         return self.eval_dir(variant) / "predictions.npz"
 
+    def shared_weight(self, variant: str) -> Path:
+        return self.eval_dir(variant) / "shared_weight.json"
+
     @property
     def report(self) -> Path:
         return self.out / "report.md"
@@ -121,7 +125,8 @@ def eval_dataset(data_root: Path, crop_size: int) -> HandDataset:
 
 def load_predictions(layout: DemoLayout, variant: str) -> dict[str, np.ndarray]:
     """``variant``'s saved arrays: ``joints_m``, ``gt_joints_m`` ``(N, 21, 3)``,
-    ``joint_cov_m2 (N, 21, 3, 3)`` for a model with uncertainty, and ``extra_*`` side labels
+    ``joint_cov_m2 (N, 21, 3, 3)`` and ``cov_m2 (N, 63, 63)`` (float64) for a model with
+    uncertainty, and ``extra_*`` side labels
     of the synthetic data (``extra_visibility (N, 21)``, ``extra_severity (N,)``)."""
     return _load_npz(layout.predictions(variant))
 

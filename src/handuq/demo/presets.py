@@ -1,15 +1,14 @@
 """The demo's presets (sizes and schedules) and the variants it trains.
 
-The paper fine-tunes HaMeR's released weights for 550k steps at lr 1e-6 on 2.7M images. The
-demo fine-tunes handuq's shipped backbone (``handuq-wide-synth``, pre-trained on rendered
-hands: ``benchmarks/RESULTS_pretrain.md``) instead. ``tiny`` and ``quick`` run on a CPU with
-the backbone frozen and its features computed once, for a short schedule at a larger
-learning rate, each uncertainty decoder starting as a copy of the backbone's pose decoder
-and the uncertainty heads learning at 10 times the rate (measured side by side:
-``benchmarks/demo_heads.py``, ``BENCHMARKS.md``); ``full`` fine-tunes the whole model and is
-sized for one GPU, with the paper's fresh uncertainty decoders at one rate. The loss weights
-are the paper's (lambda_NLL = lambda_MSE = 5e-4, with HaMeR's batch-summed deterministic
-losses).
+Every variant is fine-tuned from a backbone (the shipped ``handuq-wide-synth`` by default), as
+the paper fine-tunes HaMeR's release. ``tiny`` and ``quick`` run on a CPU with the backbone
+frozen and its features computed once, each uncertainty decoder starting as a copy of the
+pose decoder and the uncertainty heads learning at ``head_lr_scale`` times the rate; ``full``
+fine-tunes the whole model and is sized for one GPU. The loss weights are the paper's. Why
+these settings: ``benchmarks/RESULTS_demo_heads.md``.
+
+The variants are one per registered head of the study (:data:`handuq.uncertainty.heads.HEADS`,
+each with its own ``study_loss``) and the paper's ablations of its head.
 """
 
 from __future__ import annotations
@@ -19,12 +18,15 @@ from dataclasses import dataclass, field
 from handuq.data.rendered import SCENES
 from handuq.data.synth import SceneConfig
 from handuq.registry import lookup
+from handuq.uncertainty.heads import HEADS, recommended_kind
 from handuq.uncertainty.losses import NUM_SAMPLES
 
 __all__ = [
     "DEMO_PRESETS",
     "SHIPPED_BACKBONE",
     "VARIANTS",
+    "ABLATIONS",
+    "RECOMMENDED",
     "DemoPreset",
     "Variant",
     "get_demo_preset",
@@ -35,31 +37,46 @@ SHIPPED_BACKBONE = "handuq-wide-synth"
 
 @dataclass(frozen=True)
 class Variant:
-    """One trained model of the study: a head kind and its loss options."""
+    """One trained model of the study: a head kind and its loss options.
+
+    ``loss`` holds :class:`handuq.training.config.LossConfig` fields (``nll``, ``mse``,
+    ``uncertainty_pose_gradient``); ``num_samples`` is its ``loss.num_samples``.
+    """
 
     name: str
     head: str
-    num_samples: int = NUM_SAMPLES  # loss.num_samples of its run
-    nll: str = "paper"
-    mse: str = "mc"
+    num_samples: int = NUM_SAMPLES
+    loss: tuple[tuple[str, object], ...] = ()
     label: str = ""
 
     @property
     def display(self) -> str:
-        return self.label or self.name
+        return self.label or HEADS[self.head].label or self.name
+
+    @property
+    def loss_options(self) -> dict[str, object]:
+        return dict(self.loss)
 
 
-VARIANTS: tuple[Variant, ...] = (
-    Variant("deterministic", "deterministic", label="Deterministic"),
-    Variant("diagonal", "diagonal", label="Diagonal"),
-    Variant("full", "full", label="Full"),
-    Variant("ours", "ours", label="Ours"),
-    Variant("ours_wo_linear", "ours_wo_linear", label="Ours w/o linear layer"),
+def _head_variants() -> tuple[Variant, ...]:
+    """One variant per registered head of the study, trained with the head's own loss options."""
+    return tuple(
+        Variant(kind, kind, loss=tuple(cls.study_loss.items()))
+        for kind, cls in HEADS.items()
+        if cls.in_study
+    )
+
+
+# the paper's ablations of its head: the number of samples (Table 7), and its exact NLL
+ABLATIONS: tuple[Variant, ...] = (
     Variant("ours_n1", "ours", num_samples=1, label="Ours, N = 1"),
     Variant("ours_n5", "ours", num_samples=5, label="Ours, N = 5"),
     Variant("ours_n10", "ours", num_samples=10, label="Ours, N = 10"),
-    Variant("ours_exact_nll", "ours", nll="exact", label="Ours, exact NLL (beyond the paper)"),
+    Variant("ours_exact_nll", "ours", loss=(("nll", "exact"),),
+            label="Ours, exact NLL (beyond the paper)"),
 )  # fmt: skip
+VARIANTS: tuple[Variant, ...] = _head_variants() + ABLATIONS
+RECOMMENDED = recommended_kind()  # the variant the demo's correlation gates read
 
 
 @dataclass(frozen=True)

@@ -20,13 +20,14 @@ import torch
 
 from handuq.demo.figures import make_figures
 from handuq.demo.layout import DemoLayout, DemoResult, load_predictions
-from handuq.demo.presets import VARIANTS
+from handuq.demo.presets import RECOMMENDED, VARIANTS
 from handuq.evaluation.table import (
     CALIBRATION_ERROR,
     COVERAGE_DIGITS,
     NLL,
     POSE_METRICS,
     UNCERTAINTY_METRICS,
+    correlation_table,
     coverage_label,
     format_number,
     markdown_table,
@@ -119,6 +120,29 @@ _CALIBRATION_HEADER = (
     "fitted scale s", f"{NLL.name} after", *(f"{coverage_label(v)} after" for v in _LEVELS),
     f"{CALIBRATION_ERROR.name} after", f"{CALIBRATION_ERROR.name} after (per joint)",
 )  # fmt: skip
+
+
+_SHARED_WEIGHT_HEADER = (
+    "Variant", "||W - W_0|| / ||W_0||", "rho", "rho within joints",
+    "Diagonal's v through W: rho", "within joints", "through W_0: rho", "within joints",
+    "Diagonal's per-hand mean: rho", "within joints",
+)  # fmt: skip
+_CONTROLS = ("diagonal_through_trained_w", "diagonal_through_initial_w", "diagonal_per_hand_mean")
+
+
+def _shared_weight_cells(name: str, m: dict) -> list[str]:
+    """How far ``name``'s ``W`` moved, its rho, and the controls' rho, as table cells."""
+    report = m["shared_weight"]
+    cells = [_label(name), format_number(report["relative_change"], 3)]
+    cells += [format_number(m.get(key), 3) for key in ("pearson", "pearson_within_joint")]
+    for control in _CONTROLS:
+        values = report["controls"][control]
+        cells += [format_number(values[k], 3) for k in ("pearson", "pearson_within_joint")]
+    return cells
+
+
+def _shared_weight_rows(metrics: dict[str, dict]) -> list[list[str]]:
+    return [_shared_weight_cells(n, m) for n, m in metrics.items() if m.get("shared_weight")]
 
 
 def _better(a: float, b: float, lower_is_better: bool) -> bool:
@@ -248,7 +272,7 @@ def _constant_row(label: str, prefix: str, baselines: dict[str, float]) -> list[
 def render_report(result: DemoResult, seed: int, command: str, figure_paths: dict[str, str]) -> str:
     """The text of ``report.md`` for ``result`` with figures ``{title: path relative to OUT}``."""
     out, metrics, preset = result.out, result.metrics, result.preset
-    names_unc = ("diagonal", "full", "ours", "ours_exact_nll")
+    names_unc = ("diagonal", "full", "ours", "ours_exact_nll", RECOMMENDED)
     template = _template("report.md")
     return template.substitute(
         preset=preset.name,
@@ -292,7 +316,7 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
         pose_table=markdown_table(
             _POSE_HEADER,
             [
-                *_pose_rows(metrics, ("deterministic", "diagonal", "full", "ours")),
+                *_pose_rows(metrics, ("deterministic", "diagonal", "full", "ours", RECOMMENDED)),
                 _constant_row("Mean training pose", "mean_pose", result.baselines),
                 _constant_row(
                     "Procrustes mean of the training poses", "procrustes_mean", result.baselines
@@ -314,9 +338,14 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
             ],
         ),
         calibration_table=markdown_table(_CALIBRATION_HEADER, _calibration_rows(metrics)),
+        correlation_table=markdown_table(
+            *correlation_table({_label(n): m for n, m in metrics.items()}, _label("diagonal"))
+        ),
+        recommended=_label(RECOMMENDED),
+        shared_weight_table=markdown_table(_SHARED_WEIGHT_HEADER, _shared_weight_rows(metrics)),
         slices_table=markdown_table(
             ("Method", "error, visible", "sigma, visible", "error, occluded", "sigma, occluded"),
-            _slices(out, ("diagonal", "full", "ours", "ours_wo_linear")),
+            _slices(out, ("diagonal", "full", "ours", "ours_wo_linear", RECOMMENDED)),
         ),
         gates_table=markdown_table(
             ("Gate", "Value", "Rule", "Result"),

@@ -23,12 +23,14 @@ from tqdm.auto import tqdm
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.synth import generate_dataset
-from handuq.demo.layout import DemoLayout, DemoResult, GateResult, eval_dataset
-from handuq.demo.presets import VARIANTS, DemoPreset, Variant, get_demo_preset
+from handuq.demo.layout import DemoLayout, DemoResult, GateResult, eval_dataset, load_predictions
+from handuq.demo.presets import RECOMMENDED, VARIANTS, DemoPreset, Variant, get_demo_preset
 from handuq.demo.report import write_report
+from handuq.demo.shared_weight import shared_weight_report
 from handuq.errors import HandUQError
 from handuq.evaluation.baselines import constant_pose_baselines
 from handuq.evaluation.evaluate import evaluate_method
+from handuq.evaluation.uncertainty import joint_errors_mm
 from handuq.fileio import atomic_path, read_json, write_json
 from handuq.inference.datasets import DatasetPredictions, predict_dataset
 from handuq.models import load_model
@@ -43,7 +45,7 @@ from handuq.training.config import (
     TrainerConfig,
 )
 from handuq.training.features import extract_features
-from handuq.training.run import train
+from handuq.training.run import initial_model, train
 from handuq.weights import manifest, shipped_names
 
 __all__ = ["QualityGateError", "check_gates", "run_demo", "variant_config"]
@@ -51,6 +53,7 @@ __all__ = ["QualityGateError", "check_gates", "run_demo", "variant_config"]
 RECALIBRATION_FRACTION = 0.5  # share of held-out hands that fit the covariance scale
 GATE_POSE_RATIO = 0.6  # a model that sees: at most 0.6 x each constant's error
 GATE_WITHIN_JOINT_RHO = 0.3
+GATE_BONE_COVERAGE = (0.90, 0.98)  # the recommended head's bone-vector 95 % coverage
 
 
 class QualityGateError(HandUQError):
@@ -142,7 +145,7 @@ def variant_config(
             augment=features is None,
         ),
         optim=OptimConfig(lr=preset.finetune_lr, head_lr_scale=preset.head_lr_scale),
-        loss=LossConfig(num_samples=variant.num_samples, nll=variant.nll, mse=variant.mse),
+        loss=LossConfig(num_samples=variant.num_samples, **variant.loss_options),
         trainer=TrainerConfig(
             max_steps=steps,
             val_every_steps=steps,
@@ -204,6 +207,8 @@ def evaluate_stage(
     }
     if predictions.joint_cov_m2 is not None:
         arrays["joint_cov_m2"] = predictions.joint_cov_m2
+    if predictions.cov_m2 is not None:
+        arrays["cov_m2"] = predictions.cov_m2
     for path, payload in (
         (layout.predictions(variant), arrays),
         (layout.curves(variant), result.curves),
@@ -213,6 +218,27 @@ def evaluate_stage(
                 np.savez(handle, **payload)
     write_json(metrics_path, result.metrics, pretty=True)
     return result.metrics
+
+
+def shared_weight_stage(
+    layout: DemoLayout, variant: str, config: RunConfig, control: str = "diagonal"
+) -> dict:
+    """Write ``variant``'s :func:`~handuq.demo.shared_weight.shared_weight_report`: its trained
+    ``W`` against the run's initial one (replayed from ``config``), with ``control``'s
+    variances through both."""
+    path = layout.shared_weight(variant)
+    if path.is_file():
+        return read_json(path)
+    weight = load_model(layout.checkpoint(variant)).uncertainty_head.readout.weight
+    initial = initial_model(config).uncertainty_head.readout.weight
+    arrays = load_predictions(layout, control)
+    variance = np.diagonal(arrays["cov_m2"], axis1=-2, axis2=-1)
+    error_mm = joint_errors_mm(arrays["gt_joints_m"], arrays["joints_m"], "root")
+    report = shared_weight_report(
+        weight.detach().double().numpy(), initial.detach().double().numpy(), variance, error_mm
+    )
+    write_json(path, report, pretty=True)
+    return report
 
 
 def constant_baselines_mm(data_root: Path) -> dict[str, float]:
@@ -234,10 +260,40 @@ def _finite(value: object) -> bool:
     return True
 
 
+def _correlation_gates(metrics: dict[str, dict]) -> list[GateResult]:
+    """The recommended head's correlation gates: its NLL of the 20 root-relative joints under
+    the full covariance below Diagonal's, and its bone vectors' 95 % coverage within
+    :data:`GATE_BONE_COVERAGE`."""
+    if RECOMMENDED not in metrics:
+        return []
+    correlation = metrics[RECOMMENDED].get("correlation") or {}
+    gates = []
+    reference = (metrics.get("diagonal", {}).get("correlation") or {}).get("nll_full")
+    if reference is not None:
+        value = float(correlation.get("nll_full", float("nan")))
+        gates.append(
+            GateResult(
+                f"{RECOMMENDED} full-covariance NLL", value, float(reference),
+                value < reference, f"< Diagonal's {reference:.1f}",
+            )
+        )  # fmt: skip
+    low, high = GATE_BONE_COVERAGE
+    bones = correlation.get("derived", {}).get("bones", {}).get("coverage", {})
+    value = float(bones.get("0.95", float("nan")))
+    gates.append(
+        GateResult(
+            f"{RECOMMENDED} bone-vector coverage at 95 %", value, low, low <= value <= high,
+            f"in [{low}, {high}]",
+        )
+    )  # fmt: skip
+    return gates
+
+
 def check_gates(metrics: dict[str, dict], baselines: dict[str, float]) -> list[GateResult]:
     """The demo's quality gates, computed from this run's numbers: the deterministic model
     sees (PA-MPJPE and root-relative MPJPE at most :data:`GATE_POSE_RATIO` of the constants'),
-    Diagonal's uncertainty ranks the hands at each joint, and every metric is finite."""
+    Diagonal's uncertainty ranks the hands at each joint, the recommended head's correlations
+    pay (:func:`_correlation_gates`), and every metric is finite."""
     gates = []
     if "deterministic" in metrics:
         for key, constant, label in (
@@ -260,6 +316,7 @@ def check_gates(metrics: dict[str, dict], baselines: dict[str, float]) -> list[G
                 value >= GATE_WITHIN_JOINT_RHO, f">= {GATE_WITHIN_JOINT_RHO}",
             )
         )  # fmt: skip
+    gates += _correlation_gates(metrics)
     for name, values in metrics.items():
         finite = _finite(values)
         gates.append(
@@ -304,12 +361,18 @@ def run_demo(
         features = features_stage(preset, data_root, layout.features)
         done()
     metrics: dict[str, dict] = {}
+    configs: dict[str, RunConfig] = {}
     for variant in VARIANTS:
         done = stage(f"fine-tune and evaluate {variant.name}")
         config = variant_config(variant, preset, data_root, features, seed, mano, progress)
         train_stage(config, layout.run_dir(variant.name), layout.checkpoint(variant.name))
         metrics[variant.name] = evaluate_stage(layout, variant.name, preset, seed, progress)
+        configs[variant.name] = config
         done()
+    done = stage("what the shared W learnt")
+    for name in ("ours", "ours_exact_nll"):
+        metrics[name]["shared_weight"] = shared_weight_stage(layout, name, configs[name])
+    done()
     baselines = constant_baselines_mm(data_root)
     gates = check_gates(metrics, baselines)
     seconds["total"] = round(time.perf_counter() - started, 1)

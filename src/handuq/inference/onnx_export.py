@@ -56,8 +56,7 @@ from torch.onnx._constants import ONNX_MAX_OPSET
 from torch.onnx._internal.exporter._constants import TORCHLIB_OPSET
 
 from handuq.errors import HandUQError
-from handuq.topology import JOINT_DIM
-from handuq.uncertainty.distributions import FullGaussian, JointGaussian
+from handuq.uncertainty.linalg import tril_inverse_blocked
 
 __all__ = [
     "DEFAULT_OPSET",
@@ -92,38 +91,6 @@ _EXPORT_BATCH = 2
 
 class OnnxMismatchError(HandUQError):
     """onnxruntime's outputs differ from PyTorch's by more than the tolerance."""
-
-
-def tril_inverse_blocked(tril: Tensor) -> Tensor:
-    """Inverse of lower-triangular ``tril (B, d, d)`` by recursive 2x2 block inversion.
-
-    With ``L = [[A, 0], [C, B]]``, ``L^-1 = [[A^-1, 0], [-B^-1 C A^-1, B^-1]]``. Starting from
-    the reciprocal diagonal, each level doubles the block size for all blocks at once, so the
-    graph holds ``ceil(log2 d)`` levels of batched matmuls (ONNX has no triangular solve).
-    ``d`` is padded to a power of two with an identity block.
-    """
-    batch, d = tril.shape[0], tril.shape[-1]
-    size = 1 << max(d - 1, 0).bit_length()
-    padded = torch.zeros(batch, size, size, dtype=tril.dtype, device=tril.device)
-    padded[:, :d, :d] = torch.tril(tril)
-    if size > d:
-        padded[:, d:, d:] = torch.eye(size - d, dtype=tril.dtype, device=tril.device)
-    inverse = (1.0 / torch.diagonal(padded, dim1=-2, dim2=-1)).reshape(batch, size, 1, 1)
-    block = 1
-    while block < size:
-        count = size // (2 * block)
-        blocks = padded.reshape(batch, count, 2 * block, count, 2 * block)
-        blocks = torch.diagonal(blocks, dim1=1, dim2=3).permute(0, 3, 1, 2)  # (B, n, 2b, 2b)
-        pairs = inverse.reshape(batch, count, 2, block, block)
-        upper_inv, lower_inv = pairs[:, :, 0], pairs[:, :, 1]
-        coupling = -lower_inv @ blocks[:, :, block:, :block] @ upper_inv
-        zeros = torch.zeros_like(coupling)
-        inverse = torch.cat(
-            [torch.cat([upper_inv, zeros], dim=-1), torch.cat([coupling, lower_inv], dim=-1)],
-            dim=-2,
-        )
-        block *= 2
-    return inverse.reshape(batch, size, size)[:, :d, :d]
 
 
 @contextlib.contextmanager
@@ -161,28 +128,6 @@ def _quiet_exporter() -> Iterator[None]:
         logger.setLevel(level)
 
 
-def _joint_blocks(cov: Tensor) -> Tensor:
-    """``(B, d, d)`` joint-major covariance -> ``(B, d / 3, 3, 3)`` diagonal blocks."""
-    b, d = cov.shape[0], cov.shape[-1]
-    k = d // JOINT_DIM
-    blocks = cov.reshape(b, k, JOINT_DIM, k, JOINT_DIM)
-    return torch.diagonal(blocks, dim1=1, dim2=3).permute(0, 3, 1, 2)
-
-
-def _covariance_terms(distribution: JointGaussian, full_covariance: bool) -> tuple[Tensor, ...]:
-    """``(joint_cov, uncertainty[, cov])`` in exportable operations."""
-    if isinstance(distribution, FullGaussian):
-        inverse = tril_inverse_blocked(distribution.precision_tril)
-        cov = inverse.transpose(-1, -2) @ inverse
-        cov = 0.5 * (cov + cov.transpose(-1, -2))
-        joint_cov = _joint_blocks(cov)
-        uncertainty = torch.diagonal(joint_cov, dim1=-2, dim2=-1).sum(-1)
-    else:
-        joint_cov, uncertainty = distribution.joint_covariance, distribution.uncertainty
-        cov = distribution.covariance if full_covariance else None
-    return (joint_cov, uncertainty) + ((cov,) if full_covariance else ())
-
-
 class OnnxExport(nn.Module):
     """The model as a function of tensors only: ``img`` -> the outputs of :data:`OUTPUT_NAMES`
     (without ``cov_m2`` when ``full_covariance`` is false)."""
@@ -198,7 +143,7 @@ class OnnxExport(nn.Module):
 
     def forward(self, img: Tensor) -> tuple[Tensor, ...]:
         output = self.model(img)
-        joint_cov, uncertainty, *cov = _covariance_terms(output.distribution, self.full_covariance)
+        joint_cov, uncertainty, *cov = output.distribution.export_terms(self.full_covariance)
         return (
             output.joints_m,
             output.vertices_m,

@@ -143,6 +143,8 @@ class LossConfig:
 
     ``adversarial`` > 0 adds HaMeR's pose discriminator (off by default). ``num_samples`` is
     ``N``, the Monte Carlo draws per hand of the sample MSE (``mse: mc``).
+    ``uncertainty_pose_gradient: false`` stops the uncertainty terms' gradient into the pose:
+    the pose then trains on the deterministic losses alone.
     """
 
     keypoints_3d: float = 0.05
@@ -156,6 +158,7 @@ class LossConfig:
     num_samples: int = NUM_SAMPLES
     mse: str = "mc"
     nll: str = "paper"
+    uncertainty_pose_gradient: bool = True
 
 
 @dataclass
@@ -188,27 +191,32 @@ class RunConfig:
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
 
 
+def _cpu_preset(
+    name: str, batch_size: int, lr: float, max_steps: int, every: int, loss: LossConfig
+) -> RunConfig:
+    """A CPU run of the model preset ``name`` on the default (synthetic) data: validation
+    batches of twice ``batch_size``, AdamW at ``lr`` with weight decay 1e-4, ``max_steps``
+    steps, validated and checkpointed every ``every`` steps."""
+    return RunConfig(
+        preset=name,
+        model=ModelConfig(preset=name),
+        data=DataConfig(batch_size=batch_size, val_batch_size=2 * batch_size),
+        optim=OptimConfig(lr=lr, weight_decay=1e-4),
+        loss=loss,
+        trainer=TrainerConfig(
+            max_steps=max_steps, val_every_steps=every, checkpoint_every_steps=every
+        ),
+    )
+
+
 def _tiny() -> RunConfig:
     """A few minutes on a laptop CPU: the tiny model on a synthetic set (tests, smoke runs)."""
-    return RunConfig(
-        preset="tiny",
-        model=ModelConfig(preset="tiny"),
-        data=DataConfig(batch_size=8, val_batch_size=16),
-        optim=OptimConfig(lr=1e-3, weight_decay=1e-4),
-        loss=LossConfig(num_samples=8),
-        trainer=TrainerConfig(max_steps=200, val_every_steps=100, checkpoint_every_steps=100),
-    )
+    return _cpu_preset("tiny", 8, lr=1e-3, max_steps=200, every=100, loss=LossConfig(num_samples=8))
 
 
 def _small() -> RunConfig:
     """The CPU demo: the small model, a longer schedule."""
-    return RunConfig(
-        preset="small",
-        model=ModelConfig(preset="small"),
-        data=DataConfig(batch_size=16, val_batch_size=32),
-        optim=OptimConfig(lr=3e-4, weight_decay=1e-4),
-        trainer=TrainerConfig(max_steps=2000, val_every_steps=500, checkpoint_every_steps=500),
-    )
+    return _cpu_preset("small", 16, lr=3e-4, max_steps=2000, every=500, loss=LossConfig())
 
 
 def _paper() -> RunConfig:
@@ -248,10 +256,8 @@ def _pretrain() -> RunConfig:
     The deterministic ``tiny-cnn`` model, HaMeR's losses with the MANO rotation terms ten
     times HaMeR's weight (the rendered hands carry exact MANO parameters), AdamW at a constant
     lr, batch 32 of distinct hands of the ``front`` scene rendered by two loader workers and
-    not augmented (every hand is new, so augmentation only adds views the held-out hands never
-    show: with it the held-out PA-MPJPE ratio stalled, without it fell, in a measured side by
-    side, ``benchmarks/pretrain_notes.md``), validated on 500 held-out rendered hands every
-    1,000 steps, checkpointed every 500 steps.
+    not augmented, validated on 500 held-out rendered hands every 1,000 steps, checkpointed
+    every 500 steps. Why not augmented: ``benchmarks/pretrain_notes.md``.
     """
     return RunConfig(
         preset="pretrain",

@@ -119,6 +119,7 @@ class HandPoseLightning(pl.LightningModule):
             num_samples=loss.num_samples,
             mse=loss.mse,
             nll=loss.nll,
+            pose_gradient=loss.uncertainty_pose_gradient,
         )
         self.discriminator = PoseDiscriminator() if loss.adversarial > 0 else None
         self._generator: torch.Generator | None = None

@@ -54,6 +54,7 @@ __all__ = [
     "check_resumed_config",
     "checkpoint_folder",
     "check_resumable",
+    "initial_model",
     "resume_checkpoint",
     "sigterm_report",
     "start_uncertainty_decoder_from_pose_decoder",
@@ -228,6 +229,27 @@ def start_uncertainty_decoder_from_pose_decoder(model: HandPoseModel, missing: l
     return True
 
 
+def initial_model(config: RunConfig, load_init_checkpoint: bool = True) -> HandPoseModel:
+    """The model a fresh run of ``config`` starts from: the global RNG seeded with
+    ``trainer.seed``, the model built, ``model.init_checkpoint`` loaded (unless
+    ``load_init_checkpoint`` is false) and ``model.uncertainty_init`` applied, the backbone
+    frozen as asked. Deterministic, so ``initial_model(config)`` replays a run's
+    initialisation exactly (e.g. the paper's ``W`` before training)."""
+    pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
+    model = build_model(
+        config.model.preset,
+        head=config.model.head,
+        hand_layer=config.model.mano,
+    )
+    if config.model.init_checkpoint and load_init_checkpoint:
+        missing = init_from_checkpoint(model, config.model.init_checkpoint)
+        if config.model.uncertainty_init == "pose_decoder":
+            start_uncertainty_decoder_from_pose_decoder(model, missing)
+    if config.model.freeze_backbone:
+        model.backbone.requires_grad_(False)  # out of the optimiser; its weights stay as loaded
+    return model
+
+
 def train(
     config: RunConfig,
     out_dir: str | os.PathLike[str],
@@ -262,18 +284,7 @@ def train(
         check_resumed_config(config, out, start)
     elif checkpoint_folder(out).is_dir() and any(checkpoint_folder(out).iterdir()):
         raise InputError(out, "already holds a run; pass --resume to continue it")
-    pl.seed_everything(config.trainer.seed, workers=True, verbose=False)
-    model = build_model(
-        config.model.preset,
-        head=config.model.head,
-        hand_layer=config.model.mano,
-    )
-    if config.model.init_checkpoint and not resume:
-        missing = init_from_checkpoint(model, config.model.init_checkpoint)
-        if config.model.uncertainty_init == "pose_decoder":
-            start_uncertainty_decoder_from_pose_decoder(model, missing)
-    if config.model.freeze_backbone:
-        model.backbone.requires_grad_(False)  # out of the optimiser; its weights stay as loaded
+    model = initial_model(config, load_init_checkpoint=not resume)
     try:  # after every check, so that a refused run leaves no folder behind
         checkpoint_folder(out).mkdir(parents=True, exist_ok=True)
     except OSError as error:

@@ -36,6 +36,9 @@ import torch
 from torch import Tensor
 
 from handuq.topology import JOINT_DIM
+from handuq.uncertainty.linalg import lower_inverse, symmetrised, tril_inverse_blocked
+from handuq.uncertainty.nll import check_target, diagonal_nll, full_nll, hand_weight
+from handuq.uncertainty.sample_mse import shared_linear_sample_mse
 
 __all__ = [
     "JointGaussian",
@@ -47,6 +50,7 @@ __all__ = [
 _LOG_2PI = math.log(2.0 * math.pi)
 
 _T = TypeVar("_T")
+_Generator = torch.Generator | None
 
 
 def _full_precision(method: Callable[..., _T]) -> Callable[..., _T]:
@@ -86,7 +90,14 @@ class JointGaussian:
     Subclasses implement ``covariance``, ``variance``, ``log_prob``, ``_noise`` (zero-mean
     reparameterised draws, flat) and ``to_torch``; ``joint_covariance`` and ``uncertainty``
     are derived here and may be overridden where the structure gives them cheaper.
+
+    Training behaviour lives with the distribution too, so losses and exports never branch
+    on its class: ``paper_nll`` (the NLL the paper trains it with; its exact NLL for a
+    parameterisation beyond the paper), ``trains_sample_mse`` and ``sample_mse`` (the paper's
+    Eq. 6), ``export_terms`` (covariances in operations ONNX can export).
     """
+
+    trains_sample_mse: bool = False  # whether the paper's sample MSE (Eq. 6) applies
 
     def __init__(self, mean: Tensor) -> None:
         if mean.dim() != 3 or mean.shape[-1] != JOINT_DIM:
@@ -157,8 +168,13 @@ class JointGaussian:
         raise NotImplementedError
 
     def _noise(self, eps: Tensor) -> Tensor:
-        """Map standard normal ``eps (S, B, d)`` to zero-mean draws ``(S, B, d)``."""
+        """Map standard normal ``eps (S, B, n)`` to zero-mean draws ``(S, B, d)``."""
         raise NotImplementedError
+
+    @property
+    def _noise_dim(self) -> int:
+        """``n``, the standard normals one draw takes (``d`` unless a subclass needs more)."""
+        return self.dim
 
     @_full_precision
     def rsample(
@@ -173,7 +189,7 @@ class JointGaussian:
         shape = torch.Size(sample_shape)
         count = math.prod(shape)
         eps = torch.randn(
-            (count, self.batch_size, self.dim),
+            (count, self.batch_size, self._noise_dim),
             generator=generator,
             device=self.device,
             dtype=self.dtype,
@@ -197,8 +213,12 @@ class JointGaussian:
         )
 
     def _parameters(self) -> tuple[Tensor | None, ...]:
-        """The constructor's tensor arguments, in order (subclasses)."""
+        """The constructor's tensor arguments, in order, ``mean`` first (subclasses)."""
         raise NotImplementedError
+
+    def _options(self) -> dict[str, object]:
+        """The constructor's other (non-tensor) keyword arguments."""
+        return {}
 
     def to(self, dtype: torch.dtype) -> JointGaussian:
         """The same distribution with every parameter cast to ``dtype``.
@@ -207,7 +227,55 @@ class JointGaussian:
         of condition number ``c`` gives a covariance accurate only to about ``c^2 * 6e-8``.
         """
         params = (None if p is None else p.to(dtype) for p in self._parameters())
-        return type(self)(*params)
+        return type(self)(*params, **self._options())
+
+    def detach_mean(self) -> JointGaussian:
+        """The same distribution with the gradient into ``mean`` stopped (the covariance's
+        parameters keep theirs)."""
+        mean, *rest = self._parameters()
+        return type(self)(mean.detach(), *rest, **self._options())
+
+    # --- training terms ----------------------------------------------------------------
+    def paper_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """The NLL the paper trains this parameterisation with, per hand ``(B,)``; here (no
+        paper counterpart) the exact ``-log p``, a hand weighted by ``min_j m_j``."""
+        weight = hand_weight(check_target(target, self._mean, joint_mask))
+        nll = -self.log_prob(target)
+        return torch.where(weight > 0, weight * nll, torch.zeros_like(nll))  # 0 * inf -> 0
+
+    def sample_mse(
+        self,
+        target: Tensor,
+        joint_mask: Tensor | None,
+        num_samples: int,
+        generator: _Generator = None,
+    ) -> Tensor:
+        """The paper's Eq. 6 by Monte Carlo per hand ``(B,)``: ``1/N sum_n sum_j m_j ||y_j -
+        s_nj||^2`` over ``N = num_samples`` draws ``s`` of :meth:`rsample` (``joint_mask
+        (B, K)`` or ``None``)."""
+        mask = check_target(target, self._mean, joint_mask)
+        draws = self.rsample((num_samples,), generator=generator)  # (N, B, K, 3)
+        squared = (draws - target.to(draws.dtype)).square().sum(-1).mean(0)  # (B, K)
+        return (mask * squared).sum(-1)
+
+    def export_terms(self, full_covariance: bool) -> tuple[Tensor, ...]:
+        """``(joint_cov (B, K, 3, 3), uncertainty (B, K)[, covariance (B, d, d)])`` in
+        operations ONNX can export (subclasses whose covariance needs a triangular solve
+        override it)."""
+        terms = (self.joint_covariance, self.uncertainty)
+        return terms + ((self.covariance,) if full_covariance else ())
+
+
+def terms_of_covariance(covariance: Tensor, full_covariance: bool) -> tuple[Tensor, ...]:
+    """``(joint_cov, uncertainty[, covariance])`` of ``covariance (B, d, d)``, symmetrised,
+    in exportable operations (see :meth:`JointGaussian.export_terms`)."""
+    covariance = symmetrised(covariance)
+    b, d = covariance.shape[0], covariance.shape[-1]
+    k = d // JOINT_DIM
+    blocks = covariance.reshape(b, k, JOINT_DIM, k, JOINT_DIM)
+    joint_cov = torch.diagonal(blocks, dim1=1, dim2=3).permute(0, 3, 1, 2)
+    uncertainty = torch.diagonal(joint_cov, dim1=-2, dim2=-1).sum(-1)
+    return (joint_cov, uncertainty) + ((covariance,) if full_covariance else ())
 
 
 class DiagonalGaussian(JointGaussian):
@@ -252,6 +320,10 @@ class DiagonalGaussian(JointGaussian):
     def _noise(self, eps: Tensor) -> Tensor:
         return eps * torch.exp(0.5 * self.log_var)
 
+    def paper_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """Paper Eq. 2 on ``(mean, log_var)`` (:func:`~handuq.uncertainty.nll.diagonal_nll`)."""
+        return diagonal_nll(self._mean, self.log_var, target, joint_mask)
+
     @_full_precision
     def to_torch(self) -> torch.distributions.MultivariateNormal:
         scale = torch.diag_embed(torch.exp(0.5 * self.log_var))
@@ -288,22 +360,19 @@ class FullGaussian(JointGaussian):
     @functools.cached_property
     def precision(self) -> Tensor:
         """``(B, d, d)`` precision ``L L^T`` (1/m^2), symmetrised against round-off."""
-        precision = self.precision_tril @ self.precision_tril.mT
-        return 0.5 * (precision + precision.mT)
+        return symmetrised(self.precision_tril @ self.precision_tril.mT)
 
     @functools.cached_property
     @_full_precision
     def _inverse_tril(self) -> Tensor:
         """``L^-1 (B, d, d)``, lower triangular."""
-        eye = torch.eye(self.dim, device=self.device, dtype=self.dtype)
-        return torch.linalg.solve_triangular(self.precision_tril, eye, upper=False)
+        return lower_inverse(self.precision_tril)
 
     @functools.cached_property
     @_full_precision
     def covariance(self) -> Tensor:
         inv = self._inverse_tril
-        covariance = inv.mT @ inv
-        return 0.5 * (covariance + covariance.mT)
+        return symmetrised(inv.mT @ inv)
 
     @functools.cached_property
     @_full_precision
@@ -323,6 +392,15 @@ class FullGaussian(JointGaussian):
         columns = eps.permute(1, 2, 0)
         x = torch.linalg.solve_triangular(self.precision_tril.mT, columns, upper=True)
         return x.permute(2, 0, 1)
+
+    def paper_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """Paper Eq. 4 from the precision Cholesky (:func:`~handuq.uncertainty.nll.full_nll`)."""
+        return full_nll(self._mean, self.precision_tril, target, joint_mask)
+
+    def export_terms(self, full_covariance: bool) -> tuple[Tensor, ...]:
+        """The covariance ``L^-T L^-1`` through :func:`tril_inverse_blocked` (no solve)."""
+        inverse = tril_inverse_blocked(self.precision_tril)
+        return terms_of_covariance(inverse.mT @ inverse, full_covariance)
 
     @_full_precision
     def to_torch(self) -> torch.distributions.MultivariateNormal:
@@ -390,8 +468,7 @@ class SharedLinearGaussian(JointGaussian):
         if self.weight is None:
             return torch.diag_embed(v)
         w = self.weight
-        covariance = (w * v.unsqueeze(-2)) @ w.mT  # W diag(v) W^T
-        return 0.5 * (covariance + covariance.mT)
+        return symmetrised((w * v.unsqueeze(-2)) @ w.mT)  # W diag(v) W^T
 
     @functools.cached_property
     @_full_precision
@@ -446,6 +523,29 @@ class SharedLinearGaussian(JointGaussian):
     def _noise(self, eps: Tensor) -> Tensor:
         z = eps * torch.exp(0.5 * self.log_var)
         return z if self.weight is None else z @ self.weight.mT
+
+    trains_sample_mse = True
+
+    def paper_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """Paper Eq. 2 on the latent ``(mean, log_var)`` before ``W``, as the release."""
+        return diagonal_nll(self._mean, self.log_var, target, joint_mask)
+
+    def sample_mse(
+        self, target: Tensor, joint_mask: Tensor | None, num_samples: int, generator: _Generator
+    ) -> Tensor:
+        """Eq. 6 through the fused
+        :func:`~handuq.uncertainty.sample_mse.shared_linear_sample_mse` (the same standard
+        normal draws :meth:`rsample` would take from ``generator``)."""
+        mask = check_target(target, self._mean, joint_mask)
+        b, d = self.batch_size, self.dim
+        coord_mask = None
+        if joint_mask is not None:
+            coord_mask = mask.unsqueeze(-1).expand(-1, -1, JOINT_DIM).reshape(b, d)
+        with torch.autocast(device_type=self.device.type, enabled=False):
+            residual = (target.to(self.dtype) - self._mean).reshape(b, d)
+            return shared_linear_sample_mse(
+                residual, self.log_var, self.weight, num_samples, coord_mask, generator
+            )
 
     @_full_precision
     def to_torch(self) -> torch.distributions.MultivariateNormal:

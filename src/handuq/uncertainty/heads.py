@@ -22,6 +22,11 @@ ours                ``weight`` (d, d)          ``out_layer_keypoints_3d.weight``
 ours_wo_linear      ``log_var``  (F -> d)      ``dec3dkeypoint``
 ==================  =========================  ==========================================
 
+Each head class carries what the rest of the package needs to know about it, so that a new
+head is one class here: ``label`` (how tables name it), :meth:`UncertaintyHead.formula` (its
+Table 1 row), ``study_loss`` (the loss options it trains with in ``handuq demo``'s study),
+``in_study`` and ``recommended`` (the head the README recommends; the demo's gates read it).
+
 Full head, as in the release: the precision Cholesky factor ``L`` has diagonal
 ``L_ii = exp(-a_i)`` with ``a = precision_diag(features)`` (so ``a_i`` is a log standard
 deviation and ``log det Sigma = 2 sum a``) and strictly-lower entries
@@ -37,6 +42,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from typing import Any, ClassVar
 
 import torch
 from torch import Tensor, nn
@@ -60,6 +66,7 @@ __all__ = [
     "OursHead",
     "OursWoLinearHead",
     "make_head",
+    "recommended_kind",
     "trainable_parameters",
     "parameter_count",
 ]
@@ -76,7 +83,19 @@ class UncertaintyHead(nn.Module):
     """
 
     kind: str = ""
+    label: str = ""  # how tables and figures name the head
     predicts_uncertainty: bool = True  # False: the head returns (mean, None)
+    # the loss options (handuq.training.config.LossConfig fields) it trains with in the study
+    study_loss: ClassVar[dict[str, Any]] = {}
+    in_study: bool = True  # one of handuq demo's variants
+    recommended: bool = False  # the head the README recommends (exactly one)
+    parameter_note: str = ""  # a remark beside its Table 1 row
+
+    @classmethod
+    def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
+        """Its parameter count as Table 1 writes it (weights only, mean readout included):
+        the formula and its value for features ``d_f`` and outputs ``d_o``."""
+        raise NotImplementedError
 
     def __init__(
         self,
@@ -135,7 +154,12 @@ class DeterministicHead(UncertaintyHead):
     """No uncertainty: returns ``(mean, None)`` (Table 1's ``d_f d_o`` row)."""
 
     kind = "deterministic"
+    label = "Deterministic"
     predicts_uncertainty = False
+
+    @classmethod
+    def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
+        return "d_f d_o", d_f * d_o
 
     def distribution(self, features: Tensor, mean: Tensor) -> None:
         return None
@@ -145,6 +169,11 @@ class DiagonalHead(UncertaintyHead):
     """Independent coordinates: ``log_var = Linear(F, d)`` -> :class:`DiagonalGaussian`."""
 
     kind = "diagonal"
+    label = "Diagonal"
+
+    @classmethod
+    def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
+        return "2 d_f d_o", 2 * d_f * d_o
 
     def __init__(self, in_features: int, **kwargs) -> None:
         super().__init__(in_features, **kwargs)
@@ -168,6 +197,15 @@ class FullHead(UncertaintyHead):
     """
 
     kind = "full"
+    label = "Full"
+    recommended = True
+    parameter_note = (
+        "fewer than the formula: a Cholesky factor needs d_o(d_o+1)/2 outputs, not d_o^2"
+    )
+
+    @classmethod
+    def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
+        return "d_f (d_o + d_o^2)", d_f * (d_o + d_o**2)
 
     def __init__(self, in_features: int, **kwargs) -> None:
         super().__init__(in_features, **kwargs)
@@ -203,6 +241,12 @@ class OursHead(UncertaintyHead):
     """
 
     kind = "ours"
+    label = "Ours (paper)"
+    parameter_note = "W (d_o x d_o) shared over the batch, no bias"
+
+    @classmethod
+    def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
+        return "2 d_f d_o + d_o^2", 2 * d_f * d_o + d_o**2
 
     def __init__(self, in_features: int, use_linear: bool = True, **kwargs) -> None:
         super().__init__(in_features, **kwargs)
@@ -222,15 +266,27 @@ class OursWoLinearHead(OursHead):
     """The ablation of :class:`OursHead` without the linear layer: ``W = I``."""
 
     kind = "ours_wo_linear"
+    label = "Ours w/o W"
+    parameter_note = "ablation, not in Table 1 (W = I)"
+    formula = DiagonalHead.formula  # the same readouts as Diagonal's
 
     def __init__(self, in_features: int, **kwargs) -> None:
         super().__init__(in_features, use_linear=False, **kwargs)
 
 
 HEADS: dict[str, type[UncertaintyHead]] = {
-    cls.kind: cls for cls in (DeterministicHead, DiagonalHead, FullHead, OursHead, OursWoLinearHead)
-}
+    cls.kind: cls
+    for cls in (
+        DeterministicHead, DiagonalHead, FullHead, OursHead, OursWoLinearHead,
+    )
+}  # fmt: skip
 HEAD_KINDS: tuple[str, ...] = tuple(HEADS)
+
+
+def recommended_kind() -> str:
+    """The kind of the one head marked ``recommended``."""
+    (kind,) = (kind for kind, cls in HEADS.items() if cls.recommended)
+    return kind
 
 
 def make_head(

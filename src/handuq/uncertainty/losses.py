@@ -28,12 +28,12 @@ Terms (``r = y - mu``, ``v = exp(l)``):
 - :func:`exact_nll`: ``-log p(y)`` of the full distribution (for ours,
   ``N(mu, W diag(v) W^T)``), an option beyond the paper; masked like :func:`full_nll`.
 
-Which NLL the paper uses ("paper"): Diagonal Eq. 2; Full Eq. 4; ours and its ablation Eq. 2
-on ``(mu, l)``, i.e. on the latent variances before ``W`` (the release's ``HAMER_OURS`` feeds
-``keypoint_3d_log_var`` to its diagonal NLL), so ``W`` is trained by the sample MSE alone.
-The sample MSE applies to :class:`~handuq.uncertainty.distributions.SharedLinearGaussian` only
-(ours and
-ours_wo_linear); for the other kinds ``mse`` is zero.
+Which NLL the paper uses ("paper") is each distribution's own ``paper_nll``: Diagonal Eq. 2;
+Full Eq. 4; ours and its ablation Eq. 2 on ``(mu, l)``, i.e. on the latent variances before
+``W`` (the release's ``HAMER_OURS`` feeds ``keypoint_3d_log_var`` to its diagonal NLL), so
+``W`` is trained by the sample MSE alone; a parameterisation the paper does not have trains
+with its exact NLL. The sample MSE applies where the distribution says so
+(``trains_sample_mse``: ours and ours_wo_linear); for the other kinds ``mse`` is zero.
 
 In expectation the sample MSE only shrinks ``W`` (and ``v``) toward zero, so the absolute scale
 of the paper's covariance is not calibrated; ``docs/uncertainty.md`` ("What the sample MSE
@@ -48,14 +48,8 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from handuq.topology import JOINT_DIM
-from handuq.uncertainty.distributions import (
-    DiagonalGaussian,
-    FullGaussian,
-    JointGaussian,
-    SharedLinearGaussian,
-)
-from handuq.uncertainty.sample_mse import shared_linear_sample_mse
+from handuq.uncertainty.distributions import JointGaussian
+from handuq.uncertainty.nll import check_target, diagonal_nll, full_nll, hand_weight
 
 __all__ = [
     "diagonal_nll",
@@ -75,68 +69,6 @@ LAMBDA_MSE = 5e-4
 NUM_SAMPLES = 25  # N, Monte Carlo draws per hand of the sample MSE (paper Sec. 4.1)
 
 
-def _check_target(target: Tensor, mean: Tensor, joint_mask: Tensor | None) -> Tensor:
-    """Check ``target`` against ``mean (B, K, 3)``; return the mask ``(B, K)`` (ones if None)."""
-    if tuple(target.shape) != tuple(mean.shape):
-        raise ValueError(f"target: expected shape {tuple(mean.shape)}, got {tuple(target.shape)}")
-    if joint_mask is None:
-        return torch.ones(mean.shape[:2], device=mean.device, dtype=mean.dtype)
-    if tuple(joint_mask.shape) != tuple(mean.shape[:2]):
-        raise ValueError(
-            f"joint_mask: expected shape {tuple(mean.shape[:2])}, got {tuple(joint_mask.shape)}"
-        )
-    return joint_mask.to(device=mean.device, dtype=mean.dtype)
-
-
-def _hand_weight(mask: Tensor) -> Tensor:
-    """``(B,)``: a correlated term counts a hand only if all joints are annotated (min)."""
-    return mask.min(dim=-1).values
-
-
-def diagonal_nll(
-    mean: Tensor, log_var: Tensor, target: Tensor, joint_mask: Tensor | None = None
-) -> Tensor:
-    """Paper Eq. 2 per hand ``(B,)``: ``sum m [(y - mu)^2 / (2 exp(l)) + l / 2]``.
-
-    Args:
-        mean: ``(B, K, 3)`` (m). log_var: ``(B, 3K)`` (log m^2). target: ``(B, K, 3)``.
-        joint_mask: ``(B, K)`` per-joint confidence or ``None``.
-    """
-    mask = _check_target(target, mean, joint_mask)
-    b, k = mask.shape
-    if tuple(log_var.shape) != (b, k * JOINT_DIM):
-        raise ValueError(
-            f"log_var: expected shape ({b}, {k * JOINT_DIM}), got {tuple(log_var.shape)}"
-        )
-    log_var = log_var.reshape(b, k, JOINT_DIM).to(mean.dtype)
-    per_coord = 0.5 * ((target - mean).square() * torch.exp(-log_var) + log_var)
-    return (mask.unsqueeze(-1) * per_coord).sum(dim=(1, 2))
-
-
-def full_nll(
-    mean: Tensor, precision_tril: Tensor, target: Tensor, joint_mask: Tensor | None = None
-) -> Tensor:
-    """Paper Eq. 4 per hand ``(B,)``: ``1/2 ||L^T (y - mu)||^2 - sum_i log L_ii``.
-
-    Args:
-        mean: ``(B, K, 3)``. precision_tril: ``(B, 3K, 3K)`` lower-triangular ``L``,
-            precision ``L L^T``. target: ``(B, K, 3)``. joint_mask: ``(B, K)`` or ``None``;
-            a hand counts with weight ``min_j m_j``.
-    """
-    mask = _check_target(target, mean, joint_mask)
-    b, k = mask.shape
-    d = k * JOINT_DIM
-    if tuple(precision_tril.shape) != (b, d, d):
-        raise ValueError(
-            f"precision_tril: expected shape ({b}, {d}, {d}), got {tuple(precision_tril.shape)}"
-        )
-    tril = torch.tril(precision_tril.to(mean.dtype))
-    r = (target - mean).reshape(b, 1, d)
-    z = (r @ tril).squeeze(1)
-    log_det = torch.diagonal(tril, dim1=-2, dim2=-1).log().sum(-1)
-    return _hand_weight(mask) * (0.5 * z.square().sum(-1) - log_det)
-
-
 def exact_nll(
     distribution: JointGaussian, target: Tensor, joint_mask: Tensor | None = None
 ) -> Tensor:
@@ -144,8 +76,8 @@ def exact_nll(
 
     Includes the ``d/2 log 2 pi`` constant; a hand counts with weight ``min_j m_j``.
     """
-    mask = _check_target(target, distribution.mean, joint_mask)
-    weight = _hand_weight(mask)
+    mask = check_target(target, distribution.mean, joint_mask)
+    weight = hand_weight(mask)
     nll = -distribution.log_prob(target)
     return torch.where(weight > 0, weight * nll, torch.zeros_like(nll))  # 0 * inf -> 0
 
@@ -160,38 +92,12 @@ def sample_mse_mc(
     """Paper Eq. 6 by Monte Carlo, per hand ``(B,)``.
 
     ``1/N sum_n sum_j m_j ||y_j - s_nj||^2`` with ``s = distribution.rsample((N,))``,
-    ``N = num_samples``. For
-    :class:`~handuq.uncertainty.distributions.SharedLinearGaussian` the same standard normal draws
-    (the
-    ones ``rsample`` would take from ``generator``) go through
-    :func:`handuq.uncertainty.sample_mse.shared_linear_sample_mse`, which never forms ``mu + W
-    z_n``.
+    ``N = num_samples``, computed by the distribution's ``sample_mse`` (for
+    :class:`~handuq.uncertainty.distributions.SharedLinearGaussian` the same standard normal
+    draws go through :func:`handuq.uncertainty.sample_mse.shared_linear_sample_mse`, which never
+    forms ``mu + W z_n``).
     """
-    mask = _check_target(target, distribution.mean, joint_mask)
-    if not isinstance(distribution, SharedLinearGaussian):
-        return _sample_mse_of_draws(distribution, target, mask, num_samples, generator)
-    b, d = distribution.batch_size, distribution.dim
-    coord_mask = None
-    if joint_mask is not None:
-        coord_mask = mask.unsqueeze(-1).expand(-1, -1, JOINT_DIM).reshape(b, d)
-    with torch.autocast(device_type=distribution.device.type, enabled=False):
-        residual = (target.to(distribution.dtype) - distribution.mean).reshape(b, d)
-        return shared_linear_sample_mse(
-            residual, distribution.log_var, distribution.weight, num_samples, coord_mask, generator
-        )
-
-
-def _sample_mse_of_draws(
-    distribution: JointGaussian,
-    target: Tensor,
-    mask: Tensor,
-    num_samples: int,
-    generator: torch.Generator | None,
-) -> Tensor:
-    """:func:`sample_mse_mc` from the ``(N, B, K, 3)`` draws themselves (any distribution)."""
-    draws = distribution.rsample((num_samples,), generator=generator)  # (N, B, K, 3)
-    squared = (draws - target.to(draws.dtype)).square().sum(-1).mean(0)  # (B, K)
-    return (mask * squared).sum(-1)
+    return distribution.sample_mse(target, joint_mask, num_samples, generator)
 
 
 def sample_mse_closed_form(
@@ -202,7 +108,7 @@ def sample_mse_closed_form(
     ``sum_j m_j (||y_j - mu_j||^2 + tr Sigma_jj)``; for ours ``tr Sigma_jj`` is the
     ``j``-th block of ``tr(W diag(v) W^T)``.
     """
-    mask = _check_target(target, distribution.mean, joint_mask)
+    mask = check_target(target, distribution.mean, joint_mask)
     squared = (target.to(distribution.dtype) - distribution.mean).square().sum(-1)
     return (mask * (squared + distribution.uncertainty)).sum(-1)
 
@@ -210,15 +116,11 @@ def sample_mse_closed_form(
 def paper_nll(
     distribution: JointGaussian, target: Tensor, joint_mask: Tensor | None = None
 ) -> Tensor:
-    """The NLL the paper trains each parameterisation with, per hand ``(B,)``.
-
-    Diagonal and ours (with its ablation): Eq. 2 on ``(mean, log_var)``; Full: Eq. 4.
-    """
-    if isinstance(distribution, (DiagonalGaussian, SharedLinearGaussian)):
-        return diagonal_nll(distribution.mean, distribution.log_var, target, joint_mask)
-    if isinstance(distribution, FullGaussian):
-        return full_nll(distribution.mean, distribution.precision_tril, target, joint_mask)
-    raise TypeError(f"no paper NLL for {type(distribution).__name__}; use nll='exact'")
+    """The NLL the paper trains each parameterisation with, per hand ``(B,)``: the
+    distribution's ``paper_nll`` (Diagonal and ours with its ablation: Eq. 2 on
+    ``(mean, log_var)``; Full: Eq. 4; a parameterisation beyond the paper: its exact NLL)."""
+    check_target(target, distribution.mean, joint_mask)
+    return distribution.paper_nll(target, joint_mask)
 
 
 class UncertaintyLoss(nn.Module):
@@ -232,11 +134,13 @@ class UncertaintyLoss(nn.Module):
         mse: ``"mc"`` (paper, ``N`` draws from the distribution) or ``"closed_form"`` (same
             expectation and expected gradient, no sampling).
         nll: ``"paper"`` (see :func:`paper_nll`) or ``"exact"`` (:func:`exact_nll`).
+        pose_gradient: ``False`` stops the gradient of these terms into the mean (the pose
+            then trains on the deterministic losses alone; the uncertainty is fitted around it).
 
     Called as ``loss(distribution, target_joints_m (B, K, 3), joint_mask (B, K) | None,
     generator=None)``; returns scalar ``nll``, ``mse`` and ``loss`` (weighted sum), each
     summed over the batch. ``distribution=None`` (deterministic head) gives zeros. The MSE
-    applies to :class:`SharedLinearGaussian` only (ours, ours_wo_linear); zero otherwise.
+    applies where ``distribution.trains_sample_mse`` (ours, ours_wo_linear); zero otherwise.
     """
 
     def __init__(
@@ -246,6 +150,7 @@ class UncertaintyLoss(nn.Module):
         num_samples: int = NUM_SAMPLES,
         mse: Literal["mc", "closed_form"] = "mc",
         nll: Literal["paper", "exact"] = "paper",
+        pose_gradient: bool = True,
     ) -> None:
         super().__init__()
         if mse not in ("mc", "closed_form"):
@@ -261,6 +166,7 @@ class UncertaintyLoss(nn.Module):
         self.num_samples = num_samples
         self.mse = mse
         self.nll = nll
+        self.pose_gradient = bool(pose_gradient)
 
     def forward(
         self,
@@ -272,13 +178,15 @@ class UncertaintyLoss(nn.Module):
         if distribution is None:
             zero = target_joints_m.new_zeros(())
             return {"nll": zero, "mse": zero, "loss": zero}
+        if not self.pose_gradient:
+            distribution = distribution.detach_mean()
         with torch.autocast(device_type=distribution.device.type, enabled=False):
             target = target_joints_m.to(distribution.dtype)
             if self.nll == "paper":
                 nll = paper_nll(distribution, target, joint_mask).sum()
             else:
                 nll = exact_nll(distribution, target, joint_mask).sum()
-            if not isinstance(distribution, SharedLinearGaussian):
+            if not distribution.trains_sample_mse:
                 mse = nll.new_zeros(())
             elif self.mse == "mc":
                 mse = sample_mse_mc(
@@ -292,5 +200,19 @@ class UncertaintyLoss(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"lambda_nll={self.lambda_nll}, lambda_mse={self.lambda_mse},"
-            f" num_samples={self.num_samples}, mse={self.mse!r}, nll={self.nll!r}"
+            f" num_samples={self.num_samples}, mse={self.mse!r}, nll={self.nll!r},"
+            f" pose_gradient={self.pose_gradient}"
         )
+
+
+def _sample_mse_of_draws(
+    distribution: JointGaussian,
+    target: Tensor,
+    mask: Tensor | None,
+    num_samples: int,
+    generator: torch.Generator | None,
+) -> Tensor:
+    """:func:`sample_mse_mc` from the ``(N, B, K, 3)`` draws themselves (the base class's
+    unfused ``sample_mse``, for any distribution): the reference the fused path is tested
+    against."""
+    return JointGaussian.sample_mse(distribution, target, mask, num_samples, generator)

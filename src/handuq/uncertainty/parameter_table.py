@@ -9,7 +9,8 @@ from dataclasses import dataclass
 
 import torch
 
-from handuq.uncertainty.heads import HEAD_KINDS, make_head, parameter_count
+from handuq.registry import lookup
+from handuq.uncertainty.heads import HEAD_KINDS, HEADS, make_head, parameter_count
 
 __all__ = ["ParamsRow", "millions", "measured_count", "paper_formula", "table_rows"]
 
@@ -26,15 +27,9 @@ class ParamsRow:
 
 
 def paper_formula(kind: str, d_f: int, d_o: int) -> tuple[str, int]:
-    """Table 1's formula for ``kind`` and its value (weights only, no biases)."""
-    formulas = {
-        "deterministic": ("d_f d_o", d_f * d_o),
-        "diagonal": ("2 d_f d_o", 2 * d_f * d_o),
-        "full": ("d_f (d_o + d_o^2)", d_f * (d_o + d_o**2)),
-        "ours": ("2 d_f d_o + d_o^2", 2 * d_f * d_o + d_o**2),
-        "ours_wo_linear": ("2 d_f d_o", 2 * d_f * d_o),
-    }
-    return formulas[kind]
+    """Table 1's formula for ``kind`` and its value (weights only, no biases); for a head
+    beyond the paper, its own formula in the same terms."""
+    return lookup(HEADS, kind, "head kind").formula(d_f, d_o)
 
 
 def measured_count(kind: str, d_f: int, d_o: int) -> int:
@@ -48,22 +43,17 @@ def measured_count(kind: str, d_f: int, d_o: int) -> int:
     return parameter_count(head.parameters())
 
 
-def table_rows(d_f: int, d_o: int) -> list[ParamsRow]:
-    """Every registered head's row of Table 1 for features ``d_f`` and outputs ``d_o``."""
-    notes = {
-        "deterministic": "",
-        "diagonal": "",
-        "full": (
-            f"fewer than the formula: a Cholesky factor needs d_o(d_o+1)/2 ="
-            f" {d_o * (d_o + 1) // 2} outputs, not d_o^2 = {d_o**2}"
-        ),
-        "ours": "W (d_o x d_o) shared over the batch, no bias",
-        "ours_wo_linear": "ablation, not in Table 1 (W = I)",
-    }
+def table_rows(d_f: int, d_o: int, kinds: tuple[str, ...] = HEAD_KINDS) -> list[ParamsRow]:
+    """The rows of Table 1 of ``kinds`` (every registered head by default) for features ``d_f``
+    and outputs ``d_o``; a head that cannot take ``d_o`` outputs is left out."""
     rows = []
-    for kind in HEAD_KINDS:
+    for kind in kinds:
         formula, paper = paper_formula(kind, d_f, d_o)
-        rows.append(ParamsRow(kind, formula, paper, measured_count(kind, d_f, d_o), notes[kind]))
+        try:
+            count = measured_count(kind, d_f, d_o)
+        except ValueError:
+            continue
+        rows.append(ParamsRow(kind, formula, paper, count, HEADS[kind].parameter_note))
     return rows
 
 
