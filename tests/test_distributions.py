@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.distributions import MultivariateNormal
 
+from handuq.topology import JOINT_PARENTS
 from handuq.uncertainty.distributions import (
     DiagonalGaussian,
     FullGaussian,
@@ -15,6 +16,8 @@ from handuq.uncertainty.distributions import (
     SharedLinearGaussian,
 )
 from handuq.uncertainty.heads import make_head
+from handuq.uncertainty.kinematic import KinematicTreeGaussian, tree_levels
+from handuq.uncertainty.low_rank import LowRankGaussian
 
 F64 = torch.float64
 
@@ -46,12 +49,61 @@ def _make(kind, b, k, gen, dtype=F64):
     elif kind == "ours_wo_linear":
         dist = SharedLinearGaussian(mean, log_var, None)
         cov = torch.stack([torch.diag(log_var[i].exp()) for i in range(b)])
+    elif kind == "kinematic_tree":
+        parents = _parents(k)
+        noise = torch.tril(_random_tril(gen, b * k, 3, dtype).reshape(b, k, 3, 3))
+        link = 0.8 * torch.randn(b, k, 3, 3, generator=gen, dtype=dtype)
+        dist = KinematicTreeGaussian(mean, noise, link, parents)
+        cov = torch.stack([_tree_covariance_loop(noise[i], link[i], parents) for i in range(b)])
+    elif kind == "low_rank":
+        factor = torch.randn(b, d, 3, generator=gen, dtype=dtype)
+        dist = LowRankGaussian(mean, log_var, factor)
+        cov = torch.stack(
+            [
+                torch.diag(log_var[i].exp().sqrt()) @ (factor[i] @ factor[i].T + torch.eye(d))
+                @ torch.diag(log_var[i].exp().sqrt())
+                for i in range(b)
+            ]
+        )
     else:
         raise AssertionError(kind)
     return dist, cov
 
 
-KINDS = ("diagonal", "full", "ours", "ours_wo_linear")
+def _parents(k):
+    """The hand's tree for 21 joints, else a small binary tree (parents before children)."""
+    return JOINT_PARENTS if k == 21 else tuple([-1] + [(j - 1) // 2 for j in range(1, k)])
+
+
+def _tree_covariance_loop(noise, link, parents):
+    """Covariance of ``r = r_root + s``, ``s_j = A_j s_p + e_j`` (``s_root = 0``, ``A_j``
+    acting below the root's children), propagated joint by joint (no factor)."""
+    k = len(parents)
+    relative = torch.zeros(3 * k, 3 * k, dtype=noise.dtype)  # Cov(s)
+    roots = []
+    for j, p in enumerate(parents):
+        roots.append(j if p < 0 else roots[p])
+        if p < 0:
+            continue
+        e_cov = torch.linalg.inv(noise[j].T @ noise[j])
+        rows, prow = slice(3 * j, 3 * j + 3), slice(3 * p, 3 * p + 3)
+        a = link[j] if parents[p] >= 0 else torch.zeros(3, 3, dtype=noise.dtype)
+        # Cov(s_j, s_i) = A_j Cov(s_p, s_i) for every earlier joint i (e_j independent of them)
+        relative[rows, : 3 * j] = a @ relative[prow, : 3 * j]
+        relative[: 3 * j, rows] = relative[rows, : 3 * j].T
+        relative[rows, rows] = a @ relative[prow, prow] @ a.T + e_cov
+    cov = relative.clone()
+    for i in range(k):
+        for j in range(k):
+            if roots[i] == roots[j]:  # both carry the same root's translation
+                root = roots[i]
+                cov[3 * i : 3 * i + 3, 3 * j : 3 * j + 3] += torch.linalg.inv(
+                    noise[root].T @ noise[root]
+                )
+    return cov
+
+
+KINDS = ("diagonal", "full", "ours", "ours_wo_linear", "kinematic_tree", "low_rank")
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -282,7 +334,9 @@ def test_log_prob_gradcheck(kind):
     assert torch.autograd.gradcheck(fn, inputs)
 
 
-@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize(
+    "kind", ["diagonal", "full", "ours", "ours_wo_linear", "kinematic_tree", "low_rank"]
+)
 def test_to_float64_keeps_the_distribution(kind):
     torch.manual_seed(3)
     head = make_head(kind, 16, regress_mean=True)
@@ -290,6 +344,62 @@ def test_to_float64_keeps_the_distribution(kind):
     wide = dist.to(torch.float64)
     assert type(wide) is type(dist) and wide.dtype == torch.float64
     torch.testing.assert_close(wide.covariance.float(), dist.covariance, rtol=1e-4, atol=1e-7)
+
+
+def test_kinematic_tree_precision_is_sparse_on_the_tree_and_draws_solve_the_factor():
+    gen = torch.Generator().manual_seed(5)
+    dist, _ = _make("kinematic_tree", 2, 21, gen)
+    precision = torch.linalg.inv(dist.covariance).reshape(2, 21, 3, 21, 3)
+    edges = {(j, p) for j, p in enumerate(JOINT_PARENTS) if p >= 0}
+    for a in range(21):
+        for b in range(21):
+            block = precision[:, a, :, b, :]
+            linked = (a, b) in edges or (b, a) in edges or 0 in (a, b)  # 0: the wrist, the root
+            if a != b and not linked:
+                assert block.abs().max() < 1e-6 * precision.abs().max(), (a, b)
+    eps = torch.randn(4, 2, 63, generator=gen, dtype=F64)
+    draws = dist._noise(eps)  # U x = eps, tree level by level
+    torch.testing.assert_close(torch.einsum("bij,sbj->sbi", dist.precision_factor, draws), eps)
+
+
+def test_kinematic_tree_child_that_follows_its_parent_has_tight_bones():
+    """A_j = I and a small own noise: each bone vector r_j - r_p is just e_j, and the
+    root-relative residuals do not see the root's 20 mm."""
+    mean = torch.zeros(1, 21, 3, dtype=F64)
+    noise = torch.diag_embed(torch.full((1, 21, 3), 1 / 0.001, dtype=F64))  # e_j: 1 mm
+    noise[0, 0] = torch.eye(3, dtype=F64) / 0.02  # the root: 20 mm
+    link = torch.eye(3, dtype=F64).expand(1, 21, 3, 3)
+    cov = KinematicTreeGaussian(mean, noise, link).covariance[0].reshape(21, 3, 21, 3)
+    for child, parent in enumerate(JOINT_PARENTS):
+        if parent < 0:
+            continue
+        bone = cov[child, :, child] - cov[child, :, parent] - cov[parent, :, child]
+        bone = bone + cov[parent, :, parent]
+        torch.testing.assert_close(bone, 1e-6 * torch.eye(3, dtype=F64))
+        assert cov[child, 0, child, 0] > 4e-4  # the joint itself moves by >= 20 mm
+    tip = cov[8, :, 8] - cov[8, :, 0] - cov[0, :, 8] + cov[0, :, 0]  # index tip - wrist
+    torch.testing.assert_close(tip, 4e-6 * torch.eye(3, dtype=F64))  # four bones of 1 mm
+
+
+def test_tree_levels_and_bad_parents():
+    assert tree_levels(JOINT_PARENTS)[:2] == [[0], [1, 5, 9, 13, 17]]
+    assert len(tree_levels(JOINT_PARENTS)) == 5
+    with pytest.raises(ValueError, match="joint 1 has parent 2"):
+        tree_levels((-1, 2, 0))
+    mean = torch.zeros(1, 3, 3)
+    with pytest.raises(ValueError, match="parents: expected 3 entries"):
+        KinematicTreeGaussian(mean, torch.eye(3).expand(1, 3, 3, 3), torch.zeros(1, 3, 3, 3))
+
+
+def test_low_rank_matches_torch_low_rank_multivariate_normal():
+    gen = torch.Generator().manual_seed(9)
+    dist, _ = _make("low_rank", 3, 21, gen)
+    reference = torch.distributions.LowRankMultivariateNormal(
+        dist.flat_mean, dist.cov_factor, dist.log_var.exp()
+    )
+    y = dist.mean + 0.05 * torch.randn(3, 21, 3, generator=gen, dtype=F64)
+    torch.testing.assert_close(dist.log_prob(y), reference.log_prob(y.reshape(3, 63)))
+    torch.testing.assert_close(dist.covariance, reference.covariance_matrix)
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -16,7 +16,9 @@ from handuq.uncertainty.heads import (
     recommended_kind,
     trainable_parameters,
 )
+from handuq.uncertainty.kinematic import KinematicTreeGaussian
 from handuq.uncertainty.losses import UncertaintyLoss
+from handuq.uncertainty.low_rank import LowRankGaussian
 
 IN_FEATURES = 32
 
@@ -33,8 +35,11 @@ RELEASE_READOUTS = {
 
 
 def test_registry_lists_the_kinds_and_rejects_unknown_ones():
-    assert HEAD_KINDS == ("deterministic", "diagonal", "full", "ours", "ours_wo_linear")
-    assert recommended_kind() == "full"
+    assert HEAD_KINDS == (
+        "deterministic", "diagonal", "full", "ours", "ours_wo_linear", "kinematic_tree",
+        "low_rank", "low_rank_16",
+    )  # fmt: skip
+    assert recommended_kind() == "kinematic_tree"
     assert all(HEADS[kind].label for kind in HEAD_KINDS)
     with pytest.raises(ValueError) as info:
         make_head("diag", IN_FEATURES)
@@ -45,6 +50,10 @@ def test_registry_lists_the_kinds_and_rejects_unknown_ones():
 @pytest.mark.parametrize("kind", HEAD_KINDS)
 @pytest.mark.parametrize("out_dim", [63, 9])
 def test_forward_shapes_and_distribution_type(kind, out_dim):
+    if kind == "kinematic_tree" and out_dim != 63:
+        with pytest.raises(ValueError, match="needs the 21 joints"):
+            make_head(kind, IN_FEATURES, out_dim=out_dim)
+        return
     head = make_head(kind, IN_FEATURES, out_dim=out_dim)
     assert isinstance(head, UncertaintyHead) and type(head) is HEADS[kind] and head.kind == kind
     mean, dist = head(torch.randn(5, IN_FEATURES))
@@ -57,6 +66,9 @@ def test_forward_shapes_and_distribution_type(kind, out_dim):
         "full": FullGaussian,
         "ours": SharedLinearGaussian,
         "ours_wo_linear": SharedLinearGaussian,
+        "kinematic_tree": KinematicTreeGaussian,
+        "low_rank": LowRankGaussian,
+        "low_rank_16": LowRankGaussian,
     }[kind]
     assert isinstance(dist, expected)
     if dist is not None:
@@ -215,6 +227,9 @@ def test_parameter_count(kind):
         "full": (d_f + 1) * (d_o + d_o + d_o * (d_o - 1) // 2),
         "ours": 2 * (d_f * d_o + d_o) + d_o * d_o,
         "ours_wo_linear": 2 * (d_f * d_o + d_o),
+        "kinematic_tree": (d_f + 1) * (3 * d_o + 9 * 15),
+        "low_rank": (d_f + 1) * (d_o * 6),
+        "low_rank_16": (d_f + 1) * (d_o * 18),
     }[kind]
     assert parameter_count(head.parameters()) == expected
 
@@ -226,6 +241,20 @@ def test_fresh_full_head_is_well_conditioned():
     eigenvalues = torch.linalg.eigvalsh(dist.to(torch.float64).covariance)
     assert (eigenvalues > 0).all()
     assert (eigenvalues.amax(-1) / eigenvalues.amin(-1)).max() < 1e3
+
+
+def test_fresh_kinematic_tree_head_is_the_diagonal_model_relative_to_the_wrist():
+    """A fresh head: root-relative coordinates independent, each joint carrying the wrist's."""
+    torch.manual_seed(0)
+    head = make_head("kinematic_tree", 32, regress_mean=True)
+    _, dist = head(torch.randn(3, 32))
+    wrist_column = torch.zeros(21, 21)
+    wrist_column[:, 0] = 1.0
+    to_relative = torch.eye(63) - torch.kron(wrist_column, torch.eye(3))  # r_j - r_wrist
+    relative = to_relative @ dist.covariance @ to_relative.T
+    torch.testing.assert_close(
+        relative, torch.diag_embed(torch.diagonal(relative, dim1=-2, dim2=-1))
+    )
 
 
 def test_pose_gradient_false_keeps_the_pose_out_of_the_uncertainty_loss():

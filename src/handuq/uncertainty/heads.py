@@ -20,6 +20,11 @@ full                ``precision_offdiag``      ``dec3dkeypoint_cov`` (F -> d(d-1
 ours                ``log_var``  (F -> d)      ``dec3dkeypoint``
 ours                ``weight`` (d, d)          ``out_layer_keypoints_3d.weight`` (no bias)
 ours_wo_linear      ``log_var``  (F -> d)      ``dec3dkeypoint``
+kinematic_tree      ``noise_log_std`` (F -> d),  beyond the paper (:mod:`.kinematic`)
+                    ``noise_offdiag`` (F -> d),
+                    ``link`` (F -> 9 x 15)
+low_rank[_16]       ``log_var`` (F -> d),        beyond the paper (:mod:`.low_rank`)
+                    ``factor`` (F -> d R)
 ==================  =========================  ==========================================
 
 Each head class carries what the rest of the package needs to know about it, so that a new
@@ -48,13 +53,15 @@ import torch
 from torch import Tensor, nn
 
 from handuq.registry import lookup
-from handuq.topology import JOINT_DIM, OUT_DIM
+from handuq.topology import JOINT_DIM, JOINT_PARENTS, OUT_DIM
 from handuq.uncertainty.distributions import (
     DiagonalGaussian,
     FullGaussian,
     JointGaussian,
     SharedLinearGaussian,
 )
+from handuq.uncertainty.kinematic import KinematicTreeGaussian, linked_joints
+from handuq.uncertainty.low_rank import LowRankGaussian
 
 __all__ = [
     "HEADS",
@@ -65,6 +72,9 @@ __all__ = [
     "FullHead",
     "OursHead",
     "OursWoLinearHead",
+    "KinematicTreeHead",
+    "LowRankHead",
+    "LowRank16Head",
     "make_head",
     "recommended_kind",
     "trainable_parameters",
@@ -198,7 +208,6 @@ class FullHead(UncertaintyHead):
 
     kind = "full"
     label = "Full"
-    recommended = True
     parameter_note = (
         "fewer than the formula: a Cholesky factor needs d_o(d_o+1)/2 outputs, not d_o^2"
     )
@@ -274,10 +283,105 @@ class OursWoLinearHead(OursHead):
         super().__init__(in_features, use_linear=False, **kwargs)
 
 
+class KinematicTreeHead(UncertaintyHead):
+    """A precision that follows the kinematic tree (:class:`KinematicTreeGaussian`).
+
+    Per joint ``j`` (parents :data:`handuq.topology.JOINT_PARENTS`): ``noise_log_std`` gives
+    ``a_j (3,)``, ``noise_offdiag`` the strictly-lower entries ``n_j (3,)`` of a unit lower
+    triangle, so ``D_j = diag(exp(-a_j)) (I + N_j)`` (``a`` a log standard deviation, as the
+    Full head's); ``link`` gives ``A_j (3, 3)`` for the 15 joints below the wrist's children
+    (:func:`~handuq.uncertainty.kinematic.linked_joints`). ``noise_offdiag`` and ``link`` start
+    at zero, so a fresh head is the diagonal model. ``2 d + 9 x 15 = 261`` outputs, against
+    Full's 2016.
+
+    It trains with its exact NLL (``study_loss``), the pose's gradient through it kept.
+    """
+
+    kind = "kinematic_tree"
+    label = "Kinematic tree"
+    study_loss: ClassVar[dict[str, Any]] = {"nll": "exact"}
+    recommended = True
+    parameter_note = "beyond the paper: 2 d_o + 9 x 15 outputs, O(d_o) log-det and draws"
+
+    @classmethod
+    def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
+        links = JOINT_DIM * JOINT_DIM * len(linked_joints(JOINT_PARENTS))
+        return f"d_f (3 d_o + {links})", d_f * (3 * d_o + links)
+
+    def __init__(self, in_features: int, **kwargs) -> None:
+        super().__init__(in_features, **kwargs)
+        k, d = self.num_joints, self.out_dim
+        if k != len(JOINT_PARENTS):
+            raise ValueError(
+                f"out_dim: the kinematic tree head needs the {len(JOINT_PARENTS)} joints"
+                f" ({3 * len(JOINT_PARENTS)} outputs), got {d}"
+            )
+        linked = linked_joints(JOINT_PARENTS)
+        self.noise_log_std = nn.Linear(in_features, d)
+        self.noise_offdiag = nn.Linear(in_features, d)
+        self.link = nn.Linear(in_features, JOINT_DIM * JOINT_DIM * len(linked))
+        for layer in (self.noise_offdiag, self.link):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+        rows, cols = torch.tril_indices(JOINT_DIM, JOINT_DIM, offset=-1)
+        self.register_buffer("_tril_rows", rows, persistent=False)
+        self.register_buffer("_tril_cols", cols, persistent=False)
+        self.register_buffer("_linked", torch.tensor(linked), persistent=False)
+
+    def distribution(self, features: Tensor, mean: Tensor) -> KinematicTreeGaussian:
+        b, k = features.shape[0], self.num_joints
+        log_std = self.noise_log_std(features).reshape(b, k, JOINT_DIM)
+        offdiag = self.noise_offdiag(features).reshape(b, k, JOINT_DIM)
+        unit = torch.eye(JOINT_DIM, dtype=offdiag.dtype, device=offdiag.device).repeat(b, k, 1, 1)
+        unit[:, :, self._tril_rows, self._tril_cols] = offdiag
+        noise_tril = torch.exp(-log_std.to(offdiag.dtype)).unsqueeze(-1) * unit
+        links = self.link(features).reshape(b, -1, JOINT_DIM, JOINT_DIM)
+        link = links.new_zeros(b, k, JOINT_DIM, JOINT_DIM).index_copy(1, self._linked, links)
+        return KinematicTreeGaussian(mean, noise_tril, link)
+
+
+class LowRankHead(UncertaintyHead):
+    """A low-rank plus diagonal covariance of rank :attr:`rank` (:class:`LowRankGaussian`):
+    ``log_var = Linear(F, d)`` and the dimensionless ``factor = Linear(F, d R)``.
+
+    ``factor`` keeps PyTorch's default initialisation: at ``G = 0`` the NLL's gradient with
+    respect to ``G`` is zero, so a zero start would never leave the diagonal model.
+    """
+
+    kind = "low_rank"
+    label = "Low rank (R = 4) + diagonal"
+    rank = 4
+    in_study = False
+    study_loss: ClassVar[dict[str, Any]] = {"nll": "exact", "uncertainty_pose_gradient": False}
+    parameter_note = "beyond the paper: d_o (R + 1) outputs"
+
+    @classmethod
+    def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
+        return f"d_f d_o ({cls.rank} + 2)", d_f * d_o * (cls.rank + 2)
+
+    def __init__(self, in_features: int, **kwargs) -> None:
+        super().__init__(in_features, **kwargs)
+        self.log_var = nn.Linear(in_features, self.out_dim)
+        self.factor = nn.Linear(in_features, self.out_dim * self.rank)
+
+    def distribution(self, features: Tensor, mean: Tensor) -> LowRankGaussian:
+        factor = self.factor(features).reshape(features.shape[0], self.out_dim, self.rank)
+        return LowRankGaussian(mean, self.log_var(features), factor)
+
+
+class LowRank16Head(LowRankHead):
+    """:class:`LowRankHead` of rank 16."""
+
+    kind = "low_rank_16"
+    label = "Low rank (R = 16) + diagonal"
+    rank = 16
+
+
 HEADS: dict[str, type[UncertaintyHead]] = {
     cls.kind: cls
     for cls in (
         DeterministicHead, DiagonalHead, FullHead, OursHead, OursWoLinearHead,
+        KinematicTreeHead, LowRankHead, LowRank16Head,
     )
 }  # fmt: skip
 HEAD_KINDS: tuple[str, ...] = tuple(HEADS)

@@ -1,0 +1,110 @@
+"""A low-rank plus diagonal Gaussian: ``Sigma = S (G G^T + I) S``, ``S = diag(exp(l / 2))``.
+
+``G (B, d, R)`` is a dimensionless factor of rank ``R`` predicted per hand, so the model is the
+diagonal one (``G = 0``) plus ``R`` directions along which the coordinates move together, each
+measured in units of the coordinates' own standard deviations. It is
+``torch.distributions.LowRankMultivariateNormal(mean, cov_factor=S G, cov_diag=exp(l))``; with
+the whitened residual ``w = S^-1 r`` and the capacitance ``C = I_R + G^T G`` (Woodbury)::
+
+    r^T Sigma^-1 r = ||w||^2 - ||L^-1 G^T w||^2,     C = L L^T        O(d R + R^3)
+    log det Sigma  = sum l + 2 sum log diag(L)
+    a draw         = S (G eps_R + eps_d)                               R + d normals
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import torch
+from torch import Tensor
+
+from handuq.uncertainty.distributions import (
+    JointGaussian,
+    _check_shape,
+    _full_precision,
+    _promote,
+)
+
+__all__ = ["LowRankGaussian"]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+class LowRankGaussian(JointGaussian):
+    """``N(mean, S (G G^T + I) S)`` (see the module docstring).
+
+    Args:
+        mean: ``(B, K, 3)`` (m).
+        log_var: ``(B, d)`` log-variances of the diagonal part (log m^2).
+        factor: ``(B, d, R)`` the dimensionless ``G``.
+    """
+
+    def __init__(self, mean: Tensor, log_var: Tensor, factor: Tensor) -> None:
+        super().__init__(mean)
+        _check_shape("log_var", log_var, (self.batch_size, self.dim))
+        _check_shape("factor", factor, (self.batch_size, self.dim, None))
+        self.log_var = _promote(log_var).to(self.dtype)
+        self.factor = _promote(factor).to(self.dtype)
+
+    def _parameters(self) -> tuple[Tensor, Tensor, Tensor]:
+        return self._mean, self.log_var, self.factor
+
+    @property
+    def rank(self) -> int:
+        """``R``, the columns of the factor."""
+        return self.factor.shape[-1]
+
+    @functools.cached_property
+    def _std(self) -> Tensor:
+        return torch.exp(0.5 * self.log_var)
+
+    @functools.cached_property
+    @_full_precision
+    def cov_factor(self) -> Tensor:
+        """``S G (B, d, R)`` (m), torch's ``cov_factor``."""
+        return self._std.unsqueeze(-1) * self.factor
+
+    @functools.cached_property
+    @_full_precision
+    def covariance(self) -> Tensor:
+        factor = self.cov_factor
+        return factor @ factor.mT + torch.diag_embed(self.log_var.exp())
+
+    @functools.cached_property
+    @_full_precision
+    def variance(self) -> Tensor:
+        return self.cov_factor.square().sum(-1) + self.log_var.exp()
+
+    @functools.cached_property
+    @_full_precision
+    def _capacitance_tril(self) -> Tensor:
+        """``L (B, R, R)`` with ``L L^T = I + G^T G``."""
+        eye = torch.eye(self.rank, device=self.device, dtype=self.dtype)
+        return torch.linalg.cholesky(eye + self.factor.mT @ self.factor)
+
+    @_full_precision
+    def log_prob(self, value: Tensor) -> Tensor:
+        w = self._flat_residual(value) / self._std
+        projected = self.factor.mT @ w.unsqueeze(-1)  # (B, R, 1)
+        v = torch.linalg.solve_triangular(self._capacitance_tril, projected, upper=False)
+        maha = w.square().sum(-1) - v.squeeze(-1).square().sum(-1)
+        log_det = self.log_var.sum(-1) + 2.0 * torch.diagonal(
+            self._capacitance_tril, dim1=-2, dim2=-1
+        ).log().sum(-1)
+        return -0.5 * (maha + log_det + self.dim * _LOG_2PI)
+
+    @property
+    def _noise_dim(self) -> int:
+        return self.dim + self.rank
+
+    def _noise(self, eps: Tensor) -> Tensor:
+        shared, own = eps[..., self.dim :], eps[..., : self.dim]
+        correlated = (self.factor @ shared.permute(1, 2, 0)).permute(2, 0, 1)  # (S, B, d)
+        return self._std * (correlated + own)
+
+    @_full_precision
+    def to_torch(self) -> torch.distributions.LowRankMultivariateNormal:
+        return torch.distributions.LowRankMultivariateNormal(
+            self.flat_mean, cov_factor=self.cov_factor, cov_diag=self.log_var.exp()
+        )
