@@ -152,13 +152,14 @@ def qualitative_panel(out: Path, samples: Sequence[int], path: Path) -> Path | N
 def sampled_skeletons(
     out: Path, index: int, path: Path, variants: Sequence[str] = SAMPLED_VARIANTS, count: int = 20
 ) -> Path | None:
-    """Draw ``count`` skeletons sampled from each of ``variants`` for held-out hand ``index``,
-    projected on its crop, beside the ground truth (white) and the mean prediction (black)."""
+    """Draw ``count`` skeletons sampled from each of ``variants`` for held-out hand ``index``
+    (orange), projected on its crop over the ground truth (white), with the mean prediction
+    (black) on top."""
     layout = DemoLayout(out)
     names = [n for n in variants if layout.checkpoint(n).is_file()]
     if not names:
         return None
-    figure, axes = plt.subplots(1, len(names), figsize=(3.4 * len(names), 3.6), squeeze=False)
+    figure, axes = plt.subplots(1, len(names), figsize=(4.6 * len(names), 4.8), squeeze=False)
     for ax, name in zip(axes[0], names, strict=True):
         model = load_model(layout.checkpoint(name)).eval()
         crop = model.crop_size
@@ -169,20 +170,21 @@ def sampled_skeletons(
         draws = output.distribution.to(torch.float64).rsample((count,), generator=generator)
         offset = output.cam_t[0].double()
         ax.imshow(_crop_rgb(sample["img"]))
+        _draw_skeleton(ax, (sample["joints_2d_crop"].numpy() + 0.5) * crop - 0.5, "white")
         for draw in draws[:, 0]:
             joints_px = project_points(draw + offset, K).numpy()
             for parent, child in BONES:
                 ax.plot(*joints_px[[parent, child]].T, color="tab:orange", linewidth=0.6,
                         alpha=0.5)  # fmt: skip
         mean_px = project_points(output.joints_m[0].double() + offset, K).numpy()
-        _draw_skeleton(ax, mean_px, "black")
-        _draw_skeleton(ax, (sample["joints_2d_crop"].numpy() + 0.5) * crop - 0.5, "white")
+        for parent, child in BONES:
+            ax.plot(*mean_px[[parent, child]].T, color="black", linewidth=2.2, zorder=4)
         ax.set_xlim(-0.5, crop - 0.5)
         ax.set_ylim(crop - 0.5, -0.5)
         ax.set_title(f"{_LABELS.get(name, name)}: {count} draws", fontsize=8)
         ax.set_axis_off()
     with atomic_path(path) as tmp:
-        figure.savefig(tmp, format="png", dpi=130, bbox_inches="tight")
+        figure.savefig(tmp, format="png", dpi=150, bbox_inches="tight")
     plt.close(figure)
     return path
 
