@@ -9,7 +9,8 @@ evaluated into the same folder, as the demo's own variants are)::
 Prints one Markdown table: for every candidate and the demo's reference variants, the pose
 errors, the NLL of the 20 root-relative joints under the full covariance, the per-joint and
 derived-quantity (bone and fingertip vectors) 95 % coverage, the bone vectors' sqrt(det)
-against Diagonal's, Pearson's rho within joints, and the head's parameters against Diagonal's.
+against Diagonal's, Pearson's rho within joints, the paper's AUSC and AUSE (all 21 joints, and
+joints 1-20 only), and the head's parameters against Diagonal's.
 Candidates already trained in OUT are read back, not retrained.
 """
 
@@ -18,9 +19,18 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from handuq.demo.layout import DemoLayout
+import numpy as np
+
+from handuq.demo.layout import DemoLayout, load_predictions
 from handuq.demo.presets import Variant, get_demo_preset
 from handuq.demo.run import evaluate_stage, train_stage, variant_config
+from handuq.evaluation.uncertainty import (
+    CORRELATION_JOINTS,
+    area_under,
+    joint_errors_mm,
+    pool,
+    sparsification_curve,
+)
 from handuq.topology import OUT_DIM
 from handuq.uncertainty.parameter_table import measured_count
 
@@ -38,6 +48,18 @@ REFERENCES = ("deterministic", "diagonal", "full", "ours", "ours_exact_nll")
 
 def _cell(value: object, digits: int) -> str:
     return "-" if value is None else f"{float(value):.{digits}f}"
+
+
+def ausc_ause_below_wrist(layout: DemoLayout, name: str) -> tuple[float, float] | None:
+    """The paper's AUSC and AUSE over joints 1-20 only: the protocol pools all 21, the wrist
+    among them, whose root-aligned error is zero."""
+    arrays = load_predictions(layout, name)
+    if "joint_cov_m2" not in arrays:
+        return None
+    error = pool(joint_errors_mm(arrays["gt_joints_m"], arrays["joints_m"]), CORRELATION_JOINTS)
+    trace = pool(np.trace(arrays["joint_cov_m2"], axis1=-2, axis2=-1), CORRELATION_JOINTS)
+    ausc = area_under(sparsification_curve(error, trace))
+    return ausc, ausc - area_under(sparsification_curve(error, error))
 
 
 def row(name: str, label: str, head: str, metrics: dict, diagonal: dict) -> list[str]:
@@ -60,13 +82,15 @@ def row(name: str, label: str, head: str, metrics: dict, diagonal: dict) -> list
         _cell((tips.get("coverage") or {}).get("0.95"), 3),
         _cell(ratio, 2),
         _cell(metrics.get("pearson_within_joint"), 3),
+        _cell(metrics.get("ausc"), 1),
+        _cell(metrics.get("ause"), 1),
         _cell(params, 2) if head != "deterministic" else "-",
     ]
 
 
 HEADER = ("Head", "PA-MPJPE", "RR-MPJPE", "NLL full", "cov@95 joints", "cov@95 bones",
-          "cov@95 tips", "bone sqrt det / Diagonal", "rho within joints",
-          "params / Diagonal")  # fmt: skip
+          "cov@95 tips", "bone sqrt det / Diagonal", "rho within joints", "AUSC", "AUSE",
+          "AUSC, AUSE (joints 1-20)", "params / Diagonal")  # fmt: skip
 
 
 def main() -> None:
@@ -95,8 +119,10 @@ def main() -> None:
     print("| " + " | ".join(HEADER) + " |")
     print("|" + "---|" * len(HEADER))
     for name, values in metrics.items():
-        print("| " + " | ".join(row(name, labels[name], heads[name], values,
-                                    metrics["diagonal"])) + " |")  # fmt: skip
+        cells = row(name, labels[name], heads[name], values, metrics["diagonal"])
+        below = ausc_ause_below_wrist(layout, name)
+        cells.insert(-1, "-" if below is None else f"{below[0]:.1f}, {below[1]:.1f}")
+        print("| " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from handuq.inference.onnx_export import (
     verify_onnx,
 )
 from handuq.models import build_model, load_model, save_model_checkpoint
+from handuq.uncertainty.heads import HEAD_KINDS, HEADS, recommended_kind
 
 
 def _tiny(head, seed=0):
@@ -146,8 +147,10 @@ def test_tril_inverse_blocked_matches_triangular_solve(d):
     torch.testing.assert_close(tril_inverse_blocked(L) @ L, eye.expand(3, d, d), rtol=0, atol=1e-10)
 
 
-def test_exportable_covariance_of_the_full_head_equals_the_distribution():
-    model = _tiny("full")
+@pytest.mark.parametrize("head", [k for k in HEAD_KINDS if HEADS[k].predicts_uncertainty])
+def test_exportable_covariance_of_every_head_equals_the_distribution(head):
+    """Every registered head's covariance in exportable operations (no triangular solve)."""
+    model = _tiny(head)
     img = torch.randn(2, 3, model.crop_size, model.crop_size)
     with torch.no_grad():
         outputs = dict(zip(OnnxExport(model).output_names, OnnxExport(model)(img), strict=True))
@@ -157,6 +160,16 @@ def test_exportable_covariance_of_the_full_head_equals_the_distribution():
         for name, reference in references.items():
             scale = reference.abs().max()
             assert (outputs[name] - reference).abs().max() <= 1e-4 * scale, name
+
+
+def test_the_recommended_head_exports_and_matches_onnxruntime(tmp_path):
+    model = _tiny(recommended_kind())
+    with torch.no_grad():  # links and noise shapes away from their zero start
+        for param in model.uncertainty_head.readout.parameters():
+            param.add_(0.05 * torch.randn_like(param))
+    report = export_model(model, tmp_path / "recommended.onnx", full_covariance=True)
+    for name in report.output_names:
+        assert report.max_abs_diff[name] <= 1e-4 * report.max_abs_value[name], name
 
 
 def test_deterministic_and_foreign_checkpoints_are_refused(tmp_path, capsys):
@@ -174,7 +187,9 @@ def test_deterministic_and_foreign_checkpoints_are_refused(tmp_path, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("head", ["full", "diagonal"])
+@pytest.mark.parametrize(
+    "head", [k for k in HEAD_KINDS if HEADS[k].predicts_uncertainty and k != "ours"]
+)
 def test_other_heads_export(tmp_path, head):
     report = export_model(_tiny(head), tmp_path / f"{head}.onnx", full_covariance=head == "full")
     assert set(report.max_abs_diff) == set(report.output_names)

@@ -14,7 +14,23 @@ def test_paper_values_of_table_1():
 
 def test_measured_count_does_not_allocate_and_matches_real_heads():
     for kind in HEAD_KINDS:
-        real = sum(p.numel() for p in make_head(kind, 40, out_dim=12).parameters())
-        assert measured_count(kind, 40, 12) == real
-    full = next(r for r in table_rows(1024, 2334) if r.kind == "full")
-    assert full.measured_count == 1025 * (2334 + 2334 * 2335 // 2)
+        out_dim = 63 if kind == "kinematic_tree" else 12  # the tree needs the 21 joints
+        real = sum(p.numel() for p in make_head(kind, 40, out_dim=out_dim).parameters())
+        assert measured_count(kind, 40, out_dim) == real
+    rows = {r.kind: r for r in table_rows(1024, 2334)}
+    assert rows["full"].measured_count == 1025 * (2334 + 2334 * 2335 // 2)
+    assert "kinematic_tree" not in rows  # a head that cannot take 778 vertices is left out
+
+
+def test_every_formula_counts_the_heads_weights():
+    """Each head's formula (weights, mean readout included) is its measured count less one
+    bias per readout output: ``formula / d_f`` outputs where the head has only readouts."""
+    d_f, d_o = 1024, 63
+    for row in table_rows(d_f, d_o):
+        biases = row.measured_count - row.paper_count
+        if row.kind == "full":  # Table 1 counts d_o^2 outputs, the head a Cholesky factor's
+            continue
+        if row.kind == "ours":  # two readouts and the bias-free d_o x d_o W
+            assert biases == 2 * d_o
+            continue
+        assert row.paper_count % d_f == 0 and biases == row.paper_count // d_f, row.kind
