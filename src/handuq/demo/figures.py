@@ -28,7 +28,7 @@ from matplotlib.patches import Polygon  # noqa: E402
 
 from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD  # noqa: E402
 from handuq.demo.layout import DemoLayout, eval_dataset, load_curves, load_predictions  # noqa: E402
-from handuq.demo.presets import RECOMMENDED, VARIANTS  # noqa: E402
+from handuq.demo.presets import MAIN_HEADS, RECOMMENDED, VARIANTS  # noqa: E402
 from handuq.evaluation.plots import (  # noqa: E402
     plot_calibration,
     plot_error_uncertainty_histogram,
@@ -48,8 +48,8 @@ from handuq.topology import BONES, JOINT_NAMES  # noqa: E402
 __all__ = ["crop_intrinsics", "make_figures", "qualitative_panel", "sampled_skeletons"]
 
 _LABELS = {v.name: v.display for v in VARIANTS}
-QUALITATIVE_VARIANTS = ("diagonal", "full", "ours", RECOMMENDED)
-MAIN_VARIANTS = ("diagonal", "full", "ours", RECOMMENDED)  # the sparsification figure's
+QUALITATIVE_VARIANTS = MAIN_HEADS
+MAIN_VARIANTS = MAIN_HEADS  # the sparsification figure's
 SAMPLED_VARIANTS = ("diagonal", RECOMMENDED)  # the sampled-skeleton figure's
 
 
@@ -232,7 +232,7 @@ def make_figures(out: Path, qualitative: int = 4) -> dict[str, str]:
     if calibration:
         plot_calibration(calibration, folder / "calibration.png")
         record("Calibration before recalibration", folder / "calibration.png")
-    pose = _curves(layout, ("deterministic", "diagonal", "full", "ours"))
+    pose = _curves(layout, ("deterministic", *MAIN_HEADS))
     if pose:
         plot_pck(pose, folder / "pck.png")
         record("PCK curves", folder / "pck.png")

@@ -26,7 +26,9 @@ __all__ = [
     "SHIPPED_BACKBONE",
     "VARIANTS",
     "ABLATIONS",
+    "MAIN_HEADS",
     "RECOMMENDED",
+    "UNCERTAINTY_HEADS",
     "DemoPreset",
     "Variant",
     "get_demo_preset",
@@ -77,6 +79,11 @@ ABLATIONS: tuple[Variant, ...] = (
 )  # fmt: skip
 VARIANTS: tuple[Variant, ...] = _head_variants() + ABLATIONS
 RECOMMENDED = recommended_kind()  # the variant the demo's correlation gates read
+# the study's heads with an uncertainty, and those of them in the main tables and figures
+UNCERTAINTY_HEADS: tuple[str, ...] = tuple(
+    v.name for v in _head_variants() if HEADS[v.head].predicts_uncertainty
+)
+MAIN_HEADS: tuple[str, ...] = tuple(k for k in UNCERTAINTY_HEADS if not HEADS[k].ablation)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ import torch
 
 from handuq.demo.figures import make_figures
 from handuq.demo.layout import DemoLayout, DemoResult, load_predictions
-from handuq.demo.presets import RECOMMENDED, VARIANTS
+from handuq.demo.presets import MAIN_HEADS, RECOMMENDED, UNCERTAINTY_HEADS, VARIANTS
 from handuq.evaluation.table import (
     CALIBRATION_ERROR,
     COVERAGE_DIGITS,
@@ -272,7 +272,7 @@ def _constant_row(label: str, prefix: str, baselines: dict[str, float]) -> list[
 def render_report(result: DemoResult, seed: int, command: str, figure_paths: dict[str, str]) -> str:
     """The text of ``report.md`` for ``result`` with figures ``{title: path relative to OUT}``."""
     out, metrics, preset = result.out, result.metrics, result.preset
-    names_unc = ("diagonal", "full", "ours", "ours_exact_nll", RECOMMENDED)
+    names_unc = (*MAIN_HEADS, "ours_exact_nll")
     template = _template("report.md")
     return template.substitute(
         preset=preset.name,
@@ -316,7 +316,7 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
         pose_table=markdown_table(
             _POSE_HEADER,
             [
-                *_pose_rows(metrics, ("deterministic", "diagonal", "full", "ours", RECOMMENDED)),
+                *_pose_rows(metrics, ("deterministic", *MAIN_HEADS)),
                 _constant_row("Mean training pose", "mean_pose", result.baselines),
                 _constant_row(
                     "Procrustes mean of the training poses", "procrustes_mean", result.baselines
@@ -345,7 +345,7 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
         shared_weight_table=markdown_table(_SHARED_WEIGHT_HEADER, _shared_weight_rows(metrics)),
         slices_table=markdown_table(
             ("Method", "error, visible", "sigma, visible", "error, occluded", "sigma, occluded"),
-            _slices(out, ("diagonal", "full", "ours", "ours_wo_linear", RECOMMENDED)),
+            _slices(out, UNCERTAINTY_HEADS),
         ),
         gates_table=markdown_table(
             ("Gate", "Value", "Rule", "Result"),

@@ -30,7 +30,8 @@ low_rank[_16]       ``log_var`` (F -> d),        beyond the paper (:mod:`.low_ra
 Each head class carries what the rest of the package needs to know about it, so that a new
 head is one class here: ``label`` (how tables name it), :meth:`UncertaintyHead.formula` (its
 Table 1 row), ``study_loss`` (the loss options it trains with in ``handuq demo``'s study),
-``in_study`` and ``recommended`` (the head the README recommends; the demo's gates read it).
+``in_study``, ``ablation`` (shown in the ablation tables, not the main ones) and
+``recommended`` (the head the README recommends; the demo's gates read it).
 
 Full head, as in the release: the precision Cholesky factor ``L`` has diagonal
 ``L_ii = exp(-a_i)`` with ``a = precision_diag(features)`` (so ``a_i`` is a log standard
@@ -98,6 +99,7 @@ class UncertaintyHead(nn.Module):
     # the loss options (handuq.training.config.LossConfig fields) it trains with in the study
     study_loss: ClassVar[dict[str, Any]] = {}
     in_study: bool = True  # one of handuq demo's variants
+    ablation: bool = False  # an ablation of another head: shown in the ablation tables only
     recommended: bool = False  # the head the README recommends (exactly one)
     parameter_note: str = ""  # a remark beside its Table 1 row
 
@@ -276,6 +278,7 @@ class OursWoLinearHead(OursHead):
 
     kind = "ours_wo_linear"
     label = "Ours w/o W"
+    ablation = True
     parameter_note = "ablation, not in Table 1 (W = I)"
     formula = DiagonalHead.formula  # the same readouts as Diagonal's
 
