@@ -424,3 +424,28 @@ def test_detach_mean_stops_only_the_mean_gradient(kind):
     rebuilt.log_prob(y).sum().backward()
     assert params[0].grad is None
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in params[1:] if p is not None)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_linear_map_is_the_gaussian_of_the_mapped_vector(kind):
+    """``M y`` of draws has the mean and covariance ``linear_map`` gives (bone and fingertip
+    vectors here), and it equals the per-hand loop ``M Sigma M^T``."""
+    gen = torch.Generator().manual_seed(11)
+    dist, cov = _make(kind, 2, 21, gen)
+    rows = []
+    for child, parent in ((8, 7), (4, 8)):  # a bone, and the thumb-to-index-tip aperture
+        for axis in range(3):
+            row = torch.zeros(63, dtype=F64)
+            row[3 * child + axis], row[3 * parent + axis] = 1.0, -1.0
+            rows.append(row)
+    matrix = torch.stack(rows)
+    mean, mapped = dist.linear_map(matrix)
+    for b in range(2):
+        torch.testing.assert_close(mapped[b], matrix @ cov[b] @ matrix.T)
+        torch.testing.assert_close(mean[b], matrix @ dist.flat_mean[b])
+    draws = dist.rsample((20_000,), generator=gen).reshape(20_000, 2, 63) @ matrix.T
+    centred = draws - draws.mean(0)
+    empirical = torch.einsum("nbi,nbj->bij", centred, centred) / (20_000 - 1)
+    torch.testing.assert_close(empirical, mapped, rtol=0.1, atol=0.05 * mapped.abs().max())
+    with pytest.raises(ValueError, match="matrix: expected shape"):
+        dist.linear_map(torch.zeros(3, 62, dtype=F64))

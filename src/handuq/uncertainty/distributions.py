@@ -9,7 +9,8 @@ Convention:
 Every class derives all quantities lazily from one canonical factor and shares one interface
 (:class:`JointGaussian`): ``mean (B, K, 3)``, ``covariance (B, d, d)``, ``variance (B, d)``,
 ``joint_covariance (B, K, 3, 3)``, ``uncertainty (B, K)`` (trace of each joint's 3x3 block,
-the paper's per-joint uncertainty), ``log_prob(y (B, K, 3)) -> (B,)``,
+the paper's per-joint uncertainty), ``linear_map(M (Q, d)) -> (mean (B, Q), cov (B, Q, Q))``
+(derived quantities such as bone vectors), ``log_prob(y (B, K, 3)) -> (B,)``,
 ``rsample(sample_shape) -> (*sample_shape, B, K, 3)`` and ``to_torch()``.
 
 ========================  ==============================  =================================
@@ -161,6 +162,20 @@ class JointGaussian:
     def uncertainty(self) -> Tensor:
         """``(B, K)``: trace of each joint's 3x3 block (m^2), the per-joint uncertainty."""
         return self.variance.reshape(self.batch_size, self.num_joints, JOINT_DIM).sum(-1)
+
+    @_full_precision
+    def linear_map(self, matrix: Tensor) -> tuple[Tensor, Tensor]:
+        """The Gaussian of ``M y`` for a linear map ``matrix (Q, d)`` of the flat joint vector:
+        ``(mean (B, Q), covariance (B, Q, Q))``, i.e. ``M mu`` and ``M Sigma M^T``.
+
+        For the quantities a downstream task reads: a bone vector (rows ``+I`` at the child's
+        coordinates, ``-I`` at the parent's), a grasp aperture (two fingertips), a palm centre;
+        :mod:`handuq.evaluation.correlation` holds such maps. Their covariance needs the
+        cross-joint terms, which the per-joint blocks lack.
+        """
+        _check_shape("matrix", matrix, (None, self.dim))
+        matrix = matrix.to(device=self.device, dtype=self.dtype)
+        return self.flat_mean @ matrix.mT, symmetrised(matrix @ self.covariance @ matrix.mT)
 
     # --- density and sampling -------------------------------------------------------
     def log_prob(self, value: Tensor) -> Tensor:
