@@ -11,12 +11,17 @@ errors, the NLL of the 20 root-relative joints under the full covariance, the pe
 derived-quantity (bone and fingertip vectors) 95 % coverage, the bone vectors' sqrt(det)
 against Diagonal's, Pearson's rho within joints, the paper's AUSC and AUSE (all 21 joints, and
 joints 1-20 only), and the head's parameters against Diagonal's.
-Candidates already trained in OUT are read back, not retrained.
+Candidates already trained in OUT are read back, not retrained. ``--seed S`` retrains the
+references (Deterministic, Diagonal, Full) and the recommended head at fine-tune seed ``S`` on
+the same data and features (as ``seedS_<name>``) and prints their rows::
+
+    .venv/bin/python benchmarks/structured_heads.py --out runs/demo --seed 1
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +29,7 @@ import numpy as np
 from handuq.demo.layout import DemoLayout, load_predictions
 from handuq.demo.presets import Variant, get_demo_preset
 from handuq.demo.run import evaluate_stage, train_stage, variant_config
+from handuq.evaluation.correlation import FINGERTIPS
 from handuq.evaluation.uncertainty import (
     CORRELATION_JOINTS,
     area_under,
@@ -31,7 +37,7 @@ from handuq.evaluation.uncertainty import (
     pool,
     sparsification_curve,
 )
-from handuq.topology import OUT_DIM
+from handuq.topology import JOINT_PARENTS, OUT_DIM
 from handuq.uncertainty.parameter_table import measured_count
 
 STOP = (("nll", "exact"), ("uncertainty_pose_gradient", False))
@@ -93,36 +99,72 @@ HEADER = ("Head", "PA-MPJPE", "RR-MPJPE", "NLL full", "cov@95 joints", "cov@95 b
           "AUSC, AUSE (joints 1-20)", "params / Diagonal")  # fmt: skip
 
 
+SEEDED = (  # what --seed S retrains, as seedS_<name>: the references and the recommended head
+    Variant("deterministic", "deterministic"),
+    Variant("diagonal", "diagonal"),
+    Variant("full", "full"),
+    Variant("kinematic_tree", "kinematic_tree", loss=(("nll", "exact"),)),
+)
+
+
+def residual_correlations(layout: DemoLayout, name: str = "diagonal") -> tuple[float, float]:
+    """Mean Pearson correlation, same axis, of ``name``'s wrist-relative residuals: of a joint
+    and its parent (parents other than the wrist), and of two fingertips."""
+    arrays = load_predictions(layout, name)
+    pred, gt = arrays["joints_m"], arrays["gt_joints_m"]
+    r = (pred - pred[:, :1]) - (gt - gt[:, :1])
+    pairs = [(p, c) for c, p in enumerate(JOINT_PARENTS) if p > 0]
+    tips = [(a, b) for i, a in enumerate(FINGERTIPS) for b in FINGERTIPS[i + 1 :]]
+    return tuple(
+        float(np.mean([np.corrcoef(r[:, a, x], r[:, b, x])[0, 1] for a, b in group
+                       for x in range(3)]))  # fmt: skip
+        for group in (pairs, tips)
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="a finished quick demo folder")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seed", type=int, default=0,
+        help="another fine-tune seed: retrain the references and the recommended head as "
+        "seedS_<name> in OUT (the data and features stay the demo's)",
+    )  # fmt: skip
     parser.add_argument("--train-only", action="store_true", help="train, do not evaluate")
     args = parser.parse_args()
     preset = get_demo_preset("quick")
     layout = DemoLayout(args.out)
-    for variant in CANDIDATES:
+    if args.seed == 0:
+        variants = CANDIDATES
+    else:
+        variants = tuple(replace(v, name=f"seed{args.seed}_{v.name}") for v in SEEDED)
+    for variant in variants:
         config = variant_config(
             variant, preset, layout.data, layout.features, args.seed, None, False
         )
         train_stage(config, layout.run_dir(variant.name), layout.checkpoint(variant.name))
     if args.train_only:
         return
-    metrics = {
-        v: evaluate_stage(layout, v, preset, args.seed, False)
-        for v in (*REFERENCES, *(c.name for c in CANDIDATES))
-    }
+    names = (*REFERENCES, *(v.name for v in variants)) if args.seed == 0 else [
+        v.name for v in variants
+    ]
+    metrics = {v: evaluate_stage(layout, v, preset, args.seed, False) for v in names}
     heads = {**{v: v for v in REFERENCES}, "ours_exact_nll": "ours"}
     labels = {v: v for v in REFERENCES}
-    for c in CANDIDATES:
-        heads[c.name], labels[c.name] = c.head, c.display
+    for v in variants:
+        heads[v.name], labels[v.name] = v.head, v.display if args.seed == 0 else v.name
+    diagonal = metrics["diagonal" if args.seed == 0 else f"seed{args.seed}_diagonal"]
     print("| " + " | ".join(HEADER) + " |")
     print("|" + "---|" * len(HEADER))
     for name, values in metrics.items():
-        cells = row(name, labels[name], heads[name], values, metrics["diagonal"])
+        cells = row(name, labels[name], heads[name], values, diagonal)
         below = ausc_ause_below_wrist(layout, name)
         cells.insert(-1, "-" if below is None else f"{below[0]:.1f}, {below[1]:.1f}")
         print("| " + " | ".join(cells) + " |")
+    if args.seed == 0:
+        bones, tips = residual_correlations(layout)
+        print(f"Diagonal's residuals: joint and parent correlate {bones:.2f},"
+              f" fingertips {tips:.2f}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -304,6 +304,15 @@ def test_property_covariances_are_symmetric_psd(
         dist: JointGaussian = FullGaussian(mean, _random_tril(gen, batch, d))
     elif kind == "diagonal":
         dist = DiagonalGaussian(mean, log_var)
+    elif kind == "kinematic_tree":  # any links, noise scaled like the log-variances
+        noise = math.exp(-0.5 * log_var_shift) * _random_tril(gen, batch * num_joints, 3)
+        link = weight_scale**0.5 * torch.randn(batch, num_joints, 3, 3, generator=gen, dtype=F64)
+        dist = KinematicTreeGaussian(
+            mean, noise.reshape(batch, num_joints, 3, 3), link, _parents(num_joints)
+        )
+    elif kind == "low_rank":
+        factor = weight_scale * torch.randn(batch, d, 2, generator=gen, dtype=F64)
+        dist = LowRankGaussian(mean, log_var, factor)
     else:
         # any W, including rank-deficient ones: the covariance must still be PSD
         weight = weight_scale * torch.randn(d, d, generator=gen, dtype=F64)
@@ -321,8 +330,9 @@ def test_property_covariances_are_symmetric_psd(
 @pytest.mark.parametrize("kind", KINDS)
 def test_log_prob_gradcheck(kind):
     gen = torch.Generator().manual_seed(21)
-    dist, _ = _make(kind, 2, 2, gen)
-    y = dist.mean + 0.05 * torch.randn(2, 2, 3, generator=gen, dtype=F64)
+    k = 4 if kind == "kinematic_tree" else 2  # joint 3 sits below the root's children: linked
+    dist, _ = _make(kind, 2, k, gen)
+    y = dist.mean + 0.05 * torch.randn(2, k, 3, generator=gen, dtype=F64)
     given = dist._parameters()
 
     def fn(*params):
@@ -394,8 +404,9 @@ def test_tree_levels_and_bad_parents():
 def test_low_rank_matches_torch_low_rank_multivariate_normal():
     gen = torch.Generator().manual_seed(9)
     dist, _ = _make("low_rank", 3, 21, gen)
+    std = dist.log_var.exp().sqrt()
     reference = torch.distributions.LowRankMultivariateNormal(
-        dist.flat_mean, dist.cov_factor, dist.log_var.exp()
+        dist.mean.reshape(3, 63), std.unsqueeze(-1) * dist.factor, std.square()
     )
     y = dist.mean + 0.05 * torch.randn(3, 21, 3, generator=gen, dtype=F64)
     torch.testing.assert_close(dist.log_prob(y), reference.log_prob(y.reshape(3, 63)))
@@ -449,3 +460,16 @@ def test_linear_map_is_the_gaussian_of_the_mapped_vector(kind):
     torch.testing.assert_close(empirical, mapped, rtol=0.1, atol=0.05 * mapped.abs().max())
     with pytest.raises(ValueError, match="matrix: expected shape"):
         dist.linear_map(torch.zeros(3, 62, dtype=F64))
+
+
+@pytest.mark.parametrize("kind", ["kinematic_tree", "low_rank"])
+def test_float32_matches_float64(kind):
+    """The structured Gaussians in float32 against their float64 selves."""
+    gen = torch.Generator().manual_seed(13)
+    wide, _ = _make(kind, 3, 21, gen)
+    narrow = wide.to(torch.float32)
+    y = wide.mean + 0.02 * torch.randn(3, 21, 3, generator=gen, dtype=F64)
+    torch.testing.assert_close(narrow.log_prob(y.float()).double(), wide.log_prob(y),
+                               rtol=1e-4, atol=1e-3)  # fmt: skip
+    scale = wide.covariance.abs().max()
+    assert (narrow.covariance.double() - wide.covariance).abs().max() <= 1e-5 * scale

@@ -149,8 +149,12 @@ def test_tril_inverse_blocked_matches_triangular_solve(d):
 
 @pytest.mark.parametrize("head", [k for k in HEAD_KINDS if HEADS[k].predicts_uncertainty])
 def test_exportable_covariance_of_every_head_equals_the_distribution(head):
-    """Every registered head's covariance in exportable operations (no triangular solve)."""
+    """Every registered head's covariance in exportable operations (no triangular solve), its
+    readouts moved off their start (the tree's links and noise shapes start at zero)."""
     model = _tiny(head)
+    with torch.no_grad():
+        for param in model.uncertainty_head.readout.parameters():
+            param.add_(0.05 * torch.randn_like(param))
     img = torch.randn(2, 3, model.crop_size, model.crop_size)
     with torch.no_grad():
         outputs = dict(zip(OnnxExport(model).output_names, OnnxExport(model)(img), strict=True))

@@ -185,11 +185,11 @@ def test_shared_weight_report_by_hand():
 
 
 def test_the_shared_weight_control_is_in_the_run_and_the_report(demo_out):
-    from handuq.demo.presets import RECOMMENDED
-
     """The paper's W against the run's own initial value, replayed from the run's config: a
     tiny fine-tune moves it (a replay of another seed or no replay would give a change near
     sqrt(2) or 0)."""
+    from handuq.demo.presets import RECOMMENDED
+
     report = json.loads(DemoLayout(demo_out).shared_weight("ours").read_text())
     assert 0.0 < report["relative_change"] < 1.0
     assert set(report["controls"]) == {

@@ -192,7 +192,7 @@ def sampled_skeletons(
 def _pick_samples(layout: DemoLayout, count: int) -> list[int]:
     """The most corrupted held-out hands and some clean ones (side labels of the data)."""
     try:
-        arrays = load_predictions(layout, "ours")
+        arrays = load_predictions(layout, RECOMMENDED)
     except FileNotFoundError:
         return list(range(count))
     severity = arrays.get("extra_severity")

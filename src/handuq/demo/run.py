@@ -46,6 +46,7 @@ from handuq.training.config import (
 )
 from handuq.training.features import extract_features
 from handuq.training.run import initial_model, train
+from handuq.uncertainty.heads import HEADS
 from handuq.weights import manifest, shipped_names
 
 __all__ = ["QualityGateError", "check_gates", "run_demo", "variant_config"]
@@ -370,8 +371,10 @@ def run_demo(
         configs[variant.name] = config
         done()
     done = stage("what the shared W learnt")
-    for name in ("ours", "ours_exact_nll"):
-        metrics[name]["shared_weight"] = shared_weight_stage(layout, name, configs[name])
+    for variant in VARIANTS:
+        if HEADS[variant.head].has_shared_weight:
+            name = variant.name
+            metrics[name]["shared_weight"] = shared_weight_stage(layout, name, configs[name])
     done()
     baselines = constant_baselines_mm(data_root)
     gates = check_gates(metrics, baselines)

@@ -206,7 +206,9 @@ def _root_residual(residual_m: np.ndarray) -> np.ndarray:
     return r - r[:, :1]
 
 
-def _root_nll(residual_m, cov_m2, joints, blocks: bool) -> np.ndarray:
+def _root_nll(
+    residual_m: np.ndarray, cov_m2: np.ndarray, joints: tuple[int, ...], blocks: bool
+) -> np.ndarray:
     if not joints or 0 in joints:
         raise ValueError(f"joints must be a non-empty subset of 1-20, got {joints}")
     r, c = _root_residual(residual_m), root_frame_cov(cov_m2)
@@ -233,7 +235,7 @@ def block_nll(
     return _root_nll(residual_m, cov_m2, joints, blocks=True)
 
 
-def _whiten(values: np.ndarray, cov: np.ndarray, what: str):
+def _whiten(values: np.ndarray, cov: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
     """``(v^T S^-1 v, log det S)`` of ``values (..., d)`` under ``cov (..., d, d)`` (Cholesky)."""
     try:
         chol = np.linalg.cholesky(cov)
@@ -247,7 +249,15 @@ def _whiten(values: np.ndarray, cov: np.ndarray, what: str):
     return (z * z).sum(axis=-1), logdet
 
 
-def _map_summary(residual_m, rel_cov, name: str, map_: np.ndarray, levels, counts, reference):
+def _map_summary(
+    residual_m: np.ndarray,
+    rel_cov: np.ndarray,
+    name: str,
+    map_: np.ndarray,
+    levels: tuple[float, ...],
+    counts: np.ndarray | None,
+    reference: dict[str, float] | None,
+) -> dict[str, object]:
     """One map's entry of :func:`derived_metrics` (``rel_cov`` is ``A C A^T``)."""
     map_ = np.asarray(map_, dtype=np.float64)
     if map_.ndim != 3 or map_.shape[2] != OUT_DIM or not len(map_):

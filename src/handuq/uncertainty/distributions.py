@@ -251,12 +251,19 @@ class JointGaussian:
         return type(self)(mean.detach(), *rest, **self._options())
 
     # --- training terms ----------------------------------------------------------------
-    def paper_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
-        """The NLL the paper trains this parameterisation with, per hand ``(B,)``; here (no
-        paper counterpart) the exact ``-log p``, a hand weighted by ``min_j m_j``."""
+    def exact_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """``-log p(target)`` per hand ``(B,)``, the ``d/2 log 2 pi`` constant included; a hand
+        counts with weight ``min_j m_j`` (a correlated density has no per-joint mask)."""
         weight = hand_weight(check_target(target, self._mean, joint_mask))
         nll = -self.log_prob(target)
         return torch.where(weight > 0, weight * nll, torch.zeros_like(nll))  # 0 * inf -> 0
+
+    def paper_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """The NLL the paper trains this parameterisation with, per hand ``(B,)``; here (no
+        paper counterpart) :meth:`exact_nll`. The paper's Eq. 2 and 4 drop the constant
+        ``d/2 log 2 pi`` that the exact NLL keeps, so the logged values of the two kinds differ
+        by it."""
+        return self.exact_nll(target, joint_mask)
 
     def sample_mse(
         self,

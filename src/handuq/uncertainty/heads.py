@@ -100,6 +100,7 @@ class UncertaintyHead(nn.Module):
     study_loss: ClassVar[dict[str, Any]] = {}
     in_study: bool = True  # one of handuq demo's variants
     ablation: bool = False  # an ablation of another head: shown in the ablation tables only
+    has_shared_weight: bool = False  # a W shared by every hand (``weight``), as the paper's
     recommended: bool = False  # the head the README recommends (exactly one)
     parameter_note: str = ""  # a remark beside its Table 1 row
 
@@ -253,6 +254,7 @@ class OursHead(UncertaintyHead):
 
     kind = "ours"
     label = "Ours (paper)"
+    has_shared_weight = True
     parameter_note = "W (d_o x d_o) shared over the batch, no bias"
 
     @classmethod
@@ -279,6 +281,7 @@ class OursWoLinearHead(OursHead):
     kind = "ours_wo_linear"
     label = "Ours w/o W"
     ablation = True
+    has_shared_weight = False
     parameter_note = "ablation, not in Table 1 (W = I)"
     formula = DiagonalHead.formula  # the same readouts as Diagonal's
 
@@ -333,12 +336,14 @@ class KinematicTreeHead(UncertaintyHead):
 
     def distribution(self, features: Tensor, mean: Tensor) -> KinematicTreeGaussian:
         b, k = features.shape[0], self.num_joints
-        log_std = self.noise_log_std(features).reshape(b, k, JOINT_DIM)
-        offdiag = self.noise_offdiag(features).reshape(b, k, JOINT_DIM)
-        unit = torch.eye(JOINT_DIM, dtype=offdiag.dtype, device=offdiag.device).repeat(b, k, 1, 1)
+        # the factor in at least float32, also under a bfloat16 autocast (its log-det is exp'd)
+        dtype = torch.promote_types(features.dtype, torch.float32)
+        log_std = self.noise_log_std(features).to(dtype).reshape(b, k, JOINT_DIM)
+        offdiag = self.noise_offdiag(features).to(dtype).reshape(b, k, JOINT_DIM)
+        unit = torch.eye(JOINT_DIM, dtype=dtype, device=offdiag.device).repeat(b, k, 1, 1)
         unit[:, :, self._tril_rows, self._tril_cols] = offdiag
-        noise_tril = torch.exp(-log_std.to(offdiag.dtype)).unsqueeze(-1) * unit
-        links = self.link(features).reshape(b, -1, JOINT_DIM, JOINT_DIM)
+        noise_tril = torch.exp(-log_std).unsqueeze(-1) * unit
+        links = self.link(features).to(dtype).reshape(b, -1, JOINT_DIM, JOINT_DIM)
         link = links.new_zeros(b, k, JOINT_DIM, JOINT_DIM).index_copy(1, self._linked, links)
         return KinematicTreeGaussian(mean, noise_tril, link)
 

@@ -82,7 +82,8 @@ def linked_joints(parents: Sequence[int]) -> list[int]:
 
 
 class KinematicTreeGaussian(JointGaussian):
-    """``r_j = A_j r_p(j) + e_j`` on the kinematic tree (see the module docstring).
+    """``r_root = e_root``, ``r_j = r_root + s_j`` with ``s_j = A_j s_p(j) + e_j`` on the
+    kinematic tree (see the module docstring).
 
     Args:
         mean: ``(B, K, 3)`` (m).
@@ -106,7 +107,12 @@ class KinematicTreeGaussian(JointGaussian):
         if len(parents) != k:
             raise ValueError(f"parents: expected {k} entries (one per joint), got {len(parents)}")
         self.parents = tuple(int(p) for p in parents)
-        self._levels = tree_levels(self.parents)
+        self._levels = [torch.tensor(level, device=self.device) for level in tree_levels(parents)]
+        self._parent_index = torch.tensor(  # a root points at itself (its link is zero)
+            [j if p < 0 else p for j, p in enumerate(self.parents)], device=self.device
+        )
+        self._root_index = torch.tensor(roots_of(self.parents), device=self.device)
+        self._is_root = torch.tensor([p < 0 for p in self.parents], device=self.device)
         _check_shape("noise_tril", noise_tril, (b, k, JOINT_DIM, JOINT_DIM))
         _check_shape("link", link, (b, k, JOINT_DIM, JOINT_DIM))
         self.noise_tril = torch.tril(_promote(noise_tril).to(self.dtype))
@@ -120,23 +126,11 @@ class KinematicTreeGaussian(JointGaussian):
     def _options(self) -> dict[str, object]:
         return {"parents": self.parents}
 
-    @property
-    def _parent_index(self) -> Tensor:
-        """``(K,)``: each joint's parent, a root pointing at itself (its link is zero)."""
-        index = [j if p < 0 else p for j, p in enumerate(self.parents)]
-        return torch.tensor(index, device=self.device)
-
-    @property
-    def _root_index(self) -> Tensor:
-        """``(K,)``: each joint's root."""
-        return torch.tensor(roots_of(self.parents), device=self.device)
-
     def _innovation(self, r: Tensor) -> Tensor:
         """``(*, B, K, 3)``: ``s_j - A_j s_p(j)`` for every joint, ``r_root`` for a root."""
-        is_root = torch.tensor([p < 0 for p in self.parents], device=self.device)
         s = r - r[..., self._root_index, :]  # root-relative; zero at the roots
         inherited = (self.link @ s[..., self._parent_index, :, None]).squeeze(-1)
-        return torch.where(is_root[:, None], r, s - inherited)
+        return torch.where(self._is_root[:, None], r, s - inherited)
 
     # --- the factor --------------------------------------------------------------------
     @functools.cached_property
@@ -184,10 +178,9 @@ class KinematicTreeGaussian(JointGaussian):
         own = torch.linalg.solve_triangular(
             self.noise_tril, eps.reshape(s, b, k, JOINT_DIM, 1), upper=False
         ).squeeze(-1)  # D_j^-1 eps_j, (S, B, K, 3)
-        is_root = torch.tensor([p < 0 for p in self.parents], device=self.device)
+        is_root = self._is_root
         relative = torch.where(is_root[:, None], 0.0, own)  # s_j = e_j below the roots
-        for level in self._levels[2:]:
-            joints = torch.tensor(level, device=self.device)
+        for joints in self._levels[2:]:
             parents = self._parent_index[joints]
             inherited = (self.link[:, joints] @ relative[:, :, parents, :, None]).squeeze(-1)
             relative = relative.index_add(2, joints, inherited)

@@ -49,7 +49,7 @@ import torch
 from torch import Tensor, nn
 
 from handuq.uncertainty.distributions import JointGaussian
-from handuq.uncertainty.nll import check_target, diagonal_nll, full_nll, hand_weight
+from handuq.uncertainty.nll import check_target, diagonal_nll, full_nll
 
 __all__ = [
     "diagonal_nll",
@@ -76,10 +76,7 @@ def exact_nll(
 
     Includes the ``d/2 log 2 pi`` constant; a hand counts with weight ``min_j m_j``.
     """
-    mask = check_target(target, distribution.mean, joint_mask)
-    weight = hand_weight(mask)
-    nll = -distribution.log_prob(target)
-    return torch.where(weight > 0, weight * nll, torch.zeros_like(nll))  # 0 * inf -> 0
+    return distribution.exact_nll(target, joint_mask)
 
 
 def sample_mse_mc(
