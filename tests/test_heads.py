@@ -271,3 +271,17 @@ def test_pose_gradient_false_keeps_the_pose_out_of_the_uncertainty_loss():
         loss.backward()
         assert (mean.grad is not None and mean.grad.abs().sum() > 0) == pose_gradient
         assert head.precision_offdiag.weight.grad.abs().sum() > 0
+
+
+def test_kinematic_tree_factor_is_float32_under_bfloat16_autocast():
+    """The noise factor is exponentiated in float32 even when the readouts run in bfloat16."""
+    torch.manual_seed(0)
+    head = make_head("kinematic_tree", 16, regress_mean=True)
+    features = torch.randn(3, 16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        _, dist = head(features)
+        log_std = head.noise_log_std(features)
+    assert log_std.dtype == torch.bfloat16
+    assert dist.noise_tril.dtype == torch.float32
+    expected = torch.exp(-log_std.float()).reshape(3, 21, 3)
+    torch.testing.assert_close(torch.diagonal(dist.noise_tril, dim1=-2, dim2=-1), expected)
