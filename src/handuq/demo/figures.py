@@ -48,8 +48,6 @@ from handuq.topology import BONES, JOINT_NAMES  # noqa: E402
 __all__ = ["crop_intrinsics", "make_figures", "qualitative_panel", "sampled_skeletons"]
 
 _LABELS = {v.name: v.display for v in VARIANTS}
-QUALITATIVE_VARIANTS = MAIN_HEADS
-MAIN_VARIANTS = MAIN_HEADS  # the sparsification figure's
 SAMPLED_VARIANTS = ("diagonal", RECOMMENDED)  # the sampled-skeleton figure's
 
 
@@ -71,16 +69,18 @@ def _crop_rgb(img: torch.Tensor) -> np.ndarray:
     return np.clip(rgb, 0.0, 1.0)
 
 
-def _draw_skeleton(ax, joints_px: np.ndarray, colour: str) -> None:  # noqa: ANN001
+def _draw_skeleton(ax, joints_px: np.ndarray, colour: str, **style: object) -> None:  # noqa: ANN001
+    """The bones of ``joints_px (21, 2)``; ``style``: matplotlib line options."""
+    style = {"linewidth": 1.2, **style}
     for parent, child in BONES:
-        ax.plot(*joints_px[[parent, child]].T, color=colour, linewidth=1.2)
+        ax.plot(*joints_px[[parent, child]].T, color=colour, **style)
 
 
 @torch.no_grad()
 def qualitative_panel(out: Path, samples: Sequence[int], path: Path) -> Path | None:
-    """Draw the panel for held-out ``samples`` with each variant in QUALITATIVE_VARIANTS."""
+    """Draw the panel for held-out ``samples`` with each variant of :data:`MAIN_HEADS`."""
     layout = DemoLayout(out)
-    checkpoints = [(n, layout.checkpoint(n)) for n in QUALITATIVE_VARIANTS]
+    checkpoints = [(n, layout.checkpoint(n)) for n in MAIN_HEADS]
     checkpoints = [(n, c) for n, c in checkpoints if c.is_file()]
     if not checkpoints or not samples:
         return None
@@ -173,12 +173,9 @@ def sampled_skeletons(
         _draw_skeleton(ax, (sample["joints_2d_crop"].numpy() + 0.5) * crop - 0.5, "white")
         for draw in draws[:, 0]:
             joints_px = project_points(draw + offset, K).numpy()
-            for parent, child in BONES:
-                ax.plot(*joints_px[[parent, child]].T, color="tab:orange", linewidth=0.6,
-                        alpha=0.5)  # fmt: skip
+            _draw_skeleton(ax, joints_px, "tab:orange", linewidth=0.6, alpha=0.5)
         mean_px = project_points(output.joints_m[0].double() + offset, K).numpy()
-        for parent, child in BONES:
-            ax.plot(*mean_px[[parent, child]].T, color="black", linewidth=2.2, zorder=4)
+        _draw_skeleton(ax, mean_px, "black", linewidth=2.2, zorder=4)
         ax.set_xlim(-0.5, crop - 0.5)
         ax.set_ylim(crop - 0.5, -0.5)
         ax.set_title(f"{_LABELS.get(name, name)}: {count} draws", fontsize=8)
@@ -214,7 +211,7 @@ def make_figures(out: Path, qualitative: int = 4) -> dict[str, str]:
     def record(title: str, path: Path) -> None:
         made[title] = str(path.relative_to(out))
 
-    main = _curves(layout, MAIN_VARIANTS)
+    main = _curves(layout, MAIN_HEADS)
     if main:
         plot_sparsification(main, folder / "sparsification.png")
         record("Sparsification curves (oracles dashed)", folder / "sparsification.png")
@@ -222,13 +219,13 @@ def make_figures(out: Path, qualitative: int = 4) -> dict[str, str]:
     if ablation:
         plot_sparsification(ablation, folder / "sparsification_ablation.png")
         record("Sparsification: with and without W", folder / "sparsification_ablation.png")
-    for name in MAIN_VARIANTS:
+    for name in MAIN_HEADS:
         curves = _curves(layout, (name,))
         if curves:
             path = folder / f"histogram_{name}.png"
             plot_error_uncertainty_histogram(next(iter(curves.values())), path, _LABELS[name])
             record(f"Error against uncertainty: {_LABELS[name]}", path)
-    calibration = _curves(layout, (*MAIN_VARIANTS, "ours_wo_linear", "ours_exact_nll"))
+    calibration = _curves(layout, (*MAIN_HEADS, "ours_wo_linear", "ours_exact_nll"))
     if calibration:
         plot_calibration(calibration, folder / "calibration.png")
         record("Calibration before recalibration", folder / "calibration.png")

@@ -20,6 +20,7 @@ from handuq.topology import JOINT_DIM, NUM_JOINTS
 
 __all__ = [
     "COVERAGE_LEVELS",
+    "LOG_2PI",
     "apply_scale",
     "calibration_error",
     "coverage",
@@ -28,10 +29,11 @@ __all__ = [
     "gaussian_nll",
     "joint_blocks",
     "joint_mahalanobis_sq",
+    "root_relative_covariance",
 ]
 
 COVERAGE_LEVELS = (0.5, 0.68, 0.9, 0.95, 0.99)
-_LOG_2PI = float(np.log(2.0 * np.pi))
+LOG_2PI = float(np.log(2.0 * np.pi))
 
 
 def _dims(joints: tuple[int, ...]) -> np.ndarray:
@@ -45,6 +47,33 @@ def joint_blocks(cov: np.ndarray) -> np.ndarray:
     split = cov.reshape(n, NUM_JOINTS, JOINT_DIM, NUM_JOINTS, JOINT_DIM)
     j = np.arange(NUM_JOINTS)
     return split[:, j, :, j, :].transpose(1, 0, 2, 3)
+
+
+def root_relative_covariance(cov: np.ndarray) -> np.ndarray:
+    """``A C A^T (N, 63, 63)`` for joint-major ``cov (N, 63, 63)``, ``A`` subtracting the wrist
+    from every joint: entry by entry ``(C_ab - C_xb) - (C_ay - C_xy)`` with ``x``, ``y`` the
+    wrist coordinates of ``a``'s and ``b``'s axes. The wrist's cross terms are exactly zero;
+    its own block keeps ``C_00`` (so that it stays invertible; set it to zero for the exact
+    ``A C A^T``)."""
+    return _root_relative_cov(np.ascontiguousarray(cov, dtype=np.float64))
+
+
+@kernel(parallel=True)
+def _root_relative_cov(cov):
+    """:func:`root_relative_covariance` in one pass per hand."""
+    n, d, _ = cov.shape
+    out = np.empty_like(cov)
+    for s in numba.prange(n):
+        c = cov[s]
+        for a in range(d):
+            x = a % JOINT_DIM
+            for b in range(d):
+                y = b % JOINT_DIM
+                out[s, a, b] = (c[a, b] - c[x, b]) - (c[a, y] - c[x, y])
+        for x in range(JOINT_DIM):
+            for y in range(JOINT_DIM):
+                out[s, x, y] = c[x, y]
+    return out
 
 
 def _select(joints: tuple[int, ...]) -> slice | np.ndarray:
@@ -141,7 +170,7 @@ def gaussian_nll(
     """Negative log-likelihood per hand, ``(N,)`` nats: ``0.5 (r^T C^-1 r + log det C +
     d log 2 pi)`` with ``d = 3 len(joints)``, from the full covariance or its blocks."""
     m2, logdet, d = _terms(residual, cov, joint_cov, joints)
-    return 0.5 * (m2 + logdet + d * _LOG_2PI)
+    return 0.5 * (m2 + logdet + d * LOG_2PI)
 
 
 def joint_mahalanobis_sq(residual: np.ndarray, joint_cov: np.ndarray) -> np.ndarray:

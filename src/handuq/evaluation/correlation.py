@@ -29,9 +29,11 @@ from handuq.errors import InputError
 from handuq.evaluation.bootstrap import bootstrap_intervals
 from handuq.evaluation.calibration import (
     COVERAGE_LEVELS,
+    LOG_2PI,
     calibration_error,
     gaussian_nll,
     joint_blocks,
+    root_relative_covariance,
 )
 from handuq.evaluation.pose import M_TO_MM
 from handuq.evaluation.uncertainty import CORRELATION_JOINTS
@@ -60,7 +62,6 @@ FINGERTIPS: tuple[int, ...] = tuple(joints[-1] for joints in FINGER_JOINTS.value
 NUM_SAMPLES = 64  # joint vectors drawn per hand by sample_bone_lengths
 _SAMPLE_CHUNK = 256  # hands per batch of samples (bounds the memory of the draws)
 _LOG_MM = float(np.log(M_TO_MM))
-_LOG_2PI = float(np.log(2.0 * np.pi))
 _MAP_SUFFIXES = (".npy", ".npz", ".txt", ".csv")
 
 
@@ -194,11 +195,9 @@ def root_frame_cov(cov_m2: np.ndarray) -> np.ndarray:
     """``A C A^T (N, 63, 63)``: the covariance of ``r_j - r_0``; entry by entry
     ``(C_ab - C_xb) - (C_ay - C_xy)`` with ``x``, ``y`` the wrist coordinates of ``a``'s and
     ``b``'s axes, so the wrist's rows and columns are exactly zero."""
-    c = np.asarray(cov_m2, dtype=np.float64)
-    n = len(c)
-    c = c.reshape(n, NUM_JOINTS, JOINT_DIM, NUM_JOINTS, JOINT_DIM)
-    rel = (c - c[:, :1]) - (c[:, :, :, :1] - c[:, :1, :, :1])
-    return rel.reshape(n, OUT_DIM, OUT_DIM)
+    rel = root_relative_covariance(cov_m2)
+    rel[:, :JOINT_DIM, :JOINT_DIM] = 0.0  # the wrist's own block too
+    return rel
 
 
 def _root_residual(residual_m: np.ndarray) -> np.ndarray:
@@ -280,7 +279,7 @@ def _map_summary(
     nll = None
     if rank == q * g:
         joint_m2, joint_logdet = _whiten(values, cov, f"map {name!r} (all quantities)")
-        nll = 0.5 * (joint_m2 + joint_logdet + q * g * _LOG_2PI) + q * g * _LOG_MM
+        nll = 0.5 * (joint_m2 + joint_logdet + q * g * LOG_2PI) + q * g * _LOG_MM
     sqrt_det = float(np.exp(half_logdet_mm).mean())
     out: dict[str, object] = {
         "num_quantities": q,

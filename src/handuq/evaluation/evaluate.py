@@ -13,11 +13,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 from scipy import stats
 
-from handuq.compiled import kernel
 from handuq.evaluation.align import ALIGNMENTS, align
 from handuq.evaluation.bootstrap import bootstrap_counts, bootstrap_intervals
 from handuq.evaluation.calibration import (
@@ -30,6 +28,7 @@ from handuq.evaluation.calibration import (
     gaussian_nll,
     joint_blocks,
     joint_mahalanobis_sq,
+    root_relative_covariance,
 )
 from handuq.evaluation.correlation import block_diagonal, correlation_metrics
 from handuq.evaluation.io import DATASETS, PredictedUncertainty
@@ -83,31 +82,11 @@ def root_relative(u: PredictedUncertainty) -> PredictedUncertainty:
     predicted block) is kept as it is for the sorting metrics.
     """
     if u.cov is not None:
-        rel = _root_relative_cov(np.ascontiguousarray(u.cov, dtype=np.float64))
+        rel = root_relative_covariance(u.cov)
         return PredictedUncertainty(u.scalar, joint_blocks(rel), rel)
     blocks = u.joint_cov + u.joint_cov[:, :1]
     blocks[:, 0] = u.joint_cov[:, 0]
     return PredictedUncertainty(u.scalar, blocks, None)
-
-
-@kernel(parallel=True)
-def _root_relative_cov(cov):
-    """``A C A^T`` for joint-major ``cov (N, 63, 63)`` in one pass, entry by entry
-    ``(C_ab - C_xb) - (C_ay - C_xy)`` with ``x``, ``y`` the wrist coordinates of ``a``, ``b``'s
-    axes; the wrist's own block keeps ``C_00`` (its cross terms are exactly zero)."""
-    n, d, _ = cov.shape
-    out = np.empty_like(cov)
-    for s in numba.prange(n):
-        c = cov[s]
-        for a in range(d):
-            x = a % JOINT_DIM
-            for b in range(d):
-                y = b % JOINT_DIM
-                out[s, a, b] = (c[a, b] - c[x, b]) - (c[a, y] - c[x, y])
-        for x in range(JOINT_DIM):
-            for y in range(JOINT_DIM):
-                out[s, x, y] = c[x, y]
-    return out
 
 
 def calibration_joints(alignment: str) -> tuple[int, ...]:

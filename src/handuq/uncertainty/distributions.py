@@ -48,7 +48,7 @@ __all__ = [
     "SharedLinearGaussian",
 ]
 
-_LOG_2PI = math.log(2.0 * math.pi)
+LOG_2PI = math.log(2.0 * math.pi)
 
 _T = TypeVar("_T")
 _Generator = torch.Generator | None
@@ -153,10 +153,7 @@ class JointGaussian:
     @_full_precision
     def joint_covariance(self) -> Tensor:
         """``(B, K, 3, 3)``: the 3x3 diagonal block of ``covariance`` for each joint."""
-        b, k = self.batch_size, self.num_joints
-        blocks = self.covariance.reshape(b, k, JOINT_DIM, k, JOINT_DIM)
-        index = torch.arange(k, device=self.device)
-        return blocks[:, index, :, index, :].permute(1, 0, 2, 3)
+        return diagonal_blocks(self.covariance).clone()  # its own memory, not a view
 
     @functools.cached_property
     def uncertainty(self) -> Tensor:
@@ -288,14 +285,19 @@ class JointGaussian:
         return terms + ((self.covariance,) if full_covariance else ())
 
 
+def diagonal_blocks(covariance: Tensor) -> Tensor:
+    """The ``(B, K, 3, 3)`` diagonal blocks of a joint-major ``covariance (B, 3K, 3K)``, in
+    exportable operations."""
+    b, k = covariance.shape[0], covariance.shape[-1] // JOINT_DIM
+    blocks = covariance.reshape(b, k, JOINT_DIM, k, JOINT_DIM)
+    return torch.diagonal(blocks, dim1=1, dim2=3).permute(0, 3, 1, 2)
+
+
 def terms_of_covariance(covariance: Tensor, full_covariance: bool) -> tuple[Tensor, ...]:
     """``(joint_cov, uncertainty[, covariance])`` of ``covariance (B, d, d)``, symmetrised,
     in exportable operations (see :meth:`JointGaussian.export_terms`)."""
     covariance = symmetrised(covariance)
-    b, d = covariance.shape[0], covariance.shape[-1]
-    k = d // JOINT_DIM
-    blocks = covariance.reshape(b, k, JOINT_DIM, k, JOINT_DIM)
-    joint_cov = torch.diagonal(blocks, dim1=1, dim2=3).permute(0, 3, 1, 2)
+    joint_cov = diagonal_blocks(covariance)
     uncertainty = torch.diagonal(joint_cov, dim1=-2, dim2=-1).sum(-1)
     return (joint_cov, uncertainty) + ((covariance,) if full_covariance else ())
 
@@ -337,7 +339,7 @@ class DiagonalGaussian(JointGaussian):
     def log_prob(self, value: Tensor) -> Tensor:
         r = self._flat_residual(value)
         maha = (r.square() * torch.exp(-self.log_var)).sum(-1)
-        return -0.5 * (maha + self.log_var.sum(-1) + self.dim * _LOG_2PI)
+        return -0.5 * (maha + self.log_var.sum(-1) + self.dim * LOG_2PI)
 
     def _noise(self, eps: Tensor) -> Tensor:
         return eps * torch.exp(0.5 * self.log_var)
@@ -407,7 +409,7 @@ class FullGaussian(JointGaussian):
         r = self._flat_residual(value)
         z = (r.unsqueeze(-2) @ self.precision_tril).squeeze(-2)  # r^T L = (L^T r)^T
         log_det_l = torch.diagonal(self.precision_tril, dim1=-2, dim2=-1).log().sum(-1)
-        return -0.5 * z.square().sum(-1) + log_det_l - 0.5 * self.dim * _LOG_2PI
+        return -0.5 * z.square().sum(-1) + log_det_l - 0.5 * self.dim * LOG_2PI
 
     def _noise(self, eps: Tensor) -> Tensor:
         # solve L^T x = eps for all draws of a hand at once: x = L^-T eps, columns (B, d, S)
@@ -460,6 +462,8 @@ class SharedLinearGaussian(JointGaussian):
     every hand (almost every ``y`` lies off the support) instead of a meaningless finite
     number or NaN; ``covariance``, ``uncertainty`` and ``rsample`` stay exact and finite.
     """
+
+    trains_sample_mse = True
 
     def __init__(
         self,
@@ -532,7 +536,7 @@ class SharedLinearGaussian(JointGaussian):
     @_full_precision
     def log_prob(self, value: Tensor) -> Tensor:
         r = self._flat_residual(value)
-        const = self.dim * _LOG_2PI
+        const = self.dim * LOG_2PI
         if self.weight is None:
             maha = (r.square() * torch.exp(-self.log_var)).sum(-1)
             return -0.5 * (maha + self.log_var.sum(-1) + const)
@@ -545,8 +549,6 @@ class SharedLinearGaussian(JointGaussian):
     def _noise(self, eps: Tensor) -> Tensor:
         z = eps * torch.exp(0.5 * self.log_var)
         return z if self.weight is None else z @ self.weight.mT
-
-    trains_sample_mse = True
 
     def paper_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
         """Paper Eq. 2 on the latent ``(mean, log_var)`` before ``W``, as the release."""

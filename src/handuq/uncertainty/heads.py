@@ -297,8 +297,8 @@ class KinematicTreeHead(UncertaintyHead):
     triangle, so ``D_j = diag(exp(-a_j)) (I + N_j)`` (``a`` a log standard deviation, as the
     Full head's); ``link`` gives ``A_j (3, 3)`` for the 15 joints below the wrist's children
     (:func:`~handuq.uncertainty.kinematic.linked_joints`). ``noise_offdiag`` and ``link`` start
-    at zero, so a fresh head is the diagonal model. ``2 d + 9 x 15 = 261`` outputs, against
-    Full's 2016.
+    at zero, so a fresh head has independent wrist-relative joints with diagonal noise.
+    ``2 d + 9 x 15 = 261`` outputs, against Full's 2016.
 
     It trains with its exact NLL (``study_loss``), the pose's gradient through it kept.
     """

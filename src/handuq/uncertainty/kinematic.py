@@ -31,7 +31,6 @@ tighter than the joints themselves. The covariance ``U^-1 U^-T`` is dense.
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Sequence
 
 import torch
@@ -39,6 +38,7 @@ from torch import Tensor
 
 from handuq.topology import JOINT_DIM, JOINT_PARENTS
 from handuq.uncertainty.distributions import (
+    LOG_2PI,
     JointGaussian,
     _check_shape,
     _full_precision,
@@ -48,8 +48,6 @@ from handuq.uncertainty.distributions import (
 from handuq.uncertainty.linalg import lower_inverse, symmetrised, tril_inverse_blocked
 
 __all__ = ["KinematicTreeGaussian", "linked_joints", "tree_levels"]
-
-_LOG_2PI = math.log(2.0 * math.pi)
 
 
 def tree_levels(parents: Sequence[int]) -> list[list[int]]:
@@ -171,7 +169,7 @@ class KinematicTreeGaussian(JointGaussian):
         r = self._flat_residual(value).reshape(self.batch_size, self.num_joints, JOINT_DIM)
         z = (self.noise_tril @ self._innovation(r)[..., None]).squeeze(-1)
         log_det = torch.diagonal(self.noise_tril, dim1=-2, dim2=-1).log().sum((-2, -1))
-        return -0.5 * z.square().sum((-2, -1)) + log_det - 0.5 * self.dim * _LOG_2PI
+        return -0.5 * z.square().sum((-2, -1)) + log_det - 0.5 * self.dim * LOG_2PI
 
     def _noise(self, eps: Tensor) -> Tensor:
         s, b, k = eps.shape[0], self.batch_size, self.num_joints

@@ -14,12 +14,12 @@ the whitened residual ``w = S^-1 r`` and the capacitance ``C = I_R + G^T G`` (Wo
 from __future__ import annotations
 
 import functools
-import math
 
 import torch
 from torch import Tensor
 
 from handuq.uncertainty.distributions import (
+    LOG_2PI,
     JointGaussian,
     _check_shape,
     _full_precision,
@@ -27,8 +27,6 @@ from handuq.uncertainty.distributions import (
 )
 
 __all__ = ["LowRankGaussian"]
-
-_LOG_2PI = math.log(2.0 * math.pi)
 
 
 class LowRankGaussian(JointGaussian):
@@ -92,7 +90,7 @@ class LowRankGaussian(JointGaussian):
         log_det = self.log_var.sum(-1) + 2.0 * torch.diagonal(
             self._capacitance_tril, dim1=-2, dim2=-1
         ).log().sum(-1)
-        return -0.5 * (maha + log_det + self.dim * _LOG_2PI)
+        return -0.5 * (maha + log_det + self.dim * LOG_2PI)
 
     @property
     def _noise_dim(self) -> int:
