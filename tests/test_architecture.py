@@ -28,7 +28,7 @@ LAYERS: tuple[frozenset[str], ...] = tuple(
         "models",
         "data evaluation uncertainty",
         "hand weights geometry",
-        "fileio safe_load",
+        "fileio safe_load signals",
         "errors topology compiled registry",
     )
 )

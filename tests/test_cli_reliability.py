@@ -9,6 +9,7 @@ import errno
 import os
 import select
 import signal
+import stat
 import subprocess
 import sys
 
@@ -25,18 +26,21 @@ NO_CUDA = not torch.cuda.is_available()
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """A 3-sample synthetic split, a tiny ``ours`` checkpoint, one whose uncertainty head and
-    one whose every weight is NaN, ``infer``'s output for the split and a regular file."""
+    one whose every weight is 1e30 (finite weights whose activations overflow), one with a
+    NaN weight, ``infer``'s output for the split and a regular file."""
     root = tmp_path_factory.mktemp("reliability")
     data = generate_dataset(root / "data", n_train=0, n_eval=3, seed=2, size_px=64)
     torch.manual_seed(0)
     model = build_model("tiny", head="ours")
     save_model_checkpoint(model, root / "ours.ckpt")
     with torch.no_grad():
+        next(model.uncertainty_head.parameters()).view(-1)[0] = float("nan")
+        save_model_checkpoint(model, root / "one_nan_weight.ckpt")
         for parameter in model.uncertainty_head.parameters():
-            parameter.fill_(float("nan"))
+            parameter.fill_(1e30)
         save_model_checkpoint(model, root / "nan_head.ckpt")
         for parameter in model.parameters():
-            parameter.fill_(float("nan"))
+            parameter.fill_(1e30)
         save_model_checkpoint(model, root / "nan.ckpt")
     infer = ["infer", "--checkpoint", str(root / "ours.ckpt"), "--dataset", "synthetic"]
     assert main([*infer, "--root", str(data), "--out", str(root / "pred")]) == 0
@@ -90,6 +94,7 @@ def test_infer_refuses_bad_arguments_before_running(files, tmp_path, capsys, ext
 UNWRITABLE = {
     "below_a_file": (lambda files: files / "a_file" / "out", "is a file, not a folder"),
     "proc": (lambda files: "/proc/handuq_out", "cannot write in /proc"),
+    "dev": (lambda files: "/dev/handuq_out", "cannot write in /dev"),
 }
 
 
@@ -108,7 +113,7 @@ def _command(files, name, out):
     }[name]  # fmt: skip
 
 
-@pytest.mark.parametrize("where", ["below_a_file", "proc"])
+@pytest.mark.parametrize("where", ["below_a_file", "proc", "dev"])
 @pytest.mark.parametrize("command", ["infer", "predict", "evaluate", "export-onnx"])
 def test_unwritable_output_is_refused_before_any_work(files, capsys, command, where):
     """Catches: removing the early ``check_writable_*`` call (each command then did its work
@@ -117,6 +122,66 @@ def test_unwritable_output_is_refused_before_any_work(files, capsys, command, wh
     path, problem = UNWRITABLE[where]
     out = path(files)
     _refused(main(_command(files, command, out)), capsys, command, str(out), problem)
+
+
+@pytest.mark.parametrize("target", ["/dev/null", "pipe", "link"])
+def test_export_onnx_never_replaces_a_device_a_pipe_or_a_link(files, tmp_path, capsys, target):
+    """``export-onnx CKPT /dev/null`` as root exited 0 and its rename replaced the device with
+    a regular file. Catches: the output-path policy dropped from ``atomic_path`` (the pipe and
+    the link then become regular files too)."""
+    (tmp_path / "model.onnx").write_text("kept")
+    os.mkfifo(tmp_path / "pipe")
+    os.symlink(tmp_path / "model.onnx", tmp_path / "link")
+    path = target if target.startswith("/") else str(tmp_path / target)
+    problem = {"/dev/null": "cannot write in /dev", "pipe": "is not a regular file",
+               "link": "is a symbolic link"}[target]  # fmt: skip
+    _refused(
+        main(["export-onnx", str(files / "ours.ckpt"), path]), capsys, "export-onnx", path, problem
+    )
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
+    assert stat.S_ISFIFO((tmp_path / "pipe").lstat().st_mode)
+    assert (tmp_path / "link").is_symlink() and (tmp_path / "model.onnx").read_text() == "kept"
+
+
+def test_an_unexpected_exception_is_one_line_with_exit_2(files, capsys, monkeypatch):
+    """Whatever the exception underneath, the user sees one line and exit 2, no traceback.
+    Catches: the CLI catching only handuq's, OS and value errors (a TypeError, an
+    OverflowError or a RecursionError from a library then printed its traceback)."""
+    for error in (
+        TypeError("unsupported operand"),
+        OverflowError("int too large"),
+        RecursionError(),
+    ):
+
+        def broken(*args, error=error, **kwargs):
+            raise error
+
+        monkeypatch.setattr("handuq.commands.params.run", broken)
+        _refused(
+            main(["params"]),
+            capsys,
+            "params",
+            type(error).__name__ if not isinstance(error, RecursionError) else "nested too deeply",
+            "HANDUQ_TRACEBACK=1",
+        )
+
+
+@pytest.mark.parametrize("command", ["infer", "predict", "export-onnx"])
+def test_a_checkpoint_with_one_nan_weight_is_refused_when_loaded(files, tmp_path, capsys, command):
+    """One NaN among the uncertainty head's weights: ``predict`` wrote JSON full of ``null``
+    with exit 0. Catches the finiteness check dropped from the checkpoint loader (each command
+    then depends on its own output check, and predict had none)."""
+    checkpoint = files / "one_nan_weight.ckpt"
+    argv = _command(files, command, tmp_path / "out")
+    argv[argv.index(str(files / "ours.ckpt"))] = str(checkpoint)
+    _refused(
+        main(argv),
+        capsys,
+        command,
+        f"{checkpoint}: 1 tensors hold NaN or infinite values: uncertainty_head.",
+        "a damaged checkpoint",
+    )
+    assert not (tmp_path / "out").exists() and not (tmp_path / "out.onnx").exists()
 
 
 def test_export_onnx_refuses_a_folder_as_its_output(files, tmp_path, capsys):
@@ -152,8 +217,9 @@ def test_export_onnx_refuses_bad_options(files, tmp_path, capsys, extra, needles
     ("checkpoint", "array"), [("nan.ckpt", "joints_m"), ("nan_head.ckpt", "joint_cov_m2")]
 )
 def test_infer_refuses_non_finite_predictions(files, tmp_path, capsys, checkpoint, array):
-    """Catches: removing the ``first_non_finite`` check (exit 0 and NaN covariances written;
-    with only the head NaN, the joints are finite and only the covariance check catches it)."""
+    """Finite weights whose activations overflow. Catches: removing the ``first_non_finite``
+    check (exit 0 and NaN covariances written; with only the head overflowing, the joints are
+    finite and only the covariance check catches it)."""
     out = tmp_path / "out"
     code = _infer(files, out, "--full-covariance", checkpoint=checkpoint)
     _refused(code, capsys, "infer", str(files / checkpoint), "sample 0", array, "NaN")
@@ -201,10 +267,11 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-def test_sigterm_during_a_write_removes_the_temporary_file(files, tmp_path):
-    """``handuq evaluate`` in a subprocess receives SIGTERM while ``metrics.json`` is being
-    written. Catches: ``atomic_path`` not removing its temporary file on a BaseException
-    (``Terminated``), or the CLI not turning SIGTERM into ``Terminated`` (the process then
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_stop_signal_during_a_write_removes_the_temporary_file(files, tmp_path, signum):
+    """``handuq evaluate`` in a subprocess receives SIGTERM, SIGINT or SIGHUP while
+    ``metrics.json`` is being written: exit ``128 + signum``, one line. Catches: ``atomic_path`` not removing its temporary file on a BaseException
+    (``Stopped``), or the CLI not turning SIGTERM into ``Stopped`` (the process then
     dies at once with -15 and the ``.metrics.json.*.tmp`` file stays)."""
     out = tmp_path / "out"
     argv = _command(files, "evaluate", out)
@@ -217,11 +284,21 @@ def test_sigterm_during_a_write_removes_the_temporary_file(files, tmp_path):
         assert ready, "the metrics.json write did not start within 300 s"
         assert process.stdout.readline().strip() == "writing"
         assert len(list(out.glob(".metrics.json.*.tmp"))) == 1  # the write is under way
-        process.send_signal(signal.SIGTERM)
+        process.send_signal(signum)
         _, err = process.communicate(timeout=60)
     finally:
         process.kill()
-    assert process.returncode == 128 + signal.SIGTERM
-    assert err.splitlines() == ["handuq evaluate: stopped by SIGTERM"]
+    assert process.returncode == 128 + signum
+    assert err.splitlines() == [f"handuq evaluate: stopped by {signal.Signals(signum).name}"]
     assert not list(out.glob(".*.tmp"))
     assert not (out / "metrics.json").exists()
+
+
+@pytest.mark.parametrize("seed", [-1, 2**70])
+def test_demo_refuses_a_seed_out_of_range_before_any_work(tmp_path, capsys, seed):
+    """``demo --seed 2**70`` rendered its data and started fine-tuning before numpy refused
+    the seed in a line naming no flag. Catches the range check dropped from the command."""
+    out = tmp_path / "demo"
+    code = main(["demo", "--preset", "tiny", "--seed", str(seed), "--out", str(out)])
+    _refused(code, capsys, "demo", f"--seed must be in [0, 4294967295], got {seed}")
+    assert not out.exists()

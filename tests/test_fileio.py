@@ -2,20 +2,27 @@ import errno
 import gc
 import json
 import os
+import signal
+import stat
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from handuq.cli import Terminated
 from handuq.errors import InputError
 from handuq.fileio import (
     atomic_open,
+    check_output_path,
     check_writable_file,
     check_writable_folder,
     json_bytes,
+    parse_yaml,
     read_json,
+    read_yaml,
     write_json,
+    write_npz,
 )
+from handuq.signals import Stopped
 
 
 def test_failed_write_leaves_old_file(tmp_path):
@@ -47,13 +54,13 @@ def test_written_files_get_the_usual_permissions(tmp_path):
     assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o644
 
 
-@pytest.mark.parametrize("stop", [KeyboardInterrupt, Terminated])
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, Stopped(signal.SIGTERM)])
 def test_a_base_exception_removes_the_temporary_file(tmp_path, stop):
-    """``handuq.cli`` raises ``Terminated`` (a BaseException) on SIGTERM. Catches: a cleanup
+    """``handuq.signals`` raises ``Stopped`` (a BaseException) on a stop signal. Catches: a cleanup
     that handles ``Exception`` only, leaving ``.metrics.json.*.tmp`` behind."""
     target = tmp_path / "metrics.json"
     write_json(target, {"a": 1}, pretty=True)
-    with pytest.raises(stop):
+    with pytest.raises(type(stop) if isinstance(stop, BaseException) else stop):
         with atomic_open(target) as handle:
             handle.write("half")
             raise stop
@@ -98,29 +105,167 @@ def test_writability_checks_refuse_without_creating(tmp_path):
         assert str(info.value).startswith(f"{path}: ")
 
 
-def test_pretty_json_keeps_non_finite_numbers_and_compact_json_takes_arrays(tmp_path):
-    document = {"nll": float("nan"), "scale": np.float64(2.5), "counts": np.arange(3)}
+def test_json_takes_arrays_and_numpy_scalars(tmp_path):
+    document = {"nll": None, "scale": np.float64(2.5), "counts": np.arange(3)}
     write_json(tmp_path / "metrics.json", document, pretty=True)
     text = (tmp_path / "metrics.json").read_text()
-    assert text.startswith('{\n  "nll": NaN,') and text.endswith("}\n")
+    assert text.startswith('{\n  "nll": null,') and text.endswith("}\n")
     back = read_json(tmp_path / "metrics.json")
-    assert np.isnan(back["nll"]) and back["scale"] == 2.5 and back["counts"] == [0, 1, 2]
+    assert back == {"nll": None, "scale": 2.5, "counts": [0, 1, 2]}
     joints = np.random.default_rng(0).normal(size=(4, 21, 3))
     write_json(tmp_path / "xyz.json", joints)
     assert (tmp_path / "xyz.json").read_bytes() == json_bytes(joints)
     assert np.array_equal(np.asarray(read_json(tmp_path / "xyz.json")), joints)
 
 
+@pytest.mark.parametrize("pretty", [True, False])
+@pytest.mark.parametrize(
+    "document, name",
+    [
+        ({"pose": {"mpjpe_mm": float("inf")}}, "pose.mpjpe_mm: inf"),
+        ({"hands": [{"joints_m": np.array([[0.1, np.nan]])}]}, "hands.0.joints_m: 1 NaN"),
+        ([[0.1, 0.2], [float("nan"), 0.3]], "1: 1 NaN"),
+        ({"rho": np.float32("nan")}, "rho: 1 NaN"),
+    ],
+)
+def test_nothing_non_finite_is_written_and_the_value_is_named(tmp_path, document, name, pretty):
+    """Catches: ``write_json`` without :func:`check_finite` (orjson writes ``null`` for NaN,
+    :mod:`json` writes ``NaN``) or a check that misses a nested value, a numpy scalar, or a
+    list of floats; the old file must stay as it was."""
+    target = tmp_path / "out.json"
+    write_json(target, {"old": 1})
+    with pytest.raises(InputError) as info:
+        write_json(target, document, pretty=pretty)
+    assert str(info.value).startswith(f"{target}: {name}")
+    assert str(info.value).endswith("nothing written")
+    assert read_json(target) == {"old": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["out.json"]
+
+
+def test_npz_writes_check_every_array_by_name(tmp_path):
+    target = tmp_path / "u.npz"
+    write_npz(target, {"var": np.ones((2, 63)), "ids": np.arange(2)})
+    with np.load(target, allow_pickle=False) as data:
+        assert sorted(data.files) == ["ids", "var"]
+    with pytest.raises(InputError, match=r"u.npz: cov_m2: 2 NaN or infinite values"):
+        write_npz(target, {"cov_m2": np.array([np.inf, 1.0, -np.inf])})
+    with np.load(target, allow_pickle=False) as data:
+        assert sorted(data.files) == ["ids", "var"]
+
+
+def _atomic_write(path):
+    with atomic_open(path) as handle:
+        handle.write("x")
+
+
+def test_outputs_replace_only_regular_files(tmp_path):
+    """The one output-path policy, through every writer (``atomic_path`` calls it). Catches:
+    ``os.replace`` turning a pipe, a link or a device into a regular file (``export-onnx CKPT
+    /dev/null`` as root did), and outputs created under ``/dev``, ``/proc`` or ``/sys``."""
+    (tmp_path / "real.json").write_text("[1]")
+    os.mkfifo(tmp_path / "pipe")
+    os.symlink(tmp_path / "real.json", tmp_path / "link.json")
+    os.symlink(tmp_path / "nowhere", tmp_path / "dangling.json")
+    os.symlink("/dev", tmp_path / "devices")
+    cases = [
+        (tmp_path / "pipe", "is not a regular file"),
+        (tmp_path / "link.json", "is a symbolic link"),
+        (tmp_path / "dangling.json", "is a symbolic link"),
+        (tmp_path, "is a folder"),
+        (Path("/dev/null"), "cannot write in /dev"),
+        (tmp_path / "devices" / "handuq.json", "cannot write in /dev"),
+        (Path("/proc/handuq.json"), "cannot write in /proc"),
+        (Path("/sys/handuq.json"), "cannot write in /sys"),
+    ]
+    for path, problem in cases:
+        for write in (_atomic_write, lambda p: write_json(p, [1]), check_writable_file):
+            with pytest.raises(InputError, match=problem) as info:
+                write(path)
+            assert str(info.value).startswith(f"{path}: ")
+    assert stat.S_ISFIFO((tmp_path / "pipe").lstat().st_mode)
+    assert (tmp_path / "link.json").is_symlink() and (tmp_path / "real.json").read_text() == "[1]"
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
+    write_json(tmp_path / "real.json", [2])  # a regular file is replaced
+    assert read_json(tmp_path / "real.json") == [2]
+    for folder in (Path("/dev/shm"),):
+        if folder.is_dir():
+            check_output_path(folder / "handuq-scratch.json")  # memory-backed storage
+
+
 def test_bad_json_is_one_line_naming_the_file(tmp_path):
     (tmp_path / "bad.json").write_text("[[1.0, 2.0")
     (tmp_path / "folder.json").mkdir()
-    cases = [("bad.json", "malformed or truncated JSON"), ("none.json", "file not found"),
-             ("folder.json", "cannot read")]  # fmt: skip
+    (tmp_path / "deep.json").write_text("[" * 10_000 + "]" * 10_000)
+    (tmp_path / "deep_objects.json").write_text('{"a":' * 10_000 + "1" + "}" * 10_000)
+    (tmp_path / "twice.json").write_text('{"boxes": [], "is_right": true, "is_right": false}')
+    (tmp_path / "big.json").write_text("[" + "0," * 600 + "0]")
+    cases = [
+        ("bad.json", "malformed or truncated JSON"),
+        ("none.json", "file not found"),
+        ("folder.json", "is a folder, not a file"),
+        ("deep.json", "nested 10000 levels deep, more than the 32 allowed"),
+        ("deep_objects.json", "nested 10000 levels deep, more than the 32 allowed"),
+        ("twice.json", "the key 'is_right' appears twice in one object"),
+        ("big.json", "1203 bytes, more than the 1000 this file may hold"),
+    ]
     for name, problem in cases:
         with pytest.raises(InputError, match=problem) as info:
-            read_json(tmp_path / name)
+            read_json(tmp_path / name, max_bytes=1000 if name == "big.json" else 10**6)
         assert str(info.value).startswith(f"{tmp_path / name}: ")
         assert "\n" not in str(info.value)
+
+
+def test_json_depth_ignores_brackets_in_strings_and_reads_nan(tmp_path):
+    """Catches a depth scan that counts brackets (or escaped quotes) inside strings."""
+    text = '{"path": "a[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[\\\\", "q": "\\"[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[", "v": [NaN, 1]}'
+    (tmp_path / "ok.json").write_text(text)
+    data = read_json(tmp_path / "ok.json")
+    assert data["path"].endswith("\\") and data["q"].startswith('"[')
+    assert np.isnan(data["v"][0])
+    (tmp_path / "at_limit.json").write_text("[" * 32 + "]" * 32)
+    assert read_json(tmp_path / "at_limit.json") is not None
+    (tmp_path / "over.json").write_text("[" * 33 + "]" * 33)
+    with pytest.raises(InputError, match="nested 33 levels deep"):
+        read_json(tmp_path / "over.json")
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("a: 1\nb: 2\na: 3\n", "line 3, column 1: the key 'a' appears twice in one mapping"),
+        (
+            "x: !!python/object/apply:os.system [echo hi]\n",
+            "line 1, column 4: could not determine a constructor for the tag 'tag:yaml.org,2002:python/object/apply:os.system'",
+        ),
+        (
+            "a: " + "[" * 10_000 + "]" * 10_000 + "\n",
+            "line 1, column 35: nested more than 32 levels deep",
+        ),
+        ("a: [1, 2\n", "line 2, column 1: expected ',' or ']', but got '<stream end>'"),
+        ("a: 1\n b: 2\n", "line 2, column 3: mapping values are not allowed here"),
+    ],
+    ids=["repeated-key", "python-tag", "deep", "unclosed", "indentation"],
+)
+def test_yaml_is_read_within_bounds_in_one_line(tmp_path, text, problem):
+    """Catches PyYAML's own errors reaching the user (4-8 lines, or a RecursionError for deep
+    nesting), the last of two repeated keys winning silently, and a tag that builds objects."""
+    path = tmp_path / "run.yaml"
+    path.write_text(text)
+    with pytest.raises(InputError) as info:
+        read_yaml(path)
+    assert str(info.value) == f"{path}: not valid YAML: {problem}"
+
+
+def test_yaml_files_are_bounded_and_utf8(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_bytes(b"optim:\n  lr: 1e-5\nname: caf\xe9\n")
+    with pytest.raises(InputError, match=r"run.yaml: not UTF-8 text \(byte 27\)"):
+        read_yaml(path)
+    path.write_text("a: [" + "1, " * 1000 + "1]\n")
+    with pytest.raises(InputError, match="3007 bytes, more than the 1000"):
+        read_yaml(path, max_bytes=1000)
+    assert read_yaml(path)["a"][-1] == 1
+    assert parse_yaml("[0.9, 0.99]") == [0.9, 0.99]
 
 
 @pytest.mark.parametrize("enabled", [True, False])

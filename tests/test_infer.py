@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from handuq.cli import Terminated, main
+from handuq.cli import main
+from handuq.signals import Stopped
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.synth import generate_dataset
@@ -130,7 +131,7 @@ def test_a_run_stopped_between_its_two_writes_is_refused_by_evaluate(
     def stopped_at_the_second_file(src, dst):
         renamed.append(dst)
         if len(renamed) == 2:
-            raise Terminated
+            raise Stopped(signal.SIGTERM)
         replace(src, dst)
 
     monkeypatch.setattr("handuq.fileio.os.replace", stopped_at_the_second_file)

@@ -12,13 +12,13 @@ import argparse
 import ast
 import importlib
 import importlib.util
-import signal
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
-from handuq import __version__
+from handuq import __version__, signals
 from handuq.errors import HandUQError
 
 # command name -> its module under handuq.commands, in the order ``handuq --help`` lists them
@@ -84,37 +84,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         build_parser().print_help()
         return 2
-    if args.command not in LIGHTNING_SIGTERM:
-        signal.signal(signal.SIGTERM, _terminate)
+    signals.install()
     try:
         return int(_load(args.command).run(args) or 0)
-    except HandUQError as error:
-        print(f"handuq {args.command}: error: {error}", file=sys.stderr)
+    except signals.Stopped as stop:
+        print(
+            f"handuq {args.command}: stopped by {signals.signal_name(stop.signum)}", file=sys.stderr
+        )
+        return signals.exit_code(stop.signum)
+    except Exception as error:  # noqa: BLE001 - every error is one line; see report_error
+        print(f"handuq {args.command}: error: {report_error(error)}", file=sys.stderr)
         return 2
-    except OSError as error:  # an unreadable input, an unwritable output, a full disk
-        print(f"handuq {args.command}: error: {describe_os_error(error)}", file=sys.stderr)
-        return 2
-    except ValueError as error:  # a bad value that reached the library's own checks
-        print(f"handuq {args.command}: error: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"handuq {args.command}: interrupted", file=sys.stderr)
-        return 130
-    except Terminated:
-        print(f"handuq {args.command}: stopped by SIGTERM", file=sys.stderr)
-        return 128 + signal.SIGTERM
 
 
-# Commands whose training loop handles SIGTERM itself (it saves last.ckpt and stops).
-LIGHTNING_SIGTERM = ("train", "pretrain")
+def report_error(error: Exception) -> str:
+    """The one line the CLI prints for ``error``, whatever its type.
 
+    handuq's own errors (:class:`HandUQError`: the file, the sample, the problem), an
+    :class:`OSError` (``PATH: problem``) and a :class:`ValueError` reaching the library's own
+    checks say what they say; memory, recursion and arithmetic limits and any other exception
+    say what was hit, with ``HANDUQ_TRACEBACK=1`` to print the traceback as well.
+    """
+    if isinstance(error, OSError):
+        return describe_os_error(error)
+    if isinstance(error, (HandUQError, ValueError)) and str(error):
+        return str(error)
+    if os.environ.get("HANDUQ_TRACEBACK"):
+        import traceback
 
-class Terminated(BaseException):
-    """Raised by the SIGTERM handler so that ``finally`` blocks remove temporary files."""
-
-
-def _terminate(signum: int, frame: object) -> None:
-    raise Terminated
+        traceback.print_exception(error)
+    kind = {
+        MemoryError: "not enough memory for this input",
+        RecursionError: "input nested too deeply",
+    }.get(type(error), f"unexpected {type(error).__name__}")
+    detail = str(error).splitlines()[0] if str(error) else ""
+    return f"{kind}{': ' + detail if detail else ''} (HANDUQ_TRACEBACK=1 shows where)"
 
 
 def describe_os_error(error: OSError) -> str:

@@ -1,11 +1,16 @@
-"""Atomic file writes, and the one JSON reader and writer.
+"""Atomic file writes, the one output-path policy, and the one JSON and YAML reader and writer.
 
 A write goes to a temporary file beside the target, then is renamed over it: a crash or an
 error part-way leaves either the old file or none, never a half-written one; the temporary file
-is removed on every exception, :class:`BaseException` included (the CLI turns SIGTERM into one,
-``handuq.cli.Terminated``). :func:`check_writable_folder` and :func:`check_writable_file` refuse
-an unwritable output before a command starts its work. :func:`read_json` and
-:func:`write_json` are how every handuq file in JSON is read and written.
+is removed on every exception, :class:`BaseException` included (a stop signal raises one,
+:class:`handuq.signals.Stopped`). Every write passes :func:`check_output_path`: a target is a
+regular file or nothing (never a device, a link, a folder), outside ``/dev``, ``/proc`` and
+``/sys``. :func:`check_writable_folder` and :func:`check_writable_file` apply it, and refuse an
+unwritable output, before a command starts its work.
+
+Everything written as JSON or ``.npz`` is checked finite first (:func:`check_finite`, naming
+the value). Every JSON and YAML file is read within bounds: its size, its nesting depth, and
+no key twice in one mapping (:func:`read_json`, :func:`read_yaml`).
 """
 
 from __future__ import annotations
@@ -13,26 +18,43 @@ from __future__ import annotations
 import contextlib
 import gc
 import json
+import math
 import os
+import stat
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 import orjson
+import yaml
 
 from handuq.errors import InputError
 
 __all__ = [
+    "DATA_BYTES",
+    "MAX_DEPTH",
+    "SMALL_BYTES",
     "atomic_open",
     "atomic_path",
+    "check_finite",
+    "check_output_path",
     "check_writable_file",
     "check_writable_folder",
     "json_bytes",
+    "parse_yaml",
     "read_json",
+    "read_yaml",
     "write_json",
+    "write_npz",
 ]
+
+SMALL_BYTES = 16 * 2**20  # configs, boxes, settings, manifests
+DATA_BYTES = 8 * 2**30  # data files: FreiHAND's largest JSON (training_verts) is 1.4 GB
+MAX_DEPTH = 32  # handuq's files nest 5 deep at most; FreiHAND's arrays 3
+_SYSTEM_FOLDERS = (Path("/dev"), Path("/proc"), Path("/sys"))
+_SCRATCH_FOLDERS = (Path("/dev/shm"),)  # a memory-backed folder for files, not a device
 
 
 def _umask() -> int:
@@ -49,6 +71,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     naming ``path``, so that the one-line error of the CLI says which file failed.
     """
     target = Path(path)
+    check_output_path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     tmp_path = Path(tmp)
@@ -74,29 +97,149 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
         os.fsync(handle.fileno())
 
 
-def read_json(path: str | os.PathLike[str]) -> Any:
-    """Parse a JSON file; a missing, unreadable or malformed file raises :class:`InputError`
-    naming it.
+def read_json(path: str | os.PathLike[str], max_bytes: int = DATA_BYTES) -> Any:
+    """Parse a JSON file within bounds; a missing, unreadable, oversized, too deeply nested or
+    malformed file, or one with a key twice in one object, raises :class:`InputError` naming it.
 
-    orjson parses, with the garbage collector paused; ``NaN`` and ``Infinity`` (which Python's
-    :mod:`json` and :func:`write_json` write, orjson does not read) fall back to the standard
-    parser, so that a later finiteness check can name the sample.
+    The cheap checks come first: the size from the file system (``max_bytes``), then the
+    nesting depth (:data:`MAX_DEPTH`) from a scan of the bytes, then the parse. A file without
+    objects (FreiHAND's arrays) is parsed by orjson, with the garbage collector paused; one
+    with objects by Python's :mod:`json`, which reports a repeated key. ``NaN`` and
+    ``Infinity`` (which :mod:`json` writes, orjson does not read) are read as such, so that a
+    later finiteness check can name the sample.
     """
     path = Path(path)
+    data = _read_bounded(path, max_bytes)
+    structure = _structure(data)
+    depth = _depth(structure)
+    if depth > MAX_DEPTH:
+        raise InputError(path, f"nested {depth} levels deep, more than the {MAX_DEPTH} allowed")
+    with _no_garbage_collection():
+        try:
+            if b"{" in structure:
+                return json.loads(data, object_pairs_hook=_unique_keys)
+            try:
+                return orjson.loads(data)
+            except orjson.JSONDecodeError:
+                return json.loads(data)  # NaN or Infinity, else the error below
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise InputError(path, f"malformed or truncated JSON ({error})") from None
+        except _RepeatedKey as error:
+            raise InputError(path, f"the key {error.key!r} appears twice in one object") from None
+
+
+def _read_bounded(path: Path, max_bytes: int) -> bytes:
+    """The bytes of ``path``, refused (naming it) when missing, unreadable or over
+    ``max_bytes``, before reading them."""
     try:
-        data = path.read_bytes()
+        status = path.stat()
+        if stat.S_ISDIR(status.st_mode):
+            raise InputError(path, "is a folder, not a file")
+        size = status.st_size
+        if size > max_bytes:
+            raise InputError(path, f"{size} bytes, more than the {max_bytes} this file may hold")
+        with open(path, "rb") as handle:
+            data = handle.read(max_bytes + 1)  # a file that grows meanwhile stays bounded
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
     except OSError as error:
         raise InputError(path, f"cannot read: {error.strerror}") from None
-    with _no_garbage_collection():
+    if len(data) > max_bytes:
+        raise InputError(path, f"more than the {max_bytes} bytes this file may hold")
+    return data
+
+
+def _structure(data: bytes) -> bytes:
+    """The brackets of a JSON text outside its strings, in order (C-speed byte operations)."""
+    unescaped = data.replace(b"\\\\", b"").replace(b'\\"', b"")
+    kept = unescaped.translate(None, _NOT_STRUCTURE)
+    return b"".join(kept.split(b'"')[::2])
+
+
+_NOT_STRUCTURE = bytes(b for b in range(256) if b not in b'[]{}"')
+
+
+def _depth(structure: bytes) -> int:
+    """The deepest nesting of a string of brackets (0 without any)."""
+    if not structure:
+        return 0
+    codes = np.frombuffer(structure, dtype=np.uint8)
+    steps = np.where((codes == ord("[")) | (codes == ord("{")), 1, -1).astype(np.int32)
+    return int(np.cumsum(steps).max())
+
+
+class _RepeatedKey(Exception):
+    def __init__(self, key: str) -> None:
+        self.key = key
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    result = dict(pairs)
+    if len(result) != len(pairs):
+        seen: set[str] = set()
+        raise _RepeatedKey(next(k for k, _ in pairs if k in seen or seen.add(k)))
+    return result
+
+
+def read_yaml(path: str | os.PathLike[str], max_bytes: int = SMALL_BYTES) -> Any:
+    """Parse a YAML file of plain values within bounds (:func:`parse_yaml`); any problem, a
+    non-UTF-8 byte included, raises :class:`InputError` naming the file and the line."""
+    path = Path(path)
+    data = _read_bounded(path, max_bytes)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise InputError(path, f"not UTF-8 text (byte {error.start})") from None
+    return parse_yaml(text, path)
+
+
+def parse_yaml(text: str, source: str | os.PathLike[str] | None = None) -> Any:
+    """Parse YAML text of plain values: mappings, lists, strings, numbers, booleans, null.
+
+    No tag builds an object (``!!python/...`` is refused), a mapping may not repeat a key and
+    nesting stops at :data:`MAX_DEPTH`; a problem raises :class:`InputError` naming
+    ``source`` and the line, in one line.
+    """
+    try:
+        return yaml.load(text, Loader=_BoundedLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.MarkedYAMLError as error:
+        mark = error.problem_mark or error.context_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark else ""
+        problem = " ".join(str(error.problem or error.context or "").split())
+        raise InputError(source, f"not valid YAML: {where}{problem}") from None
+    except yaml.YAMLError as error:
+        raise InputError(source, f"not valid YAML: {' '.join(str(error).split())}") from None
+
+
+class _BoundedLoader(yaml.SafeLoader):
+    """PyYAML's safe loader with a nesting limit and no repeated keys."""
+
+    _depth = 0
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        self._depth += 1
         try:
-            return orjson.loads(data)
-        except orjson.JSONDecodeError as fast_error:
-            try:
-                return json.loads(data)
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                raise InputError(path, f"malformed or truncated JSON ({fast_error})") from None
+            if self._depth > MAX_DEPTH:
+                raise yaml.constructor.ConstructorError(
+                    None,
+                    None,
+                    f"nested more than {MAX_DEPTH} levels deep",
+                    self.peek_event().start_mark,
+                )
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if isinstance(key, (str, int, float, bool)) and key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"the key {key!r} appears twice in one mapping", key_node.start_mark
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
 
 
 @contextlib.contextmanager
@@ -115,20 +258,59 @@ def _no_garbage_collection() -> Iterator[None]:
 
 
 def write_json(path: str | os.PathLike[str], obj: Any, pretty: bool = False) -> None:
-    """Write ``obj`` (numpy arrays and scalars allowed) as JSON to ``path`` atomically.
+    """Write ``obj`` (numpy arrays and scalars allowed) as JSON to ``path`` atomically, after
+    :func:`check_finite` (a NaN or an infinity is refused, naming the value: where a value is
+    not defined, ``obj`` holds ``None``).
 
     ``pretty``, for files people read (metrics, settings, manifests): Python's :mod:`json`,
-    indented by two spaces, with a final newline; NaN and infinities are kept as ``NaN`` /
-    ``Infinity``, which :func:`read_json` reads back. Otherwise compact :func:`json_bytes`, for
-    data (fast on large arrays; a NaN becomes ``null``).
+    indented by two spaces, with a final newline. Otherwise compact :func:`json_bytes`, for data
+    (fast on large arrays).
     """
+    check_finite(obj, path)
     if pretty:
         with atomic_open(path, "w") as handle:
-            json.dump(obj, handle, indent=2, default=_builtin)
+            json.dump(obj, handle, indent=2, default=_builtin, allow_nan=False)
             handle.write("\n")
     else:
         with atomic_open(path, "wb") as handle:
             handle.write(json_bytes(obj))
+
+
+def write_npz(path: str | os.PathLike[str], arrays: Mapping[str, Any]) -> None:
+    """Write ``arrays`` as an uncompressed ``.npz`` atomically, after :func:`check_finite`
+    (each array by its name)."""
+    check_finite(dict(arrays), path)
+    with atomic_open(path, "wb") as handle:
+        np.savez(handle, **arrays)
+
+
+def check_finite(obj: Any, path: str | os.PathLike[str], name: str = "") -> None:
+    """Raise :class:`InputError` naming ``path`` and the value (``hands.0.joints_m``) when
+    ``obj`` holds a NaN or an infinity: in a float, a numpy array or scalar, or nested in
+    mappings, lists and tuples."""
+    stack: list[tuple[str, Any]] = [(name, obj)]
+    while stack:
+        where, value = stack.pop()
+        if isinstance(value, Mapping):
+            stack.extend((_join(where, key), item) for key, item in value.items())
+        elif isinstance(value, (list, tuple)):
+            if value and all(type(item) is float for item in value):
+                value = np.asarray(value)  # a long list of floats at numpy's speed
+            else:
+                stack.extend((_join(where, i), item) for i, item in enumerate(value))
+                continue
+        if isinstance(value, (np.ndarray, np.generic)) and np.issubdtype(value.dtype, np.inexact):
+            bad = int(np.size(value) - np.count_nonzero(np.isfinite(value)))
+            if bad:
+                raise InputError(
+                    path, f"{where or 'the value'}: {bad} NaN or infinite values; nothing written"
+                )
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise InputError(path, f"{where or 'the value'}: {value}; nothing written")
+
+
+def _join(where: str, key: Any) -> str:
+    return f"{where}.{key}" if where else str(key)
 
 
 def json_bytes(obj: Any) -> bytes:
@@ -144,21 +326,64 @@ def _builtin(obj: Any) -> Any:
     raise TypeError(f"Object of type {type(obj).__name__} is not JSON serializable")
 
 
+def check_output_path(path: str | os.PathLike[str]) -> None:
+    """The one output-path policy: a file handuq writes replaces a regular file or nothing.
+
+    Refused, with :class:`InputError` naming ``path``: a target that exists and is not a
+    regular file (a device, a pipe, a socket, a folder) or is a symbolic link (renaming over
+    it would replace the link, not the file), and any target in ``/dev`` (but ``/dev/shm``),
+    ``/proc`` or ``/sys``, wherever the path's links lead.
+    """
+    target = Path(path)
+    _check_place(target)
+    try:
+        mode = target.lstat().st_mode
+    except (FileNotFoundError, NotADirectoryError):  # nothing there; the folder is checked apart
+        return
+    except OSError as error:
+        raise InputError(target, f"cannot write: {error.strerror}") from None
+    if stat.S_ISLNK(mode):
+        raise InputError(target, "is a symbolic link; give the path of the file itself")
+    if stat.S_ISDIR(mode):
+        raise InputError(target, "is a folder; give the path of the file to write")
+    if not stat.S_ISREG(mode):
+        raise InputError(
+            target,
+            "is not a regular file (a device, a pipe or a socket); "
+            "handuq writes only regular files",
+        )
+
+
+def _check_place(target: Path) -> None:
+    """Refuse a path that lies in a system folder once its links are followed."""
+    resolved = Path(os.path.realpath(target))
+    for folder in _SYSTEM_FOLDERS:
+        if resolved.is_relative_to(folder) and not any(
+            resolved.is_relative_to(scratch) for scratch in _SCRATCH_FOLDERS
+        ):
+            raise InputError(target, f"cannot write in {folder}: a system folder, not storage")
+
+
 def check_writable_folder(path: str | os.PathLike[str]) -> None:
     """Refuse an output folder that cannot be created or written, without creating it.
 
-    The nearest existing folder at or above ``path`` must be a folder in which a file can be
-    created (probed with an anonymous temporary file, so it holds for root too: a read-only
-    mount, ``/proc``). Raises :class:`InputError` naming ``path``.
+    ``path``, if it exists, must be a folder outside the system folders
+    (:func:`check_output_path`); the nearest existing folder at or above it must be one in
+    which a file can be created (probed with an anonymous temporary file, so it holds for root
+    too: a read-only mount). Raises :class:`InputError` naming ``path``.
     """
-    _check_folder(Path(path), Path(path))
+    target = Path(path)
+    _check_place(target)
+    if target.exists() and not target.is_dir():
+        raise InputError(target, "cannot write: it is a file, not a folder")
+    _check_folder(target, target)
 
 
 def check_writable_file(path: str | os.PathLike[str]) -> None:
-    """Refuse an output file path that is a folder or whose folder cannot be written."""
+    """Refuse an output file path that :func:`check_output_path` refuses or whose folder
+    cannot be written."""
     target = Path(path)
-    if target.is_dir():
-        raise InputError(target, "is a folder; give the path of the file to write")
+    check_output_path(target)
     _check_folder(target.parent, target)
 
 

@@ -156,11 +156,13 @@ def test_config_dict_is_plain_and_resolves_back():
         ("trainer.accelerator=tpu9", "trainer.accelerator: unknown accelerator 'tpu9'; valid:"),
         ("trainer.strategy=ddpp", "trainer.strategy: unknown strategy 'ddpp'; valid: auto, ddp,"),
         ("trainer.seed=-1", "trainer.seed must be in [0, 4294967295], got -1"),
-        ("data.num_workers=-1", "data.num_workers must be >= 0, got -1"),
+        ("data.num_workers=-1", "data.num_workers must be in [0, 2147483647], got -1"),
         ("data.train.0.weight=nan", "data.train.0.weight must be a finite number > 0, got nan"),
-        ("data.train.0.subset=0", "data.train.0.subset must be > 0 or null"),
-        ("data.max_val_samples=0", "data.max_val_samples must be > 0 or null"),
-        ("loss.num_samples=0", "loss.num_samples must be > 0, got 0"),
+        ("data.train.0.subset=0", "data.train.0.subset must be in [1, 2147483647] or null"),
+        ("data.max_val_samples=0", "data.max_val_samples must be in [1, 2147483647] or null"),
+        ("data.batch_size=100000000000000000000", "data.batch_size must be in [1, 2147483647], got 100000000000000000000"),
+        ("trainer.max_steps=2147483648", "trainer.max_steps must be in [1, 2147483647], got 2147483648"),
+        ("loss.num_samples=0", "loss.num_samples must be in [1, 2147483647], got 0"),
     ],
 )
 def test_values_training_would_refuse_raise_input_error_naming_the_override(override, message):

@@ -47,26 +47,41 @@ def _pretrain_overrides() -> list[str]:
     ]
 
 
-@pytest.mark.parametrize("workers, group", [(0, False), (1, True)], ids=["process", "group"])
-def test_sigterm_stops_pretrain_with_exit_143_and_the_resume_command(tmp_path, workers, group):
-    """``handuq pretrain`` stopped by SIGTERM: ``last.ckpt`` saved, exit 143, one line with the
-    step, the checkpoint and the ``--resume`` command. Also when the whole process group gets
-    the signal (a scheduler's stop): the loader workers must not die of it first, or the run
-    ends in a DataLoader error without the save.
+@pytest.mark.parametrize(
+    "signum, workers, group",
+    [
+        (signal.SIGTERM, 0, False),
+        (signal.SIGTERM, 1, True),
+        (signal.SIGINT, 1, True),
+        (signal.SIGHUP, 0, False),
+    ],
+    ids=["sigterm-process", "sigterm-group", "ctrl-c-group", "sighup-process"],
+)
+def test_a_stop_signal_saves_pretrain_at_the_step_and_prints_the_resume_command(
+    tmp_path, signum, workers, group
+):
+    """``handuq pretrain`` stopped by SIGTERM, SIGINT (Ctrl-C: the whole foreground process
+    group) or SIGHUP: ``last.ckpt`` saved at the current step, exit ``128 + signum`` (143, 130,
+    129), one line with the signal, the step, the checkpoint and the ``--resume`` command. When
+    the whole process group gets the signal the loader workers must not die of it first, or
+    the run ends in a DataLoader error without the save.
 
-    Catches the old exit code 3 (or 0) and a message without the step or the command.
+    Catches the loader workers acting on SIGINT, Lightning's own Ctrl-C handling (exit 1, no
+    save, no resume line), a message without the signal, the step or the command.
     """
     out = tmp_path / "pretrain"
     overrides = [*_pretrain_overrides(), f"data.num_workers={workers}"]
     command = cli_command("pretrain", out, overrides)
-    process = start_and_signal(command, out, signal.SIGTERM, group=group)
+    process = start_and_signal(command, out, signum, group=group)
     stdout, stderr = process.communicate()
-    assert process.returncode == SIGTERM_EXIT_CODE == 143, stderr[-4000:]
+    assert process.returncode == 128 + signum, stderr[-4000:]
     last = out / "checkpoints" / "last.ckpt"
+    name = signal.Signals(signum).name
     assert (
-        f"handuq pretrain: stopped by SIGTERM at step {global_step(last)}; saved {last}; "
+        f"handuq pretrain: stopped by {name} at step {global_step(last)}; saved {last}; "
         f"resume: handuq pretrain --out {shlex.quote(str(out))} --resume"
     ) in stderr.splitlines()
+    assert "Traceback" not in stderr
     assert stdout == ""
 
 
@@ -257,3 +272,69 @@ def test_a_scheduled_run_cannot_change_its_length_on_resume(tmp_path):
     check_resumed_config(
         load_config(None, ["trainer.max_steps=200"]), tmp_path, tmp_path / "last.ckpt"
     )
+
+
+@pytest.mark.parametrize(
+    "content, problem",
+    [
+        (
+            b"optim:\n  lr: 1e-5\noptim:\n  lr: 1\n",
+            "not valid YAML: line 3, column 1: the key 'optim' appears twice in one mapping",
+        ),
+        (
+            b"model: !!python/object/apply:os.system [touch PWNED]\n",
+            "not valid YAML: line 1, column 8: could not determine a constructor for the tag 'tag:yaml.org,2002:python/object/apply:os.system'",
+        ),
+        (
+            b"optim: " + b"[" * 10_000 + b"]" * 10_000 + b"\n",
+            "not valid YAML: line 1, column 39: nested more than 32 levels deep",
+        ),
+        (
+            b"optim:\n  lr: [1e-5\n",
+            "not valid YAML: line 3, column 1: expected ',' or ']', but got '<stream end>'",
+        ),
+        (b"name: r\xe9sum\xe9\n", "not UTF-8 text (byte 7)"),
+        (
+            b"junk: [" + b"1, " * (6 * 2**20) + b"1]\n",
+            "18874378 bytes, more than the 16777216 this file may hold",
+        ),
+    ],
+    ids=["repeated-key", "python-tag", "deep", "syntax", "not-utf8", "oversized"],
+)
+def test_a_config_file_that_is_not_plain_yaml_is_one_line_naming_it(
+    tmp_path, capsys, content, problem
+):
+    """``train --config`` with a repeated key (the last one won), an object-building tag, nesting
+    10,000 deep (RecursionError), a syntax error (4-8 lines), a non-UTF-8 byte (a line without
+    the path) or an 18 MB file (still parsing after 60 s): exit 2, one line naming the file, no
+    run folder. Catches the config read without :func:`handuq.fileio.read_yaml`."""
+    path = tmp_path / "run.yaml"
+    path.write_bytes(content)
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(path), "--out", str(out)]) == 2
+    assert capsys.readouterr().err == f"handuq train: error: {path}: {problem}\n"
+    assert not out.exists() and not (tmp_path / "PWNED").exists()
+
+
+@pytest.mark.parametrize(
+    "override, problem",
+    [
+        (
+            "data.batch_size=100000000000000000000",
+            "data.batch_size must be in [1, 2147483647], got 100000000000000000000",
+        ),
+        (
+            "optim.betas=" + "[" * 100 + "]" * 100,
+            "not valid YAML: line 1, column 33: nested more than 32 levels deep",
+        ),
+    ],
+)
+def test_an_override_beyond_bounds_leaves_no_run_folder(tmp_path, capsys, override, problem):
+    """A batch size of 1e20 (an OverflowError after the run folder and its empty
+    ``checkpoints/`` were made) and an override nested 100 deep: one line, exit 2, no folder.
+    Catches the count bound dropped from the config's ranges."""
+    out = tmp_path / "run"
+    assert main(["train", "--set", override, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.splitlines() == [f"handuq train: error: override {override!r}: {problem}"], err
+    assert not out.exists()

@@ -34,6 +34,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from handuq.demo.run import run_demo
+    from handuq.errors import InputError
+    from handuq.training.config import SEED_LIMIT
+
+    if not 0 <= args.seed < SEED_LIMIT:  # before any data is made, as train and synth do
+        raise InputError(None, f"--seed must be in [0, {SEED_LIMIT - 1}], got {args.seed}")
 
     command = "handuq " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else ""
     run_demo(

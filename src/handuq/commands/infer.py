@@ -103,7 +103,7 @@ def _write(out: Path, predictions: DatasetPredictions, ho3d: bool) -> None:
     import numpy as np
 
     from handuq.data.ho3d import ho3d_prediction_lists, write_ho3d_submission
-    from handuq.fileio import atomic_open, json_bytes
+    from handuq.fileio import atomic_open, json_bytes, write_npz
     from handuq.geometry import handuq_to_ho3d_covariance
 
     out.mkdir(parents=True, exist_ok=True)
@@ -124,7 +124,6 @@ def _write(out: Path, predictions: DatasetPredictions, ho3d: bool) -> None:
         if ho3d:
             arrays = {k: handuq_to_ho3d_covariance(v) for k, v in arrays.items()}
         arrays["pred_sha256"] = np.array(hashlib.sha256(pred_bytes).hexdigest())
-        with atomic_open(out / "uncertainty.npz", "wb") as handle:
-            np.savez(handle, **arrays)
+        write_npz(out / "uncertainty.npz", arrays)
     with atomic_open(out / "pred.json", "wb") as handle:
         handle.write(pred_bytes)

@@ -12,8 +12,9 @@ The run is :func:`handuq.training.run.train` of the ``pretrain`` training preset
 folder plus ``curve.csv`` and ``curve.png`` (held-out PA-MPJPE and root-relative MPJPE beside
 the constants). ``--resume`` continues from ``OUT/checkpoints/last.ckpt`` with
 ``OUT/config.yaml`` (a config that differs in anything but ``trainer.max_steps`` and
-``trainer.progress_bar`` is refused). SIGTERM saves ``last.ckpt`` and exits 143, printing
-the step and the ``--resume`` command. ``--export FILE.ckpt`` trains nothing: it writes the
+``trainer.progress_bar`` is refused). A stop signal (SIGINT, SIGTERM, SIGHUP) saves
+``last.ckpt`` at the current step and exits ``128 + signum``, printing the step and the
+``--resume`` command. ``--export FILE.ckpt`` trains nothing: it writes the
 run's latest checkpoint (or ``--checkpoint``) as a weights-only checkpoint with its manifest
 ``FILE.json`` (sha256, the command, seed, steps, hours, held-out metrics, and the stages
 behind the weights when the run started from ``model.init_checkpoint``; see

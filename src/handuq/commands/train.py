@@ -13,13 +13,15 @@ are shorthands for ``--set trainer.<name>=VALUE``. ``--resume`` refuses a config
 from ``OUT/config.yaml`` in anything but ``trainer.max_steps`` and ``trainer.progress_bar``.
 
 Exit codes: 0 trained; 2 a bad config or input, a non-finite loss or weights (the run folder
-keeps only finite checkpoints); 143 stopped by SIGTERM after saving ``last.ckpt`` (the line
-printed says the step and the ``--resume`` command). See ``docs/training.md``.
+keeps only finite checkpoints); 129, 130 or 143 stopped by SIGHUP, SIGINT (Ctrl-C) or SIGTERM
+after saving ``last.ckpt`` at the current step (the line printed says the step and the
+``--resume`` command). See ``docs/training.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -77,12 +79,15 @@ def run_resumable(
 
     The config: ``--config``, else the run's own ``config.yaml`` on ``--resume``, else the
     preset (``--preset`` where the command has it, else ``default_preset``), updated by
-    ``overrides``. SIGTERM: the checkpoint is saved, one line says how to resume, exit 143.
+    ``overrides``. A stop signal (SIGINT, SIGTERM, SIGHUP; :mod:`handuq.signals`) ends the run
+    after the current step: the checkpoint is saved, one line says how to resume, and the
+    exit code is ``128 + signum`` (130 for Ctrl-C, 143 for SIGTERM).
     """
     from lightning.pytorch.utilities.exceptions import SIGTERMException
 
+    from handuq import signals
     from handuq.training.config import load_config
-    from handuq.training.run import CONFIG_FILE, SIGTERM_EXIT_CODE, sigterm_report
+    from handuq.training.run import CONFIG_FILE, stop_report
 
     config_path = args.config
     if config_path is None and args.resume and (args.out / CONFIG_FILE).is_file():
@@ -93,8 +98,8 @@ def run_resumable(
     config = load_config(config_path, overrides, preset=preset)
     try:
         last = fit(config, args.out, resume=args.resume)
-    except SIGTERMException:
-        print(sigterm_report(command, args.out), file=sys.stderr)
-        return SIGTERM_EXIT_CODE
+    except SIGTERMException:  # Lightning's stop after a step, whichever signal it was
+        print(stop_report(command, args.out), file=sys.stderr)
+        return signals.exit_code(signals.received() or signal.SIGTERM)
     print(last)
     return 0

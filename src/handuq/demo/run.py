@@ -31,7 +31,7 @@ from handuq.errors import HandUQError
 from handuq.evaluation.baselines import constant_pose_baselines
 from handuq.evaluation.evaluate import evaluate_method
 from handuq.evaluation.uncertainty import joint_errors_mm
-from handuq.fileio import atomic_path, read_json, write_json
+from handuq.fileio import atomic_path, read_json, write_json, write_npz
 from handuq.inference.datasets import DatasetPredictions, predict_dataset
 from handuq.models import load_model
 from handuq.models.checkpoint import checkpoint_model_spec
@@ -214,9 +214,7 @@ def evaluate_stage(
         (layout.predictions(variant), arrays),
         (layout.curves(variant), result.curves),
     ):
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as handle:
-                np.savez(handle, **payload)
+        write_npz(path, payload)
     write_json(metrics_path, result.metrics, pretty=True)
     return result.metrics
 

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from handuq.errors import InputError
-from handuq.fileio import atomic_path
+from handuq.fileio import write_npz
 from handuq.safe_load import NUMPY_GLOBALS, unpickle
 from handuq.topology import NUM_BETAS, NUM_FACES, NUM_MANO_JOINTS, NUM_VERTICES
 
@@ -244,8 +244,5 @@ def load_mano(path: str | os.PathLike[str]) -> ManoData:
 def save_mano_npz(data: ManoData, path: str | os.PathLike[str]) -> Path:
     """Write ``data`` as an uncompressed pickle-free ``.npz``, atomically; returns the path."""
     path = Path(path)
-    with atomic_path(path) as tmp, open(tmp, "wb") as handle:
-        np.savez(handle, **data.as_dict())
-        handle.flush()
-        os.fsync(handle.fileno())
+    write_npz(path, data.as_dict())
     return path

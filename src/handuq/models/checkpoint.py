@@ -156,8 +156,8 @@ def _fit_state_dict(
     excluded); returns the model's keys the checkpoint lacks, sorted.
 
     Raises:
-        InputError: naming ``path``: no model tensors, keys the model lacks, other shapes, or
-            (unless ``allow_missing``) keys the checkpoint lacks.
+        InputError: naming ``path``: no model tensors, keys the model lacks, other shapes,
+            (unless ``allow_missing``) keys the checkpoint lacks, or NaN or infinite values.
     """
     saved = checkpoint.get("state_dict")
     state = {
@@ -193,6 +193,17 @@ def _fit_state_dict(
         raise InputError(
             path,
             f"tensors do not fit a {model.preset}/{model.head_kind} model: " + "; ".join(problems),
+        )
+    damaged = [
+        f"{key} ({int(tensor.numel() - torch.isfinite(tensor).sum())} of {tensor.numel()})"
+        for key, tensor in sorted(state.items())
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all())
+    ]
+    if damaged:
+        raise InputError(
+            path,
+            f"{len(damaged)} tensors hold NaN or infinite values: {abbreviate_keys(damaged)}; "
+            "a damaged checkpoint",
         )
     model.load_state_dict(state, strict=False)
     return missing

@@ -1,11 +1,12 @@
-"""Checkpointing: atomic writes, ``step-K`` files plus ``last.ckpt``, and a save on SIGTERM.
+"""Checkpointing: atomic writes, ``step-K`` files plus ``last.ckpt``, and a save on a stop signal.
 
 Every checkpoint is written to a temporary file beside its target and renamed over it
 (:func:`handuq.fileio.atomic_path`), so a crash or ``kill -9`` leaves the previous file
-intact. Lightning's own SIGTERM handling stops the loop at the end of the current step by
-raising ``SIGTERMException``; :class:`SaveOnSigterm` writes ``last.ckpt`` at that point (all
+intact. A stop signal (SIGINT, SIGTERM or SIGHUP) reaches Lightning as SIGTERM
+(:func:`handuq.signals.deferred`), whose handling stops the loop at the end of the current step
+by raising ``SIGTERMException``; :class:`SaveOnSigterm` writes ``last.ckpt`` at that point (all
 ranks reach it together), so ``--resume`` continues from the exact step; the command then
-exits 143 (:data:`handuq.training.run.SIGTERM_EXIT_CODE`).
+exits ``128 + signum``.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def step_checkpoints(folder: str | os.PathLike[str], every_n_steps: int) -> Mode
 
 
 class SaveOnSigterm(Callback):
-    """On SIGTERM (Lightning stops after the current step), write ``folder/last.ckpt``."""
+    """On a stop signal (Lightning stops after the current step), write ``folder/last.ckpt``."""
 
     def __init__(self, folder: str | os.PathLike[str]) -> None:
         self.folder = Path(folder)

@@ -24,13 +24,12 @@ import types
 import typing
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import yaml
 
 from handuq.errors import InputError
-from handuq.fileio import atomic_open
+from handuq.fileio import atomic_open, parse_yaml, read_yaml
 from handuq.registry import lookup
 from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL, NUM_SAMPLES
 
@@ -65,6 +64,7 @@ PRECISIONS = (
 )  # fmt: skip
 ACCELERATORS = ("auto", "cpu", "gpu", "cuda", "mps")
 SEED_LIMIT = 2**32  # NumPy's and Lightning's seeds are unsigned 32-bit
+COUNT_LIMIT = 2**31  # counts (batch sizes, steps, workers) are below torch's 32-bit index range
 
 
 @dataclass
@@ -361,7 +361,7 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
     if origin is tuple:
         items = typing.get_args(hint)
         if isinstance(value, str):
-            value = yaml.safe_load(value)
+            value = parse_yaml(value, where)
         if not isinstance(value, list | tuple) or len(value) != len(items):
             raise _BadValue([where], f"{where}: expected {len(items)} values, got {value!r}")
         pairs = enumerate(zip(items, value, strict=True))
@@ -527,9 +527,12 @@ def _ranges(config: RunConfig) -> list[tuple[str, Any, bool, str]]:
         optional.append((f"{where}.subset", dataset.subset))
         if dataset.kind == "rendered":
             non_negative.append((f"{where}.hands", dataset.hands))
-    rules = [(k, v, v > 0, "> 0") for k, v in positive]
-    rules += [(k, v, v is None or v > 0, "> 0 or null") for k, v in optional]
-    rules += [(k, v, v >= 0, ">= 0") for k, v in non_negative]
+    top = COUNT_LIMIT - 1
+    rules = [(k, v, 0 < v < COUNT_LIMIT, f"in [1, {top}]") for k, v in positive]
+    rules += [
+        (k, v, v is None or 0 < v < COUNT_LIMIT, f"in [1, {top}] or null") for k, v in optional
+    ]
+    rules += [(k, v, 0 <= v < COUNT_LIMIT, f"in [0, {top}]") for k, v in non_negative]
     rules += [(k, v, math.isfinite(v) and v > 0, "a finite number > 0") for k, v in finite_positive]
     rules += [
         (k, v, math.isfinite(v) and v >= 0, "a finite number >= 0") for k, v in finite_non_negative
@@ -574,7 +577,7 @@ def _parse_override(text: str) -> tuple[list[str], Any]:
     parts = key.strip().split(".")
     if not all(parts):
         raise InputError(None, f"override {text!r}: empty key")
-    value = yaml.safe_load(raw) if raw.strip() else ""
+    value = parse_yaml(raw, f"override {text!r}") if raw.strip() else ""
     return parts, value
 
 
@@ -624,14 +627,9 @@ def load_config(
     values: dict[str, Any] = {}
     source = None if path is None else str(path)
     if path is not None:
-        try:
-            text = Path(path).read_text()
-        except OSError as error:
-            raise InputError(path, f"cannot read the run config: {error.strerror}") from None
-        try:
-            values = yaml.safe_load(text) or {}
-        except yaml.YAMLError as error:
-            raise InputError(path, f"not valid YAML: {error}") from None
+        values = read_yaml(path)
+        if values is None:
+            values = {}
         if not isinstance(values, dict):
             raise InputError(path, "a run config must be a YAML mapping")
         values = from_format_1(values)

@@ -9,7 +9,6 @@ validation set so the gathered shards can be de-duplicated.
 
 from __future__ import annotations
 
-import signal
 from collections.abc import Sequence
 
 import lightning.pytorch as pl
@@ -17,6 +16,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
 
+from handuq import signals
 from handuq.data.dataset import HandDataset, MixedDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.ho3d import HO3D
@@ -25,14 +25,6 @@ from handuq.training.config import DatasetConfig, RunConfig
 from handuq.training.sampling import PassIndexed, ShardSampler, StepSampler
 
 __all__ = ["HandDataModule", "Positioned", "build_dataset"]
-
-
-def ignore_sigterm(worker_id: int) -> None:
-    """Loader workers ignore SIGTERM: a signal to the whole process group (a scheduler's stop)
-    reaches the main process, which saves ``last.ckpt`` after the current step and then shuts
-    its workers down; a worker that died of it first would end the run in a DataLoader error
-    before the save."""
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _hands_mean(mano: str | None) -> object:
@@ -187,7 +179,7 @@ class HandDataModule(pl.LightningDataModule):
             num_workers=self.num_workers,
             drop_last=True,
             persistent_workers=self.num_workers > 0,
-            worker_init_fn=ignore_sigterm,
+            worker_init_fn=signals.loader_worker_init,
         )
 
     def val_dataloader(self) -> DataLoader | list:
@@ -199,7 +191,7 @@ class HandDataModule(pl.LightningDataModule):
             batch_size=self.val_batch_size,
             sampler=ShardSampler(len(self.val_dataset), rank, world),
             num_workers=self.num_workers,
-            worker_init_fn=ignore_sigterm,
+            worker_init_fn=signals.loader_worker_init,
         )
 
     def test_dataloader(self) -> DataLoader | list:

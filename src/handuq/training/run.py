@@ -4,7 +4,7 @@ Run folder layout::
 
     OUT/config.yaml                    the resolved run config (a resume must match it)
     OUT/checkpoints/step-000500.ckpt   every ``trainer.checkpoint_every_steps`` steps
-    OUT/checkpoints/last.ckpt          the latest state (also written on SIGTERM and at the end)
+    OUT/checkpoints/last.ckpt          the latest state (also on a stop signal, and at the end)
     OUT/tensorboard/version_N/         TensorBoard events (one version per launch)
     OUT/csv/version_N/metrics.csv      the same scalars as CSV
 
@@ -26,7 +26,9 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
+from handuq import signals
 from handuq.errors import InputError
+from handuq.fileio import check_writable_folder
 from handuq.models import HandPoseModel, build_model
 from handuq.models.checkpoint import init_from_checkpoint, read_handuq_checkpoint
 from handuq.safe_load import read_checkpoint
@@ -56,7 +58,7 @@ __all__ = [
     "check_resumable",
     "initial_model",
     "resume_checkpoint",
-    "sigterm_report",
+    "stop_report",
     "start_uncertainty_decoder_from_pose_decoder",
     "train",
 ]
@@ -169,12 +171,14 @@ def check_resumed_config(
         )
 
 
-def sigterm_report(command: str, out_dir: str | os.PathLike[str]) -> str:
-    """The line ``handuq COMMAND`` prints when SIGTERM stopped its run: step, checkpoint, resume."""
+def stop_report(command: str, out_dir: str | os.PathLike[str]) -> str:
+    """The line ``handuq COMMAND`` prints when a stop signal ended its run after a step: the
+    signal, the step, the checkpoint and the command that resumes it."""
     last = checkpoint_folder(out_dir) / LAST_CHECKPOINT
     step = read_checkpoint(last)["global_step"]
     resume = f"handuq {command} --out {shlex.quote(str(out_dir))} --resume"
-    return f"handuq {command}: stopped by SIGTERM at step {step}; saved {last}; resume: {resume}"
+    name = signals.signal_name(signals.received() or signal.SIGTERM)
+    return f"handuq {command}: stopped by {name} at step {step}; saved {last}; resume: {resume}"
 
 
 def build_trainer(
@@ -273,7 +277,9 @@ def train(
             or with another config.
         NonFiniteLossError: the loss became NaN or infinite (the last checkpoint is kept).
         NonFiniteWeightsError: an update made a weight NaN or infinite (no checkpoint holds it).
-        SIGTERMException: SIGTERM stopped the run after a step; ``last.ckpt`` holds that step.
+        SIGTERMException: a stop signal (:mod:`handuq.signals`: SIGINT, SIGTERM or SIGHUP;
+            :func:`handuq.signals.received` names it) stopped the run after a step;
+            ``last.ckpt`` holds that step.
     """
     out = Path(out_dir)
     last = checkpoint_folder(out) / LAST_CHECKPOINT
@@ -284,20 +290,22 @@ def train(
         check_resumed_config(config, out, start)
     elif checkpoint_folder(out).is_dir() and any(checkpoint_folder(out).iterdir()):
         raise InputError(out, "already holds a run; pass --resume to continue it")
+    check_writable_folder(out)
     model = initial_model(config, load_init_checkpoint=not resume)
+    module = HandPoseLightning(model, config)
+    if datamodule is None:
+        datamodule = HandDataModule.from_config(config, crop_size=model.crop_size)
     try:  # after every check, so that a refused run leaves no folder behind
         checkpoint_folder(out).mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise InputError(out, f"cannot create the run folder ({error.strerror})") from None
-    module = HandPoseLightning(model, config)
-    if datamodule is None:
-        datamodule = HandDataModule.from_config(config, crop_size=model.crop_size)
     trainer = build_trainer(config, out, callbacks)
     if trainer.is_global_zero:
         save_config(config, out / CONFIG_FILE)
     with warnings.catch_warnings():
         # The sampler resumes from the global step, so a mid-epoch resume is exact.
         warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended")
-        trainer.fit(module, datamodule=datamodule, ckpt_path=start)
+        with signals.deferred():  # a stop signal ends the loop after the current step
+            trainer.fit(module, datamodule=datamodule, ckpt_path=start)
     trainer.save_checkpoint(last, weights_only=False)
     return last
