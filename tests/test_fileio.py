@@ -239,12 +239,13 @@ def test_json_depth_ignores_brackets_in_strings_and_reads_nan(tmp_path):
         ),
         (
             "a: " + "[" * 10_000 + "]" * 10_000 + "\n",
-            "line 1, column 35: nested more than 32 levels deep",
+            "line 1, column 1003: exceeded maximum nesting depth",
         ),
-        ("a: [1, 2\n", "line 2, column 1: expected ',' or ']', but got '<stream end>'"),
-        ("a: 1\n b: 2\n", "line 2, column 3: mapping values are not allowed here"),
+        ("a: " + "[" * 40 + "]" * 40 + "\n", "line 1, column 35: nested more than 32 levels deep"),
+        ("a: [1, 2\n", "line 2, column 1: did not find expected ',' or ']'"),
+        ("a: 1\n b: 2\n", "line 2, column 3: mapping values are not allowed in this context"),
     ],
-    ids=["repeated-key", "python-tag", "deep", "unclosed", "indentation"],
+    ids=["repeated-key", "python-tag", "deep", "deeper-than-32", "unclosed", "indentation"],
 )
 def test_yaml_is_read_within_bounds_in_one_line(tmp_path, text, problem):
     """Catches PyYAML's own errors reaching the user (4-8 lines, or a RecursionError for deep

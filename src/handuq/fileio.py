@@ -33,6 +33,7 @@ import yaml
 from handuq.errors import InputError
 
 __all__ = [
+    "CONFIG_BYTES",
     "DATA_BYTES",
     "MAX_DEPTH",
     "SMALL_BYTES",
@@ -50,7 +51,8 @@ __all__ = [
     "write_npz",
 ]
 
-SMALL_BYTES = 16 * 2**20  # configs, boxes, settings, manifests
+SMALL_BYTES = 16 * 2**20  # boxes, settings, manifests
+CONFIG_BYTES = 2**20  # a run config is a few kB; YAML parses at about 1 MB/s
 DATA_BYTES = 8 * 2**30  # data files: FreiHAND's largest JSON (training_verts) is 1.4 GB
 MAX_DEPTH = 32  # handuq's files nest 5 deep at most; FreiHAND's arrays 3
 _SYSTEM_FOLDERS = (Path("/dev"), Path("/proc"), Path("/sys"))
@@ -181,7 +183,7 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
     return result
 
 
-def read_yaml(path: str | os.PathLike[str], max_bytes: int = SMALL_BYTES) -> Any:
+def read_yaml(path: str | os.PathLike[str], max_bytes: int = CONFIG_BYTES) -> Any:
     """Parse a YAML file of plain values within bounds (:func:`parse_yaml`); any problem, a
     non-UTF-8 byte included, raises :class:`InputError` naming the file and the line."""
     path = Path(path)
@@ -211,24 +213,27 @@ def parse_yaml(text: str, source: str | os.PathLike[str] | None = None) -> Any:
         raise InputError(source, f"not valid YAML: {' '.join(str(error).split())}") from None
 
 
-class _BoundedLoader(yaml.SafeLoader):
-    """PyYAML's safe loader with a nesting limit and no repeated keys."""
+class _BoundedLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # libyaml where built
+    """PyYAML's safe loader (its libyaml parser, 10x faster than the Python one, where PyYAML
+    was built with it) with a nesting limit and no repeated keys."""
 
-    _depth = 0
-
-    def compose_node(self, parent: Any, index: Any) -> Any:
-        self._depth += 1
-        try:
-            if self._depth > MAX_DEPTH:
+    def construct_document(self, node: yaml.Node) -> Any:
+        deepest: dict[int, int] = {}
+        stack = [(node, 1)]
+        while stack:  # iterative, and each node once per depth: aliases may share nodes
+            current, depth = stack.pop()
+            if depth > MAX_DEPTH:
                 raise yaml.constructor.ConstructorError(
-                    None,
-                    None,
-                    f"nested more than {MAX_DEPTH} levels deep",
-                    self.peek_event().start_mark,
+                    None, None, f"nested more than {MAX_DEPTH} levels deep", current.start_mark
                 )
-            return super().compose_node(parent, index)
-        finally:
-            self._depth -= 1
+            if deepest.get(id(current), 0) >= depth:
+                continue
+            deepest[id(current)] = depth
+            if isinstance(current, yaml.SequenceNode):
+                stack.extend((child, depth + 1) for child in current.value)
+            elif isinstance(current, yaml.MappingNode):
+                stack.extend((child, depth + 1) for pair in current.value for child in pair)
+        return super().construct_document(node)
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: set[Any] = set()

@@ -287,16 +287,16 @@ def test_a_scheduled_run_cannot_change_its_length_on_resume(tmp_path):
         ),
         (
             b"optim: " + b"[" * 10_000 + b"]" * 10_000 + b"\n",
-            "not valid YAML: line 1, column 39: nested more than 32 levels deep",
+            "not valid YAML: line 1, column 1007: exceeded maximum nesting depth",
         ),
         (
             b"optim:\n  lr: [1e-5\n",
-            "not valid YAML: line 3, column 1: expected ',' or ']', but got '<stream end>'",
+            "not valid YAML: line 3, column 1: did not find expected ',' or ']'",
         ),
         (b"name: r\xe9sum\xe9\n", "not UTF-8 text (byte 7)"),
         (
             b"junk: [" + b"1, " * (6 * 2**20) + b"1]\n",
-            "18874378 bytes, more than the 16777216 this file may hold",
+            "18874378 bytes, more than the 1048576 this file may hold",
         ),
     ],
     ids=["repeated-key", "python-tag", "deep", "syntax", "not-utf8", "oversized"],
