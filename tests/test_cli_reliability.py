@@ -270,9 +270,10 @@ sys.exit(main(sys.argv[1:]))
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
 def test_a_stop_signal_during_a_write_removes_the_temporary_file(files, tmp_path, signum):
     """``handuq evaluate`` in a subprocess receives SIGTERM, SIGINT or SIGHUP while
-    ``metrics.json`` is being written: exit ``128 + signum``, one line. Catches: ``atomic_path`` not removing its temporary file on a BaseException
-    (``Stopped``), or the CLI not turning SIGTERM into ``Stopped`` (the process then
-    dies at once with -15 and the ``.metrics.json.*.tmp`` file stays)."""
+    ``metrics.json`` is being written: exit ``128 + signum``, one line. Catches:
+    ``atomic_path`` not removing its temporary file on a BaseException (``Stopped``), or the
+    CLI not turning the signal into ``Stopped`` (the process then dies at once with -15, -2
+    or -1 and the ``.metrics.json.*.tmp`` file stays)."""
     out = tmp_path / "out"
     argv = _command(files, "evaluate", out)
     process = subprocess.Popen(

@@ -217,7 +217,8 @@ def test_bad_json_is_one_line_naming_the_file(tmp_path):
 
 def test_json_depth_ignores_brackets_in_strings_and_reads_nan(tmp_path):
     """Catches a depth scan that counts brackets (or escaped quotes) inside strings."""
-    text = '{"path": "a[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[\\\\", "q": "\\"[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[", "v": [NaN, 1]}'
+    brackets = "[" * 36
+    text = f'{{"path": "a{brackets}\\\\", "q": "\\"{brackets}", "v": [NaN, 1]}}'
     (tmp_path / "ok.json").write_text(text)
     data = read_json(tmp_path / "ok.json")
     assert data["path"].endswith("\\") and data["q"].startswith('"[')
@@ -235,7 +236,8 @@ def test_json_depth_ignores_brackets_in_strings_and_reads_nan(tmp_path):
         ("a: 1\nb: 2\na: 3\n", "line 3, column 1: the key 'a' appears twice in one mapping"),
         (
             "x: !!python/object/apply:os.system [echo hi]\n",
-            "line 1, column 4: could not determine a constructor for the tag 'tag:yaml.org,2002:python/object/apply:os.system'",
+            "line 1, column 4: could not determine a constructor for the tag "
+            "'tag:yaml.org,2002:python/object/apply:os.system'",
         ),
         (
             "a: " + "[" * 10_000 + "]" * 10_000 + "\n",

@@ -28,7 +28,7 @@ from handuq.cli import main
 from handuq.errors import HandUQError, InputError
 from handuq.training.config import config_to_dict, load_config, save_config
 from handuq.training.module import NonFiniteWeightsError
-from handuq.training.run import SIGTERM_EXIT_CODE, check_resumed_config, train
+from handuq.training.run import check_resumed_config, train
 
 
 def _pretrain_overrides() -> list[str]:
@@ -283,7 +283,8 @@ def test_a_scheduled_run_cannot_change_its_length_on_resume(tmp_path):
         ),
         (
             b"model: !!python/object/apply:os.system [touch PWNED]\n",
-            "not valid YAML: line 1, column 8: could not determine a constructor for the tag 'tag:yaml.org,2002:python/object/apply:os.system'",
+            "not valid YAML: line 1, column 8: could not determine a constructor for the tag "
+            "'tag:yaml.org,2002:python/object/apply:os.system'",
         ),
         (
             b"optim: " + b"[" * 10_000 + b"]" * 10_000 + b"\n",
