@@ -141,7 +141,9 @@ def _read_bounded(path: Path, max_bytes: int) -> bytes:
         if size > max_bytes:
             raise InputError(path, f"{size} bytes, more than the {max_bytes} this file may hold")
         with open(path, "rb") as handle:
-            data = handle.read(max_bytes + 1)  # a file that grows meanwhile stays bounded
+            data = (
+                handle.read() if stat.S_ISREG(status.st_mode) else _read_stream(handle, max_bytes)
+            )
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
     except OSError as error:
@@ -151,11 +153,21 @@ def _read_bounded(path: Path, max_bytes: int) -> bytes:
     return data
 
 
+def _read_stream(handle: IO[bytes], max_bytes: int) -> bytes:
+    """At most ``max_bytes + 1`` bytes of a pipe or a device, read in chunks of 1 MiB."""
+    chunks, total = [], 0
+    while total <= max_bytes and (chunk := handle.read(min(2**20, max_bytes + 1 - total))):
+        chunks.append(chunk)
+        total += len(chunk)
+    return b"".join(chunks)
+
+
 def _structure(data: bytes) -> bytes:
     """The brackets of a JSON text outside its strings, in order (C-speed byte operations)."""
-    unescaped = data.replace(b"\\\\", b"").replace(b'\\"', b"")
-    kept = unescaped.translate(None, _NOT_STRUCTURE)
-    return b"".join(kept.split(b'"')[::2])
+    if b"\\" in data:  # escapes only occur in strings: drop escaped backslashes and quotes
+        data = data.replace(b"\\\\", b"").replace(b'\\"', b"")
+    kept = data.translate(None, _NOT_STRUCTURE)
+    return b"".join(kept.split(b'"')[::2]) if b'"' in kept else kept
 
 
 _NOT_STRUCTURE = bytes(b for b in range(256) if b not in b'[]{}"')
@@ -166,8 +178,8 @@ def _depth(structure: bytes) -> int:
     if not structure:
         return 0
     codes = np.frombuffer(structure, dtype=np.uint8)
-    steps = np.where((codes == ord("[")) | (codes == ord("{")), 1, -1).astype(np.int32)
-    return int(np.cumsum(steps).max())
+    opens = ((codes == ord("[")) | (codes == ord("{"))).view(np.int8)
+    return int(np.cumsum(2 * opens - 1, dtype=np.int32).max())
 
 
 class _RepeatedKey(Exception):
