@@ -202,7 +202,7 @@ def test_bad_json_is_one_line_naming_the_file(tmp_path):
     cases = [
         ("bad.json", "malformed or truncated JSON"),
         ("none.json", "file not found"),
-        ("folder.json", "is a folder, not a file"),
+        ("folder.json", "is a folder, not a regular file"),
         ("deep.json", "nested 10000 levels deep, more than the 32 allowed"),
         ("deep_objects.json", "nested 10000 levels deep, more than the 32 allowed"),
         ("twice.json", "the key 'is_right' appears twice in one object"),
@@ -213,6 +213,25 @@ def test_bad_json_is_one_line_naming_the_file(tmp_path):
             read_json(tmp_path / name, max_bytes=1000 if name == "big.json" else 10**6)
         assert str(info.value).startswith(f"{tmp_path / name}: ")
         assert "\n" not in str(info.value)
+
+
+def test_a_fifo_is_refused_without_blocking(tmp_path):
+    """``read_json`` of a FIFO with no writer blocked for ever in ``open``. Catches the reader
+    opening without ``O_NONBLOCK`` (the alarm then ends the blocked ``open`` after 10 s)."""
+    os.mkfifo(tmp_path / "boxes.json")
+
+    def blocked(signum, frame):
+        raise TimeoutError("the reader blocked on a FIFO")
+
+    previous = signal.signal(signal.SIGALRM, blocked)
+    signal.alarm(10)
+    try:
+        for reader in (read_json, read_yaml):
+            with pytest.raises(InputError, match="boxes.json: is a FIFO, not a regular file"):
+                reader(tmp_path / "boxes.json")
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def test_json_depth_ignores_brackets_in_strings_and_reads_nan(tmp_path):

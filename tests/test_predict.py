@@ -220,14 +220,26 @@ def test_batched_prediction_equals_one_at_a_time(predictor, synth):
 
 @pytest.mark.parametrize(
     "box, problem",
-    [((200.0, 10.0, 300.0, 50.0), "outside"), ((40.0, 40.0, 30.0, 60.0), "empty"),
-     ((0.0, 0.0, float("nan"), 5.0), "finite")],
+    [([200.0, 10.0, 300.0, 50.0], "box 1: [200, 10, 300, 50] lies outside the 96x96 image"),
+     ([40.0, 40.0, 30.0, 60.0], "box 1: [40, 40, 30, 60] has a zero or negative width"),
+     ({"box": [0.0, 0.0, float("nan"), 5.0]}, "box 1: [0, 0, nan, 5] has a coordinate that is not"),
+     ([1.0, 1.0, 9.0, 9.0, 0], "box 1: is_right must be true or false, got 0")],
 )  # fmt: skip
-def test_bad_boxes_name_the_image(predictor, synth, box, problem):
+def test_bad_boxes_name_the_image_and_the_box(predictor, synth, box, problem):
     path = synth[0].image_path
-    with pytest.raises(InputError, match=problem) as info:
-        predictor.predict([path], boxes=[[HandBox(box)]])
-    assert str(path) in str(info.value)
+    with pytest.raises(InputError) as info:
+        predictor.predict([path], boxes=[[HandBox((1.0, 1.0, 50.0, 50.0)), box]])
+    assert str(info.value).startswith(f"{path}: {problem}")
+
+
+@pytest.mark.parametrize(
+    "box, is_right, problem",
+    [((0.0, 0.0, float("inf"), 5.0), True, "not finite"), ((5.0, 0.0, 5.0, 5.0), True, "zero"),
+     ((0.0, 0.0, 5.0, 5.0), "yes", "is_right must be true or false")],
+)  # fmt: skip
+def test_a_hand_box_is_checked_when_made(box, is_right, problem):
+    with pytest.raises(ValueError, match=problem):
+        HandBox(box, is_right)
 
 
 def test_non_image_file_names_the_file(predictor, tmp_path):

@@ -16,6 +16,7 @@ no key twice in one mapping (:func:`read_json`, :func:`read_yaml`).
 from __future__ import annotations
 
 import contextlib
+import errno
 import gc
 import json
 import math
@@ -44,6 +45,7 @@ __all__ = [
     "check_writable_file",
     "check_writable_folder",
     "json_bytes",
+    "open_regular_file",
     "parse_yaml",
     "read_json",
     "read_yaml",
@@ -131,35 +133,48 @@ def read_json(path: str | os.PathLike[str], max_bytes: int = DATA_BYTES) -> Any:
 
 
 def _read_bounded(path: Path, max_bytes: int) -> bytes:
-    """The bytes of ``path``, refused (naming it) when missing, unreadable or over
-    ``max_bytes``, before reading them."""
-    try:
-        status = path.stat()
-        if stat.S_ISDIR(status.st_mode):
-            raise InputError(path, "is a folder, not a file")
-        size = status.st_size
+    """The bytes of the regular file ``path`` (:func:`open_regular_file`), refused (naming it)
+    when over ``max_bytes``, before reading them."""
+    with open_regular_file(path) as handle:
+        size = os.fstat(handle.fileno()).st_size
         if size > max_bytes:
             raise InputError(path, f"{size} bytes, more than the {max_bytes} this file may hold")
-        with open(path, "rb") as handle:
-            data = (
-                handle.read() if stat.S_ISREG(status.st_mode) else _read_stream(handle, max_bytes)
-            )
+        try:
+            return handle.read()
+        except OSError as error:
+            raise InputError(path, f"cannot read: {error.strerror}") from None
+
+
+_FILE_KINDS = (
+    (stat.S_ISDIR, "a folder"),
+    (stat.S_ISFIFO, "a FIFO"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+)
+
+
+def open_regular_file(path: str | os.PathLike[str]) -> IO[bytes]:
+    """Open ``path`` for reading in binary mode if it is a regular file (symbolic links
+    followed); anything else raises :class:`InputError` naming it. A FIFO is refused without
+    blocking (it is opened non-blocking, then checked)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except FileNotFoundError:
+        if os.path.islink(path):
+            raise InputError(path, f"dangling symbolic link (to {os.readlink(path)})") from None
         raise InputError(path, "file not found") from None
     except OSError as error:
-        raise InputError(path, f"cannot read: {error.strerror}") from None
-    if len(data) > max_bytes:
-        raise InputError(path, f"more than the {max_bytes} bytes this file may hold")
-    return data
-
-
-def _read_stream(handle: IO[bytes], max_bytes: int) -> bytes:
-    """At most ``max_bytes + 1`` bytes of a pipe or a device, read in chunks of 1 MiB."""
-    chunks, total = [], 0
-    while total <= max_bytes and (chunk := handle.read(min(2**20, max_bytes + 1 - total))):
-        chunks.append(chunk)
-        total += len(chunk)
-    return b"".join(chunks)
+        if error.errno == errno.ELOOP:
+            raise InputError(path, "symbolic link loop") from None
+        raise InputError(path, f"cannot open ({error.strerror})") from None
+    mode = os.fstat(fd).st_mode
+    if not stat.S_ISREG(mode):
+        os.close(fd)
+        kind = next((name for test, name in _FILE_KINDS if test(mode)), "something else")
+        raise InputError(path, f"is {kind}, not a regular file")
+    os.set_blocking(fd, True)
+    return os.fdopen(fd, "rb")
 
 
 def _structure(data: bytes) -> bytes:

@@ -5,27 +5,40 @@ Example::
     handuq predict photos/ --checkpoint run/last.ckpt --boxes boxes.json --out predictions/
 
 For each image ``<stem>.json`` (a list of hands, schema in ``docs/predict.md``) and
-``<stem>.png`` (skeleton, per-joint 2-D uncertainty ellipses, colourbar). A bad image or box
-prints one line naming the file and the rest are still processed; the failures are listed at
-the end and the exit code is 2. An unavailable ``--device`` or an output folder that cannot be
-written is refused (one line, exit code 2) before the checkpoint is read.
+``<stem>.png`` (skeleton, per-joint 2-D uncertainty ellipses, colourbar), both or neither.
+
+Before the checkpoint is read, one line and exit code 2 refuse: an unavailable ``--device``, an
+output folder that cannot be written, and a ``--boxes`` file with any problem (checked whole:
+its structure, each box's types and coordinates, ``K``, at most ``--max-hands`` hands per
+image). Then each image is one unit: an unreadable file (a dangling or looping symbolic link, a
+FIFO, not an image), an image over ``--max-pixels`` (checked from its header, before decoding)
+or degenerate, a box outside its image, outputs that would overwrite an input, a hand predicted
+behind the camera or a NaN prediction, any error while predicting or writing it: one line naming
+the image, and the other images are still predicted. The failures are listed again at the end
+and the exit code is 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import reprlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
-
-import numpy as np
+from typing import TYPE_CHECKING, Any
 
 from handuq.errors import HandUQError, InputError
+
+if TYPE_CHECKING:
+    from handuq.inference.images import Predictor
 
 HELP = "3-D hands with uncertainty for images: JSON and overlays"
 
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".gif")
+MAX_RESCALE_FACTOR = 10.0
+DEFAULT_MAX_HANDS = 4
+_UNUSED_KEYS_SHOWN = 5
 
 
 def _float_type(
@@ -44,8 +57,27 @@ def _float_type(
     return parse
 
 
-_positive = _float_type("_positive", lambda value: value > 0, "a positive number")
+_rescale = _float_type(
+    "_rescale",
+    lambda value: 0 < value <= MAX_RESCALE_FACTOR,
+    f"a number in (0, {MAX_RESCALE_FACTOR:g}]",
+)
 _probability = _float_type("_probability", lambda value: 0 < value < 1, "a probability in (0, 1)")
+
+
+def _int_type(name: str, low: int, high: int) -> Callable[[str], int]:
+    """An argparse ``type``: the integer of the text if it lies in ``[low, high]``."""
+
+    def parse(text: str) -> int:
+        value = int(text)
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(
+                f"expected an integer from {low} to {high}, got {text}"
+            )
+        return value
+
+    parse.__name__ = name
+    return parse
 
 
 def check_device(name: str) -> None:
@@ -67,6 +99,8 @@ def check_device(name: str) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from handuq.inference.images import DEFAULT_MAX_PIXELS, MAX_DECODABLE_PIXELS, MIN_SIDE_PX
+
     parser.add_argument(
         "inputs",
         nargs="+",
@@ -88,7 +122,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     parser.add_argument(
         "--rescale-factor",
-        type=_positive,
+        type=_rescale,
         default=2.0,
         help="HaMeR's box expansion (2.0 for tight hand boxes, 2.5 for detector boxes)",
     )
@@ -99,61 +133,98 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="probability mass inside each overlay ellipse (default 0.95)",
     )
     parser.add_argument("--no-overlay", action="store_true", help="write the JSON files only")
-
-
-def _is_image_name(path: Path) -> bool:
-    return (
-        path.is_file() and not path.name.startswith(".") and path.suffix.lower() in _IMAGE_SUFFIXES
+    parser.add_argument(
+        "--max-pixels",
+        type=_int_type("_max_pixels", MIN_SIDE_PX**2, MAX_DECODABLE_PIXELS),
+        default=DEFAULT_MAX_PIXELS,
+        help=f"largest image (width x height) read, checked before decoding "
+        f"(default {DEFAULT_MAX_PIXELS})",
+    )
+    parser.add_argument(
+        "--max-hands",
+        type=_int_type("_max_hands", 1, 10**6),
+        default=DEFAULT_MAX_HANDS,
+        help=f"most hands one image may have in --boxes (default {DEFAULT_MAX_HANDS})",
     )
 
 
-def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
-    """Image paths from files and folders (a folder's files with image suffixes, sorted).
+def _is_image_name(path: Path) -> bool:
+    return not path.name.startswith(".") and path.suffix.lower() in _IMAGE_SUFFIXES
 
-    Returns the paths and one failure line per input that names nothing to read.
+
+def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
+    """Image paths from files and folders (a folder's entries with image suffixes, sorted).
+
+    Whatever is not a folder is an image to read: the reader
+    (:func:`handuq.inference.images.load_image`) says what is wrong with a missing file, a
+    dangling or looping symbolic link, a FIFO. Returns the paths and one failure line per
+    folder that cannot be listed or holds no image files.
     """
     paths, failures = [], []
     for name in inputs:
         path = Path(name)
-        if path.is_dir():
-            found = sorted(p for p in path.iterdir() if _is_image_name(p))
-            if not found:
-                failures.append(str(InputError(path, "folder holds no image files")))
-            paths.extend(found)
-        elif path.exists():
+        if not path.is_dir():
             paths.append(path)
-        else:
-            failures.append(str(InputError(path, "no such file or folder")))
+            continue
+        try:
+            found = sorted(p for p in path.iterdir() if _is_image_name(p))
+        except OSError as error:
+            failures.append(str(InputError(path, f"cannot list the folder ({error.strerror})")))
+            continue
+        if not found:
+            failures.append(str(InputError(path, "folder holds no image files")))
+        paths.extend(found)
     return paths, failures
 
 
-def read_boxes(path: str | Path) -> dict[str, dict[str, Any]]:
-    """Read ``boxes.json``: ``{image name: [hand, ...] | {"hands": [...], "K": 3x3}}``.
+def read_boxes(path: str | Path, max_hands: int) -> dict[str, dict[str, Any]]:
+    """Read and check all of ``boxes.json``: ``{image name: [hand, ...] | {"hands": [...],
+    "K": 3x3}}``.
 
-    A hand is ``{"box": [x0, y0, x1, y1], "is_right": true}`` or ``[x0, y0, x1, y1(, is_right)]``.
-    Returns ``{name: {"hands": [...], "K": array | None}}``; malformed files raise
-    :class:`InputError` naming the file.
+    A hand is ``{"box": [x0, y0, x1, y1], "is_right": true}`` or ``[x0, y0, x1, y1(,
+    is_right)]`` (:func:`handuq.inference.images.hand_box`), ``K`` a pinhole matrix
+    (:func:`handuq.inference.images.check_intrinsics`); an image has at most ``max_hands``.
+    Returns ``{name: {"hands": [HandBox, ...], "K": (3, 3) array | None}}``; the first problem
+    raises :class:`InputError` naming the file, the entry and the box.
     """
-    from handuq.fileio import read_json
+    from handuq.fileio import SMALL_BYTES, read_json
 
-    data = read_json(path)
+    data = read_json(path, max_bytes=SMALL_BYTES)
     if not isinstance(data, dict):
         raise InputError(path, "expected an object {image name: hands}")
-    entries = {}
-    for name, entry in data.items():
-        if isinstance(entry, list):
-            entry = {"hands": entry}
-        if not isinstance(entry, dict) or not isinstance(entry.get("hands"), list):
-            raise InputError(
-                path, f"entry {name!r}: expected a list of hands or {{'hands': [...]}}"
-            )
-        K = entry.get("K")
-        if K is not None:
-            K = np.asarray(K, dtype=np.float64)
-            if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-                raise InputError(path, f"entry {name!r}: K must be a finite 3x3 matrix")
-        entries[str(name)] = {"hands": entry["hands"], "K": K}
-    return entries
+    return {str(key): _read_entry(path, str(key), entry, max_hands) for key, entry in data.items()}
+
+
+def _read_entry(path: str | Path, name: str, entry: Any, max_hands: int) -> dict[str, Any]:
+    """One checked entry of ``boxes.json`` (see :func:`read_boxes`)."""
+    from handuq.inference.images import check_intrinsics, hand_box
+
+    where = f"entry {reprlib.repr(name)}"
+    if isinstance(entry, list):
+        entry = {"hands": entry}
+    if (
+        not isinstance(entry, dict)
+        or not isinstance(entry.get("hands"), list)
+        or not set(entry) <= {"hands", "K"}
+    ):
+        raise InputError(path, f"{where}: expected a list of hands or {{'hands': [...], 'K': ...}}")
+    hands = entry["hands"]
+    if len(hands) > max_hands:
+        raise InputError(
+            path, f"{where}: {len(hands)} hands, more than --max-hands {max_hands} (raise it with "
+            f"--max-hands {len(hands)})",
+        )  # fmt: skip
+    checked = []
+    for k, hand in enumerate(hands):
+        try:
+            checked.append(hand_box(hand))
+        except ValueError as error:
+            raise InputError(path, f"{where}: box {k}: {error}") from None
+    try:
+        K = None if entry.get("K") is None else check_intrinsics(entry["K"])
+    except ValueError as error:
+        raise InputError(path, f"{where}: {error}") from None
+    return {"hands": checked, "K": K}
 
 
 def _entry_for(image: Path, boxes: dict[str, dict[str, Any]]) -> tuple[str | None, dict | None]:
@@ -163,62 +234,135 @@ def _entry_for(image: Path, boxes: dict[str, dict[str, Any]]) -> tuple[str | Non
     return None, None
 
 
+def _printable(text: str) -> str:
+    """``text`` with control characters and undecodable bytes of file names escaped, so that a
+    message stays one line and can be printed in any locale."""
+    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
+
+
 def _fail(failures: list[str], line: str) -> None:
+    line = _printable(line)
     failures.append(line)
     print(f"handuq predict: error: {line}", file=sys.stderr)
 
 
+def _image_failure(image: Path, checkpoint: str, error: Exception) -> str:
+    """The failure line of one image: a non-finite prediction names the checkpoint, then the
+    image; an :class:`InputError` about the image names it already; any other error (an output
+    file, memory) is the CLI's one-line report after the image."""
+    from handuq.cli import report_error
+    from handuq.inference.images import NonFinitePrediction
+
+    if isinstance(error, NonFinitePrediction):
+        return str(InputError(checkpoint, f"{image}: {error.problem}; nothing written"))
+    if isinstance(error, InputError) and error.path == str(image):
+        return str(error)
+    return f"{image}: {report_error(error)}"
+
+
+def _unused_entries(path: str | Path, keys: list[str]) -> str:
+    """One line for the ``boxes.json`` entries that name no input image."""
+    if len(keys) == 1:
+        return str(InputError(path, f"entry {reprlib.repr(keys[0])} names no input image"))
+    shown = ", ".join(reprlib.repr(key) for key in keys[:_UNUSED_KEYS_SHOWN])
+    more = len(keys) - _UNUSED_KEYS_SHOWN
+    tail = f" and {more} more" if more > 0 else ""
+    return str(InputError(path, f"{len(keys)} entries name no input image: {shown}{tail}"))
+
+
+def _check_output_names(
+    image: Path, out: Path, suffixes: tuple[str, ...], written: dict[str, Path]
+) -> None:
+    """Refuse, before predicting, an image whose outputs (``out/<stem><suffix>``) would
+    overwrite another image's or the image itself, or are not regular files
+    (:func:`handuq.fileio.check_output_path`)."""
+    from handuq.fileio import check_output_path
+
+    stem = image.stem
+    if stem in written:
+        raise InputError(image, f"output name {stem}.json is already used by {written[stem]}")
+    for suffix in suffixes:
+        target = out / f"{stem}{suffix}"
+        if os.path.realpath(target) == os.path.realpath(image):
+            raise InputError(image, f"its output {target} would overwrite the image itself")
+        check_output_path(target)
+
+
+def _predict_image(
+    predictor: Predictor,
+    image: Path,
+    entry: dict[str, Any] | None,
+    out: Path,
+    args: argparse.Namespace,
+) -> int:
+    """Predict one image and write ``<stem>.json`` and (unless ``--no-overlay``)
+    ``<stem>.png``, both or neither; returns its number of hands."""
+    from handuq.fileio import atomic_open, write_json
+    from handuq.inference.images import load_image
+    from handuq.inference.overlay import OverlayHand, render_overlay
+
+    rgb = load_image(image, max_pixels=args.max_pixels)
+    try:
+        [hands] = predictor.predict(
+            [rgb],
+            boxes=None if entry is None else [entry["hands"]],
+            K=None if entry is None else entry["K"],
+            full_covariance=args.full_covariance,
+        )
+    except InputError as error:  # the predictor saw an array: name the image file
+        raise type(error)(image, error.problem) from None
+    png = None
+    if not args.no_overlay:
+        drawn = [OverlayHand(h.joints_2d_px, h.joint_cov_2d_px2, h.uncertainty_m2) for h in hands]
+        png = render_overlay(rgb, drawn, confidence=args.confidence)
+    json_path = out / f"{image.stem}.json"
+    write_json(json_path, [hand.to_json() for hand in hands])
+    if png is not None:
+        try:
+            with atomic_open(out / f"{image.stem}.png", "wb") as handle:
+                handle.write(png)
+        except BaseException:
+            json_path.unlink(missing_ok=True)
+            raise
+    return len(hands)
+
+
 def run(args: argparse.Namespace) -> int:
-    from handuq.fileio import check_writable_folder, write_json
-    from handuq.inference.images import Predictor, load_image
-    from handuq.inference.overlay import OverlayHand, save_overlay
+    from handuq.fileio import check_writable_folder
+    from handuq.inference.images import Predictor
 
     check_device(args.device)
     check_writable_folder(args.out)
-    boxes = read_boxes(args.boxes) if args.boxes else {}
+    boxes = read_boxes(args.boxes, args.max_hands) if args.boxes else {}
     predictor = Predictor.from_checkpoint(
-        args.checkpoint, device=args.device, rescale_factor=args.rescale_factor
+        args.checkpoint,
+        device=args.device,
+        rescale_factor=args.rescale_factor,
+        max_pixels=args.max_pixels,
     )
-    images, missing = collect_images(args.inputs)
+    images, unlisted = collect_images(args.inputs)
     failures: list[str] = []
-    for line in missing:
+    for line in unlisted:
         _fail(failures, line)
     out = Path(args.out)
+    suffixes = (".json",) if args.no_overlay else (".json", ".png")
     used_keys: set[str] = set()
     written: dict[str, Path] = {}
     hands_total = 0
-    for image_path in images:
+    for image in images:
+        key, entry = _entry_for(image, boxes)
+        if key is not None:
+            used_keys.add(key)
         try:
-            stem = image_path.stem
-            if stem in written:
-                raise InputError(
-                    image_path, f"output name {stem}.json is already used by {written[stem]}"
-                )
-            key, entry = _entry_for(image_path, boxes)
-            if key is not None:
-                used_keys.add(key)
-            rgb = load_image(image_path)
-            hands_in = None if entry is None else entry["hands"]
-            K = None if entry is None else entry["K"]
-            try:
-                [hands] = predictor.predict(
-                    [rgb], boxes=[hands_in], K=K, full_covariance=args.full_covariance
-                )
-            except InputError as error:  # boxes of an array image: name the image file
-                raise InputError(image_path, error.problem) from None
-            write_json(out / f"{stem}.json", [hand.to_json() for hand in hands])
-            if not args.no_overlay:
-                overlay = [
-                    OverlayHand(h.joints_2d_px, h.joint_cov_2d_px2, h.uncertainty_m2) for h in hands
-                ]
-                save_overlay(out / f"{stem}.png", rgb, overlay, confidence=args.confidence)
-            written[stem] = image_path
-            hands_total += len(hands)
-        except HandUQError as error:
-            _fail(failures, str(error))
-    for key in sorted(set(boxes) - used_keys):
-        _fail(failures, str(InputError(args.boxes, f"entry {key!r} names no input image")))
-    print(f"wrote {len(written)} image(s), {hands_total} hand(s) to {out}")
+            _check_output_names(image, out, suffixes, written)
+            hands_total += _predict_image(predictor, image, entry, out, args)
+            written[image.stem] = image
+        except Exception as error:  # noqa: BLE001 - one line per image; the others go on
+            _fail(failures, _image_failure(image, args.checkpoint, error))
+    unused = sorted(set(boxes) - used_keys)
+    if unused:
+        _fail(failures, _unused_entries(args.boxes, unused))
+    print(_printable(f"wrote {len(written)} image(s), {hands_total} hand(s) to {out}"))
     if failures:
         print(f"handuq predict: {len(failures)} failure(s):", file=sys.stderr)
         for line in failures:

@@ -35,19 +35,24 @@ Pipeline, per hand (HaMeR's, ``hamer/datasets/vitdet_dataset.py`` and ``demo.py`
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
-from collections.abc import Sequence
+import reprlib
+import struct
+import warnings
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Union
 
 import numpy as np
 import torch
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 
 from handuq.data.crop import crop_affine, hamer_box, warp_affine
-from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD, load_rgb
+from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD
 from handuq.errors import InputError
+from handuq.fileio import open_regular_file
 from handuq.geometry import (
     cam_crop_to_full,
     default_intrinsics,
@@ -59,22 +64,132 @@ from handuq.geometry import (
 from handuq.topology import ROOT_JOINT
 
 __all__ = [
+    "DEFAULT_MAX_PIXELS",
+    "MAX_DECODABLE_PIXELS",
     "HandBox",
     "HandPrediction",
     "ImageInput",
+    "NonFinitePrediction",
     "Predictor",
+    "check_intrinsics",
+    "hand_box",
     "load_image",
 ]
 
 ImageInput = Union[str, os.PathLike, np.ndarray, Image.Image]  # noqa: UP007 - runtime alias
 
+DEFAULT_MAX_PIXELS = 40_000_000
+MAX_DECODABLE_PIXELS = 2 * Image.MAX_IMAGE_PIXELS  # above it PIL refuses to open an image
+MIN_SIDE_PX = 16
+MAX_ASPECT_RATIO = 20
+MAX_COORDINATE_PX = 1e6
+MAX_BOX_PER_IMAGE_SIDE = 4  # a box's sides: at most this many times the image's longer side
+
+
+class NonFinitePrediction(InputError):
+    """The network's output for a hand holds a NaN or an infinity: the checkpoint's fault."""
+
 
 @dataclass(frozen=True)
 class HandBox:
-    """A hand to predict: ``box_xyxy_px (4,)`` = x0, y0, x1, y1 in full-image pixels."""
+    """A hand to predict: ``box_xyxy_px (4,)`` = x0, y0, x1, y1 in full-image pixels.
+
+    Raises :class:`ValueError` unless the four are numbers (booleans are not) within
+    ``MAX_COORDINATE_PX`` of the origin with ``x1 > x0`` and ``y1 > y0``, and ``is_right`` is
+    a boolean. The coordinates are stored as a tuple of floats.
+    """
 
     box_xyxy_px: tuple[float, float, float, float]
     is_right: bool = True
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.is_right, (bool, np.bool_)):
+            raise ValueError(f"is_right must be true or false, got {reprlib.repr(self.is_right)}")
+        object.__setattr__(self, "is_right", bool(self.is_right))
+        object.__setattr__(self, "box_xyxy_px", _box_coordinates(self.box_xyxy_px))
+
+
+def _is_real(value: Any) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_))
+
+
+def _numbers(values: Any, shape: tuple[int, ...], expected: str) -> np.ndarray:
+    """``values`` (nested sequences or an array) as a float64 array of ``shape``; other shapes
+    and entries that are not real numbers (booleans, strings, ``None``) raise
+    :class:`ValueError` saying what was ``expected``. An integer beyond the float range is
+    ``inf``."""
+    try:
+        cells = np.asarray(values, dtype=object)
+    except ValueError:  # ragged nesting numpy cannot lay out
+        cells = np.empty(0, dtype=object)
+    if cells.shape != shape or not all(_is_real(v) for v in cells.flat):
+        raise ValueError(f"expected {expected}, got {reprlib.repr(values)}")
+    return np.array([_float(v) for v in cells.flat], dtype=np.float64).reshape(shape)
+
+
+def _float(value: numbers.Real) -> float:
+    try:
+        return float(value)
+    except OverflowError:
+        return math.inf if value > 0 else -math.inf
+
+
+def _box_text(box: np.ndarray | Sequence[float]) -> str:
+    return "[" + ", ".join(f"{v:g}" for v in box) + "]"
+
+
+def _box_coordinates(values: Any) -> tuple[float, float, float, float]:
+    """The four coordinates of a box as floats, checked (see :class:`HandBox`)."""
+    box = _numbers(values, (4,), "4 numbers [x0, y0, x1, y1]")
+    if not np.all(np.abs(box) <= MAX_COORDINATE_PX):  # NaN fails too
+        raise ValueError(
+            f"{_box_text(box)} has a coordinate that is not finite or beyond "
+            f"+-{MAX_COORDINATE_PX:g} px"
+        )
+    x0, y0, x1, y1 = box.tolist()
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(
+            f"{_box_text(box)} has a zero or negative width or height (needs x1 > x0 and y1 > y0)"
+        )
+    return x0, y0, x1, y1
+
+
+def hand_box(hand: HandBox | Sequence[Any] | Mapping[str, Any]) -> HandBox:
+    """A :class:`HandBox` from one, from ``[x0, y0, x1, y1(, is_right)]`` or from
+    ``{"box": [...], "is_right": bool}``; raises :class:`ValueError` saying what is wrong."""
+    if isinstance(hand, HandBox):
+        return hand
+    if isinstance(hand, Mapping):
+        if "box" not in hand or not set(hand) <= {"box", "is_right"}:
+            raise ValueError(
+                "a hand is {'box': [x0, y0, x1, y1], 'is_right': true|false}, got keys "
+                + reprlib.repr(sorted(map(str, hand)))
+            )
+        return HandBox(hand["box"], hand.get("is_right", True))
+    if isinstance(hand, (list, tuple)) and len(hand) == 5:
+        return HandBox(hand[:4], hand[4])
+    return HandBox(hand)
+
+
+def check_intrinsics(K: Any) -> np.ndarray:
+    """``K`` as a ``(3, 3)`` float64 pinhole matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``.
+
+    Raises :class:`ValueError` unless it is a 3x3 matrix of finite numbers (booleans are not)
+    with that last row, no skew (:func:`handuq.geometry.cam_crop_to_full` assumes none) and
+    positive focal lengths.
+    """
+    matrix = _numbers(K, (3, 3), "K as a 3x3 matrix of numbers")
+    if not np.all(np.isfinite(matrix)):
+        raise ValueError(f"K must be finite, got {matrix.tolist()}")
+    if matrix[2].tolist() != [0.0, 0.0, 1.0]:
+        raise ValueError(f"K's last row must be [0, 0, 1], got {_box_text(matrix[2])}")
+    if matrix[0, 1] != 0 or matrix[1, 0] != 0:
+        raise ValueError(f"K must have no skew (K[0][1] = K[1][0] = 0), got {matrix.tolist()}")
+    if not (matrix[0, 0] > 0 and matrix[1, 1] > 0):
+        raise ValueError(
+            f"K's focal lengths must be positive, got fx = {matrix[0, 0]:g}, fy = {matrix[1, 1]:g}"
+        )
+    return matrix
 
 
 @dataclass
@@ -127,72 +242,115 @@ class HandPrediction:
         return out
 
 
-def load_image(image: ImageInput, index: int | None = None) -> np.ndarray:
+def load_image(
+    image: ImageInput, index: int | None = None, max_pixels: int = DEFAULT_MAX_PIXELS
+) -> np.ndarray:
     """``(H, W, 3)`` uint8 RGB from a path, an array or a PIL image.
 
-    Paths that do not hold a readable image raise :class:`InputError` naming the file. Arrays
-    must be ``(H, W, 3)`` uint8 (RGB); ``(H, W)`` greyscale and ``(H, W, 4)`` RGBA are
-    converted.
+    Arrays must be ``(H, W, 3)`` uint8 (RGB); ``(H, W)`` greyscale and ``(H, W, 4)`` RGBA are
+    converted. Every image must have at most ``max_pixels`` pixels, sides of at least
+    ``MIN_SIDE_PX`` and an aspect ratio of at most ``MAX_ASPECT_RATIO``; a file's size is
+    checked from its header, before it is decoded. Files that are not regular files holding a
+    readable image, and images of another size, raise :class:`InputError` naming the file (or,
+    for arrays and PIL images, ``index`` as the sample).
     """
     if isinstance(image, Image.Image):
+        _check_size(*image.size, max_pixels, None, index)
         return np.asarray(image.convert("RGB"))
     if isinstance(image, np.ndarray):
         if image.dtype != np.uint8:
             raise InputError(None, f"image array must be uint8, got {image.dtype}", sample=index)
         if image.ndim == 2:
             image = np.repeat(image[..., None], 3, axis=-1)
-        if image.ndim != 3 or image.shape[2] not in (3, 4) or min(image.shape[:2]) < 1:
+        if image.ndim != 3 or image.shape[2] not in (3, 4):
             raise InputError(
                 None, f"image array must be (H, W, 3) RGB, got shape {image.shape}", sample=index
             )
+        _check_size(image.shape[1], image.shape[0], max_pixels, None, index)
         return np.ascontiguousarray(image[..., :3])
-    if Path(image).is_dir():
-        raise InputError(image, "is a folder, not an image")
-    return load_rgb(image)
+    return _read_image_file(image, max_pixels)
 
 
-def _coerce_box(
-    hand: HandBox | Sequence[float] | dict, where: str | None, index: int | None
-) -> HandBox:
-    """A :class:`HandBox` from a box object, ``{"box": [...], "is_right": ...}`` or a list."""
-    if isinstance(hand, HandBox):
-        return hand
-    if isinstance(hand, dict):
-        values, is_right = hand.get("box"), hand.get("is_right", True)
-    else:
-        values, is_right = hand, True
-        if isinstance(values, (list, tuple)) and len(values) == 5:
-            values, is_right = values[:4], values[4]
-    try:
-        box = tuple(float(v) for v in values)
-    except (TypeError, ValueError):
-        box = ()
-    if len(box) != 4 or not isinstance(is_right, (bool, int, float)):
-        raise InputError(
-            where, f"a hand is [x0, y0, x1, y1] or {{'box': [...], 'is_right': 0|1}}, got {hand!r}",
-            sample=index,
-        )  # fmt: skip
-    return HandBox(box, bool(is_right))
+_DECODE_ERRORS = (OSError, SyntaxError, ValueError, EOFError, struct.error)
 
 
-def _check_box(
-    box: np.ndarray, image_rgb: np.ndarray, where: str | None, index: int | None
+def _read_image_file(path: str | os.PathLike[str], max_pixels: int) -> np.ndarray:
+    """Decode an image file (its first frame) to ``(H, W, 3)`` uint8 RGB; the size is checked
+    from the header first. PIL's warnings about odd files are not printed."""
+    with open_regular_file(path) as handle, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            with Image.open(handle) as image:
+                _check_size(*image.size, max_pixels, path, None)
+                return np.asarray(image.convert("RGB"))
+        except Image.DecompressionBombError:
+            raise InputError(
+                path, f"image of more than {MAX_DECODABLE_PIXELS} pixels, over the limit of "
+                f"{max_pixels} pixels (--max-pixels)",
+            ) from None  # fmt: skip
+        except UnidentifiedImageError:
+            raise InputError(path, "not an image file (PIL knows no such format)") from None
+        except _DECODE_ERRORS as error:
+            raise InputError(path, f"cannot read image ({error})") from None
+
+
+def _check_size(
+    width: int, height: int, max_pixels: int, where: str | os.PathLike | None, index: int | None
 ) -> None:
-    """Boxes must be finite, non-empty and overlap the image (``[-0.5, W - 0.5] x ...``)."""
+    """Refuse an image of more than ``max_pixels``, a side under ``MIN_SIDE_PX`` or an aspect
+    ratio over ``MAX_ASPECT_RATIO``."""
+    size = f"{width}x{height} image"
+    if width * height > max_pixels:
+        problem = (
+            f"{size} has {width * height} pixels, over the limit of {max_pixels} (--max-pixels)"
+        )
+    elif min(width, height) < MIN_SIDE_PX:
+        problem = f"{size}: a side under {MIN_SIDE_PX} px"
+    elif max(width, height) > MAX_ASPECT_RATIO * min(width, height):
+        problem = f"{size}: an aspect ratio over {MAX_ASPECT_RATIO}:1"
+    else:
+        return
+    raise InputError(where, problem, sample=index)
+
+
+def _check_box_in_image(box: HandBox, image_rgb: np.ndarray) -> None:
+    """A box must overlap the image (``[-0.5, W - 0.5] x [-0.5, H - 0.5]``) and its sides be
+    at most ``MAX_BOX_PER_IMAGE_SIDE`` times the image's longer side; :class:`ValueError`."""
     height, width = image_rgb.shape[:2]
-    text = "[" + ", ".join(f"{v:g}" for v in box) + "]"
-    if box.shape != (4,) or not np.all(np.isfinite(box)):
-        raise InputError(where, f"box {text} must be 4 finite numbers x0, y0, x1, y1", sample=index)
-    x0, y0, x1, y1 = box
-    if x1 <= x0 or y1 <= y0:
-        raise InputError(where, f"box {text} is empty (needs x1 > x0 and y1 > y0)", sample=index)
+    x0, y0, x1, y1 = box.box_xyxy_px
+    text = _box_text(box.box_xyxy_px)
     if x1 <= -0.5 or y1 <= -0.5 or x0 >= width - 0.5 or y0 >= height - 0.5:
-        raise InputError(where, f"box {text} lies outside the {width}x{height} image", sample=index)
+        raise ValueError(f"{text} lies outside the {width}x{height} image")
+    if max(x1 - x0, y1 - y0) > MAX_BOX_PER_IMAGE_SIDE * max(width, height):
+        raise ValueError(
+            f"{text} is over {MAX_BOX_PER_IMAGE_SIDE} times the size of the {width}x{height} image"
+        )
+
+
+def _image_hands(
+    given: Sequence[Any] | None, image_rgb: np.ndarray, where: str | None, index: int | None
+) -> list[HandBox | None]:
+    """The checked hands of one image (``[None]``: the whole image); a bad one raises
+    :class:`InputError` naming the image and the box's index."""
+    if given is None:
+        return [None]
+    hands = []
+    for k, hand in enumerate(given):
+        try:
+            box = hand_box(hand)
+            _check_box_in_image(box, image_rgb)
+        except ValueError as error:
+            raise InputError(where, f"box {k}: {error}", sample=index) from None
+        hands.append(box)
+    return hands
 
 
 @dataclass
 class _Crop:
     image_index: int
+    hand_index: int
+    where: str | None  # the image file, or None for an array (then ``sample`` is its index)
+    sample: int | None
     hand: HandBox
     center_px: np.ndarray
     size_px: float
@@ -208,6 +366,7 @@ class Predictor:
         rescale_factor: HaMeR's box scale for given boxes (2.0 for tight keypoint boxes, as in
             its demo; use 2.5 for detector boxes). Must match the training crops' rule.
         batch_size: crops per forward pass.
+        max_pixels: the largest image accepted (width x height), checked before decoding.
     """
 
     def __init__(
@@ -216,12 +375,14 @@ class Predictor:
         device: str | torch.device = "cpu",
         rescale_factor: float = 2.0,
         batch_size: int = 16,
+        max_pixels: int = DEFAULT_MAX_PIXELS,
     ) -> None:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.crop_size = int(model.config.crop_size)
         self.rescale_factor = float(rescale_factor)
         self.batch_size = int(batch_size)
+        self.max_pixels = int(max_pixels)
 
     @classmethod
     def from_checkpoint(
@@ -280,6 +441,15 @@ class Predictor:
 
         Returns:
             Per image, the list of its :class:`HandPrediction` in the order of its boxes.
+
+        Raises:
+            InputError: naming the image (a file, else its index as ``sample``) and the box or
+                hand: an unreadable image or one of another size (:func:`load_image`), a bad
+                box (:func:`hand_box`; one outside the image or over
+                ``MAX_BOX_PER_IMAGE_SIDE`` times its size), a hand predicted behind the camera;
+                :class:`NonFinitePrediction` for a NaN or infinite network output.
+            ValueError: ``boxes`` or ``K`` of the wrong length, a bad ``K``
+                (:func:`check_intrinsics`).
         """
         if isinstance(images, np.ndarray) and images.ndim == 4:
             images = list(images)
@@ -297,16 +467,13 @@ class Predictor:
         for i, image in enumerate(images):
             where = str(image) if isinstance(image, (str, os.PathLike)) else None
             index = None if where else i
-            rgb = load_image(image, index=index)
+            rgb = load_image(image, index=index, max_pixels=self.max_pixels)
             loaded.append(rgb)
-            given = None if boxes is None else boxes[i]
-            hands = [None] if given is None else [_coerce_box(h, where, index) for h in given]
-            for hand in hands:
-                if hand is not None:
-                    _check_box(np.asarray(hand.box_xyxy_px, dtype=np.float64), rgb, where, index)
+            hands = _image_hands(None if boxes is None else boxes[i], rgb, where, index)
+            for k, hand in enumerate(hands):
                 crop, center, size = self.crop(rgb, hand)
                 hand = hand or HandBox(_whole_image_box(rgb), True)
-                crops.append(_Crop(i, hand, center, size, crop))
+                crops.append(_Crop(i, k, where, index, hand, center, size, crop))
 
         results: list[list[HandPrediction]] = [[] for _ in images]
         for start in range(0, len(crops), self.batch_size):
@@ -319,25 +486,18 @@ class Predictor:
 
     @staticmethod
     def _intrinsics_per_image(K: Any, count: int) -> list[np.ndarray | None]:
-        """One ``(3, 3)`` float64 matrix (or ``None``, unknown) per image."""
+        """One checked ``(3, 3)`` float64 matrix (:func:`check_intrinsics`; or ``None``,
+        unknown) per image."""
         if K is None:
             return [None] * count
-        try:
-            shared = np.asarray(K, dtype=np.float64)
-        except (TypeError, ValueError):  # a list holding None entries
-            shared = None
-        if shared is not None and shared.shape == (3, 3):
-            return [shared] * count
+        if np.shape(K) == (3, 3):
+            return [check_intrinsics(K)] * count
         per_image = list(K)
         if len(per_image) != count:
             raise ValueError(
                 f"K: expected one (3, 3) matrix or one per image ({count}), got {len(per_image)}"
             )
-        if any(k is not None and np.shape(k) != (3, 3) for k in per_image):
-            raise ValueError(
-                f"K: expected (3, 3) matrices, got shapes {[np.shape(k) for k in per_image]}"
-            )
-        return [None if k is None else np.asarray(k, dtype=np.float64) for k in per_image]
+        return [None if k is None else check_intrinsics(k) for k in per_image]
 
     def _camera(self, image_rgb: np.ndarray, K: np.ndarray | None) -> torch.Tensor:
         """``K`` as a float64 tensor, or HaMeR's default camera for the image's size."""
@@ -381,6 +541,7 @@ class Predictor:
         size = torch.as_tensor([c.size_px for c in chunk], **f64)
         cam_t = cam_crop_to_full(cam, center, size, K)
         joints_cam = joints + cam_t[:, None]
+        _check_outputs(chunk, joints_cam, vertices, joint_cov, cov)
         joints_2d = project_points(joints_cam, K)
         joint_cov_2d = project_covariance(joints_cam, joint_cov, K)
         root = joints[:, ROOT_JOINT : ROOT_JOINT + 1]
@@ -407,6 +568,46 @@ class Predictor:
                 )
             )
         return predictions
+
+
+def _check_outputs(
+    chunk: list[_Crop],
+    joints_cam: torch.Tensor,
+    vertices: torch.Tensor,
+    joint_cov: torch.Tensor,
+    cov: torch.Tensor | None,
+) -> None:
+    """Refuse a hand whose prediction is not finite (:class:`NonFinitePrediction`, by
+    :meth:`~handuq.inference.datasets.DatasetPredictions.first_non_finite`, the check of
+    ``handuq infer``) or lies behind the camera (a joint at a depth that is not positive).
+
+    ``joints_cam (B, 21, 3)`` camera frame, ``vertices (B, 778, 3)``, ``joint_cov (B, 21, 3,
+    3)``, ``cov (B, 63, 63)`` or ``None``; metres.
+    """
+    from handuq.inference.datasets import DatasetPredictions
+
+    joints = joints_cam.cpu().numpy()
+    no_labels = np.empty((len(chunk), 0))
+    predictions = DatasetPredictions(
+        joints_m=joints, vertices_m=vertices.cpu().numpy(), joint_cov_m2=joint_cov.cpu().numpy(),
+        cov_m2=None if cov is None else cov.cpu().numpy(), gt_joints_m=no_labels,
+        gt_vertices_m=no_labels, index=np.arange(len(chunk)), extras={},
+    )  # fmt: skip
+    bad = predictions.first_non_finite()
+    if bad is not None:
+        item, name = chunk[bad[0]], bad[1]
+        raise NonFinitePrediction(
+            item.where, f"hand {item.hand_index}: {name}: NaN or infinite prediction", item.sample
+        )
+    for item, hand_depth in zip(chunk, joints[..., 2], strict=True):
+        joint = int(np.argmin(hand_depth))
+        if not hand_depth[joint] > 0:
+            raise InputError(
+                item.where,
+                f"hand {item.hand_index}: predicted behind the camera (joint {joint} at depth "
+                f"{hand_depth[joint]:.3g} m); check its box and K",
+                item.sample,
+            )
 
 
 def _whole_image_box(image_rgb: np.ndarray) -> tuple[float, float, float, float]:

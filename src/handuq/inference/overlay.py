@@ -5,11 +5,14 @@ Each joint's ellipse is the ``confidence`` region of its projected Gaussian
 Joints and ellipses are coloured by the joint's uncertainty, shown as ``sqrt(trace Sigma_j)`` in
 millimetres (the square root of the paper's per-joint uncertainty); one colour scale is shared by
 all hands in the image and explained by a colourbar. Drawing uses matplotlib's Agg canvas
-directly (no pyplot state), so it is safe to call from any thread.
+directly (no pyplot state), so it is safe to call from any thread. The canvas is bounded
+whatever the image's size and aspect: the image is drawn at most ``_MAX_SIDE_PX`` on its longer
+side (Agg and the PNG encoder take about 100 bytes per canvas pixel).
 """
 
 from __future__ import annotations
 
+import io
 import math
 import os
 from collections.abc import Sequence
@@ -22,18 +25,21 @@ from matplotlib.cm import ScalarMappable
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
+from PIL import Image
 
-from handuq.fileio import atomic_path
+from handuq.fileio import atomic_open
 from handuq.geometry import covariance_to_ellipse
 from handuq.topology import BONES, NUM_JOINTS
 
-__all__ = ["OverlayHand", "ellipse_polygon", "save_overlay"]
+__all__ = ["OverlayHand", "ellipse_polygon", "render_overlay", "save_overlay"]
 
 _ELLIPSE_POINTS = 64
 _COLORMAP = "viridis"
 _BONE_COLOR = "white"
 _DPI = 100
 _MIN_HEIGHT_PX = 480
+_MAX_SIDE_PX = 2048
+_MIN_CANVAS_HEIGHT_PX = 120  # room for the colourbar; a flatter image is centred vertically
 
 
 @dataclass
@@ -79,13 +85,29 @@ def save_overlay(
     hands: Sequence[OverlayHand],
     confidence: float = 0.95,
 ) -> None:
-    """Draw ``hands`` over ``image_rgb (H, W, 3) uint8`` and write a PNG to ``path`` atomically.
+    """Write :func:`render_overlay` of ``hands`` over ``image_rgb`` as a PNG to ``path``,
+    atomically."""
+    png = render_overlay(image_rgb, hands, confidence)
+    with atomic_open(path, "wb") as handle:
+        handle.write(png)
 
-    The image keeps its aspect (images under 480 px high are drawn enlarged); a colourbar to
-    its right maps colour to ``sqrt(trace Sigma_j)`` (mm). An image without hands is written
-    with an empty legend.
+
+def _drawing_scale(width: int, height: int) -> float:
+    """Canvas pixels per image pixel: images under 480 px high are enlarged to 480 px, and the
+    longer side is never drawn over ``_MAX_SIDE_PX`` px (a large image is reduced)."""
+    return min(max(1.0, _MIN_HEIGHT_PX / height), _MAX_SIDE_PX / max(width, height))
+
+
+def render_overlay(
+    image_rgb: np.ndarray, hands: Sequence[OverlayHand], confidence: float = 0.95
+) -> bytes:
+    """The PNG bytes of ``hands`` drawn over ``image_rgb (H, W, 3) uint8``.
+
+    The image keeps its aspect, scaled by :func:`_drawing_scale`; a colourbar to its right maps
+    colour to ``sqrt(trace Sigma_j)`` (mm). An image without hands is drawn with an empty
+    legend. The canvas is at most ``1.2 * _MAX_SIDE_PX + 100`` by ``_MAX_SIDE_PX`` pixels.
     """
-    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3 or min(image_rgb.shape[:2]) < 1:
         raise ValueError(f"image_rgb must have shape (H, W, 3), got {image_rgb.shape}")
     height, width = image_rgb.shape[:2]
     values_mm = [_uncertainty_mm(hand) for hand in hands]
@@ -95,14 +117,20 @@ def save_overlay(
     )
     mappable = ScalarMappable(norm=norm, cmap=_COLORMAP)
 
-    scale = max(1.0, _MIN_HEIGHT_PX / height)  # small images are drawn enlarged
+    scale = _drawing_scale(width, height)
     image_w, image_h = scale * width, scale * height
     bar_px = max(100.0, image_w / 5)
     total_w = image_w + bar_px
-    figure = Figure(figsize=(total_w / _DPI, image_h / _DPI), dpi=_DPI)
+    total_h = max(image_h, _MIN_CANVAS_HEIGHT_PX)
+    figure = Figure(figsize=(total_w / _DPI, total_h / _DPI), dpi=_DPI)
     FigureCanvasAgg(figure)
-    axes = figure.add_axes((0.0, 0.0, image_w / total_w, 1.0))
-    axes.imshow(image_rgb, interpolation="nearest", extent=(-0.5, width - 0.5, height - 0.5, -0.5))
+    margin = (total_h - image_h) / 2 / total_h
+    axes = figure.add_axes((0.0, margin, image_w / total_w, image_h / total_h))
+    axes.imshow(
+        _reduced(image_rgb, scale),
+        interpolation="nearest",
+        extent=(-0.5, width - 0.5, height - 0.5, -0.5),
+    )
     axes.set_xlim(-0.5, width - 0.5)
     axes.set_ylim(height - 0.5, -0.5)
     axes.set_axis_off()
@@ -129,5 +157,16 @@ def save_overlay(
     colorbar = figure.colorbar(mappable, cax=bar_axes)
     colorbar.set_label(f"sqrt(trace) per joint, mm  ({confidence:.0%} ellipses)", fontsize=8)
     colorbar.ax.tick_params(labelsize=7)
-    with atomic_path(path) as tmp:
-        figure.savefig(tmp, format="png", dpi=_DPI)
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=_DPI)
+    return buffer.getvalue()
+
+
+def _reduced(image_rgb: np.ndarray, scale: float) -> np.ndarray:
+    """The image resampled (box filter) to its drawn size when that is smaller, so that
+    matplotlib never resamples more pixels than the canvas has; else the image itself."""
+    if scale >= 1.0:
+        return image_rgb
+    height, width = image_rgb.shape[:2]
+    size = (max(1, round(scale * width)), max(1, round(scale * height)))
+    return np.asarray(Image.fromarray(image_rgb).resize(size, Image.Resampling.BOX))
