@@ -7,9 +7,11 @@ or a file written).
 
 from __future__ import annotations
 
-import json
+import contextlib
 import os
 import pickle
+import re
+import resource
 import signal
 import subprocess
 import sys
@@ -31,26 +33,107 @@ def _one_line(capsys) -> str:
     return err
 
 
+CPUS = len(os.sched_getaffinity(0))
+
+
 @pytest.mark.parametrize(
     ("flags", "expected"),
     [
-        (["--n", "0"], "nothing to render"),  # both counts zero
-        (["--n", "-1"], "--n must be at least 0"),  # negative count
-        (["--n", "2", "--n-eval", "-3"], "--n-eval must be at least 0"),
-        (["--n", "2", "--size", "0"], "--size must be at least 32"),  # too small an image
-        (["--n", "2", "--workers", "0"], "--workers must be at least 1"),
-        (["--n", "2", "--seed", "-1"], "--seed must be at least 0"),  # numpy refuses it
-        (["--n", "2", "--pose-scale", "inf"], "pose-scale must be finite"),  # null joints
-        (["--n", "2", "--pose-scale", "nan"], "pose-scale must be finite"),
-        (["--n", "2", "--back-view-rate", "2"], "back-view-rate must be in [0, 1]"),
-        (["--n", "x"], "invalid int value"),  # argparse, as one line
+        (["--n", "0"], "--n and --n-eval are both 0: nothing to render"),  # both counts zero
+        (["--n", "-1"], "--n must be at least 0, got -1"),  # negative count
+        (["--n", "2", "--n-eval", "-3"], "--n-eval must be at least 0, got -3"),
+        (["--n", "2", "--size", "0"], "--size must be in [32, 2048], got 0"),  # too small
+        # an image too large for memory (the renderer holds ~100 bytes per pixel)
+        (["--n", "2", "--size", "100000"], "--size must be in [32, 2048], got 100000"),
+        (["--n", "2", "--size", "2049"], "--size must be in [32, 2048], got 2049"),
+        (["--n", "2", "--workers", "0"],
+         f"--workers must be in [1, {CPUS}] (the CPUs this process may use), got 0"),
+        # a thousand processes that hung after SIGTERM
+        (["--n", "2", "--workers", "1000"],
+         f"--workers must be in [1, {CPUS}] (the CPUs this process may use), got 1000"),
+        (["--n", "2", "--workers", str(CPUS + 1)],
+         f"--workers must be in [1, {CPUS}] (the CPUs this process may use), got {CPUS + 1}"),
+        # train's range (numpy refuses -1; 2**70 was accepted)
+        (["--n", "2", "--seed", "-1"], "--seed must be in [0, 4294967295], got -1"),
+        (["--n", "2", "--seed", str(2**32)], f"--seed must be in [0, 4294967295], got {2**32}"),
+        (["--n", "2", "--seed", str(2**70)], f"--seed must be in [0, 4294967295], got {2**70}"),
+        (["--n", "2", "--pose-scale", "inf"], "--pose-scale must be finite, got inf"),  # nulls
+        (["--n", "2", "--pose-scale", "nan"], "--pose-scale must be finite, got nan"),
+        (["--n", "2", "--back-view-rate", "2"], "--back-view-rate must be in [0, 1], got 2.0"),
+        # finite, but overflowing the pose or the view into NaN joints
+        (["--n", "2", "--pose-scale", "1e308"], "--pose-scale must be in [0, 10], got 1e+308"),
+        (["--n", "2", "--tilt-std-deg", "1e308"],
+         "--tilt-std-deg must be in [0, 180], got 1e+308"),
+        (["--n", "2", "--occluder-scale", "11"], "--occluder-scale must be in [0, 10], got 11.0"),
+        (["--n", "x"], "argument --n: invalid int value: 'x' (see handuq synth --help)"),
     ],
-)
+)  # fmt: skip
 def test_synth_bad_arguments(tmp_path, capsys, flags, expected):
     out = tmp_path / "data"
     assert main(["synth", "--out", str(out), "--quiet", *flags]) == 2
-    assert expected in _one_line(capsys)
+    assert _one_line(capsys) == f"handuq synth: error: {expected}"
     assert not out.exists()
+    assert not list(tmp_path.iterdir())
+
+
+def test_synth_refuses_what_the_disk_cannot_hold_before_rendering(tmp_path, capsys, monkeypatch):
+    """Catches: the free-space estimate gone (the run would render until the disk is full)."""
+    import collections
+
+    import handuq.data.synth as synth
+
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(synth.shutil, "disk_usage", lambda path: usage(10**6, 10**6 - 1000, 1000))
+    monkeypatch.setattr(synth, "_rendered", lambda *args: pytest.fail("rendering started"))
+    out = tmp_path / "data"
+    assert main(["synth", "--out", str(out), "--n", "2", "--size", "32", "--quiet"]) == 2
+    assert _one_line(capsys) == (
+        f"handuq synth: error: {out}: 2 samples of 32 px need at least 50.5 kB, but only "
+        "1.0 kB is free there"
+    )
+    assert not list(tmp_path.iterdir())
+
+
+def test_synth_refuses_to_write_a_nan_label(tmp_path, capsys, monkeypatch):
+    """Whatever the scene options let through, no ``null`` is written with exit 0. Catches: the
+    check of each chunk's JSON rows gone."""
+    import handuq.data.synth as synth
+
+    rows = synth._label_rows
+
+    def with_a_nan(records):
+        labels = rows(records)
+        labels["verts"][3, 5, 1] = np.nan
+        return labels
+
+    monkeypatch.setattr(synth, "_label_rows", with_a_nan)
+    out = tmp_path / "data"
+    assert main(["synth", "--out", str(out), "--n", "40", "--size", "32", "--quiet"]) == 2
+    assert _one_line(capsys) == (
+        f"handuq synth: error: {out / 'training_verts.json'}: sample 3: verts: a NaN or "
+        "infinite value (the scene options overflowed?); nothing written"
+    )
+    assert not list(tmp_path.iterdir())
+
+
+def test_synth_of_a_billion_samples_is_refused_at_once_in_little_memory(tmp_path):
+    """``--n 1000000000`` allocated 4.4 GB (a task per chunk) before rendering. Catches: the
+    free-space check gone (the command then renders: the timeout fails the test)."""
+    out = tmp_path / "data"
+    code = (
+        "import resource, sys; from handuq.cli import main; "
+        f"code = main(['synth', '--out', {str(out)!r}, '--n', '1000000000', '--quiet']); "
+        "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(code)"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120)  # fmt: skip
+    assert result.returncode == 2, result.stderr
+    assert re.fullmatch(
+        rf"handuq synth: error: {re.escape(str(out))}: 1000000000 samples of 224 px need at "
+        r"least 37\.5 TB, but only \d+\.\d [kMGT]?B is free there\n",
+        result.stderr,
+    ), result.stderr
+    assert int(result.stdout) < 2 * 2**20  # KiB: the interpreter and torch, nothing per sample
     assert not list(tmp_path.iterdir())
 
 
@@ -59,28 +142,112 @@ def test_synth_unwritable_output_names_the_path(tmp_path, capsys, kind):
     (tmp_path / "file").write_text("x")
     out = tmp_path / "file" / "data" if kind == "parent-is-a-file" else Path("/proc/handuq-x")
     assert main(["synth", "--out", str(out), "--n", "2", "--quiet"]) == 2
-    assert f"{out}: cannot create the output folder" in _one_line(capsys)
+    problem = {
+        "parent-is-a-file": f"cannot write: {tmp_path / 'file'} is a file, not a folder",
+        "unwritable": "cannot write in /proc: a system folder, not storage",
+    }[kind]
+    assert _one_line(capsys) == f"handuq synth: error: {out}: {problem}"
 
 
-def test_synth_sigterm_removes_its_partial_folder(tmp_path):
-    """SIGTERM mid-render: the hidden .partial-PID folder goes with the process (the CLI's
-    SIGTERM handler lets generate_dataset's cleanup run)."""
+def test_synth_refuses_a_file_as_its_output_folder(tmp_path, capsys):
+    """Catches: a file given as --out reported as a non-empty folder."""
     out = tmp_path / "data"
-    process = subprocess.Popen(
+    out.write_text("x")
+    assert main(["synth", "--out", str(out), "--n", "2", "--quiet"]) == 2
+    assert _one_line(capsys) == (
+        f"handuq synth: error: {out}: exists and is a file, not a folder; give a folder"
+    )
+    assert out.read_text() == "x"
+
+
+def _synth_process(out: Path, workers: int, **popen) -> subprocess.Popen:
+    return subprocess.Popen(
         [sys.executable, "-m", "handuq.cli", "synth", "--out", str(out), "--n", "4000",
-         "--size", "64", "--quiet"],
-        stderr=subprocess.PIPE, text=True,
+         "--size", "64", "--quiet", "--workers", str(workers)],
+        stderr=subprocess.PIPE, text=True, **popen,
     )  # fmt: skip
+
+
+def _wait_for_images(process: subprocess.Popen, folder: Path) -> None:
     deadline = time.monotonic() + 120
-    while not list(tmp_path.glob(".data.partial-*/training/rgb/*.jpg")):
+    while not list(folder.glob(".data.partial-*/training/rgb/*.jpg")):
         assert process.poll() is None, process.communicate()[1]
         assert time.monotonic() < deadline
         time.sleep(0.05)
-    process.send_signal(signal.SIGTERM)
-    _, err = process.communicate(timeout=60)
-    assert process.returncode == 128 + signal.SIGTERM
-    assert err.strip().splitlines()[-1] == "handuq synth: stopped by SIGTERM"
+
+
+def _session_ended(session: int) -> bool:
+    """Whether no process of the session (its process group) is left, within 10 s."""
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(session, 0)
+        except ProcessLookupError:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+needs_two_cpus = pytest.mark.skipif(CPUS < 2, reason="--workers 2 needs two CPUs")
+
+
+@pytest.mark.parametrize(
+    ("signum", "workers"),
+    [(signal.SIGTERM, 1), (signal.SIGHUP, 1), (signal.SIGINT, 1),
+     pytest.param(signal.SIGTERM, 2, marks=needs_two_cpus),
+     pytest.param(signal.SIGHUP, 2, marks=needs_two_cpus)],
+)  # fmt: skip
+def test_a_stop_signal_removes_the_partial_folder(tmp_path, signum, workers):
+    """Any stop signal mid-render, to the main process: exit 128 + signum, its one line, no
+    .partial-PID folder, no worker left. Catches: the workers not killed and joined before the
+    folder is removed (they write into it after the removal), a worker's traceback."""
+    out = tmp_path / "data"
+    process = _synth_process(out, workers, start_new_session=True)
+    try:
+        _wait_for_images(process, tmp_path)
+        process.send_signal(signum)
+        _, err = process.communicate(timeout=60)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+    assert process.returncode == 128 + signum
+    assert err == f"handuq synth: stopped by {signal.Signals(signum).name}\n"
+    assert _session_ended(process.pid)
     assert not list(tmp_path.iterdir())
+
+
+@needs_two_cpus
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_stop_signal_to_the_process_group_ends_the_workers_silently(tmp_path, signum):
+    """A signal to the whole group (Ctrl-C, a scheduler's stop) reaches the workers too.
+    Catches: workers without the pool policy (each prints a traceback of the main process's
+    handler), and a pool whose shared queue lock a dying worker can leave held (SIGTERM to the
+    group hung ``Pool.terminate``: the timeout fails the test)."""
+    out = tmp_path / "data"
+    process = _synth_process(out, 2, start_new_session=True)
+    try:
+        _wait_for_images(process, tmp_path)
+        os.killpg(process.pid, signum)
+        _, err = process.communicate(timeout=60)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(process.pid, signal.SIGKILL)
+    assert process.returncode == 128 + signum
+    assert err == f"handuq synth: stopped by {signal.Signals(signum).name}\n"
+    assert _session_ended(process.pid)
+    assert not list(tmp_path.iterdir())
+
+
+@needs_two_cpus
+def test_a_clean_run_with_workers_prints_nothing_on_stderr(tmp_path):
+    """``demo`` printed a ForkPoolWorker traceback on a clean exit (``Pool.terminate`` sent
+    SIGTERM to workers holding the CLI's raising handler)."""
+    result = subprocess.run(
+        [sys.executable, "-m", "handuq.cli", "synth", "--out", str(tmp_path / "data"), "--n",
+         "40", "--size", "32", "--quiet", "--workers", "2"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert result.returncode == 0 and result.stderr == ""
 
 
 def test_partials_of_dead_processes_are_removed_on_the_next_run(tmp_path):
@@ -125,23 +292,34 @@ def test_convert_mano_refuses_non_finite_and_fractional_arrays(
     assert not out.exists()
 
 
-def test_an_unexpected_os_error_is_one_line_naming_the_path(tmp_path, capsys, monkeypatch):
-    """An OSError from deep inside a command (here: the disk fills while the JSON labels are
-    written) is one line naming the file, not a traceback."""
-    import errno
+def _file_size_limited(limit_bytes: int):  # noqa: ANN202 - a preexec_fn
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past it fails with EFBIG
 
-    import handuq.data.synth as synth
+    return limit
 
-    def full_disk(path, obj, **kwargs):  # noqa: ANN001, ANN003
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
 
-    monkeypatch.setattr(synth, "write_json", full_disk)
+@pytest.mark.parametrize(
+    ("limit_bytes", "workers", "failing"),
+    [(100_000, 1, "training_verts.json"),  # a label file, written by this process
+     pytest.param(500, 2, "training/rgb/00000000.jpg", marks=needs_two_cpus)],  # by a worker
+)  # fmt: skip
+def test_a_failed_write_names_the_output_file_not_the_hidden_folder(
+    tmp_path, limit_bytes, workers, failing
+):
+    """A write that fails (here past a file-size limit, as on a full disk) is one line naming
+    the file under OUT, as the user knows it. Catches: the error naming
+    OUT/.OUT.partial-PID/..., a worker's error not handed to the main process."""
     out = tmp_path / "data"
-    assert main(["synth", "--out", str(out), "--n", "1", "--size", "32", "--quiet"]) == 2
-    err = _one_line(capsys)
-    assert "No space left on device" in err and "training_xyz.json" in err
-    assert not out.exists() and not list(tmp_path.iterdir())
-    json.dumps(err)  # printable
+    result = subprocess.run(
+        [sys.executable, "-m", "handuq.cli", "synth", "--out", str(out), "--n", "40",
+         "--size", "32", "--quiet", "--workers", str(workers)],
+        capture_output=True, text=True, timeout=120, preexec_fn=_file_size_limited(limit_bytes),
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert result.stderr == f"handuq synth: error: {out / failing}: File too large\n"
+    assert not list(tmp_path.iterdir())
 
 
 @pytest.fixture(scope="module")

@@ -110,11 +110,12 @@ def _command(files, name, out):
                      "--uncertainty", str(files / "pred" / "uncertainty.npz"), "--bootstrap",
                      "0", "--out", str(out)],
         "export-onnx": ["export-onnx", checkpoint, str(out) + ".onnx"],
+        "synth": ["synth", "--out", str(out), "--n", "1", "--size", "64", "--quiet"],
     }[name]  # fmt: skip
 
 
 @pytest.mark.parametrize("where", ["below_a_file", "proc", "dev"])
-@pytest.mark.parametrize("command", ["infer", "predict", "evaluate", "export-onnx"])
+@pytest.mark.parametrize("command", ["infer", "predict", "evaluate", "export-onnx", "synth"])
 def test_unwritable_output_is_refused_before_any_work(files, capsys, command, where):
     """Catches: removing the early ``check_writable_*`` call (each command then did its work
     first: infer ran the model, evaluate computed every metric, and the late OSError said

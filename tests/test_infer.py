@@ -10,13 +10,13 @@ import pytest
 import torch
 
 from handuq.cli import main
-from handuq.signals import Stopped
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.synth import generate_dataset
 from handuq.evaluation.evaluate import evaluate
 from handuq.inference.datasets import DatasetPredictions, predict_dataset
 from handuq.models import build_model, save_model_checkpoint
+from handuq.signals import Stopped
 
 
 @pytest.fixture(scope="module")

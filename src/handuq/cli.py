@@ -12,14 +12,13 @@ import argparse
 import ast
 import importlib
 import importlib.util
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
 from handuq import __version__, signals
-from handuq.errors import HandUQError
+from handuq.errors import report_error
 
 # command name -> its module under handuq.commands, in the order ``handuq --help`` lists them
 COMMANDS: dict[str, str] = {
@@ -95,37 +94,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as error:  # noqa: BLE001 - every error is one line; see report_error
         print(f"handuq {args.command}: error: {report_error(error)}", file=sys.stderr)
         return 2
-
-
-def report_error(error: Exception) -> str:
-    """The one line the CLI prints for ``error``, whatever its type.
-
-    handuq's own errors (:class:`HandUQError`: the file, the sample, the problem), an
-    :class:`OSError` (``PATH: problem``) and a :class:`ValueError` reaching the library's own
-    checks say what they say; memory, recursion and arithmetic limits and any other exception
-    say what was hit, with ``HANDUQ_TRACEBACK=1`` to print the traceback as well.
-    """
-    if isinstance(error, OSError):
-        return describe_os_error(error)
-    if isinstance(error, (HandUQError, ValueError)) and str(error):
-        return str(error)
-    if os.environ.get("HANDUQ_TRACEBACK"):
-        import traceback
-
-        traceback.print_exception(error)
-    kind = {
-        MemoryError: "not enough memory for this input",
-        RecursionError: "input nested too deeply",
-    }.get(type(error), f"unexpected {type(error).__name__}")
-    detail = str(error).splitlines()[0] if str(error) else ""
-    return f"{kind}{': ' + detail if detail else ''} (HANDUQ_TRACEBACK=1 shows where)"
-
-
-def describe_os_error(error: OSError) -> str:
-    """``PATH: problem`` for an :class:`OSError` (the path first, as :class:`InputError` does)."""
-    problem = error.strerror or str(error)
-    paths = [p for p in (error.filename, error.filename2) if p is not None]
-    return ": ".join([*(str(p) for p in paths), problem]) if paths else problem
 
 
 if __name__ == "__main__":

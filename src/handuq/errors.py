@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from os import PathLike
 
 
@@ -20,3 +21,34 @@ class InputError(HandUQError):
         self.problem = problem
         parts = [p for p in (self.path, None if sample is None else f"sample {sample}") if p]
         super().__init__(": ".join([*parts, problem]))
+
+
+def report_error(error: Exception) -> str:
+    """The one line the CLI prints for ``error``, whatever its type.
+
+    handuq's own errors (:class:`HandUQError`: the file, the sample, the problem), an
+    :class:`OSError` (``PATH: problem``) and a :class:`ValueError` reaching the library's own
+    checks say what they say; memory, recursion and arithmetic limits and any other exception
+    say what was hit, with ``HANDUQ_TRACEBACK=1`` to print the traceback as well.
+    """
+    if isinstance(error, OSError):
+        return describe_os_error(error)
+    if isinstance(error, (HandUQError, ValueError)) and str(error):
+        return str(error)
+    if os.environ.get("HANDUQ_TRACEBACK"):
+        import traceback
+
+        traceback.print_exception(error)
+    kind = {
+        MemoryError: "not enough memory for this input",
+        RecursionError: "input nested too deeply",
+    }.get(type(error), f"unexpected {type(error).__name__}")
+    detail = str(error).splitlines()[0] if str(error) else ""
+    return f"{kind}{': ' + detail if detail else ''} (HANDUQ_TRACEBACK=1 shows where)"
+
+
+def describe_os_error(error: OSError) -> str:
+    """``PATH: problem`` for an :class:`OSError` (the path first, as :class:`InputError` does)."""
+    problem = error.strerror or str(error)
+    paths = [p for p in (error.filename, error.filename2) if p is not None]
+    return ": ".join([*(str(p) for p in paths), problem]) if paths else problem

@@ -407,7 +407,7 @@ def check_writable_folder(path: str | os.PathLike[str]) -> None:
     target = Path(path)
     _check_place(target)
     if target.exists() and not target.is_dir():
-        raise InputError(target, "cannot write: it is a file, not a folder")
+        raise InputError(target, "exists and is a file, not a folder; give a folder")
     _check_folder(target, target)
 
 

@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import collections
 import json
+import multiprocessing
+import os
+import signal
+import time
+import tracemalloc
 from dataclasses import asdict
 
 import numpy as np
@@ -10,6 +16,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
+import handuq.data.synth as synth
+from handuq import signals
 from handuq.cli import main
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
@@ -21,7 +29,7 @@ from handuq.data.synth import (
     sample_orientation,
     sample_parameters,
 )
-from handuq.errors import InputError
+from handuq.errors import HandUQError, InputError
 from handuq.hand import HandLayer, procedural_mano
 from handuq.topology import FINGERTIP_VERTEX_IDS, NUM_JOINTS
 
@@ -235,7 +243,7 @@ def test_occluder_scale_hides_more_joints_of_the_same_hands(tmp_path):
     visible = {scale: np.asarray(side["visibility"], bool) for scale, side in sides.items()}
     assert not (visible[2.0] & ~visible[1.0]).any()  # what the small occluders hide stays hidden
     assert visible[2.0].sum() < visible[1.0].sum() - 16
-    with pytest.raises(ValueError, match="occluder_scale must be >= 0"):
+    with pytest.raises(ValueError, match=r"occluder_scale must be in \[0, 10\], got -1.0"):
         SceneConfig(occluder_scale=-1.0)
     assert SceneConfig(occluder_scale=2.0).describe() == "occluder_scale=2"
 
@@ -263,5 +271,154 @@ def test_cli_occluder_scale(tmp_path, capsys):
     assert side["scene"]["occluder_scale"] == 2.0
     assert main([*args, "--out", str(tmp_path / "h"), "--occluder-scale", "-1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--occluder-scale must be >= 0, got -1.0" in err[0]
+    assert len(err) == 1 and "--occluder-scale must be in [0, 10], got -1.0" in err[0]
     assert not (tmp_path / "h").exists()
+
+
+def _peak_bytes(call) -> int:
+    """The peak of memory allocated (numpy's included) while ``call()`` runs."""
+    tracemalloc.start()
+    try:
+        call()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+def test_memory_does_not_grow_with_the_number_of_samples(tmp_path):
+    """The labels are streamed chunk by chunk. Catches: the records of every sample kept until
+    the end (a million samples needed tens of GB before the JSON files were written)."""
+    generate_dataset(tmp_path / "warm", n_train=1, size_px=32)  # imports, caches
+    one = _peak_bytes(lambda: generate_dataset(tmp_path / "a", n_train=32, size_px=32))
+    eight = _peak_bytes(lambda: generate_dataset(tmp_path / "b", n_train=256, size_px=32))
+    assert eight < one + 2**20, (one, eight)  # the records of 256 samples: over 5 MB
+
+
+def test_nothing_per_sample_is_allocated_before_rendering(tmp_path, monkeypatch):
+    """Catches: a task listed per chunk up front (``--n 1000000000`` allocated 4.4 GB)."""
+    usage = collections.namedtuple("usage", "total used free")
+    monkeypatch.setattr(synth.shutil, "disk_usage", lambda path: usage(10**16, 0, 10**16))
+
+    def stop(_):
+        raise signals.Stopped(signal.SIGINT)
+
+    def run():
+        with pytest.raises(signals.Stopped):
+            generate_dataset(tmp_path / "d", n_train=10**8, size_px=32, progress=stop)
+
+    assert _peak_bytes(run) < 100 * 2**20
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_image_size_is_bounded(tmp_path):
+    with pytest.raises(InputError, match=r"the image size must be in \[32, 2048\] px, got 4096"):
+        generate_dataset(tmp_path / "d", n_train=1, size_px=4096)
+    assert not list(tmp_path.iterdir())
+
+
+def test_no_more_workers_than_chunks(tmp_path, monkeypatch):
+    """Catches: eight processes started for one chunk of five samples."""
+    monkeypatch.setattr(synth, "_render_in_processes", lambda *a: pytest.fail("processes"))
+    generate_dataset(tmp_path / "d", n_train=5, size_px=32, workers=8)
+
+
+def test_workers_start_with_the_stop_signals_blocked_and_take_the_pool_policy(
+    tmp_path, monkeypatch
+):
+    """A stop signal reaching a worker before its policy is set would run the main process's
+    raising handler there (a traceback). Catches: the workers forked with the signals
+    unblocked, ``_worker_init`` not calling ``handuq.signals.pool_worker_init``."""
+    init = synth._worker_init
+
+    def recording_init(mano):
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, [])
+        init(mano)
+        policy = [signal.getsignal(s) for s in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM)]
+        (tmp_path / f"worker-{os.getpid()}").write_text(
+            json.dumps([sorted(int(s) for s in blocked), [int(p) for p in policy]])
+        )
+
+    monkeypatch.setattr(synth, "_worker_init", recording_init)
+    generate_dataset(tmp_path / "d", n_train=64, size_px=32, workers=2)
+    records = [json.loads(p.read_text()) for p in tmp_path.glob("worker-*")]
+    stops = sorted(int(s) for s in signals.STOP_SIGNALS)
+    ignored, default = int(signal.SIG_IGN), int(signal.SIG_DFL)
+    assert records == [[stops, [ignored, ignored, default]]] * 2
+
+
+def test_no_worker_outlives_a_stopped_run(tmp_path, monkeypatch):
+    """Catches: the workers not killed and joined when the run stops (they would go on
+    writing into the hidden folder while it is removed)."""
+    render = synth._render_chunk
+
+    def slow(job, split, start, stop):
+        if start >= 64:
+            time.sleep(5)
+        return render(job, split, start, stop)
+
+    def stop(_):
+        raise signals.Stopped(signal.SIGTERM)
+
+    monkeypatch.setattr(synth, "_render_chunk", slow)
+    with pytest.raises(signals.Stopped):
+        generate_dataset(tmp_path / "d", n_train=160, size_px=32, workers=2, progress=stop)
+    assert multiprocessing.active_children() == []
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_signal_during_the_cleanup_still_removes_the_partial_folder(tmp_path, monkeypatch):
+    """A second signal (SIGHUP after SIGTERM, a second Ctrl-C) arriving while the hidden
+    folder is removed. Catches: the removal given up half-way (the folder stayed)."""
+    rmtree = synth.shutil.rmtree
+    interrupted = []
+
+    def rmtree_once_interrupted(path, **kwargs):
+        if not interrupted:
+            interrupted.append(path)
+            raise signals.Stopped(signal.SIGHUP)
+        rmtree(path, **kwargs)
+
+    def stop(_):
+        raise signals.Stopped(signal.SIGTERM)
+
+    monkeypatch.setattr(synth.shutil, "rmtree", rmtree_once_interrupted)
+    with pytest.raises(signals.Stopped) as info:
+        generate_dataset(tmp_path / "d", n_train=40, size_px=32, progress=stop)
+    assert info.value.signum == signal.SIGHUP and interrupted
+    assert not list(tmp_path.iterdir())
+
+
+def test_an_error_in_a_worker_is_raised_in_the_main_process(tmp_path, monkeypatch):
+    """Catches: an exception that does not survive pickling (an InputError) breaking the pipe
+    instead of being reported."""
+    render = synth._render_chunk
+
+    def failing(job, split, start, stop):
+        if start == 32:
+            raise InputError("somewhere.json", "a bad value", 3)
+        return render(job, split, start, stop)
+
+    monkeypatch.setattr(synth, "_render_chunk", failing)
+    with pytest.raises(HandUQError) as info:
+        generate_dataset(tmp_path / "d", n_train=64, size_px=32, workers=2)
+    assert str(info.value) == "somewhere.json: sample 3: a bad value"
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_worker_that_dies_is_an_error_not_a_hang(tmp_path, monkeypatch):
+    """Catches: a worker killed (the OOM killer, say) leaving the main process waiting or with
+    a bare EOFError."""
+    render = synth._render_chunk
+
+    def dying(job, split, start, stop):
+        if start == 32:
+            os._exit(3)
+        return render(job, split, start, stop)
+
+    monkeypatch.setattr(synth, "_render_chunk", dying)
+    with pytest.raises(HandUQError) as info:
+        generate_dataset(tmp_path / "d", n_train=64, size_px=32, workers=2)
+    assert str(info.value) == (
+        "a rendering process ended before its samples were done (exit code 3)"
+    )
+    assert not list(tmp_path.iterdir())

@@ -1,4 +1,5 @@
 import json
+import signal
 
 import numpy as np
 import pytest
@@ -114,7 +115,7 @@ def test_bad_uncertainty(tmp_path):
     rows = scalar.copy()
     rows[3, 7] = -1.0
     path = _bad(tmp_path, "u.json", json.dumps([rows.tolist()]))
-    _expect("negative uncertainty", 3, lambda: load_uncertainty(path))
+    _expect("uncertainty: joint 7: -1 is not > 0", 3, lambda: load_uncertainty(path))
     path = _bad(tmp_path, "u.json", json.dumps([scalar.tolist()]))
     _expect("4 samples", None, lambda: load_uncertainty(path, num_hands=5))
 
@@ -126,7 +127,8 @@ def test_bad_uncertainty(tmp_path):
     bad = cov.copy()
     bad[2, 10, 10] = -1e-5
     np.savez(tmp_path / "c.npz", cov=bad)
-    _expect("negative variance", 2, lambda: load_uncertainty(tmp_path / "c.npz"))
+    _expect("cov: variance of coordinate 10: -1e-05 is not > 0", 2,
+            lambda: load_uncertainty(tmp_path / "c.npz"))  # fmt: skip
     bad = cov.copy()
     v = np.ones(63) / np.sqrt(63)
     bad[0] -= 2 * np.linalg.eigvalsh(cov[0])[-1] * np.outer(v, v)  # one negative eigenvalue
@@ -140,8 +142,8 @@ def test_bad_uncertainty(tmp_path):
     blocks = random_joint_cov(3, seed=2)
     blocks[2, 6] = -blocks[2, 6]
     np.savez(tmp_path / "b.npz", joint_cov=blocks)
-    err = _expect("negative variance", 2, lambda: load_uncertainty(tmp_path / "b.npz"))
-    assert "joint 6" in str(err)
+    _expect(r"joint_cov \(joint 6\): variance of coordinate 0: -\S+ is not > 0", 2,
+            lambda: load_uncertainty(tmp_path / "b.npz"))  # fmt: skip
     np.savez(tmp_path / "w.npz", joint_cov=np.ones((3, 20, 3, 3)))
     _expect("expected shape", None, lambda: load_uncertainty(tmp_path / "w.npz"))
     np.savez(tmp_path / "k.npz", sigma=np.ones(3))
@@ -152,8 +154,9 @@ def test_bad_uncertainty(tmp_path):
 
 def test_recorded_prediction_digest_must_match_the_prediction_file(tmp_path):
     """``pred_sha256`` pairs an ``.npz`` with the bytes of its ``pred.json``. Catches: the
-    digest being ignored (a mismatched pair evaluated), an archive without it refused (other
-    tools' files must still load), a non-string digest accepted."""
+    digest being ignored (a mismatched pair evaluated), an archive without it accepted without
+    ``unpaired`` (or refused with it: other tools' files must still load), a non-string digest
+    accepted."""
     _, _, pred_j, pred_v = make_hands(3)
     ours = write_pred(tmp_path / "pred.json", pred_j, pred_v)
     other = write_pred(tmp_path / "other.json", pred_j + 1e-3, pred_v)
@@ -161,11 +164,24 @@ def test_recorded_prediction_digest_must_match_the_prediction_file(tmp_path):
     np.savez(tmp_path / "paired.npz", joint_cov=blocks, pred_sha256=file_sha256(ours))
     u = load_uncertainty(tmp_path / "paired.npz", num_hands=3, pred_path=ours)
     np.testing.assert_allclose(u.joint_cov, blocks)
+    assert u.paired
     err = _expect("pred_sha256 does not match", None,
                   lambda: load_uncertainty(tmp_path / "paired.npz", pred_path=other))  # fmt: skip
     assert str(tmp_path / "paired.npz") in str(err) and str(other) in str(err)
-    np.savez(tmp_path / "plain.npz", joint_cov=blocks)  # written by another tool
-    assert load_uncertainty(tmp_path / "plain.npz", pred_path=other).has_distribution
+    plain = tmp_path / "plain.npz"
+    np.savez(plain, joint_cov=blocks)  # written by another tool
+    err = _expect("no pred_sha256 entry", None, lambda: load_uncertainty(plain, pred_path=other))
+    assert str(err) == (
+        f"{plain}: no pred_sha256 entry: nothing shows that it belongs to {other}; add the "
+        "SHA-256 of that file's bytes as pred_sha256 (handuq infer writes it) or give "
+        "--unpaired to evaluate the two unchecked"
+    )
+    u = load_uncertainty(plain, pred_path=other, unpaired=True)
+    assert u.has_distribution and not u.paired
+    paired = tmp_path / "paired.npz"  # with the entry, unpaired changes nothing
+    assert load_uncertainty(paired, pred_path=ours, unpaired=True).paired
+    _expect("pred_sha256 does not match", None,
+            lambda: load_uncertainty(paired, pred_path=other, unpaired=True))  # fmt: skip
     np.savez(tmp_path / "odd.npz", joint_cov=blocks, pred_sha256=np.arange(3))
     _expect("expected a hex string", None,
             lambda: load_uncertainty(tmp_path / "odd.npz", pred_path=ours))  # fmt: skip
@@ -201,7 +217,8 @@ def test_points_whose_lengths_only_add_up_are_rejected(tmp_path):
     j = pred_j.tolist()
     j[2][0] = [1.0, [2.0], 3.0]  # a nested list where a number belongs
     path = _bad(tmp_path, "p.json", json.dumps([j, pred_v.tolist()]))
-    _expect("21 x 3", 2, lambda: load_predictions(path))
+    _expect(r"joints: joint 0, coordinate 1: \[2.0\] is not a number", 2,
+            lambda: load_predictions(path))  # fmt: skip
     joints, vertices = load_predictions(
         _bad(tmp_path, "ok.json", json.dumps([pred_j.tolist(), pred_v.tolist()]))
     )
@@ -242,3 +259,178 @@ def test_cholesky_factors_of_the_covariance_or_the_precision(tmp_path):
         _expect(f"{key}: NaN or infinite", 0, lambda p=path: load_uncertainty(p))
     np.savez(tmp_path / "w.npz", cov_tril=np.ones((3, 62, 62)))
     _expect("cov_tril: expected shape", None, lambda: load_uncertainty(tmp_path / "w.npz"))
+
+
+def _with(items, index, value):
+    """A copy of nested lists ``items`` with the entry at ``index`` (a tuple) set to ``value``."""
+    copy = json.loads(json.dumps(items))
+    *outer, last = index
+    target = copy
+    for i in outer:
+        target = target[i]
+    target[last] = value
+    return copy
+
+
+@pytest.mark.parametrize(
+    ("value", "shown"),
+    [(True, "true"), (False, "false"), ("0.5", '"0.5"'), (None, "null"), ({"x": 1}, '{"x": 1}'),
+     ([0.5], "[0.5]")],
+)  # fmt: skip
+def test_only_json_numbers_are_read_as_numbers(tmp_path, value, shown):
+    """A bool, a string, a null, an object or a list where a number belongs is refused, naming
+    the file, the sample and the entry. Catches: ``true`` read as 1.0 or ``false`` as 0.0 (the
+    bool check in ``_flat_numbers``), a string read as its number and a ``null`` as NaN (what
+    ``np.fromiter`` does; ``array.array`` refuses them)."""
+    gt_j, gt_v, pred_j, pred_v = make_hands(3)
+    path = _bad(tmp_path, "p.json", json.dumps([_with(pred_j.tolist(), (1, 4, 2), value),
+                                                pred_v.tolist()]))  # fmt: skip
+    err = _expect(None, 1, lambda: load_predictions(path))
+    assert str(err) == f"{path}: sample 1: joints: joint 4, coordinate 2: {shown} is not a number"
+    path = _bad(
+        tmp_path,
+        "p.json",
+        json.dumps([pred_j.tolist(), _with(pred_v.tolist(), (2, 700, 0), value)]),
+    )
+    err = _expect(None, 2, lambda: load_predictions(path))
+    assert str(err) == (
+        f"{path}: sample 2: vertices: vertex 700, coordinate 0: {shown} is not a number"
+    )
+    gt = tmp_path / "gt"
+    write_gt(gt, gt_j, gt_v)
+    (gt / "evaluation_xyz.json").write_text(json.dumps(_with(gt_j.tolist(), (0, 0, 0), value)))
+    err = _expect(None, 0, lambda: load_ground_truth(gt))
+    assert str(err) == (
+        f"{gt / 'evaluation_xyz.json'}: sample 0: joints: joint 0, coordinate 0: {shown} "
+        "is not a number"
+    )
+    scalar = np.random.default_rng(0).random((3, 21)).tolist()
+    path = _bad(tmp_path, "u.json", json.dumps([_with(scalar, (2, 20), value)]))
+    err = _expect(None, 2, lambda: load_uncertainty(path))
+    assert str(err) == f"{path}: sample 2: uncertainty: joint 20: {shown} is not a number"
+
+
+def test_a_number_beyond_float64_is_refused(tmp_path):
+    _, _, pred_j, pred_v = make_hands(2)
+    text = json.dumps([_with(pred_j.tolist(), (1, 3, 1), "BIG"), pred_v.tolist()])
+    path = _bad(tmp_path, "p.json", text.replace('"BIG"', "9" * 400))
+    err = _expect(None, 1, lambda: load_predictions(path))
+    assert str(err).startswith(f"{path}: sample 1: joints: joint 3, coordinate 1: 999")
+    assert str(err).endswith("... is too large a number")
+
+
+@pytest.mark.parametrize("value", [1e300, -1e300, 100.5, 1e5])
+def test_coordinates_beyond_100_m_are_refused(tmp_path, value):
+    """Catches: the coordinate bound gone (1e300 overflows the squared errors into a ``null``
+    MPJPE; 100.5 m, a prediction in mm say, gives nonsense metrics)."""
+    gt_j, gt_v, pred_j, pred_v = make_hands(3)
+    joints = pred_j.copy()
+    joints[2, 7, 1] = value
+    path = write_pred(tmp_path / "p.json", joints, pred_v)
+    err = _expect(None, 2, lambda: load_predictions(path))
+    assert str(err) == (
+        f"{path}: sample 2: joints: coordinate {value:.3g} is beyond +-100 m "
+        "(coordinates are in metres)"
+    )
+    vertices = gt_v.copy()
+    vertices[1, 5, 0] = value
+    gt = write_gt(tmp_path / "gt", gt_j, vertices)
+    err = _expect(None, 1, lambda: load_ground_truth(gt))
+    assert str(err) == (
+        f"{gt / 'evaluation_verts.json'}: sample 1: vertices: coordinate {value:.3g} is beyond "
+        "+-100 m (coordinates are in metres)"
+    )
+
+
+def test_empty_inputs_are_refused(tmp_path):
+    """A file of no samples would give every metric as NaN. Catches: the empty check gone
+    (then the message does not say what is wrong)."""
+    gt = tmp_path / "gt"
+    gt.mkdir()
+    (gt / "evaluation_xyz.json").write_text("[]")
+    (gt / "evaluation_verts.json").write_text("[]")
+    err = _expect(None, None, lambda: load_ground_truth(gt))
+    assert str(err) == f"{gt / 'evaluation_xyz.json'}: joints: no samples (an empty list)"
+    path = _bad(tmp_path, "u.json", "[[]]")
+    err = _expect(None, None, lambda: load_uncertainty(path))
+    assert str(err) == f"{path}: uncertainty: no samples (an empty list)"
+
+
+@pytest.mark.parametrize("kind", ["json-zero", "json-all-zero", "json-huge", "cov-zero",
+                                  "blocks-zero", "cov-huge"])  # fmt: skip
+def test_uncertainties_and_variances_must_be_positive(tmp_path, kind):
+    """A zero uncertainty or variance is no uncertainty (an all-zero one gave a ``null``
+    Pearson rho), one beyond (100 m)^2 a unit mistake (1e300 overflowed the correlations).
+    Catches: ``< 0`` tested instead of ``<= 0`` (then a zero covariance fails later, as 'not
+    positive definite', and a zero release uncertainty not at all), the upper bounds gone."""
+    scalar = np.random.default_rng(0).random((4, 21)) + 0.1
+    cov = random_full_cov(4, seed=1)
+    blocks = random_joint_cov(4, seed=2)
+    if kind == "json-zero":
+        scalar[3, 9] = 0.0
+    elif kind == "json-all-zero":
+        scalar[:] = 0.0
+    elif kind == "json-huge":
+        scalar[1, 2] = 1e300
+    elif kind == "cov-zero":
+        cov[1] = 0.0
+    elif kind == "blocks-zero":
+        blocks[2, 5] = 0.0
+    else:
+        cov[0, 4, 4] = 1e5
+    path = tmp_path / ("u.json" if kind.startswith("json") else "u.npz")
+    if kind.startswith("json"):
+        path.write_text(json.dumps([scalar.tolist()]))
+    else:
+        np.savez(path, **({"joint_cov": blocks} if kind == "blocks-zero" else {"cov": cov}))
+    expected = {
+        "json-zero": (3, "uncertainty: joint 9: 0 is not > 0"),
+        "json-all-zero": (0, "uncertainty: joint 0: 0 is not > 0"),
+        "json-huge": (1, "uncertainty: joint 2: 1e+300 m^2 is beyond (100 m)^2"),
+        "cov-zero": (1, "cov: variance of coordinate 0: 0 is not > 0"),
+        "blocks-zero": (2, "joint_cov (joint 5): variance of coordinate 0: 0 is not > 0"),
+        "cov-huge": (0, "cov: variance of coordinate 4: 1e+05 m^2 is beyond (100 m)^2"),
+    }[kind]
+    err = _expect(None, expected[0], lambda: load_uncertainty(path))
+    assert str(err) == f"{path}: sample {expected[0]}: {expected[1]}"
+
+
+@pytest.mark.parametrize(
+    ("array", "dtype"),
+    [(np.ones((2, 21, 3, 3), dtype=bool), "bool"),
+     (np.ones((2, 21, 3, 3), dtype=complex), "complex128"),
+     (np.full((2, 21, 3, 3), "1.0"), "<U3")],
+)  # fmt: skip
+def test_covariances_must_be_real_numbers(tmp_path, array, dtype):
+    """Catches: a bool, complex or string array converted to float64 (``True`` -> 1.0, the
+    imaginary part dropped, ``"1.0"`` parsed)."""
+    path = tmp_path / "u.npz"
+    np.savez(path, joint_cov=array)
+    err = _expect(None, None, lambda: load_uncertainty(path))
+    assert str(err) == f"{path}: joint_cov: expected real numbers, got dtype {dtype}"
+
+
+def test_pickled_object_arrays_are_not_loaded(tmp_path):
+    path = tmp_path / "u.npz"
+    np.savez(path, joint_cov=np.array([object()] * 2, dtype=object))
+    err = _expect("not a readable .npz archive", None, lambda: load_uncertainty(path))
+    assert "allow_pickle=False" in str(err)
+
+
+def _signal_policy(path, dataset):
+    """A stand-in loader that reports the stop-signal policy of the process it runs in."""
+    policy = [int(signal.getsignal(s)) for s in (signal.SIGINT, signal.SIGHUP, signal.SIGTERM)]
+    return np.zeros((3, 21, 3)), policy
+
+
+def test_loader_processes_take_the_pool_worker_policy(tmp_path, monkeypatch):
+    """Catches: the pool's workers started without ``handuq.signals.pool_worker_init`` (they
+    would run the CLI's raising handler on a Ctrl-C to the process group: a traceback)."""
+    import handuq.evaluation.io as io
+
+    gt_j, gt_v, _, _ = make_hands(3)
+    write_gt(tmp_path / "gt", gt_j, gt_v)
+    monkeypatch.setattr(io, "load_predictions", _signal_policy)
+    _, preds = io.load_inputs(tmp_path / "gt", [tmp_path / "a.json"], processes=2)
+    ignored, default = int(signal.SIG_IGN), int(signal.SIG_DFL)
+    assert preds[0][1] == [ignored, ignored, default]

@@ -160,8 +160,14 @@ def test_config_dict_is_plain_and_resolves_back():
         ("data.train.0.weight=nan", "data.train.0.weight must be a finite number > 0, got nan"),
         ("data.train.0.subset=0", "data.train.0.subset must be in [1, 2147483647] or null"),
         ("data.max_val_samples=0", "data.max_val_samples must be in [1, 2147483647] or null"),
-        ("data.batch_size=100000000000000000000", "data.batch_size must be in [1, 2147483647], got 100000000000000000000"),
-        ("trainer.max_steps=2147483648", "trainer.max_steps must be in [1, 2147483647], got 2147483648"),
+        (
+            "data.batch_size=100000000000000000000",
+            "data.batch_size must be in [1, 2147483647], got 100000000000000000000",
+        ),
+        (
+            "trainer.max_steps=2147483648",
+            "trainer.max_steps must be in [1, 2147483647], got 2147483648",
+        ),
         ("loss.num_samples=0", "loss.num_samples must be in [1, 2147483647], got 0"),
     ],
 )

@@ -9,8 +9,11 @@ Examples::
 
 Writes ``OUT/metrics.json`` (last, atomically: a failed or stopped run leaves none),
 ``OUT/report.md`` and PNG figures; an output folder that cannot be written is refused before
-anything is computed. An ``.npz`` uncertainty that records the SHA-256 of its prediction file
-(``pred_sha256``, written by ``handuq infer``) must match the ``--pred`` file it is given.
+anything is computed, and so is a metric that comes out NaN or infinite (undefined for the
+inputs, a constant uncertainty say): nothing is written then. An ``.npz`` uncertainty must
+record the SHA-256 of its prediction file (``pred_sha256``, written by ``handuq infer``) and
+match the ``--pred`` file it is given; ``--unpaired`` accepts an archive without the entry
+(another tool's), unchecked, with a note on stderr.
 With several ``--pred NAME=FILE``, ``metrics.json`` maps each name to its metrics.
 ``--recalibrate-fraction F`` splits the hands at random (``--seed``) into a calibration share
 ``F``, on which a covariance scale is fitted by maximum likelihood, and a test share on which
@@ -26,6 +29,7 @@ import argparse
 import math
 import re
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 from tqdm import tqdm
@@ -35,6 +39,7 @@ from handuq.errors import HandUQError, InputError
 HELP = "pose and uncertainty metrics, calibration, report and figures"
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+MAX_BOOTSTRAP = 100_000  # replicates: a (B, N) table of counts is drawn at once
 
 
 def _fraction(text: str) -> float:
@@ -77,7 +82,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="[NAME=]FILE",
         help="release JSON ([[21 numbers per sample]]) or .npz with cov, cov_tril or "
-        "precision_tril (N,63,63) or joint_cov (N,21,3,3) in m^2; names match --pred",
+        "precision_tril (N,63,63) or joint_cov (N,21,3,3) in m^2 and pred_sha256 (the SHA-256 "
+        "of the --pred file); names match --pred",
+    )
+    parser.add_argument(
+        "--unpaired",
+        action="store_true",
+        help="accept an .npz uncertainty without pred_sha256 (another tool's), unchecked",
     )
     parser.add_argument(
         "--alignment",
@@ -90,7 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=200,
         metavar="B",
-        help="bootstrap replicates for the 95%% intervals (0: none)",
+        help=f"bootstrap replicates for the 95%% intervals (0: none; at most {MAX_BOOTSTRAP})",
     )
     parser.add_argument(
         "--seed",
@@ -174,18 +185,43 @@ def _check_split(fraction: float | None, n: int) -> None:
         )
 
 
-def _json_ready(value: object) -> object:
-    """NaN -> None (JSON has no NaN), recursively."""
+def _check_numbers(bootstrap: int, seed: int) -> None:
+    """Refuse a bootstrap too large to draw and a seed outside train's range."""
+    from handuq.training.config import SEED_LIMIT  # imports torch, as the metrics do
+
+    if not 0 <= bootstrap <= MAX_BOOTSTRAP:
+        raise InputError(None, f"--bootstrap must be in [0, {MAX_BOOTSTRAP}], got {bootstrap}")
+    if not 0 <= seed < SEED_LIMIT:
+        raise InputError(None, f"--seed must be in [0, {SEED_LIMIT - 1}], got {seed}")
+
+
+def _non_finite(value: object, where: str = "") -> Iterator[tuple[str, float]]:
+    """``(key, value)`` of every NaN or infinite float in ``value`` (dotted keys), in order."""
     if isinstance(value, dict):
-        return {k: _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+        for key, item in value.items():
+            yield from _non_finite(item, f"{where}.{key}" if where else str(key))
+    elif isinstance(value, (list, tuple)):
+        for index, item in enumerate(value):
+            yield from _non_finite(item, f"{where}.{index}")
+    elif isinstance(value, float) and not math.isfinite(value):
+        yield where, value
+
+
+def _check_finite_metrics(results: dict, named: dict[str, Path]) -> None:
+    """Refuse, before anything is written, a metric that came out NaN or infinite, naming the
+    method's file (``named``: its uncertainty file, else its prediction file)."""
+    for name, result in results.items():
+        for key, value in _non_finite(result.metrics):
+            raise InputError(
+                named[name],
+                f"metric {key} is {value}: not defined for these inputs (an error or "
+                "uncertainty that is constant or near 0, or too few hands?); nothing written",
+            )
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from handuq.evaluation import evaluate_method, load_inputs, load_uncertainty, plots
     from handuq.evaluation.report import render_report
     from handuq.fileio import atomic_open, check_writable_folder, write_json
@@ -193,8 +229,7 @@ def run(args: argparse.Namespace) -> int:
     preds = _named(args.pred, "--pred")
     uncertainties = _match_uncertainty(preds, args.uncertainty)
     maps = _load_maps(args.map, args.map_group)
-    if args.bootstrap < 0:
-        raise InputError(None, f"--bootstrap must be >= 0, got {args.bootstrap}")
+    _check_numbers(args.bootstrap, args.seed)
     check_writable_folder(args.out)  # before the metrics are computed, not after
     stale = Path(args.out) / "metrics.json"
     if stale.is_file():  # a failed run must not leave an earlier run's metrics looking current
@@ -210,16 +245,20 @@ def run(args: argparse.Namespace) -> int:
             uncertainty = None
             if name in uncertainties:
                 uncertainty = load_uncertainty(
-                    uncertainties[name], args.dataset, len(gt_joints), pred_path=preds[name]
-                )
+                    uncertainties[name], args.dataset, len(gt_joints), pred_path=preds[name],
+                    unpaired=args.unpaired,
+                )  # fmt: skip
+                _note_unpaired(uncertainties[name], preds[name], uncertainty.paired)
             bar.update()
             bar.set_postfix_str(f"{name}: metrics")
-            results[name] = evaluate_method(
-                gt_joints, gt_vertices, joints, vertices, uncertainty,
-                dataset=args.dataset, alignment=args.alignment, bootstrap=args.bootstrap,
-                seed=args.seed, recalibrate_fraction=args.recalibrate_fraction, maps=maps,
-            )  # fmt: skip
+            with np.errstate(all="ignore"):  # what numpy would warn of is refused below
+                results[name] = evaluate_method(
+                    gt_joints, gt_vertices, joints, vertices, uncertainty,
+                    dataset=args.dataset, alignment=args.alignment, bootstrap=args.bootstrap,
+                    seed=args.seed, recalibrate_fraction=args.recalibrate_fraction, maps=maps,
+                )  # fmt: skip
             bar.update()
+        _check_finite_metrics(results, {**preds, **uncertainties})
         bar.set_postfix_str("writing")
         try:
             _write(args, results, plots, render_report, atomic_open, write_json)
@@ -229,6 +268,16 @@ def run(args: argparse.Namespace) -> int:
         bar.update()
     print(f"wrote {args.out / 'metrics.json'}, report.md and figures")
     return 0
+
+
+def _note_unpaired(path: Path, pred: Path, paired: bool) -> None:
+    """One line on stderr for an ``.npz`` accepted by ``--unpaired`` without its digest."""
+    if not paired and path.suffix.lower() == ".npz":
+        print(
+            f"handuq evaluate: note: {path}: no pred_sha256; evaluated with {pred} unchecked "
+            "(--unpaired)",
+            file=sys.stderr,
+        )
 
 
 def _write(args, results, plots, render_report, atomic_open, write_json) -> None:
@@ -245,7 +294,7 @@ def _write(args, results, plots, render_report, atomic_open, write_json) -> None
             )
     if any("calibration_observed" in c for c in curves.values()):
         plots.plot_calibration(curves, out / "calibration.png")
-    metrics = {name: _json_ready(result.metrics) for name, result in results.items()}
+    metrics = {name: result.metrics for name, result in results.items()}
     settings = {
         "dataset": args.dataset,
         "alignment": args.alignment,

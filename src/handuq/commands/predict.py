@@ -250,7 +250,7 @@ def _image_failure(image: Path, checkpoint: str, error: Exception) -> str:
     """The failure line of one image: a non-finite prediction names the checkpoint, then the
     image; an :class:`InputError` about the image names it already; any other error (an output
     file, memory) is the CLI's one-line report after the image."""
-    from handuq.cli import report_error
+    from handuq.errors import report_error
     from handuq.inference.images import NonFinitePrediction
 
     if isinstance(error, NonFinitePrediction):

@@ -11,40 +11,64 @@ The scene options (defaults: :class:`handuq.data.synth.SceneConfig`) set how har
 from __future__ import annotations
 
 import argparse
+import os
 from dataclasses import dataclass, fields
 
 from tqdm import tqdm
 
-from handuq.data.synth import SceneConfig, generate_dataset
+from handuq.data.synth import MAX_SIZE_PX, MIN_SIZE_PX, SceneConfig, generate_dataset
 from handuq.errors import HandUQError
+from handuq.fileio import check_writable_folder
+from handuq.training.config import SEED_LIMIT
 
 HELP = "generate a synthetic dataset in FreiHAND's layout"
+
+
+def _usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity where the system has one)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 @dataclass(frozen=True)
 class _Number:
     """An integer option: ``flag``, its :func:`generate_dataset` ``keyword``, ``default``
-    (``None``: required), the ``least`` value accepted and its help."""
+    (``None``: required), the ``least`` and ``most`` values accepted (``None``: no bound),
+    the reason for ``most`` and the help."""
 
     flag: str
     keyword: str
     default: int | None
     least: int
     help: str
+    most: int | None = None
+    why_most: str = ""
 
     @property
     def dest(self) -> str:
         """The option's name in the parsed arguments."""
         return self.flag.removeprefix("--").replace("-", "_")
 
+    def check(self, value: int) -> None:
+        """Raise :class:`HandUQError` for a value outside the option's range."""
+        if self.most is None and value < self.least:
+            raise HandUQError(f"{self.flag} must be at least {self.least}, got {value}")
+        if self.most is not None and not self.least <= value <= self.most:
+            why = f" ({self.why_most})" if self.why_most else ""
+            raise HandUQError(
+                f"{self.flag} must be in [{self.least}, {self.most}]{why}, got {value}"
+            )
+
 
 _NUMBERS = (
     _Number("--n", "n_train", None, 0, "number of training samples"),
     _Number("--n-eval", "n_eval", 0, 0, "number of evaluation samples"),
-    _Number("--seed", "seed", 0, 0, "random seed (same seed, same bytes)"),
-    _Number("--size", "size_px", 224, 32, "image side in pixels"),
-    _Number("--workers", "workers", 1, 1, "processes to render with"),
-)
+    _Number("--seed", "seed", 0, 0, "random seed (same seed, same bytes)", SEED_LIMIT - 1),
+    _Number("--size", "size_px", 224, MIN_SIZE_PX, "image side in pixels", MAX_SIZE_PX),
+    _Number("--workers", "workers", 1, 1, "processes to render with, at most one per CPU",
+            _usable_cpus(), "the CPUs this process may use"),
+)  # fmt: skip
 SCENE_HELP = {
     "pose_scale": "size of the pose prior",
     "in_plane_deg": "turn about the optical axis, uniform in +- this",
@@ -76,15 +100,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Render the dataset and print where it is."""
     for option in _NUMBERS:
-        value = getattr(args, option.dest)
-        if value < option.least:
-            raise HandUQError(f"{option.flag} must be at least {option.least}, got {value}")
+        option.check(getattr(args, option.dest))
     if args.n + args.n_eval == 0:
         raise HandUQError("--n and --n-eval are both 0: nothing to render")
     try:
         scene = SceneConfig(**{name: getattr(args, name) for name in SCENE_HELP})
     except ValueError as error:
         raise HandUQError(f"--{str(error).replace('_', '-')}") from None
+    check_writable_folder(args.out)  # before the progress bar is drawn
     with tqdm(total=args.n + args.n_eval, unit="img", disable=args.quiet) as bar:
         out = generate_dataset(
             args.out,

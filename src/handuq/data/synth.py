@@ -36,23 +36,31 @@ Output (FreiHAND v2 names, ``split`` = ``training`` / ``evaluation``)::
 
 Deterministic: the same arguments give the same bytes, whatever ``workers`` (samples are
 processed in fixed chunks, each from its own seed; JPEGs by PIL at a fixed quality). Atomic:
-everything is written into a hidden sibling folder that is renamed onto ``OUT`` at the end.
+everything is written into a hidden sibling folder ``.OUT.partial-PID`` that is renamed onto
+``OUT`` at the end and removed on any error or stop signal (:mod:`handuq.signals`). Memory does
+not grow with the number of samples: the labels are streamed to the JSON files chunk by chunk.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
+import itertools
 import multiprocessing
 import os
+import pickle
 import shutil
-from collections.abc import Callable
+import signal
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, fields
+from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
+from handuq import signals
 from handuq.data.corruption import (
     apply_corruption,
     joint_visibility,
@@ -60,18 +68,23 @@ from handuq.data.corruption import (
     tissue_tolerance,
 )
 from handuq.data.render import SKIN_TONES_RGB, procedural_background, render_mesh
-from handuq.errors import InputError
-from handuq.fileio import write_json
+from handuq.errors import HandUQError, InputError
+from handuq.fileio import check_writable_folder, json_bytes
 from handuq.geometry import project_points
 from handuq.hand.mano_io import ManoData
 from handuq.topology import NUM_BETAS
 
 __all__ = [
+    "MAX_SIZE_PX",
+    "MIN_SIZE_PX",
     "NUM_PCA",
     "PCA_STD",
+    "SCENE_RANGES",
     "SceneConfig",
     "SynthSample",
+    "estimated_bytes",
     "generate_dataset",
+    "remove_stale_partials",
     "render_scenes",
     "sample_orientation",
     "scene_joints",
@@ -86,8 +99,24 @@ POSE_NOISE_RAD = 0.05
 CANONICAL_VIEW = Rotation.from_matrix([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 CHUNK = 32
 JPEG_QUALITY = 92
+MIN_SIZE_PX = 32
+MAX_SIZE_PX = 2048  # the renderer holds about 100 bytes per pixel of each image in flight
+# Lower bounds of a sample's size on disk (measured: 27 kB of JSON labels; JPEGs of 0.27 bytes
+# per pixel at 512 px, more at smaller sizes), so that only a run that cannot fit is refused.
+LABEL_BYTES_PER_SAMPLE = 25_000
+JPEG_BYTES_PER_PIXEL = 0.25
 SPLIT_CODES = {"training": 0, "evaluation": 1}
 _WORKER: dict = {}
+
+
+SCENE_RANGES = {  # the values each SceneConfig field accepts
+    "pose_scale": (0.0, 10.0),
+    "in_plane_deg": (0.0, 180.0),
+    "tilt_std_deg": (0.0, 180.0),
+    "back_view_rate": (0.0, 1.0),
+    "clean_fraction": (0.0, 1.0),
+    "occluder_scale": (0.0, 10.0),
+}
 
 
 @dataclass(frozen=True)
@@ -99,7 +128,9 @@ class SceneConfig:
     the tilt about a random axis in the image plane (clipped at 2.2 std); ``back_view_rate``:
     share of hands seen from the back; ``clean_fraction``: share of images without aleatoric
     corruption; ``occluder_scale``: multiplies the occluders' radii
-    (:func:`handuq.data.corruption.sample_corruption`).
+    (:func:`handuq.data.corruption.sample_corruption`). Each must lie in its
+    :data:`SCENE_RANGES` (beyond them a pose or a view overflows into NaN joints, or an
+    occluder covers the whole image).
     """
 
     pose_scale: float = 1.0
@@ -111,16 +142,12 @@ class SceneConfig:
 
     def __post_init__(self) -> None:
         for item in fields(self):
-            if not np.isfinite(getattr(self, item.name)):
-                raise ValueError(f"{item.name} must be finite, got {getattr(self, item.name)}")
-        for name in ("pose_scale", "tilt_std_deg", "occluder_scale"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0 <= self.in_plane_deg <= 180:
-            raise ValueError(f"in_plane_deg must be in [0, 180], got {self.in_plane_deg}")
-        for name in ("back_view_rate", "clean_fraction"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+            value = getattr(self, item.name)
+            if not np.isfinite(value):
+                raise ValueError(f"{item.name} must be finite, got {value}")
+            low, high = SCENE_RANGES[item.name]
+            if not low <= value <= high:
+                raise ValueError(f"{item.name} must be in [{low:g}, {high:g}], got {value}")
 
     def describe(self) -> str:
         """The fields that differ from the defaults, ``name=value`` (``defaults`` if none)."""
@@ -208,17 +235,6 @@ def _place(scene: SynthSample, vertices_m: np.ndarray, size_px: int) -> np.ndarr
     return depth * np.linalg.solve(scene.K, pixel) - centre
 
 
-def _worker_init(mano: ManoData) -> None:
-    """Build the hand layer once per process."""
-    import torch
-
-    from handuq.hand import HandLayer
-
-    torch.set_num_threads(1)
-    _WORKER["mano"] = mano
-    _WORKER["layer"] = HandLayer(mano, flat_hand_mean=True)
-
-
 def _posed_scenes(
     layer: object,
     mano: ManoData,
@@ -304,41 +320,231 @@ def render_scenes(
     return rendered
 
 
-def _render_chunk(task: tuple[int, str, int, int, int, str, SceneConfig]) -> list[dict]:
+@dataclass(frozen=True)
+class _Job:
+    """What the chunks of one run share; ``root`` is the hidden folder being written, ``out``
+    the folder it becomes."""
+
+    seed: int
+    n_train: int
+    n_eval: int
+    size_px: int
+    root: Path
+    out: Path
+    scene: SceneConfig
+
+    def splits(self) -> list[tuple[str, int]]:
+        """``(split, number of samples)`` of the splits with samples."""
+        return [(s, n) for s, n in (("training", self.n_train), ("evaluation", self.n_eval)) if n]
+
+    def chunks(self) -> Iterator[tuple[str, int, int]]:
+        """``(split, start, stop)`` of every chunk, in the order of the output files."""
+        for split, n in self.splits():
+            for start in range(0, n, CHUNK):
+                yield split, start, min(start + CHUNK, n)
+
+    def num_chunks(self) -> int:
+        return sum(-(-n // CHUNK) for _, n in self.splits())
+
+
+def _load_layer(mano: ManoData) -> None:
+    """Build the hand layer once per process."""
+    import torch
+
+    from handuq.hand import HandLayer
+
+    torch.set_num_threads(1)
+    _WORKER["mano"] = mano
+    _WORKER["layer"] = HandLayer(mano, flat_hand_mean=True)
+
+
+def _worker_init(mano: ManoData) -> None:
+    """Start a rendering process: the stop-signal policy of pool workers (the main process
+    alone acts on a stop signal and ends its workers), then the hand layer."""
+    signals.pool_worker_init()
+    _load_layer(mano)
+
+
+def _render_chunk(job: _Job, split: str, start: int, stop: int) -> list[dict]:
     """Render samples ``start..stop`` of ``split``; write JPEGs; return the annotations."""
-    seed, split, start, stop, size_px, image_dir, config = task
-    rngs = [np.random.default_rng([seed, SPLIT_CODES[split], i]) for i in range(start, stop)]
-    rendered = render_scenes(_WORKER["layer"], _WORKER["mano"], rngs, size_px, config)
+    rngs = [np.random.default_rng([job.seed, SPLIT_CODES[split], i]) for i in range(start, stop)]
+    rendered = render_scenes(_WORKER["layer"], _WORKER["mano"], rngs, job.size_px, job.scene)
     records = []
     for k, (image, record) in enumerate(rendered):
         buffer = io.BytesIO()
         Image.fromarray(image).save(buffer, format="JPEG", quality=JPEG_QUALITY)
         # Plain write: the whole output folder is renamed into place at the end (atomic).
-        (Path(image_dir) / f"{start + k:08d}.jpg").write_bytes(buffer.getvalue())
+        path = job.root / split / "rgb" / f"{start + k:08d}.jpg"
+        try:
+            path.write_bytes(buffer.getvalue())
+        except OSError as error:
+            raise _naming(error, path) from error
         record.pop("hand_pose")
         records.append(record)
     return records
+
+
+def _naming(error: OSError, path: Path) -> OSError:
+    """``error`` naming ``path``: a failed write (a full disk) names no file of its own."""
+    return OSError(error.errno, error.strerror or str(error), str(path))
 
 
 def _round(array: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(array, dtype=np.float64), 7)
 
 
-def _write_split(root: Path, split: str, records: list[dict], scene: SceneConfig) -> None:
+_LABEL_FILES = ("xyz", "K", "mano", "verts", "scale")  # OUT/{split}_{name}.json
+_SIDE_KEYS = ("visibility", "severity", "corruption")  # entries of OUT/{split}_synth.json
+
+
+def _label_rows(records: list[dict]) -> dict[str, object]:
+    """One chunk's rows of every label file and side-file entry."""
     xyz = _round(np.stack([r["xyz"] for r in records]))
-    write_json(root / f"{split}_xyz.json", xyz)
-    write_json(root / f"{split}_K.json", _round(np.stack([r["K"] for r in records])))
-    write_json(root / f"{split}_mano.json", _round(np.stack([r["mano"] for r in records])))
-    write_json(root / f"{split}_verts.json", _round(np.stack([r["verts"] for r in records])))
-    write_json(root / f"{split}_scale.json", _round(np.linalg.norm(xyz[:, 10] - xyz[:, 9], axis=1)))
     corruption = [r["corruption"] for r in records]
-    side = {
+    return {
+        "xyz": xyz,
+        "K": _round(np.stack([r["K"] for r in records])),
+        "mano": _round(np.stack([r["mano"] for r in records])),
+        "verts": _round(np.stack([r["verts"] for r in records])),
+        "scale": _round(np.linalg.norm(xyz[:, 10] - xyz[:, 9], axis=1)),
         "visibility": np.stack([r["visibility"] for r in records]).astype(np.int64),
         "severity": np.array([c["severity"] for c in corruption]),
         "corruption": corruption,
-        "scene": asdict(scene),
     }
-    write_json(root / f"{split}_synth.json", side)
+
+
+def _first_null(rows: object) -> int:
+    """The index of the first of ``rows`` that JSON would write with a ``null``."""
+    return next(i for i, row in enumerate(rows) if b"null" in json_bytes(row))
+
+
+class _SplitLabels:
+    """The JSON files of one split, written chunk by chunk (so memory does not grow with the
+    number of samples): each is a JSON array of the samples, byte for byte what writing the
+    whole array at once gives; the side file is assembled from its entries' parts at the end.
+    A write error names the output file it was for."""
+
+    def __init__(self, root: Path, out: Path, split: str, stack: contextlib.ExitStack) -> None:
+        self.root, self.out, self.split = root, out, split
+        self.paths = {name: root / f"{split}_{name}.json" for name in _LABEL_FILES}
+        self.paths.update({name: root / f".{split}_{name}.part" for name in _SIDE_KEYS})
+        self.handles = {name: stack.enter_context(open(p, "wb")) for name, p in self.paths.items()}
+        self.empty = True
+
+    @property
+    def side_path(self) -> Path:
+        return self.root / f"{self.split}_synth.json"
+
+    def _file(self, name: str) -> Path:
+        """The file (in the hidden folder) that the rows or entry ``name`` end up in."""
+        return self.paths[name] if name in _LABEL_FILES else self.side_path
+
+    def _write(self, name: str, data: bytes) -> None:
+        try:
+            self.handles[name].write(data)
+            self.handles[name].flush()
+        except OSError as error:
+            raise _naming(error, self._file(name)) from error
+
+    def add(self, records: list[dict], start: int) -> None:
+        """Append the samples ``start, start + 1, ...`` (``records``) to every file; a NaN or an
+        infinity (which JSON would hold as ``null``) is refused, naming the file and sample."""
+        for name, rows in _label_rows(records).items():
+            data = json_bytes(rows)
+            if b"null" in data:
+                raise InputError(
+                    self.out / self._file(name).name,
+                    f"{name}: a NaN or infinite value (the scene options overflowed?); nothing "
+                    "written",
+                    start + _first_null(rows),
+                )
+            self._write(name, (b"[" if self.empty else b",") + data[1:-1])
+        self.empty = False
+
+    def finish(self, scene: SceneConfig) -> None:
+        """Close every array and write ``{split}_synth.json`` (its parts are removed)."""
+        for name in self.paths:
+            self._write(name, b"]")
+            self.handles[name].close()
+        try:
+            with open(self.side_path, "wb") as side:
+                for separator, name in zip((b'{"', b',"', b',"'), _SIDE_KEYS, strict=True):
+                    side.write(separator + name.encode() + b'":')
+                    with open(self.paths[name], "rb") as part:
+                        shutil.copyfileobj(part, side)
+                    self.paths[name].unlink()
+                side.write(b',"scene":' + json_bytes(asdict(scene)) + b"}")
+        except OSError as error:
+            raise _naming(error, self.side_path) from error
+
+
+def _write_labels(
+    job: _Job, chunks: Iterator[list[dict]], progress: Callable[[int], None] | None
+) -> None:
+    """Stream the rendered ``chunks`` (in :meth:`_Job.chunks` order) into the label files."""
+    with contextlib.ExitStack() as stack:
+        labels = {split: _SplitLabels(job.root, job.out, split, stack) for split, _ in job.splits()}
+        for (split, start, stop), records in zip(job.chunks(), chunks, strict=True):
+            labels[split].add(records, start)
+            if progress is not None:
+                progress(stop - start)
+        for split_labels in labels.values():
+            split_labels.finish(job.scene)
+
+
+def estimated_bytes(n_samples: int, size_px: int) -> int:
+    """At least the disk space (bytes) that ``n_samples`` samples of ``size_px`` take: their
+    JSON labels and JPEGs (:data:`LABEL_BYTES_PER_SAMPLE`, :data:`JPEG_BYTES_PER_PIXEL`)."""
+    return int(n_samples * (LABEL_BYTES_PER_SAMPLE + JPEG_BYTES_PER_PIXEL * size_px**2))
+
+
+def _decimal_size(num_bytes: float) -> str:
+    """``12.3 GB`` and the like (powers of 1000; ``2.5e+22 TB`` beyond)."""
+    if num_bytes < 1000:
+        return f"{num_bytes:.0f} B"
+    for unit in ("kB", "MB", "GB", "TB"):
+        num_bytes /= 1000
+        if num_bytes < 1000:
+            return f"{num_bytes:.1f} {unit}"
+    return f"{num_bytes:.3g} TB"
+
+
+def _check_free_space(out: Path, folder: Path, n_samples: int, size_px: int) -> None:
+    """Refuse a run that cannot fit in the free space of ``folder``'s file system."""
+    need, free = estimated_bytes(n_samples, size_px), shutil.disk_usage(folder).free
+    if need > free:
+        raise InputError(
+            out,
+            f"{n_samples} samples of {size_px} px need at least {_decimal_size(need)}, but "
+            f"only {_decimal_size(free)} is free there",
+        )
+
+
+def _check_request(out: Path, n_train: int, n_eval: int, seed: int, size_px: int) -> None:
+    """The checks that cost nothing, before anything is loaded or created."""
+    if out.exists() and not out.is_dir():
+        raise InputError(out, "exists and is a file, not a folder; choose a new output folder")
+    if out.exists() and any(out.iterdir()):
+        raise InputError(out, "output folder exists and is not empty; choose a new one")
+    if n_train < 0 or n_eval < 0 or n_train + n_eval == 0:
+        raise InputError(
+            out, f"need n_train, n_eval >= 0 and at least one sample, got {n_train}, {n_eval}"
+        )
+    if not MIN_SIZE_PX <= size_px <= MAX_SIZE_PX:
+        raise InputError(
+            out, f"the image size must be in [{MIN_SIZE_PX}, {MAX_SIZE_PX}] px, got {size_px}"
+        )
+    if seed < 0:
+        raise InputError(out, f"the seed must be >= 0, got {seed}")
+
+
+def _make_folder(tmp: Path, out: Path) -> None:
+    try:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir(parents=True)
+    except OSError as error:
+        raise InputError(out, f"cannot create the output folder ({error.strerror})") from None
 
 
 def generate_dataset(
@@ -354,60 +560,67 @@ def generate_dataset(
 ) -> Path:
     """Render ``n_train`` training and ``n_eval`` evaluation samples into ``out``.
 
-    ``out`` must not exist or be an empty folder. ``mano``: a MANO ``.pkl`` / ``.npz`` (``None``:
-    the embedded procedural hand). ``progress`` is called after each chunk with the number of
-    samples it finished (the calls add up to ``n_train + n_eval``). ``scene``: the view, pose
-    and corruption distributions. Returns ``out``.
+    ``out`` must not exist or be an empty folder, on a file system with room for the samples
+    (:func:`estimated_bytes`). ``mano``: a MANO ``.pkl`` / ``.npz`` (``None``: the embedded
+    procedural hand). ``workers``: processes to render with (no more than there are chunks of
+    :data:`CHUNK` samples). ``progress`` is called after each chunk with the number of samples
+    it finished (the calls add up to ``n_train + n_eval``). ``scene``: the view, pose and
+    corruption distributions. An :class:`OSError` names the file of ``out`` it was for, not
+    the hidden folder's. Returns ``out``.
     """
     out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(out, "output folder exists and is not empty; choose a new one")
-    if n_train < 0 or n_eval < 0 or n_train + n_eval == 0:
-        raise InputError(
-            out, f"need n_train, n_eval >= 0 and at least one sample, got {n_train}, {n_eval}"
-        )
-    if size_px < 32:
-        raise InputError(out, f"the image size must be at least 32 px, got {size_px}")
-    if seed < 0:
-        raise InputError(out, f"the seed must be >= 0, got {seed}")
-    from handuq.hand import load_mano, procedural_mano
-
-    mano_data = procedural_mano() if mano is None else load_mano(mano)
+    check_writable_folder(out)  # the output-path policy: not in /dev, /proc, /sys
+    _check_request(out, n_train, n_eval, seed, size_px)
     remove_stale_partials(out)
     tmp = out.parent / f"{_partial_prefix(out)}{os.getpid()}"
     try:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-    except OSError as error:
-        raise InputError(out, f"cannot create the output folder ({error.strerror})") from None
-    tasks = []
-    for split, n in (("training", n_train), ("evaluation", n_eval)):
-        image_dir = tmp / split / "rgb"
-        if n:
-            image_dir.mkdir(parents=True)
-        tasks += [
-            (seed, split, s, min(s + CHUNK, n), size_px, str(image_dir), scene)
-            for s in range(0, n, CHUNK)
-        ]
-    try:
-        results = _run_tasks(tasks, workers, mano_data, progress)
-        for split in ("training", "evaluation"):
-            records = [
-                r
-                for task, chunk in zip(tasks, results, strict=True)
-                if task[1] == split
-                for r in chunk
-            ]
-            if records:
-                _write_split(tmp, split, records, scene)
+        _make_folder(tmp, out)
+        _check_free_space(out, tmp, n_train + n_eval, size_px)
+        from handuq.hand import load_mano, procedural_mano
+
+        mano_data = procedural_mano() if mano is None else load_mano(mano)
+        job = _Job(seed, n_train, n_eval, size_px, tmp, out, scene)
+        for split, _ in job.splits():
+            (tmp / split / "rgb").mkdir(parents=True)
+        with contextlib.closing(_rendered(job, workers, mano_data)) as chunks:
+            _write_labels(job, chunks, progress)
         if out.exists():
             out.rmdir()
         os.replace(tmp, out)
+    except OSError as error:
+        raise _naming_output(error, tmp, out) from error
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        _remove(tmp)
     return out
+
+
+def _naming_output(error: OSError, tmp: Path, out: Path) -> OSError:
+    """``error`` with the paths inside ``tmp`` (the hidden folder) given as inside ``out``."""
+    names = []
+    for name in (error.filename, error.filename2):
+        if name is not None:
+            path = Path(os.fsdecode(name))
+            name = str(out / path.relative_to(tmp)) if path.is_relative_to(tmp) else str(path)
+            if name not in names:
+                names.append(name)
+    if not names:
+        return error
+    return OSError(error.errno, error.strerror, names[0], None, *names[1:])
+
+
+def _remove(folder: Path) -> None:
+    """Remove ``folder`` if it is there, to the end: a stop signal that comes meanwhile (a
+    second Ctrl-C, say) is raised once the folder is gone."""
+    stop: signals.Stopped | None = None
+    while True:
+        try:
+            if folder.exists():
+                shutil.rmtree(folder, ignore_errors=True)
+            break
+        except signals.Stopped as error:
+            stop = error
+    if stop is not None:
+        raise stop
 
 
 def _partial_prefix(out: Path) -> str:
@@ -439,31 +652,109 @@ def _process_exists(pid: int) -> bool:
     return True
 
 
-def _run_tasks(
-    tasks: list[tuple], workers: int, mano: ManoData, progress: Callable[[int], None] | None
-) -> list[list[dict]]:
+def _rendered(job: _Job, workers: int, mano: ManoData) -> Iterator[list[dict]]:
+    """Every chunk's annotations, in order, rendered here or in ``workers`` processes."""
+    workers = min(workers, job.num_chunks())
     if workers <= 1:
-        import torch
+        return _render_here(job, mano)
+    return _render_in_processes(job, workers, mano)
 
-        threads = torch.get_num_threads()
-        try:
-            _worker_init(mano)
-            results = []
-            for task in tasks:
-                results.append(_render_chunk(task))
-                if progress is not None:
-                    progress(task[3] - task[2])
-        finally:
-            torch.set_num_threads(threads)
-            _WORKER.clear()
-        return results
+
+def _render_here(job: _Job, mano: ManoData) -> Iterator[list[dict]]:
+    import torch
+
+    threads = torch.get_num_threads()
+    try:
+        _load_layer(mano)
+        for chunk in job.chunks():
+            yield _render_chunk(job, *chunk)
+    finally:
+        torch.set_num_threads(threads)
+        _WORKER.clear()
+
+
+def _render_in_processes(job: _Job, workers: int, mano: ManoData) -> Iterator[list[dict]]:
+    """Worker ``r`` renders chunks ``r, r + workers, ...`` and sends them, in order, through a
+    pipe of its own, which this process reads in chunk order (a worker waits while it is a
+    chunk ahead). No lock is shared, so a worker that dies (a stop signal to the process
+    group, the kernel's OOM killer) cannot block the others or this process; whatever ends the
+    generator, its workers are killed and joined before it returns."""
     # fork (where available) shares the imported modules; spawn re-imports torch per worker.
     method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
     context = multiprocessing.get_context(method)
-    results = []
-    with context.Pool(workers, initializer=_worker_init, initargs=(mano,)) as pool:
-        for task, chunk in zip(tasks, pool.imap(_render_chunk, tasks), strict=True):
-            results.append(chunk)
-            if progress is not None:
-                progress(task[3] - task[2])
-    return results
+    processes: list[multiprocessing.process.BaseProcess] = []
+    readers: list[Connection] = []
+    try:
+        for rank in range(workers):
+            reader, writer = context.Pipe(duplex=False)
+            readers.append(reader)
+            process = context.Process(
+                target=_serve, args=(job, mano, rank, workers, writer), daemon=True
+            )
+            processes.append(process)
+            with _stop_signals_blocked():
+                process.start()
+            writer.close()
+        for position in range(job.num_chunks()):
+            yield _receive(readers[position % workers], processes[position % workers])
+    finally:
+        started = [process for process in processes if process.pid is not None]
+        for process in started:
+            process.kill()
+        for process in started:
+            process.join()
+        for reader in readers:
+            reader.close()
+
+
+@contextlib.contextmanager
+def _stop_signals_blocked() -> Iterator[None]:
+    """Block the stop signals in this thread while a worker is forked: the worker starts with
+    them blocked and unblocks them once :func:`_worker_init` has set its policy, so that none
+    reaches it with this process's handler."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, signals.STOP_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def _serve(job: _Job, mano: ManoData, rank: int, workers: int, connection: Connection) -> None:
+    """A worker's life: render its chunks and send each, or the first error, to the main
+    process; stop quietly when the main process no longer reads."""
+    with connection:
+        try:
+            _worker_init(mano)
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, signals.STOP_SIGNALS)
+            for chunk in itertools.islice(job.chunks(), rank, None, workers):
+                records = _render_chunk(job, *chunk)
+                try:
+                    connection.send(("records", records))
+                except OSError:  # the main process has stopped reading: it is ending us
+                    return
+        except Exception as error:  # noqa: BLE001 - the main process raises it
+            with contextlib.suppress(OSError):
+                connection.send(("error", _portable(error)))
+
+
+def _portable(error: Exception) -> Exception:
+    """``error`` if it survives pickling, else a :class:`HandUQError` with its message."""
+    try:
+        pickle.loads(pickle.dumps(error))
+    except Exception:  # noqa: BLE001 - any exception that does not round-trip
+        return HandUQError(str(error))
+    return error
+
+
+def _receive(reader: Connection, process: multiprocessing.process.BaseProcess) -> list[dict]:
+    """The next chunk from ``process``; its error raised here."""
+    try:
+        kind, value = reader.recv()
+    except EOFError:
+        process.join()
+        raise HandUQError(
+            f"a rendering process ended before its samples were done (exit code {process.exitcode})"
+        ) from None
+    if kind == "error":
+        raise value
+    return value

@@ -13,15 +13,24 @@ Formats:
     paper release's JSON (``[[u_0, u_1, ...]]``, a list holding one list with 21 numbers per
     sample) or ``.npz`` with ``cov (N, 63, 63)``, a lower Cholesky factor of it
     ``cov_tril`` (``C = L L^T``) or of the precision ``precision_tril`` (``C^-1 = L L^T``),
-    or ``joint_cov (N, 21, 3, 3)``, and optionally ``pred_sha256``: the SHA-256 (hex) of the
-    bytes of the ``pred.json`` the covariances belong to (``handuq infer`` writes it; a
-    different prediction file is refused).
+    or ``joint_cov (N, 21, 3, 3)``, and ``pred_sha256``: the SHA-256 (hex) of the bytes of the
+    ``pred.json`` the covariances belong to (``handuq infer`` writes it; a different prediction
+    file is refused, and so is an archive without the entry unless ``unpaired`` is given).
+
+Checked at read time, naming the file and the sample: JSON numbers only where numbers belong
+(``true``, strings and ``null`` are refused, not read as 1, a number or NaN), finite values,
+coordinates within :data:`COORDINATE_LIMIT_M` of the camera (a larger one is a unit mistake or
+garbage, and would overflow the squared errors), at least one sample, uncertainties and
+variances > 0 and at most :data:`VARIANCE_LIMIT_M2`.
 """
 
 from __future__ import annotations
 
+import array
 import hashlib
+import json
 import os
+import sys
 import zipfile
 from dataclasses import dataclass
 from itertools import chain
@@ -30,6 +39,7 @@ from pathlib import Path
 import numpy as np
 from scipy.linalg import solve_triangular
 
+from handuq import signals
 from handuq.errors import InputError
 from handuq.evaluation.calibration import joint_blocks
 from handuq.fileio import read_json
@@ -37,6 +47,7 @@ from handuq.geometry import ho3d_to_handuq_covariance, ho3d_to_handuq_points
 from handuq.topology import HO3D_TO_OPENPOSE, JOINT_DIM, NUM_JOINTS, NUM_VERTICES, OUT_DIM
 
 __all__ = [
+    "COORDINATE_LIMIT_M",
     "DATASETS",
     "FULL_KEYS",
     "GT_JOINTS_FILE",
@@ -59,17 +70,24 @@ _SYMMETRY_RTOL = 1e-6
 FULL_KEYS = ("cov", "cov_tril", "precision_tril")
 # the .npz entry naming, by its SHA-256, the pred.json file the covariances belong to
 PRED_SHA256_KEY = "pred_sha256"
+# no hand is this far from a camera, m: a larger coordinate is a unit mistake or garbage
+COORDINATE_LIMIT_M = 100.0
+VARIANCE_LIMIT_M2 = COORDINATE_LIMIT_M**2
+_NUMBER_TYPES = (int, float)  # what a JSON number parses to (a bool is not one)
+_PLURALS = {"vertex": "vertices"}
 
 
 @dataclass(frozen=True)
 class PredictedUncertainty:
     """One method's uncertainty. ``scalar (N, 21)`` always (the trace of each joint's block
     for a Gaussian, m^2); ``joint_cov (N, 21, 3, 3)`` when a distribution was given (the
-    blocks of ``cov`` for a full one); ``cov (N, 63, 63)`` only for a full covariance."""
+    blocks of ``cov`` for a full one); ``cov (N, 63, 63)`` only for a full covariance.
+    ``paired``: the file's ``pred_sha256`` was checked against the prediction file."""
 
     scalar: np.ndarray
     joint_cov: np.ndarray | None = None
     cov: np.ndarray | None = None
+    paired: bool = False
 
     @property
     def has_distribution(self) -> bool:
@@ -77,48 +95,107 @@ class PredictedUncertainty:
 
 
 def _points(items: object, path: Path, count: int, what: str) -> np.ndarray:
-    """``items`` (a list of ``count x 3`` lists) as ``(N, count, 3)`` float64, validated."""
+    """``items`` (a list of ``count x 3`` lists of numbers) as ``(N, count, 3)`` float64,
+    validated (finite, within :data:`COORDINATE_LIMIT_M`)."""
+    nouns = ("joint" if count == NUM_JOINTS else "vertex", "coordinate")
+    array = _numbers(items, path, (count, JOINT_DIM), what, nouns)
+    far = (np.abs(array.reshape(len(array), -1)) > COORDINATE_LIMIT_M).any(axis=1)
+    if far.any():
+        index = int(np.argmax(far))
+        value = array[index].flat[int(np.argmax(np.abs(array[index]) > COORDINATE_LIMIT_M))]
+        raise InputError(
+            path,
+            f"{what}: coordinate {value:.3g} is beyond +-{COORDINATE_LIMIT_M:g} m "
+            "(coordinates are in metres)",
+            index,
+        )
+    return array
+
+
+def _numbers(
+    items: object, path: Path, shape: tuple[int, ...], what: str, nouns: tuple[str, ...]
+) -> np.ndarray:
+    """The one place where JSON arrays become float arrays: ``items``, a non-empty list of
+    samples each nested as ``shape`` of JSON numbers, as ``(N, *shape)`` finite float64.
+
+    Anything else raises :class:`InputError` naming the sample and, by ``nouns`` (``joint``,
+    ``coordinate``), the entry: a wrong length, a ``true`` (``np.asarray([True])`` would be
+    ``[1.0]``), a string, a ``null`` or a list where a number belongs, a NaN or an infinity.
+    """
     if not isinstance(items, list):
         raise InputError(path, f"expected a list of {what}, got {type(items).__name__}")
-    array = _flat_points(items, count)
-    if array is None or array.shape[1:] != (count, JOINT_DIM) or array.ndim != 3:
-        if not items:
-            return np.zeros((0, count, JOINT_DIM))
+    if not items:
+        raise InputError(path, f"{what}: no samples (an empty list)")
+    array = _flat_numbers(items, shape)
+    if array is None:
         for index, item in enumerate(items):
-            try:
-                sample = np.asarray(item, dtype=np.float64)
-            except (ValueError, TypeError):
-                raise InputError(
-                    path, f"{what}: not a {count} x 3 list of numbers", index
-                ) from None
-            if sample.shape != (count, JOINT_DIM):
-                raise InputError(
-                    path,
-                    f"{what}: expected {count} x 3 coordinates, got shape {sample.shape}",
-                    index,
-                )
-        raise InputError(path, f"{what}: not a list of {count} x 3 coordinates")
+            problem = _nesting_problem(item, shape, nouns)
+            if problem is not None:
+                raise InputError(path, f"{what}: {problem}", index)
+        raise InputError(path, f"{what}: not a list of {_shape_text(shape)} numbers")
     _check_finite(array, path, what)
     return array
 
 
-def _flat_points(items: list, count: int) -> np.ndarray | None:
-    """``items`` as ``(N, count, 3)`` float64 when it is exactly a list of ``count`` lists of 3
-    numbers each, else None (the caller then finds the offending sample).
+def _flat_numbers(items: list, shape: tuple[int, ...]) -> np.ndarray | None:
+    """``items`` as ``(N, *shape)`` float64 when it is exactly lists nested as ``shape`` down
+    to JSON numbers, else None (the caller then finds the offending sample).
 
-    ``np.fromiter`` over the chained lists is about twice as fast as ``np.array`` on nested
-    lists (no shape discovery); the lengths are checked first, so the counts cannot mislead.
+    The lengths of each level are checked first (at C speed, ``set(map(len, ...))``), so the
+    counts cannot mislead; then one ``array.array("d", ...)`` over the chained innermost lists
+    (about twice as fast as ``np.array`` on nested lists: no shape discovery), which refuses a
+    string, a ``null`` or a list where a number belongs, as ``np.fromiter`` does not; a bool,
+    which it reads as 0 or 1, is looked for among the values that are 0 or 1.
     """
+    level = items
     try:
-        if set(map(len, items)) != {count}:
+        for size in shape[:-1]:
+            if set(map(len, level)) != {size}:
+                return None
+            level = list(chain.from_iterable(level))
+        if set(map(len, level)) != {shape[-1]}:
             return None
-        points = list(chain.from_iterable(items))
-        if set(map(len, points)) != {JOINT_DIM}:
-            return None
-        flat = np.fromiter(chain.from_iterable(points), dtype=np.float64, count=len(points) * 3)
-    except (ValueError, TypeError):
+        flat = np.frombuffer(array.array("d", chain.from_iterable(level)), dtype=np.float64)
+    except (TypeError, OverflowError):  # no len(), not a real number, beyond float64
         return None
-    return flat.reshape(len(items), count, JOINT_DIM)
+    for index in np.flatnonzero((flat == 0.0) | (flat == 1.0)):
+        if type(level[index // shape[-1]][index % shape[-1]]) is bool:
+            return None
+    return flat.reshape(len(items), *shape)
+
+
+def _shape_text(shape: tuple[int, ...]) -> str:
+    return " x ".join(map(str, shape))
+
+
+def _nesting_problem(
+    item: object, shape: tuple[int, ...], nouns: tuple[str, ...], where: tuple[int, ...] = ()
+) -> str | None:
+    """What makes one sample other than lists nested as ``shape`` down to JSON numbers (the
+    first such entry, named by ``nouns``), or None. ``where``: the indices down to ``item``."""
+    place = ", ".join(f"{noun} {index}" for noun, index in zip(nouns, where, strict=False))
+    depth = len(where)
+    if depth == len(shape):
+        if type(item) not in _NUMBER_TYPES:
+            return f"{place}: {_shown(item)} is not a number"
+        if type(item) is int and abs(item) > sys.float_info.max:
+            return f"{place}: {_shown(item)} is too large a number"
+        return None
+    if type(item) is not list or len(item) != shape[depth]:
+        plural = _PLURALS.get(nouns[depth], nouns[depth] + "s")
+        got = f"has {len(item)} {plural}" if type(item) is list else f"is {_shown(item)}"
+        return f"expected {_shape_text(shape)} numbers; {place or 'the sample'} {got}"
+    for index, entry in enumerate(item):
+        problem = _nesting_problem(entry, shape, nouns, (*where, index))
+        if problem is not None:
+            return problem
+    return None
+
+
+def _shown(value: object) -> str:
+    """``value`` as JSON, shortened to 40 characters."""
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _check_finite(array: np.ndarray, path: Path, what: str) -> None:
@@ -175,29 +252,30 @@ def _scalar_uncertainty(path: Path, dataset: str) -> np.ndarray:
         raise InputError(
             path, "expected the release format: a list holding one list of 21 numbers per sample"
         )
-    items = data[0]
-    try:
-        values = np.array(items, dtype=np.float64)
-    except (ValueError, TypeError):
-        values = None
-    if values is None or values.ndim != 2 or values.shape[1] != NUM_JOINTS:
-        for index, item in enumerate(items):
-            try:
-                row = np.asarray(item, dtype=np.float64)
-            except (ValueError, TypeError):
-                raise InputError(path, "not a list of 21 numbers", index) from None
-            if row.shape != (NUM_JOINTS,):
-                raise InputError(path, f"expected 21 numbers, got shape {row.shape}", index)
-        raise InputError(path, "expected a list of 21 numbers per sample")
-    _check_finite(values, path, "uncertainty")
-    negative = (values < 0).any(axis=1)
-    if negative.any():
-        raise InputError(path, "negative uncertainty", int(np.argmax(negative)))
+    values = _numbers(data[0], path, (NUM_JOINTS,), "uncertainty", ("joint",))
+    if (found := _out_of_variance_range(values)) is not None:
+        index, joint, problem = found
+        raise InputError(path, f"uncertainty: joint {joint}: {problem}", index)
     return values[:, list(HO3D_TO_OPENPOSE)] if dataset == "ho3d" else values
 
 
+def _out_of_variance_range(variances: np.ndarray) -> tuple[int, int, str] | None:
+    """The first ``(sample, column, problem)`` of ``variances (M, K)`` (m^2) that is not > 0 or
+    is beyond :data:`VARIANCE_LIMIT_M2`, or ``None``."""
+    for bad, problem in (
+        (variances <= 0, "is not > 0"),
+        (variances > VARIANCE_LIMIT_M2, f"m^2 is beyond ({COORDINATE_LIMIT_M:g} m)^2"),
+    ):
+        if bad.any():
+            index = int(np.argmax(bad.any(axis=1)))
+            column = int(np.argmax(bad[index]))
+            return index, column, f"{variances[index, column]:.3g} {problem}"
+    return None
+
+
 def _check_covariance(cov: np.ndarray, path: Path, key: str, group: int = 1) -> np.ndarray:
-    """Validate ``cov (M, d, d)``: finite, symmetric, non-negative variances, positive definite.
+    """Validate ``cov (M, d, d)``: finite, symmetric, variances > 0 and at most
+    :data:`VARIANCE_LIMIT_M2`, positive definite.
 
     ``group`` matrices make one sample (21 for per-joint blocks); errors name sample and joint.
     """
@@ -215,12 +293,9 @@ def _check_covariance(cov: np.ndarray, path: Path, key: str, group: int = 1) -> 
     if bad.any():
         index = int(np.argmax(bad))
         raise fail(index, f"covariance is not symmetric (max |C - C^T| = {asym[index]:.3g})")
-    variances = np.diagonal(cov, axis1=-2, axis2=-1)
-    negative = (variances < 0).any(axis=1)
-    if negative.any():
-        index = int(np.argmax(negative))
-        dim = int(np.argmax(variances[index] < 0))
-        raise fail(index, f"negative variance (coordinate {dim})")
+    if (found := _out_of_variance_range(np.diagonal(cov, axis1=-2, axis2=-1))) is not None:
+        index, dim, problem = found
+        raise fail(index, f"variance of coordinate {dim}: {problem}")
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
     try:
         np.linalg.cholesky(cov)
@@ -285,7 +360,7 @@ def _check_pairing(path: Path, recorded: np.ndarray, pred_path: Path) -> None:
 
 
 def _distribution_uncertainty(
-    path: Path, dataset: str, pred_path: Path | None
+    path: Path, dataset: str, pred_path: Path | None, unpaired: bool
 ) -> PredictedUncertainty:
     keys = (*FULL_KEYS, "joint_cov", PRED_SHA256_KEY)
     try:
@@ -295,8 +370,16 @@ def _distribution_uncertainty(
         raise InputError(path, "file not found") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
         raise InputError(path, f"not a readable .npz archive ({error})") from None
-    if pred_path is not None and PRED_SHA256_KEY in arrays:
+    paired = pred_path is not None and PRED_SHA256_KEY in arrays
+    if paired:
         _check_pairing(path, arrays[PRED_SHA256_KEY], pred_path)
+    elif pred_path is not None and not unpaired:
+        raise InputError(
+            path,
+            f"no {PRED_SHA256_KEY} entry: nothing shows that it belongs to {pred_path}; add "
+            f"the SHA-256 of that file's bytes as {PRED_SHA256_KEY} (handuq infer writes it) "
+            "or give --unpaired to evaluate the two unchecked",
+        )
     key = next((k for k in (*FULL_KEYS, "joint_cov") if k in arrays), None)
     if key is None:
         raise InputError(
@@ -305,10 +388,9 @@ def _distribution_uncertainty(
             "'joint_cov' (N, 21, 3, 3)",
         )
     expected = (NUM_JOINTS, JOINT_DIM, JOINT_DIM) if key == "joint_cov" else (OUT_DIM, OUT_DIM)
-    try:
-        values = np.asarray(arrays[key], dtype=np.float64)
-    except (ValueError, TypeError):
-        raise InputError(path, f"{key}: not a numeric array") from None
+    if arrays[key].dtype.kind not in "fiu":  # a bool, complex or string array is no covariance
+        raise InputError(path, f"{key}: expected real numbers, got dtype {arrays[key].dtype}")
+    values = np.asarray(arrays[key], dtype=np.float64)
     if values.ndim != 1 + len(expected) or values.shape[1:] != expected:
         shape = "x".join(map(str, expected))
         raise InputError(
@@ -330,7 +412,7 @@ def _distribution_uncertainty(
             blocks = ho3d_to_handuq_covariance(blocks)
         cov = None
     scalar = np.trace(blocks, axis1=-2, axis2=-1)
-    return PredictedUncertainty(scalar=scalar, joint_cov=blocks, cov=cov)
+    return PredictedUncertainty(scalar=scalar, joint_cov=blocks, cov=cov, paired=paired)
 
 
 def load_uncertainty(
@@ -338,19 +420,20 @@ def load_uncertainty(
     dataset: str = "freihand",
     num_hands: int | None = None,
     pred_path: str | os.PathLike[str] | None = None,
+    unpaired: bool = False,
 ) -> PredictedUncertainty:
     """Read a release-format ``.json`` (scalars only: sorting metrics) or an ``.npz`` with
     covariances (full distributions: NLL and coverage too).
 
     With ``num_hands``, the file must hold that number of hands. With ``pred_path``, an
-    ``.npz`` that records the digest of its prediction file (``pred_sha256``) must match that
-    file's bytes; archives without the entry are accepted.
+    ``.npz`` must record the digest of that prediction file's bytes (``pred_sha256``); with
+    ``unpaired`` too, one without the entry is accepted unchecked (``paired`` is then False).
     """
     _check_dataset(dataset)
     path = Path(path)
     if path.suffix.lower() == ".npz":
         result = _distribution_uncertainty(
-            path, dataset, None if pred_path is None else Path(pred_path)
+            path, dataset, None if pred_path is None else Path(pred_path), unpaired
         )
     else:
         result = PredictedUncertainty(scalar=_scalar_uncertainty(path, dataset))
@@ -393,7 +476,9 @@ def load_inputs(
     jobs += [(load_predictions, (path, dataset)) for path in pred_paths]
     workers = min(len(jobs), processes or 1)
     if workers > 1:
-        with ProcessPoolExecutor(workers, mp_context=get_context("fork")) as pool:
+        with ProcessPoolExecutor(
+            workers, mp_context=get_context("fork"), initializer=signals.pool_worker_init
+        ) as pool:
             results = list(pool.map(_load_in_worker, jobs))
     else:
         results = [_load_in_worker(job) for job in jobs]
