@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -216,3 +217,15 @@ def test_format_1_configs_hold_num_samples_in_the_loss_section(tmp_path):
     assert load_config(path, ["loss.num_samples=7"]).loss.num_samples == 7
     stage2 = load_config(REPO / "benchmarks/pretrain_runs/stage2/config.yaml")
     assert stage2.preset == "pretrain" and stage2.loss.num_samples == 25
+
+
+def test_a_saved_config_with_a_preset_label_of_its_own_loads(tmp_path):
+    """The demo labels its fine-tunes ``preset: demo-quick``; a demo stopped after a
+    variant's first checkpoint could not resume (``unknown training preset 'demo-quick'``).
+    Catches a complete config resolved over its preset's name; a partial one still names it."""
+    config = dataclasses.replace(load_config(None, ["optim.lr=3e-4"]), preset="demo-quick")
+    save_config(config, tmp_path / "config.yaml")
+    assert load_config(tmp_path / "config.yaml") == config
+    (tmp_path / "partial.yaml").write_text("preset: demo-quick\noptim: {lr: 1.0e-4}\n")
+    with pytest.raises(InputError, match="unknown training preset 'demo-quick'"):
+        load_config(tmp_path / "partial.yaml")

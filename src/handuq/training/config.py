@@ -443,9 +443,16 @@ def config_from_dict(values: dict[str, Any], source: str | None = None) -> RunCo
 
 
 def _over_preset(values: dict[str, Any], source: str | None) -> dict[str, Any]:
-    """The full config dict of ``values``' preset (default ``tiny``) updated by ``values``."""
+    """The full config dict of ``values``' preset (default ``tiny``) updated by ``values``.
+
+    A complete config (every section: a run's ``config.yaml``) needs no preset beneath it, so
+    its ``preset`` may be a label of its own (the demo's ``demo-quick``)."""
+    name = values.get("preset", "tiny")
+    sections = {f.name for f in dataclasses.fields(RunConfig)} - {"preset"}
+    if sections <= values.keys() and name not in TRAINING_PRESETS:
+        name = "tiny"
     try:
-        preset = preset_config(values.get("preset", "tiny"))
+        preset = preset_config(name)
     except ValueError as error:
         raise InputError(source, str(error)) from None
     return _merge(config_to_dict(preset), values)
