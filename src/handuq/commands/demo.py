@@ -34,11 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from handuq.demo.run import run_demo
-    from handuq.errors import InputError
-    from handuq.training.config import SEED_LIMIT
+    from handuq.training.config import check_seed
 
-    if not 0 <= args.seed < SEED_LIMIT:  # before any data is made, as train and synth do
-        raise InputError(None, f"--seed must be in [0, {SEED_LIMIT - 1}], got {args.seed}")
+    check_seed("--seed", args.seed)  # before any data is made, as train and synth do
 
     command = "handuq " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv else ""
     run_demo(

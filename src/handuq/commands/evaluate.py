@@ -187,12 +187,11 @@ def _check_split(fraction: float | None, n: int) -> None:
 
 def _check_numbers(bootstrap: int, seed: int) -> None:
     """Refuse a bootstrap too large to draw and a seed outside train's range."""
-    from handuq.training.config import SEED_LIMIT  # imports torch, as the metrics do
+    from handuq.training.config import check_seed  # imports torch, as the metrics do
 
     if not 0 <= bootstrap <= MAX_BOOTSTRAP:
         raise InputError(None, f"--bootstrap must be in [0, {MAX_BOOTSTRAP}], got {bootstrap}")
-    if not 0 <= seed < SEED_LIMIT:
-        raise InputError(None, f"--seed must be in [0, {SEED_LIMIT - 1}], got {seed}")
+    check_seed("--seed", seed)
 
 
 def _non_finite(value: object, where: str = "") -> Iterator[tuple[str, float]]:

@@ -46,6 +46,7 @@ __all__ = [
     "RunConfig",
     "TrainerConfig",
     "apply_overrides",
+    "check_seed",
     "config_from_dict",
     "config_to_dict",
     "from_format_1",
@@ -286,6 +287,12 @@ TRAINING_PRESETS: dict[str, RunConfig] = {
     "paper": _paper(),
     "pretrain": _pretrain(),
 }
+
+
+def check_seed(flag: str, seed: int) -> None:
+    """Refuse a command's ``flag`` seed outside train's range ``[0, SEED_LIMIT)``, in one line."""
+    if not 0 <= seed < SEED_LIMIT:
+        raise InputError(None, f"{flag} must be in [0, {SEED_LIMIT - 1}], got {seed}")
 
 
 def preset_config(name: str) -> RunConfig:
