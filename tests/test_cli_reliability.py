@@ -304,3 +304,43 @@ def test_demo_refuses_a_seed_out_of_range_before_any_work(tmp_path, capsys, seed
     code = main(["demo", "--preset", "tiny", "--seed", str(seed), "--out", str(out)])
     _refused(code, capsys, "demo", f"--seed must be in [0, 4294967295], got {seed}")
     assert not out.exists()
+
+
+_STALLED_IMPORT = """
+import importlib.abc, sys, time
+from handuq.cli import main
+
+class StalledImport(importlib.abc.MetaPathFinder):  # the command's module takes its time
+    def find_spec(self, name, path=None, target=None):
+        if name == "handuq.commands.synth":
+            print("importing", flush=True)
+            time.sleep(600)
+        return None
+
+sys.meta_path.insert(0, StalledImport())
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP])
+def test_a_stop_signal_while_the_command_is_imported_is_one_line(tmp_path, signum):
+    """A stop signal while ``handuq synth``'s module is still being imported (torch takes
+    seconds): exit ``128 + signum`` and one line. Catches the signal policy installed only
+    after the parser has imported the command (SIGINT was then a ``KeyboardInterrupt``
+    traceback; SIGTERM and SIGHUP killed the process with no line)."""
+    argv = ["synth", "--out", str(tmp_path / "set"), "--n", "4"]
+    process = subprocess.Popen(
+        [sys.executable, "-c", _STALLED_IMPORT, *argv],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        ready, _, _ = select.select([process.stdout], [], [], 120)
+        assert ready, "the import of handuq.commands.synth did not start within 120 s"
+        assert process.stdout.readline().strip() == "importing"
+        process.send_signal(signum)
+        _, err = process.communicate(timeout=60)
+    finally:
+        process.kill()
+    assert process.returncode == 128 + signum
+    assert err.splitlines() == [f"handuq synth: stopped by {signal.Signals(signum).name}"]
+    assert not (tmp_path / "set").exists()

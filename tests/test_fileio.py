@@ -263,14 +263,30 @@ def test_json_depth_ignores_brackets_in_strings_and_reads_nan(tmp_path):
             "line 1, column 1003: exceeded maximum nesting depth",
         ),
         ("a: " + "[" * 40 + "]" * 40 + "\n", "line 1, column 35: nested more than 32 levels deep"),
+        (
+            "l0: &l0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]\n"
+            + "".join(f"l{i}: &l{i} [{', '.join([f'*l{i - 1}'] * 10)}]\n" for i in range(1, 9)),
+            "line 1, column 1: its aliases expand to 1.23e+09 values (at most 1,000,000): "
+            "a billion-laughs document",
+        ),
         ("a: [1, 2\n", "line 2, column 1: did not find expected ',' or ']'"),
         ("a: 1\n b: 2\n", "line 2, column 3: mapping values are not allowed in this context"),
     ],
-    ids=["repeated-key", "python-tag", "deep", "deeper-than-32", "unclosed", "indentation"],
+    ids=[
+        "repeated-key",
+        "python-tag",
+        "deep",
+        "deeper-than-32",
+        "billion-laughs",
+        "unclosed",
+        "indentation",
+    ],  # fmt: skip
 )
 def test_yaml_is_read_within_bounds_in_one_line(tmp_path, text, problem):
     """Catches PyYAML's own errors reaching the user (4-8 lines, or a RecursionError for deep
-    nesting), the last of two repeated keys winning silently, and a tag that builds objects."""
+    nesting), the last of two repeated keys winning silently, a tag that builds objects, and
+    aliases expanding to a billion values (9 lines of text; whatever walks the value, such as
+    an error message showing it, then runs out of memory)."""
     path = tmp_path / "run.yaml"
     path.write_text(text)
     with pytest.raises(InputError) as info:
@@ -288,6 +304,7 @@ def test_yaml_files_are_bounded_and_utf8(tmp_path):
         read_yaml(path, max_bytes=1000)
     assert read_yaml(path)["a"][-1] == 1
     assert parse_yaml("[0.9, 0.99]") == [0.9, 0.99]
+    assert parse_yaml("lr: &lr 1.0e-4\nhead_lr: *lr\n") == {"lr": 1e-4, "head_lr": 1e-4}
 
 
 @pytest.mark.parametrize("enabled", [True, False])

@@ -73,9 +73,26 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``handuq`` console script; returns the exit code."""
+    """Entry point of the ``handuq`` console script; returns the exit code.
+
+    The signal policy is installed first, so a stop while a command's module is still being
+    imported (torch takes seconds) ends like any other stop: one line, exit ``128 + signum``.
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if a in COMMANDS), None)
+    prog = f"handuq {command}" if command else "handuq"
+    signals.install()
+    try:
+        return _dispatch(argv, command)
+    except signals.Stopped as stop:
+        print(f"{prog}: stopped by {signals.signal_name(stop.signum)}", file=sys.stderr)
+        return signals.exit_code(stop.signum)
+    except Exception as error:  # noqa: BLE001 - every error is one line; see report_error
+        print(f"{prog}: error: {report_error(error)}", file=sys.stderr)
+        return 2
+
+
+def _dispatch(argv: list[str], command: str | None) -> int:
     try:
         args = build_parser(command).parse_args(argv)
     except SystemExit as stop:  # --help, --version, or a bad command line (one line printed)
@@ -83,17 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command is None:
         build_parser().print_help()
         return 2
-    signals.install()
-    try:
-        return int(_load(args.command).run(args) or 0)
-    except signals.Stopped as stop:
-        print(
-            f"handuq {args.command}: stopped by {signals.signal_name(stop.signum)}", file=sys.stderr
-        )
-        return signals.exit_code(stop.signum)
-    except Exception as error:  # noqa: BLE001 - every error is one line; see report_error
-        print(f"handuq {args.command}: error: {report_error(error)}", file=sys.stderr)
-        return 2
+    return int(_load(args.command).run(args) or 0)
 
 
 if __name__ == "__main__":

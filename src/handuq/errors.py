@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import os
+import re
 from os import PathLike
+
+# what torch's CPU and CUDA allocators say when an allocation fails
+_OUT_OF_MEMORY = re.compile(r"can't allocate memory|out of memory", re.IGNORECASE)
 
 
 class HandUQError(Exception):
@@ -43,6 +47,8 @@ def report_error(error: Exception) -> str:
         MemoryError: "not enough memory for this input",
         RecursionError: "input nested too deeply",
     }.get(type(error), f"unexpected {type(error).__name__}")
+    if isinstance(error, RuntimeError) and _OUT_OF_MEMORY.search(str(error)):
+        kind = "not enough memory for this input"  # torch's allocators raise RuntimeError
     detail = str(error).splitlines()[0] if str(error) else ""
     return f"{kind}{': ' + detail if detail else ''} (HANDUQ_TRACEBACK=1 shows where)"
 

@@ -37,6 +37,7 @@ __all__ = [
     "CONFIG_BYTES",
     "DATA_BYTES",
     "MAX_DEPTH",
+    "MAX_YAML_VALUES",
     "SMALL_BYTES",
     "atomic_open",
     "atomic_path",
@@ -57,6 +58,7 @@ SMALL_BYTES = 16 * 2**20  # boxes, settings, manifests
 CONFIG_BYTES = 2**20  # a run config is a few kB; YAML parses at about 1 MB/s
 DATA_BYTES = 8 * 2**30  # data files: FreiHAND's largest JSON (training_verts) is 1.4 GB
 MAX_DEPTH = 32  # handuq's files nest 5 deep at most; FreiHAND's arrays 3
+MAX_YAML_VALUES = 10**6  # a 1 MiB config holds fewer; aliases may not expand beyond it
 _SYSTEM_FOLDERS = (Path("/dev"), Path("/proc"), Path("/sys"))
 _SCRATCH_FOLDERS = (Path("/dev/shm"),)  # a memory-backed folder for files, not a device
 
@@ -260,6 +262,11 @@ class _BoundedLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # libyaml 
                 stack.extend((child, depth + 1) for child in current.value)
             elif isinstance(current, yaml.MappingNode):
                 stack.extend((child, depth + 1) for pair in current.value for child in pair)
+        if (values := _expanded_size(node, {})) > MAX_YAML_VALUES:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"its aliases expand to {values:.3g} values (at most "
+                f"{MAX_YAML_VALUES:,}): a billion-laughs document", node.start_mark,
+            )  # fmt: skip
         return super().construct_document(node)
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
@@ -272,6 +279,20 @@ class _BoundedLoader(getattr(yaml, "CSafeLoader", yaml.SafeLoader)):  # libyaml 
                 )
             seen.add(key)
         return super().construct_mapping(node, deep=deep)
+
+
+def _expanded_size(node: yaml.Node, sizes: dict[int, int]) -> int:
+    """The number of values in ``node`` with every alias expanded (a shared node counts each
+    time it is used), each shared node computed once; the depth is already bounded."""
+    if id(node) not in sizes:
+        if isinstance(node, yaml.SequenceNode):
+            children = node.value
+        elif isinstance(node, yaml.MappingNode):
+            children = [child for pair in node.value for child in pair]
+        else:
+            children = []
+        sizes[id(node)] = 1 + sum(_expanded_size(child, sizes) for child in children)
+    return sizes[id(node)]
 
 
 @contextlib.contextmanager

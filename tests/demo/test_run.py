@@ -3,6 +3,7 @@
 import json
 import math
 from dataclasses import asdict, replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from handuq.errors import HandUQError
 from handuq.evaluation.baselines import procrustes_mean_pose
 from handuq.evaluation.pose import pose_metrics
 from handuq.models import load_model
+from handuq.uncertainty.heads import HEADS
 
 
 def test_demo_writes_every_artefact(demo_out):
@@ -40,6 +42,53 @@ def test_demo_writes_every_artefact(demo_out):
     assert f"fine-tuned from the backbone `{SHIPPED_BACKBONE}` with the backbone frozen" in report
     assert "FreiHAND-like views" in report  # the shipped backbone's ratio there
     assert (demo_out / "features" / "training.pt").is_file()
+
+
+def _layout_files(layout: DemoLayout) -> list:
+    shared = [v.name for v in VARIANTS if HEADS[v.head].has_shared_weight]
+    return layout.files([v.name for v in VARIANTS], shared)
+
+
+def test_the_layout_lists_every_file_the_demo_writes(demo_out):
+    """The files checked before the demo starts are the files it writes, below its data, run
+    folders and figures. Catches a new output left out of :meth:`DemoLayout.files` (a folder in
+    its place would then be found only when the demo writes it, minutes in)."""
+    own = ("data", "runs", "figures")
+    written = {
+        path for path in demo_out.rglob("*")
+        if path.is_file() and path.relative_to(demo_out).parts[0] not in own
+    }  # fmt: skip
+    assert written == set(_layout_files(DemoLayout(demo_out)))
+
+
+@pytest.mark.parametrize(
+    "taken", ["summary.json", "report.md", "eval/ours/shared_weight.json", "checkpoints/full.ckpt"]
+)
+def test_a_folder_where_a_demo_file_goes_is_refused_before_any_work(tmp_path, capsys, taken):
+    """A folder where one of the demo's files goes: one line naming it, exit 2, at once (for
+    ``summary.json`` the whole demo ran, 3 minutes, before its write failed) and nothing
+    made. Catches the up-front check of :meth:`DemoLayout.files` dropped from ``run_demo``."""
+    out = tmp_path / "demo"
+    (out / taken).mkdir(parents=True)
+    code = main(["demo", "--preset", "tiny", "--out", str(out), "--no-progress"])
+    assert code == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"handuq demo: error: {out / taken}: is a folder; give the path of the file to write"
+    ]
+    assert [p.relative_to(out) for p in out.rglob("*") if p.is_file()] == []
+    assert not (out / "data").exists()
+
+
+def test_a_demo_into_a_system_folder_creates_nothing(capsys):
+    """``demo --out /dev/NAME`` (writable for root) was refused only after the folder was
+    made. Catches the folder's check coming after ``mkdir``."""
+    out = Path("/dev/handuq-test-demo")
+    assert not out.exists()
+    code = main(["demo", "--preset", "tiny", "--out", str(out), "--no-progress"])
+    assert code == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("handuq demo: error: /dev/handuq-test-demo")
+    assert not out.exists()
 
 
 def test_every_variant_starts_from_the_shipped_backbone_and_keeps_it(demo_out):

@@ -3,6 +3,7 @@ closed forms, ``scipy.stats.multivariate_normal``, Monte Carlo, per-hand loops."
 
 import json
 import pickle
+import warnings
 
 import numpy as np
 import pytest
@@ -299,17 +300,36 @@ def _bad_map(tmp_path, kind):
         return tmp_path / "absent.npy", "file not found"
     if kind == "suffix":
         return _map_file(tmp_path, "m.json", rows), "unknown map format"
+    if kind == "empty":
+        path = tmp_path / "empty.csv"
+        path.write_text("# a header and no rows\n")
+        return path, "no rows (an empty map)"
     path = tmp_path / "bad.csv"
     path.write_text("1, 2, x\n")
     return path, "cannot read the map"
 
 
 @pytest.mark.parametrize(
-    "kind", ["shape", "nan", "pickle", "multiple", "dependent", "key", "missing", "suffix", "text"]
+    "kind",
+    [
+        "shape",
+        "nan",
+        "pickle",
+        "multiple",
+        "dependent",
+        "key",
+        "missing",
+        "suffix",
+        "text",
+        "empty",
+    ],
 )
 def test_load_map_names_the_file_and_the_problem(tmp_path, kind):
+    """Each bad map is one error naming the file, and no warning comes before it (an empty
+    CSV made numpy's loadtxt warn, two more lines in the CLI)."""
     path, message = _bad_map(tmp_path, kind)
-    with pytest.raises(InputError) as caught:
+    with pytest.raises(InputError) as caught, warnings.catch_warnings():
+        warnings.simplefilter("error")
         load_map(path)
     assert message in str(caught.value) and str(path) in str(caught.value)
 

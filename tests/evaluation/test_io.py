@@ -1,5 +1,6 @@
 import json
 import signal
+import warnings
 
 import numpy as np
 import pytest
@@ -205,6 +206,21 @@ def test_parallel_loading_matches_and_reports_errors(tmp_path, processes):
         "malformed", None, lambda: load_inputs(tmp_path / "gt", [bad], processes=processes)
     )
     assert err.path == str(bad)
+
+
+@pytest.mark.parametrize("key", ["cov_tril", "precision_tril"])
+def test_a_factor_whose_covariance_overflows_is_refused_without_a_warning(tmp_path, key):
+    """``precision_tril = 1e-200 I`` (a covariance of 1e400 m^2) or ``cov_tril = 1e200 I``:
+    refused as one error naming the sample, with no numpy overflow warning before it (the CLI
+    printed two more lines). Catches the product computed without ``np.errstate``."""
+    scale = 1e-200 if key == "precision_tril" else 1e200
+    factor = np.tile(np.eye(63), (2, 1, 1))
+    factor[1] *= scale
+    path = tmp_path / "u.npz"
+    np.savez(path, **{key: factor})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _expect(f"{key}: NaN or infinite", 1, lambda: load_uncertainty(path))
 
 
 def test_points_whose_lengths_only_add_up_are_rejected(tmp_path):

@@ -236,3 +236,19 @@ def test_wrong_shape_and_missing_key_name_the_key(tmp_path):
         pickle.dump(missing, handle, protocol=2)
     with pytest.raises(InputError, match="hands_mean"):
         load_mano(tmp_path / "missing.pkl")
+
+
+@pytest.mark.parametrize("where", ["/dev/zero", "folder.pkl"])
+def test_a_path_that_is_not_a_file_is_named_as_such(tmp_path, where):
+    """``convert-mano /dev/zero`` said "MANO model file not found". Catches a device or a folder
+    reported as missing."""
+    path = Path(where) if where.startswith("/") else tmp_path / where
+    if not path.exists():
+        path.mkdir()
+    with pytest.raises(InputError) as info:
+        load_mano(path)
+    assert str(info.value) == (
+        f"{path}: not a regular file (a folder, device or pipe); give a MANO file"
+    )
+    with pytest.raises(InputError, match="MANO model file not found"):
+        load_mano(tmp_path / "absent.pkl")

@@ -118,6 +118,18 @@ def test_bad_overrides_raise_input_error_naming_the_key(override, message):
         load_config(None, [override])
 
 
+def test_a_bad_value_is_shown_in_a_few_characters():
+    """A 100,000-item list where two numbers belong: the message shows its start, not the
+    whole value (a value built from YAML aliases printed 1.4 GB). Catches ``{value!r}``."""
+    big = "[" + ", ".join(["[1, 2, 3, 4, 5, 6, 7, 8]"] * 100_000) + "]"
+    with pytest.raises(InputError) as info:
+        load_config(None, [f"optim.betas={big}"])
+    message = str(info.value)
+    assert message.startswith("override 'optim.betas=[[1, 2, 3, 4, 5,")
+    assert "expected 2 values, got [[1, 2, 3, 4, 5, 6, ...], " in message
+    assert len(message) < 2000
+
+
 def test_unknown_key_in_file_names_the_file(tmp_path):
     path = tmp_path / "run.yaml"
     path.write_text("optim: {lrr: 1}\n")
@@ -169,7 +181,7 @@ def test_config_dict_is_plain_and_resolves_back():
             "trainer.max_steps=2147483648",
             "trainer.max_steps must be in [1, 2147483647], got 2147483648",
         ),
-        ("loss.num_samples=0", "loss.num_samples must be in [1, 2147483647], got 0"),
+        ("loss.num_samples=0", "loss.num_samples must be in [1, 10000], got 0"),
     ],
 )
 def test_values_training_would_refuse_raise_input_error_naming_the_override(override, message):

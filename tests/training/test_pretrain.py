@@ -207,3 +207,28 @@ def test_a_missing_start_checkpoint_is_refused_before_any_folder_is_made(tmp_pat
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and str(missing) in err, err
     assert not out.exists()
+
+
+def test_export_refuses_a_checkpoint_outside_a_run_or_without_a_step(run, tmp_path, capsys):
+    """``--export --checkpoint`` with a file outside any run folder (``config.yaml`` was looked
+    for two folders up and reported missing, naming neither the checkpoint nor the cause) and
+    with a model-only checkpoint inside the run (``unexpected KeyError: 'global_step'``): one
+    line naming the checkpoint, exit 2, nothing written. Catches either check dropped."""
+    outside = tmp_path / "loose.ckpt"
+    inside = run / "checkpoints" / "weights-only.ckpt"
+    torch.save({"state_dict": {}}, outside)
+    torch.save({"state_dict": {}}, inside)
+    try:
+        for checkpoint, problem in [
+            (outside, f"not in a run folder: no {tmp_path.parent / 'config.yaml'}"),
+            (inside, "not a training checkpoint: it holds no global_step"),
+        ]:
+            out = tmp_path / "exported.ckpt"
+            code = main(["pretrain", "--out", str(run), "--export", str(out),
+                         "--checkpoint", str(checkpoint)])  # fmt: skip
+            (line,) = capsys.readouterr().err.splitlines()
+            assert code == 2
+            assert line.startswith(f"handuq pretrain: error: {checkpoint}: {problem}"), line
+            assert not out.exists() and not out.with_suffix(".json").exists()
+    finally:
+        inside.unlink()

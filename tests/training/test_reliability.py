@@ -188,7 +188,8 @@ def test_cli_reports_weights_that_overflow_in_one_line_with_exit_2(synth_root, t
     and no checkpoint at all, though one is due after every step.
 
     Catches the weight check removed: ``step-000001.ckpt`` and ``last.ckpt`` are then written
-    full of infinities before the NaN loss of step 1 stops the run.
+    full of infinities before the NaN loss of step 1 stops the run; and Lightning's start-up
+    information (``GPU available: False, used: False`` and 3-6 more lines) before the error.
     """
     out = tmp_path / "run"
     overrides = base_overrides(
@@ -198,8 +199,8 @@ def test_cli_reports_weights_that_overflow_in_one_line_with_exit_2(synth_root, t
     result = train_process(out, overrides)
     assert not list(out.glob("checkpoints/*"))
     assert result.returncode == 2, result.stderr[-4000:]
-    errors = [line for line in result.stderr.splitlines() if line.startswith("handuq train:")]
-    assert len(errors) == 1 and errors == result.stderr.splitlines()[-1:]
+    errors = result.stderr.splitlines()  # Lightning's start-up lines printed 4-7 lines first
+    assert len(errors) == 1, result.stderr
     assert errors[0].startswith(
         "handuq train: error: non-finite weights after the optimiser update at step 0 ("
     )
@@ -328,14 +329,72 @@ def test_a_config_file_that_is_not_plain_yaml_is_one_line_naming_it(
             "optim.betas=" + "[" * 100 + "]" * 100,
             "not valid YAML: line 1, column 33: nested more than 32 levels deep",
         ),
+        (
+            "loss.num_samples=1000000000",
+            "loss.num_samples must be in [1, 10000], got 1000000000",
+        ),
     ],
 )
 def test_an_override_beyond_bounds_leaves_no_run_folder(tmp_path, capsys, override, problem):
     """A batch size of 1e20 (an OverflowError after the run folder and its empty
-    ``checkpoints/`` were made) and an override nested 100 deep: one line, exit 2, no folder.
-    Catches the count bound dropped from the config's ranges."""
+    ``checkpoints/`` were made), an override nested too deep and a billion Monte Carlo draws
+    per hand (``can't allocate memory`` after Lightning started): one line, exit 2, no folder.
+    Catches the count bounds dropped from the config's ranges."""
     out = tmp_path / "run"
     assert main(["train", "--set", override, "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert err.splitlines() == [f"handuq train: error: override {override!r}: {problem}"], err
+    (line,) = err.splitlines()
+    assert line.startswith(f"handuq train: error: override {override[:30]!r}"[:-1]), err
+    assert line.endswith(f": {problem}"), err
+    assert not out.exists()
+
+
+def test_a_billion_laughs_override_is_one_short_line(tmp_path, capsys):
+    """YAML aliases in one override that expand to 1e9 values: the refusal printed the expanded
+    value (1.4 GB of stderr), then a MemoryError traceback, exit 1. Catches the expansion bound
+    of :func:`handuq.fileio.parse_yaml` or the shortened value of the message dropped."""
+    levels = ["&a0 [1, 1, 1, 1, 1, 1, 1, 1, 1, 1]"]
+    levels += [f"&a{i} [{', '.join([f'*a{i - 1}'] * 10)}]" for i in range(1, 9)]
+    override = f"optim.betas=[{', '.join(levels)}]"
+    out = tmp_path / "run"
+    assert main(["train", "--set", override, "--out", str(out)]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("handuq train: error: override 'optim.betas=[&a0 [1, 1,")
+    assert line.endswith(
+        "not valid YAML: line 1, column 1: its aliases expand to 1.23e+09 values "
+        "(at most 1,000,000): a billion-laughs document"
+    )
+    assert len(line) < 300 and not out.exists()
+
+
+def test_a_folder_where_config_yaml_goes_is_refused_before_training(synth_root, tmp_path):
+    """A folder at ``OUT/config.yaml``: one line naming it, exit 2, before the model is built or
+    Lightning starts (its start-up lines came first), so nothing is added to the folder.
+    Catches ``config.yaml`` left out of the checks at the start of
+    :func:`handuq.training.run.train` (``checkpoints/`` is then made before the refusal)."""
+    out = tmp_path / "run"
+    taken = "config.yaml"
+    (out / taken).mkdir(parents=True)
+    result = train_process(out, base_overrides(synth_root))
+    assert result.returncode == 2, result.stderr[-4000:]
+    assert result.stderr.splitlines() == [
+        f"handuq train: error: {out / taken}: is a folder; give the path of the file to write"
+    ]
+    assert [path.name for path in out.iterdir()] == [taken]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+def test_a_device_this_machine_lacks_is_one_line_and_no_folder(synth_root, tmp_path, capsys):
+    """``--accelerator gpu`` without a GPU was ``unexpected MisconfigurationException`` and left
+    an empty ``checkpoints/``. Catches the Trainer's construction not turned into an input
+    error, or the run folder made before it."""
+    out = tmp_path / "run"
+    argv = ["train", "--accelerator", "gpu", "--out", str(out)]
+    for override in base_overrides(synth_root):
+        argv += ["--set", override]
+    assert main(argv) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        "handuq train: error: Lightning cannot train with trainer.accelerator=gpu, devices=1, "
+        "num_nodes=1, strategy=auto here: No supported gpu backend found!"
+    ]
     assert not out.exists()

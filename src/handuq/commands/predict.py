@@ -99,7 +99,7 @@ def check_device(name: str) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from handuq.inference.images import DEFAULT_MAX_PIXELS, MAX_DECODABLE_PIXELS, MIN_SIDE_PX
+    from handuq.inference.limits import DEFAULT_MAX_PIXELS, MAX_DECODABLE_PIXELS, MIN_SIDE_PX
 
     parser.add_argument(
         "inputs",

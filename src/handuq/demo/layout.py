@@ -87,6 +87,14 @@ class DemoLayout:
     def summary(self) -> Path:
         return self.out / "summary.json"
 
+    def files(self, variants: list[str], shared_weight: list[str]) -> list[Path]:
+        """Every file a run of ``variants`` writes at a fixed path (the figures aside), with
+        ``shared_weight.json`` for those of ``shared_weight``."""
+        per_variant = (self.checkpoint, self.metrics, self.curves, self.predictions)
+        files = [self.settings, self.features, self.report, self.summary]
+        files += [path(variant) for variant in variants for path in per_variant]
+        return files + [self.shared_weight(variant) for variant in shared_weight]
+
 
 @dataclass(frozen=True)
 class GateResult:

@@ -31,7 +31,14 @@ from handuq.errors import HandUQError
 from handuq.evaluation.baselines import constant_pose_baselines
 from handuq.evaluation.evaluate import evaluate_method
 from handuq.evaluation.uncertainty import joint_errors_mm
-from handuq.fileio import atomic_path, read_json, write_json, write_npz
+from handuq.fileio import (
+    atomic_path,
+    check_output_path,
+    check_writable_folder,
+    read_json,
+    write_json,
+    write_npz,
+)
 from handuq.inference.datasets import DatasetPredictions, predict_dataset
 from handuq.models import load_model
 from handuq.models.checkpoint import checkpoint_model_spec
@@ -341,6 +348,10 @@ def run_demo(
     preset = get_demo_preset(preset) if isinstance(preset, str) else preset
     out = Path(out)
     layout = DemoLayout(out)
+    check_writable_folder(out)  # the folder and each fixed file, before any work
+    shared = [variant.name for variant in VARIANTS if HEADS[variant.head].has_shared_weight]
+    for path in layout.files([variant.name for variant in VARIANTS], shared):
+        check_output_path(path)
     out.mkdir(parents=True, exist_ok=True)
     check_settings(layout, {"preset": asdict(preset), "seed": seed, "mano": mano})
     seconds: dict[str, float] = {}

@@ -18,6 +18,7 @@ Convention:
 from __future__ import annotations
 
 import os
+import warnings
 import zipfile
 from itertools import combinations
 from pathlib import Path
@@ -139,7 +140,8 @@ def _read_map(path: Path) -> np.ndarray:
             if "map" not in archive.files:
                 raise InputError(path, f"expected an array named 'map', found {archive.files}")
             return archive["map"]
-    with open(path) as handle:  # comma- or whitespace-separated
+    with open(path) as handle, warnings.catch_warnings():  # comma- or whitespace-separated
+        warnings.simplefilter("ignore")  # "input contained no data": refused by the caller
         return np.loadtxt((line.replace(",", " ") for line in handle), ndmin=2)
 
 
@@ -165,6 +167,8 @@ def load_map(path: str | os.PathLike[str], group: int = JOINT_DIM) -> np.ndarray
         raise InputError(path, f"cannot read the map ({error})") from None
     if values.dtype.kind not in "biuf":
         raise InputError(path, f"expected a numeric array, got dtype {values.dtype}")
+    if values.size == 0:
+        raise InputError(path, "no rows (an empty map)")
     if values.ndim == 3 and values.shape[1] == group:
         values = values.reshape(-1, values.shape[2])
     if values.ndim != 2 or values.shape[1] != OUT_DIM or len(values) == 0:

@@ -328,12 +328,13 @@ def _covariance_from_factor(factor: np.ndarray, path: Path, key: str) -> np.ndar
         dim = int(np.argmax(diagonal[index] <= 0))
         raise InputError(path, f"{key}: diagonal entry {dim} is not positive", index)
     low = np.tril(factor)
-    if key == "cov_tril":
-        return low @ np.swapaxes(low, -1, -2)
-    inverse = np.empty_like(low)  # L^-1, hand by hand
-    for index, one in enumerate(low):
-        inverse[index] = solve_triangular(one, np.eye(len(one)), lower=True)
-    return np.swapaxes(inverse, -1, -2) @ inverse
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is refused by the caller
+        if key == "cov_tril":
+            return low @ np.swapaxes(low, -1, -2)
+        inverse = np.empty_like(low)  # L^-1, hand by hand
+        for index, one in enumerate(low):
+            inverse[index] = solve_triangular(one, np.eye(len(one)), lower=True)
+        return np.swapaxes(inverse, -1, -2) @ inverse
 
 
 def file_sha256(path: str | os.PathLike[str]) -> str:

@@ -227,8 +227,10 @@ def load_mano(path: str | os.PathLike[str]) -> ManoData:
     file, a refused pickle global, or a missing key / wrong shape.
     """
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise InputError(path, "MANO model file not found")
+    if not path.is_file():
+        raise InputError(path, "not a regular file (a folder, device or pipe); give a MANO file")
     suffix = path.suffix.lower()
     if suffix == ".pkl":
         raw = _read_pickle(path)

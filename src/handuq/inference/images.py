@@ -61,6 +61,12 @@ from handuq.geometry import (
     project_covariance,
     project_points,
 )
+from handuq.inference.limits import (
+    DEFAULT_MAX_PIXELS,
+    MAX_ASPECT_RATIO,
+    MAX_DECODABLE_PIXELS,
+    MIN_SIDE_PX,
+)
 from handuq.topology import ROOT_JOINT
 
 __all__ = [
@@ -78,10 +84,6 @@ __all__ = [
 
 ImageInput = Union[str, os.PathLike, np.ndarray, Image.Image]  # noqa: UP007 - runtime alias
 
-DEFAULT_MAX_PIXELS = 40_000_000
-MAX_DECODABLE_PIXELS = 2 * Image.MAX_IMAGE_PIXELS  # above it PIL refuses to open an image
-MIN_SIDE_PX = 16
-MAX_ASPECT_RATIO = 20
 MAX_COORDINATE_PX = 1e6
 MAX_BOX_PER_IMAGE_SIDE = 4  # a box's sides: at most this many times the image's longer side
 

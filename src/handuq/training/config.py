@@ -20,6 +20,7 @@ import copy
 import dataclasses
 import math
 import os
+import reprlib
 import types
 import typing
 from collections.abc import Sequence
@@ -36,6 +37,7 @@ from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL, NUM_SAMPLES
 __all__ = [
     "ACCELERATORS",
     "DATASET_KINDS",
+    "MAX_NUM_SAMPLES",
     "PRECISIONS",
     "TRAINING_PRESETS",
     "DataConfig",
@@ -55,6 +57,13 @@ __all__ = [
     "save_config",
 ]
 
+# a bad value as its message shows it: a few items and characters, however large the value
+_SHOWN = reprlib.Repr()
+_SHOWN.maxlevel, _SHOWN.maxlist, _SHOWN.maxdict, _SHOWN.maxstring, _SHOWN.maxother = 3, 6, 6, 80, 80
+_shown = _SHOWN.repr
+
+# Monte Carlo draws per hand: a step holds batch x N x 63 of them (the paper's N is 25)
+MAX_NUM_SAMPLES = 10_000
 DATASET_KINDS = ("freihand", "ho3d", "synthetic", "rendered", "features")
 LR_SCHEDULES = ("constant", "cosine")
 UNCERTAINTY_INITS = ("fresh", "pose_decoder")
@@ -344,7 +353,7 @@ class _Origin:
         for text in reversed(self.overrides):
             key = text.split("=", 1)[0].strip()
             if any(_related(key, k) for k in bad.keys):
-                return InputError(None, f"override {text!r}: {bad.problem}")
+                return InputError(None, f"override {_shown(text)}: {bad.problem}")
         return InputError(self.path, bad.problem)
 
 
@@ -358,19 +367,19 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
         return _coerce(option, value, where)
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
-            raise _BadValue([where], f"{where}: expected a mapping, got {value!r}")
+            raise _BadValue([where], f"{where}: expected a mapping, got {_shown(value)}")
         return _dataclass_from_dict(hint, value, where)
     if origin is list:
         (item,) = typing.get_args(hint)
         if not isinstance(value, list | tuple):
-            raise _BadValue([where], f"{where}: expected a list, got {value!r}")
+            raise _BadValue([where], f"{where}: expected a list, got {_shown(value)}")
         return [_coerce(item, v, f"{where}.{i}") for i, v in enumerate(value)]
     if origin is tuple:
         items = typing.get_args(hint)
         if isinstance(value, str):
             value = parse_yaml(value, where)
         if not isinstance(value, list | tuple) or len(value) != len(items):
-            raise _BadValue([where], f"{where}: expected {len(items)} values, got {value!r}")
+            raise _BadValue([where], f"{where}: expected {len(items)} values, got {_shown(value)}")
         pairs = enumerate(zip(items, value, strict=True))
         return tuple(_coerce(t, v, f"{where}.{i}") for i, (t, v) in pairs)
     if hint is bool:
@@ -378,18 +387,20 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
             return value
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
-        raise _BadValue([where], f"{where}: expected true or false, got {value!r}")
+        raise _BadValue([where], f"{where}: expected true or false, got {_shown(value)}")
     if hint in (int, float):
         if isinstance(value, bool):
-            raise _BadValue([where], f"{where}: expected a number, got {value!r}")
+            raise _BadValue([where], f"{where}: expected a number, got {_shown(value)}")
         try:
             number = hint(value) if hint is float else int(str(value), 10)
         except (TypeError, ValueError):
-            raise _BadValue([where], f"{where}: expected {hint.__name__}, got {value!r}") from None
+            raise _BadValue(
+                [where], f"{where}: expected {hint.__name__}, got {_shown(value)}"
+            ) from None
         return number
     if hint is str:
         if not isinstance(value, str | int | float) or isinstance(value, bool):
-            raise _BadValue([where], f"{where}: expected a string, got {value!r}")
+            raise _BadValue([where], f"{where}: expected a string, got {_shown(value)}")
         return str(value)
     raise TypeError(f"unsupported config type {hint!r} at {where}")
 
@@ -524,7 +535,6 @@ def _ranges(config: RunConfig) -> list[tuple[str, Any, bool, str]]:
         ("trainer.checkpoint_every_steps", trainer.checkpoint_every_steps),
         ("trainer.log_every_steps", trainer.log_every_steps),
         ("trainer.devices", trainer.devices), ("trainer.num_nodes", trainer.num_nodes),
-        ("loss.num_samples", config.loss.num_samples),
     ]  # fmt: skip
     optional = [("data.max_val_samples", data.max_val_samples)]
     finite_positive = [("optim.lr", optim.lr), ("optim.head_lr_scale", optim.head_lr_scale)]
@@ -554,6 +564,8 @@ def _ranges(config: RunConfig) -> list[tuple[str, Any, bool, str]]:
     rules += [(f"optim.betas.{i}", b, 0 <= b < 1, "in [0, 1)") for i, b in enumerate(optim.betas)]
     rules += [
         ("optim.min_lr_ratio", optim.min_lr_ratio, 0 <= optim.min_lr_ratio <= 1, "in [0, 1]"),
+        ("loss.num_samples", config.loss.num_samples,
+         0 < config.loss.num_samples <= MAX_NUM_SAMPLES, f"in [1, {MAX_NUM_SAMPLES}]"),
         ("trainer.seed", trainer.seed, 0 <= trainer.seed < SEED_LIMIT,
          f"in [0, {SEED_LIMIT - 1}]"),
     ]  # fmt: skip
@@ -586,12 +598,12 @@ def _validate(config: RunConfig) -> None:
 
 def _parse_override(text: str) -> tuple[list[str], Any]:
     if "=" not in text:
-        raise InputError(None, f"override {text!r} is not of the form key=value")
+        raise InputError(None, f"override {_shown(text)} is not of the form key=value")
     key, raw = text.split("=", 1)
     parts = key.strip().split(".")
     if not all(parts):
-        raise InputError(None, f"override {text!r}: empty key")
-    value = parse_yaml(raw, f"override {text!r}") if raw.strip() else ""
+        raise InputError(None, f"override {_shown(text)}: empty key")
+    value = parse_yaml(raw, f"override {_shown(text)}") if raw.strip() else ""
     return parts, value
 
 
@@ -610,7 +622,7 @@ def apply_overrides(values: dict[str, Any], overrides: list[str]) -> dict[str, A
             key: str | int
             if isinstance(node, list):
                 if not part.isdigit() or int(part) > len(node):
-                    raise InputError(None, f"override {text!r}: no list item {part!r}")
+                    raise InputError(None, f"override {_shown(text)}: no list item {part!r}")
                 key = int(part)
                 if key == len(node):
                     node.append(dataclasses.asdict(DatasetConfig()))
@@ -618,7 +630,9 @@ def apply_overrides(values: dict[str, Any], overrides: list[str]) -> dict[str, A
                 key = part
             else:
                 valid = ", ".join(node) if isinstance(node, dict) else "none"
-                raise InputError(None, f"override {text!r}: unknown key {part!r}; valid: {valid}")
+                raise InputError(
+                    None, f"override {_shown(text)}: unknown key {part!r}; valid: {valid}"
+                )
             if depth == len(parts) - 1:
                 node[key] = value
             else:

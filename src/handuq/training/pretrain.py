@@ -188,11 +188,18 @@ def export_pretrained(
 
     checkpoint, out = Path(checkpoint), Path(out)
     run_dir = checkpoint.parent.parent
+    if not (run_dir / CONFIG_FILE).is_file():
+        raise InputError(
+            checkpoint, f"not in a run folder: no {run_dir / CONFIG_FILE} (give RUN/checkpoints/"
+            "NAME.ckpt of a handuq pretrain run)",
+        )  # fmt: skip
     config = load_config(run_dir / CONFIG_FILE, [])
     lineage = read_json(run_dir / LINEAGE_FILE) if (run_dir / LINEAGE_FILE).is_file() else None
     max_steps = config.trainer.max_steps  # the schedule's length, whatever step is exported
     state = read_checkpoint(checkpoint)
-    step = int(state["global_step"])
+    if not isinstance(state, dict) or not isinstance(state.get("global_step"), int):
+        raise InputError(checkpoint, "not a training checkpoint: it holds no global_step")
+    step = state["global_step"]
     model = load_model(checkpoint).eval()
     save_model_checkpoint(model, out, config=config_to_dict(config))
     rows = [r for r in read_curve(run_dir / "curve.csv") if r["step"] <= step]

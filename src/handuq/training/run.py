@@ -14,21 +14,24 @@ Scale-out is Lightning's: ``trainer.devices``, ``trainer.num_nodes``, ``trainer.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import shlex
 import signal
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
 import torch
+from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
 from handuq import signals
 from handuq.errors import InputError
-from handuq.fileio import check_writable_folder
+from handuq.fileio import check_output_path, check_writable_folder
 from handuq.models import HandPoseModel, build_model
 from handuq.models.checkpoint import init_from_checkpoint, read_handuq_checkpoint
 from handuq.safe_load import read_checkpoint
@@ -186,7 +189,18 @@ def build_trainer(
 ) -> pl.Trainer:
     """The Lightning Trainer of a run: loggers, checkpoints, devices, precision; ``callbacks``
     are added to the run's own."""
-    out = Path(out_dir)
+    trainer_config = config.trainer
+    try:
+        return _trainer(config, Path(out_dir), callbacks)
+    except MisconfigurationException as error:  # devices this machine lacks, and the like
+        raise InputError(
+            None, f"Lightning cannot train with trainer.accelerator={trainer_config.accelerator}"
+            f", devices={trainer_config.devices}, num_nodes={trainer_config.num_nodes}, "
+            f"strategy={trainer_config.strategy} here: {error}",
+        ) from None  # fmt: skip
+
+
+def _trainer(config: RunConfig, out: Path, callbacks: Sequence[pl.Callback]) -> pl.Trainer:
     folder = checkpoint_folder(out)
     trainer_config = config.trainer
     return pl.Trainer(
@@ -291,21 +305,46 @@ def train(
     elif checkpoint_folder(out).is_dir() and any(checkpoint_folder(out).iterdir()):
         raise InputError(out, "already holds a run; pass --resume to continue it")
     check_writable_folder(out)
+    check_output_path(out / CONFIG_FILE)  # a file or nothing, before Lightning starts
     model = initial_model(config, load_init_checkpoint=not resume)
     module = HandPoseLightning(model, config)
     if datamodule is None:
         datamodule = HandDataModule.from_config(config, crop_size=model.crop_size)
-    try:  # after every check, so that a refused run leaves no folder behind
-        checkpoint_folder(out).mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise InputError(out, f"cannot create the run folder ({error.strerror})") from None
-    trainer = build_trainer(config, out, callbacks)
-    if trainer.is_global_zero:
-        save_config(config, out / CONFIG_FILE)
-    with warnings.catch_warnings():
-        # The sampler resumes from the global step, so a mid-epoch resume is exact.
-        warnings.filterwarnings("ignore", message=".*resuming from a checkpoint that ended")
+    with _quiet_lightning():
+        trainer = build_trainer(config, out, callbacks)
+        try:  # after every check, so that a refused run leaves no folder behind
+            checkpoint_folder(out).mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            raise InputError(out, f"cannot create the run folder ({error.strerror})") from None
+        if trainer.is_global_zero:
+            save_config(config, out / CONFIG_FILE)
         with signals.deferred():  # a stop signal ends the loop after the current step
             trainer.fit(module, datamodule=datamodule, ckpt_path=start)
     trainer.save_checkpoint(last, weights_only=False)
     return last
+
+
+# Lightning's warnings about what handuq does on purpose
+_LIGHTNING_NOISE = (
+    ".*resuming from a checkpoint that ended",  # the sampler resumes from the global step
+    ".*smaller than the logging interval",  # handuq logs every log_every_steps steps itself
+    ".*Total length of .* across ranks is zero",  # data.val = [], no validation
+    r".*isinstance\(treespec, LeafSpec\)",  # Lightning's own code under a newer torch
+)
+
+
+@contextlib.contextmanager
+def _quiet_lightning() -> Iterator[None]:
+    """Keep Lightning's start-up information (the devices it found, tips, why it stopped) and
+    the warnings of :data:`_LIGHTNING_NOISE` off stderr, so that an error is the one line it
+    should be; Lightning's other warnings still show."""
+    logger = logging.getLogger("lightning.pytorch.utilities.rank_zero")
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    try:
+        with warnings.catch_warnings():
+            for message in _LIGHTNING_NOISE:
+                warnings.filterwarnings("ignore", message=message)
+            yield
+    finally:
+        logger.setLevel(level)
