@@ -2150,6 +2150,12 @@ def run_plain(
     return finish(process, out, err, log, started, timeout, [])
 
 
+# a signal case whose command ended before the signal went out: a miss of this harness on a
+# loaded machine (its polling thread waited for a core), not a verdict; the case runs again
+LATE = "it ended before the signal went out"
+SIGNAL_ATTEMPTS = 3
+
+
 def run_signalled(
     argv: list[str], cwd: Path, env: dict[str, str], case: Case, log: Path, ctx: Context
 ) -> Run:
@@ -2172,6 +2178,8 @@ def run_signalled(
             else (elapsed >= plan.after_seconds)
         )
         if due:
+            if process.poll() is not None:  # it finished while this loop waited for a core
+                return finish(process, out, err, log, started, 0.0, [LATE])
             if plan.group:
                 kill_group(process.pid, plan.signum)
             else:
@@ -2459,7 +2467,7 @@ def first_line(case: Case, stderr: str) -> str:
     return lines[-1] if case.plan is not None else lines[0]
 
 
-def run_case(case: Case, index: int, ctx: Context) -> dict[str, Any]:
+def run_case(case: Case, index: int, ctx: Context, attempt: int = 1) -> dict[str, Any]:
     cdir = ctx.out / "cases" / f"{index:03d}-{slug(case.name)}"
     marker = ctx.out / "markers" / f"{index:03d}.ran"
     log = ctx.out / "logs" / f"{index:03d}"
@@ -2489,6 +2497,10 @@ def run_case(case: Case, index: int, ctx: Context) -> dict[str, Any]:
     before = snapshot(cdir)
     if case.plan is not None:
         run = run_signalled(argv, cdir, env, case, log, ctx)
+        if LATE in run.problems and attempt < SIGNAL_ATTEMPTS:
+            shutil.rmtree(cdir)
+            marker.unlink(missing_ok=True)
+            return run_case(case, index, ctx, attempt + 1)
     else:
         run = run_plain(argv, cdir, env, case.timeout, log, ctx)
     problems = (
