@@ -300,3 +300,47 @@ def test_mc_sample_mse_shrinks_w_even_when_errors_are_correlated():
         (sample_mse_mc(dist, target, generator=gen).mean()).backward()
         optimiser.step()
     assert w.detach().norm().item() < 0.01 * start
+
+
+def test_the_release_nll_of_each_release_head_against_its_definition():
+    """``nll="release"``: Diagonal and ours (latent, W ignored) are the naive loop with 1e-6 m^2
+    added to each variance of the squared error; Full is twice Eq. 4 (from torch's
+    log-density) with weight 1 only for hands whose confidences sum to 21 (a fractional one
+    drops the hand, where the paper's form would weight it by its minimum). Catches the floor
+    dropped or applied to the log part, the factor of 2, and the whole-hand weight."""
+    gen = torch.Generator().manual_seed(11)
+    mean, target, log_var, weight, _ = _data(gen)
+    mask = torch.ones(4, 21, dtype=F64)
+    mask[1, 3] = 0.5  # fractional: dropped by the release, 0.5 by the paper's form
+    mask[2, 7] = 0.0
+    floor = 1e-6
+    expected = _naive_diagonal_nll(mean, torch.log(log_var.exp() + floor), target, mask)
+    expected += 0.5 * (
+        mask.repeat_interleave(3, dim=1) * (log_var - (log_var.exp() + floor).log())
+    ).sum(-1)
+    loss = UncertaintyLoss(nll="release", lambda_mse=0.0)
+    for dist in (DiagonalGaussian(mean, log_var), SharedLinearGaussian(mean, log_var, weight)):
+        torch.testing.assert_close(loss(dist, target, mask)["nll"], expected.sum())
+    tril = torch.tril(0.1 * torch.randn(4, 63, 63, generator=gen, dtype=F64), -1)
+    tril = tril + torch.diag_embed(
+        torch.exp(3.0 + 0.2 * torch.randn(4, 63, generator=gen, dtype=F64))
+    )
+    ref = MultivariateNormal(mean.reshape(4, 63), precision_matrix=tril @ tril.mT)
+    twice_eq4 = 2 * (-ref.log_prob(target.reshape(4, 63)) - 0.5 * 63 * math.log(2 * math.pi))
+    whole = torch.tensor([1.0, 0.0, 0.0, 1.0], dtype=F64)
+    full = FullGaussian(mean, tril)
+    torch.testing.assert_close(full.release_nll(target, mask), whole * twice_eq4)
+    torch.testing.assert_close(loss(full, target, mask)["nll"], (whole * twice_eq4).sum())
+    paper = UncertaintyLoss(nll="paper")(full, target, mask)["nll"]  # Eq. 4 x min confidence
+    minimum = torch.tensor([1.0, 0.5, 0.0, 1.0], dtype=F64)
+    torch.testing.assert_close(paper, (minimum * 0.5 * twice_eq4).sum())
+
+
+def test_the_release_nll_refuses_a_head_the_release_has_not():
+    """``nll="release"`` with a parameterisation beyond the paper is a one-line ValueError, not
+    a silent stand-in (the config refuses it earlier, naming the release's heads)."""
+    head = make_head("low_rank", 16)
+    mean, target, *_ = _data(torch.Generator().manual_seed(12))
+    _, dist = head(torch.randn(4, 16, dtype=torch.float32), None)
+    with pytest.raises(ValueError, match="the paper's release has no such head"):
+        UncertaintyLoss(nll="release")(dist, target.float())

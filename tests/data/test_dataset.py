@@ -30,6 +30,7 @@ CONTRACT = {
     "mask_joints_2d": (21,),
     "has_vertices": (),
     "has_mano": (),
+    "has_betas": (),
     "index": (),
 }
 
@@ -62,7 +63,8 @@ def test_corrupt_image_is_skipped_and_counted(tmp_path):
     write_freihand(tmp_path, n=3)
     (tmp_path / "training/rgb/00000001.jpg").write_bytes(b"not a jpeg")
     ds = HandDataset(FreiHAND(tmp_path, hands_mean=MEAN), crop_size=32)
-    with pytest.warns(UserWarning, match=r"00000001.jpg.*1 skipped"):
+    skipped = r"00000001.jpg: sample 1: cannot read image .*\(skipped; 1 so far\)"
+    with pytest.warns(UserWarning, match=skipped):
         sample = ds[1]
     assert sample["index"] == 2 and ds.skipped == 1
     strict = HandDataset(FreiHAND(tmp_path, hands_mean=MEAN), crop_size=32, on_corrupt="raise")

@@ -57,13 +57,31 @@ def test_partial_yaml_updates_its_preset(tmp_path):
     path.write_text(
         "preset: paper\n"
         "model: {init_checkpoint: hamer.ckpt}\n"
-        "data:\n  train: [{kind: freihand, root: /data/frei}]\n"
+        "data:\n  train: [{kind: hamer_tar, root: /data/freihand-train}]\n"
     )
     config = load_config(path)
     expected = preset_config("paper")
     expected.model.init_checkpoint = "hamer.ckpt"
-    expected.data.train = [DatasetConfig(kind="freihand", root="/data/frei")]
+    expected.data.train = [DatasetConfig(kind="hamer_tar", root="/data/freihand-train")]
     assert config == expected
+
+
+def test_labels_as_they_are_need_labels_outside_the_camera_frame(tmp_path):
+    """The ``paper`` preset compares the release's way (``loss.uncertainty_target: none``); on
+    FreiHAND's camera-frame joints that would train every variance on the camera translation.
+    Refused in one line naming the file and the dataset; ``centroid`` accepts it. Catches the
+    check dropped."""
+    path = tmp_path / "run.yaml"
+    path.write_text("preset: paper\ndata:\n  train: [{kind: freihand, root: /data/frei}]\n")
+    with pytest.raises(InputError) as info:
+        load_config(path)
+    assert str(info.value) == (
+        f"{path}: loss.uncertainty_target: none compares the prediction (MANO's frame) with the "
+        "labels as they are, but data.train.0 (freihand) labels joints in the camera frame: "
+        "every residual would hold the camera translation; use centroid"
+    )
+    config = load_config(path, ["loss.uncertainty_target=centroid"])
+    assert config.data.train[0].kind == "freihand"
 
 
 def test_overrides_are_typed_and_dotted(tmp_path):
@@ -182,6 +200,16 @@ def test_config_dict_is_plain_and_resolves_back():
             "trainer.max_steps must be in [1, 2147483647], got 2147483648",
         ),
         ("loss.num_samples=0", "loss.num_samples must be in [1, 10000], got 0"),
+        ("loss.nll=bogus", "loss.nll: unknown NLL 'bogus'; valid: paper, exact, release"),
+        (
+            "loss.uncertainty_target=wrist",
+            "loss.uncertainty_target: unknown uncertainty target 'wrist'; valid: centroid, none",
+        ),
+        (
+            "loss.discriminator_norm=mean",
+            "loss.discriminator_norm: unknown discriminator normalisation 'mean'; valid: real, "
+            "batch",
+        ),
     ],
 )
 def test_values_training_would_refuse_raise_input_error_naming_the_override(override, message):
@@ -241,3 +269,15 @@ def test_a_saved_config_with_a_preset_label_of_its_own_loads(tmp_path):
     (tmp_path / "partial.yaml").write_text("preset: demo-quick\noptim: {lr: 1.0e-4}\n")
     with pytest.raises(InputError, match="unknown training preset 'demo-quick'"):
         load_config(tmp_path / "partial.yaml")
+
+
+def test_the_release_nll_needs_a_head_of_the_release():
+    """``loss.nll: release`` with a head the release has not (``low_rank``) is refused at load,
+    naming the heads it has. Catches the check dropped (the run then fails at its first step)."""
+    with pytest.raises(InputError) as info:
+        load_config(None, ["loss.nll=release", "model.head=low_rank"])
+    assert str(info.value) == (
+        "override 'model.head=low_rank': loss.nll: release needs a head of the paper's release "
+        "(deterministic, diagonal, full, ours, ours_wo_linear), not 'low_rank'"
+    )
+    assert load_config(None, ["loss.nll=release", "model.head=full"]).loss.nll == "release"

@@ -86,6 +86,21 @@ def test_matches_the_per_hand_reference():
         assert got[name].item() == pytest.approx(value, rel=1e-9, abs=1e-12), name
 
 
+def test_the_betas_term_reads_its_own_flag():
+    """HaMeR's tars flag the shape apart from the pose (``has_betas``; with BETAS_REG every hand
+    has it): the betas term follows ``has_betas``, the rotation terms ``has_mano``; without the
+    key both follow ``has_mano``. Catches the betas term gated by ``has_mano`` alone."""
+    output, batch = _case()
+    flagged = dict(batch, has_betas=torch.tensor([0.0, 1.0, 1.0], dtype=torch.float64))
+    got = deterministic_losses(output, flagged, LossConfig())
+    plain = deterministic_losses(output, batch, LossConfig())
+    squared = ((output.betas - batch["mano_betas"]) ** 2).sum(-1)
+    assert got["betas"].item() == pytest.approx(squared[1:].sum().item(), rel=1e-12)
+    assert plain["betas"].item() == pytest.approx((squared[0] + squared[2]).item(), rel=1e-12)
+    for name in ("global_orient", "hand_pose"):
+        assert got[name].item() == plain[name].item()
+
+
 def test_summed_over_the_batch_not_averaged():
     output, batch = _case(batch_size=3)
     whole = deterministic_losses(output, batch, LossConfig())["loss"]

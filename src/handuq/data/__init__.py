@@ -5,12 +5,6 @@ Every source yields :class:`RawSample` records; :class:`HandDataset` turns any o
 sample dict of ``docs/ARCHITECTURE.md`` and :class:`MixedDataset` mixes several by weight.
 """
 
-from handuq.data.dataset import HandDataset, MixedDataset
-from handuq.data.freihand import FreiHAND
-from handuq.data.ho3d import HO3D, write_ho3d_submission
-from handuq.data.sample import RawSample
-from handuq.data.synth import generate_dataset
-
 __all__ = [
     "HO3D",
     "FreiHAND",
@@ -20,3 +14,23 @@ __all__ = [
     "generate_dataset",
     "write_ho3d_submission",
 ]
+
+# name -> its module; imported on first use, so that a light module of the package (the run
+# config reads handuq.data.hamer_filters) does not import the loaders and the renderer
+_LAZY = {
+    "HO3D": "ho3d",
+    "FreiHAND": "freihand",
+    "HandDataset": "dataset",
+    "MixedDataset": "dataset",
+    "RawSample": "sample",
+    "generate_dataset": "synth",
+    "write_ho3d_submission": "ho3d",
+}
+
+
+def __getattr__(name: str):  # noqa: ANN202 - any of __all__
+    if name not in _LAZY:
+        raise AttributeError(f"module 'handuq.data' has no attribute {name!r}")
+    import importlib
+
+    return getattr(importlib.import_module(f"handuq.data.{_LAZY[name]}"), name)

@@ -5,7 +5,8 @@ The sample dict (``docs/ARCHITECTURE.md``), float32 tensors unless noted:
 ``joints_2d_px (21, 2)`` full-image pixels; ``joints_2d_crop (21, 2)`` in ``[-0.5, 0.5]``;
 ``vertices_m (778, 3)``; ``mano_global_orient (3,)``, ``mano_hand_pose (45,)``,
 ``mano_betas (10,)``; ``K (3, 3)``; ``box_center_px (2,)``, ``box_size_px ()``; ``is_right ()``;
-``mask_joints_3d (21,)``, ``mask_joints_2d (21,)``, ``has_vertices ()``, ``has_mano ()``;
+``mask_joints_3d (21,)``, ``mask_joints_2d (21,)``, ``has_vertices ()``, ``has_mano ()`` (the
+MANO pose labels), ``has_betas ()`` (the shape label; here equal to ``has_mano``);
 ``index ()`` int64; synthetic sources add ``visibility (21,)`` and ``severity ()``.
 Missing labels are zeros with a zero mask.
 
@@ -18,6 +19,7 @@ augmentation, the 3-D labels are turned about the optical axis with the crop (se
 
 from __future__ import annotations
 
+import io
 import warnings
 from collections.abc import Sequence
 
@@ -48,7 +50,15 @@ from handuq.errors import InputError
 from handuq.geometry import project_points
 from handuq.topology import NUM_BETAS, NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES
 
-__all__ = ["IMAGE_MEAN", "IMAGE_STD", "HandDataset", "MixedDataset", "load_rgb"]
+__all__ = [
+    "IMAGE_MEAN",
+    "IMAGE_STD",
+    "CropDataset",
+    "HandDataset",
+    "MixedDataset",
+    "augmented_crop",
+    "load_rgb",
+]
 
 IMAGE_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)  # HaMeR's, RGB in [0, 1]
 IMAGE_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -57,10 +67,18 @@ DEFAULT_AUGMENT = AugmentConfig()
 NO_AUGMENTATION = Augmentation()
 
 
-def load_rgb(path, sample: int | None = None) -> np.ndarray:  # noqa: ANN001 - str | PathLike
-    """Read an image as ``(H, W, 3)`` uint8 RGB; unreadable files raise :class:`InputError`."""
+def load_rgb(
+    path,  # noqa: ANN001 - str | PathLike
+    sample: int | None = None,
+    data: bytes | None = None,
+    member: str = "",
+) -> np.ndarray:
+    """Read an image as ``(H, W, 3)`` uint8 RGB, from the file ``path`` or, given ``data``,
+    from those bytes (the ``member`` of the archive ``path``); an unreadable image raises
+    :class:`InputError` naming the file (and the member) and the sample."""
+    where = f"{member}: " if member else ""
     try:
-        with Image.open(path) as image:
+        with Image.open(path if data is None else io.BytesIO(data)) as image:
             return np.asarray(image.convert("RGB"))
     except FileNotFoundError:
         raise InputError(path, "image not found", sample=sample) from None
@@ -71,21 +89,81 @@ def load_rgb(path, sample: int | None = None) -> np.ndarray:  # noqa: ANN001 - s
         ValueError,
         DecompressionBombError,
     ) as error:
-        raise InputError(path, f"cannot read image ({error})", sample=sample) from None
+        raise InputError(path, f"{where}cannot read image ({error})", sample=sample) from None
 
 
-class HandDataset(Dataset):
+class CropDataset(Dataset):
+    """The shared behaviour of the datasets that crop a labelled image: HaMeR's augmentation
+    drawn from ``(seed, epoch, index)``, and unreadable images skipped or raised.
+
+    A subclass reads item ``i``'s image with :meth:`read_image` (raising :class:`InputError`
+    for an unreadable one) and builds its sample dict with :meth:`build_sample`.
+
+    Args:
+        crop_size: side of the square crop in pixels (256 for HaMeR).
+        train: draw augmentation (seeded by ``seed``, the epoch and the index).
+        augment: augmentation factors (HaMeR's by default).
+        seed: augmentation seed.
+        on_corrupt: ``"skip"`` (the next readable sample is returned instead, counted in
+            ``skipped`` and in a warning) or ``"raise"`` (:class:`InputError`).
+    """
+
+    def __init__(
+        self,
+        crop_size: int = 256,
+        train: bool = False,
+        augment: AugmentConfig = DEFAULT_AUGMENT,
+        seed: int = 0,
+        on_corrupt: str = "skip",
+    ) -> None:
+        if on_corrupt not in ("skip", "raise"):
+            raise ValueError(f"on_corrupt must be 'skip' or 'raise', got {on_corrupt!r}")
+        self.crop_size = int(crop_size)
+        self.train = train
+        self.augment = augment
+        self.seed = seed
+        self.on_corrupt = on_corrupt
+        self.epoch = 0
+        self.skipped = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Change the augmentation draw (call once per training epoch)."""
+        self.epoch = int(epoch)
+
+    def read_image(self, i: int) -> np.ndarray:
+        """``(H, W, 3)`` uint8 RGB of item ``i``; :class:`InputError` if unreadable."""
+        raise NotImplementedError
+
+    def build_sample(self, i: int, image: np.ndarray, aug: Augmentation) -> dict[str, torch.Tensor]:
+        """The sample dict of item ``i`` from its image and augmentation draw."""
+        raise NotImplementedError
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        if not 0 <= i < len(self):
+            raise IndexError(f"sample {i} out of range for {len(self)} samples")
+        for attempt in range(len(self)):
+            item = (i + attempt) % len(self)
+            try:
+                image = self.read_image(item)
+            except InputError as error:
+                if self.on_corrupt == "raise":
+                    raise
+                self.skipped += 1
+                warnings.warn(f"{error} (skipped; {self.skipped} so far)", stacklevel=2)
+                continue
+            rng = np.random.default_rng([self.seed, self.epoch, item])
+            aug = sample_augmentation(rng, self.augment) if self.train else NO_AUGMENTATION
+            return self.build_sample(item, image, aug)
+        raise InputError(None, f"all {len(self)} images of the dataset are unreadable")
+
+
+class HandDataset(CropDataset):
     """Crops and labels from a sequence of :class:`RawSample` (FreiHAND, HO3D, synthetic).
 
     Args:
         source: any ``Sequence[RawSample]``.
-        crop_size: side of the square crop in pixels (256 for HaMeR).
-        train: draw augmentation (seeded by ``seed``, the epoch and the index).
-        augment: augmentation factors (HaMeR's by default).
         rescale_factor: HaMeR's box expansion (2.0 for boxes from 2-D joints).
-        seed: augmentation seed.
-        on_corrupt: ``"skip"`` (the next readable sample is returned instead, counted in
-            ``skipped`` and in a warning) or ``"raise"`` (:class:`InputError`).
+        crop_size, train, augment, seed, on_corrupt: as :class:`CropDataset`.
     """
 
     def __init__(
@@ -98,46 +176,42 @@ class HandDataset(Dataset):
         seed: int = 0,
         on_corrupt: str = "skip",
     ) -> None:
-        if on_corrupt not in ("skip", "raise"):
-            raise ValueError(f"on_corrupt must be 'skip' or 'raise', got {on_corrupt!r}")
+        super().__init__(crop_size, train, augment, seed, on_corrupt)
         self.source = source
-        self.crop_size = int(crop_size)
-        self.train = train
-        self.augment = augment
         self.rescale_factor = rescale_factor
-        self.seed = seed
-        self.on_corrupt = on_corrupt
-        self.epoch = 0
-        self.skipped = 0
         self.synthetic = len(source) > 0 and source[0].visibility is not None
-
-    def set_epoch(self, epoch: int) -> None:
-        """Change the augmentation draw (call once per training epoch)."""
-        self.epoch = int(epoch)
 
     def __len__(self) -> int:
         return len(self.source)
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        if not 0 <= i < len(self):
-            raise IndexError(f"sample {i} out of range for {len(self)} samples")
-        for attempt in range(len(self)):
-            raw = self.source[(i + attempt) % len(self)]
-            try:
-                image = load_rgb(raw.image_path, sample=raw.index)
-            except InputError:
-                if self.on_corrupt == "raise":
-                    raise
-                self.skipped += 1
-                warnings.warn(
-                    f"{raw.image_path}: unreadable image skipped ({self.skipped} skipped so far)",
-                    stacklevel=2,
-                )
-                continue
-            rng = np.random.default_rng([self.seed, self.epoch, (i + attempt) % len(self)])
-            aug = sample_augmentation(rng, self.augment) if self.train else NO_AUGMENTATION
-            return make_sample(raw, image, self.crop_size, aug, self.rescale_factor, self.synthetic)
-        raise InputError(None, f"all {len(self)} images of the dataset are unreadable")
+    def read_image(self, i: int) -> np.ndarray:
+        raw = self.source[i]
+        return load_rgb(raw.image_path, sample=raw.index)
+
+    def build_sample(self, i: int, image: np.ndarray, aug: Augmentation) -> dict[str, torch.Tensor]:
+        raw = self.source[i]
+        return make_sample(raw, image, self.crop_size, aug, self.rescale_factor, self.synthetic)
+
+
+def augmented_crop(
+    image: np.ndarray,
+    center_px: np.ndarray,
+    box_size_px: float,
+    crop_size: int,
+    aug: Augmentation,
+    flip: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """HaMeR's crop of ``image (H, W, 3)`` uint8 about the box ``center_px (2,)`` of side
+    ``box_size_px``, moved and scaled by ``aug``, rotated by ``aug.rot_deg`` and mirrored when
+    ``flip``, colour-scaled and ImageNet-normalised. Returns ``(img (S, S, 3) float32, M (2, 3)
+    image-to-crop affine, the box centre (px) and side (px) after the augmentation)``."""
+    center = center_px + box_size_px * np.asarray(aug.shift)
+    box_size = box_size_px * aug.scale
+    width = image.shape[1]
+    M = crop_affine(center, box_size, crop_size, aug.rot_deg, flip_width=width if flip else None)
+    crop = warp_affine(image, M, crop_size) / 255.0
+    crop = np.clip(crop * np.asarray(aug.colour, dtype=np.float32), 0.0, 1.0)
+    return (crop - IMAGE_MEAN) / IMAGE_STD, M, center, box_size
 
 
 def make_sample(
@@ -165,13 +239,8 @@ def make_sample(
             raw.image_path, "sample has neither 3-D joints nor a hand box", sample=raw.index
         )
     center, box_size = hamer_box(box, rescale_factor)
-    center = center + box_size * np.asarray(aug.shift)
-    box_size *= aug.scale
     flip = (not raw.is_right) != aug.flip
-    M = crop_affine(center, box_size, crop_size, aug.rot_deg, flip_width=width if flip else None)
-    crop = warp_affine(image, M, crop_size) / 255.0
-    crop = np.clip(crop * np.asarray(aug.colour, dtype=np.float32), 0.0, 1.0)
-    img = (crop - IMAGE_MEAN) / IMAGE_STD
+    img, M, center, box_size = augmented_crop(image, center, box_size, crop_size, aug, flip)
     joints_2d_crop = normalise_crop_points(apply_affine(joints_2d, M), crop_size)
 
     has_vertices = raw.vertices_m is not None
@@ -222,6 +291,7 @@ def make_sample(
         "mask_joints_2d": _f32(mask_3d),
         "has_vertices": torch.tensor(float(has_vertices)),
         "has_mano": torch.tensor(float(has_mano)),
+        "has_betas": torch.tensor(float(has_mano)),
         "index": torch.tensor(raw.index, dtype=torch.int64),
     }
     if synthetic:

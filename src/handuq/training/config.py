@@ -29,10 +29,12 @@ from typing import Any
 
 import yaml
 
+from handuq.data.hamer_filters import HamerFilters
 from handuq.errors import InputError
 from handuq.fileio import atomic_open, parse_yaml, read_yaml
 from handuq.registry import lookup
-from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL, NUM_SAMPLES
+from handuq.topology import NUM_JOINTS
+from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL, NLL_FORMS, NUM_SAMPLES
 
 __all__ = [
     "ACCELERATORS",
@@ -64,9 +66,13 @@ _shown = _SHOWN.repr
 
 # Monte Carlo draws per hand: a step holds batch x N x 63 of them (the paper's N is 25)
 MAX_NUM_SAMPLES = 10_000
-DATASET_KINDS = ("freihand", "ho3d", "synthetic", "rendered", "features")
+DATASET_KINDS = ("freihand", "ho3d", "synthetic", "rendered", "features", "hamer_tar")
 LR_SCHEDULES = ("constant", "cosine")
 UNCERTAINTY_INITS = ("fresh", "pose_decoder")
+UNCERTAINTY_TARGETS = ("centroid", "none")
+# dataset kinds whose loaders give 3-D joints in the camera frame (hamer_tar: as HaMeR stored them)
+CAMERA_FRAME_KINDS = ("freihand", "ho3d", "synthetic", "rendered", "features")
+DISCRIMINATOR_NORMS = ("real", "batch")
 # Lightning's precisions (and its aliases 32, 16, bf16, 64); auto: bf16-mixed on GPUs
 PRECISIONS = (
     "auto", "32-true", "bf16-mixed", "16-mixed", "bf16-true", "16-true", "64-true",
@@ -102,6 +108,10 @@ class DatasetConfig:
     (:class:`handuq.data.rendered.RenderedHands`, seeded by ``trainer.seed``, ``image_px``
     images of the named ``scene``); it needs no ``root``. ``hands: 0`` means one distinct
     hand per training sample of the run (``max_steps x batch_size``).
+    ``hamer_tar`` reads one of HaMeR's training sets in place, one item per hand
+    (:class:`handuq.data.hamer_tars.HamerTarDataset`): ``root`` is a shard pattern as HaMeR
+    writes it (``dataset_tars/freihand-train/{000000..000130}.tar``), a folder of ``.tar``
+    shards or one shard, filtered by ``data.hamer_filters``.
     """
 
     kind: str = "synthetic"
@@ -116,7 +126,13 @@ class DatasetConfig:
 
 @dataclass
 class DataConfig:
-    """Datasets and loading. ``batch_size`` is the global batch (over all devices and nodes)."""
+    """Datasets and loading. ``batch_size`` is the global batch (over all devices and nodes).
+
+    ``root_dir``: when set, relative dataset roots and the ``mocap`` path are read below it
+    (HaMeR's ``hamer_training_data`` folder for the ``paper`` preset). ``mocap``: HaMeR's
+    mocap ``.npz`` (``hand_pose (N, 48)``, ``betas (N, 10)``), the real hands of the pose
+    discriminator (:class:`handuq.data.mocap.MocapPoses`); empty: none.
+    """
 
     train: list[DatasetConfig] = field(default_factory=lambda: [DatasetConfig()])
     val: list[DatasetConfig] = field(default_factory=list)
@@ -125,6 +141,9 @@ class DataConfig:
     num_workers: int = 0
     max_val_samples: int | None = None
     augment: bool = True  # HaMeR's augmentation of the training crops
+    root_dir: str = ""
+    mocap: str = ""
+    hamer_filters: HamerFilters = field(default_factory=HamerFilters)
 
 
 @dataclass
@@ -151,10 +170,16 @@ class OptimConfig:
 class LossConfig:
     """HaMeR's deterministic loss weights (summed over the batch) and the uncertainty terms.
 
-    ``adversarial`` > 0 adds HaMeR's pose discriminator (off by default). ``num_samples`` is
-    ``N``, the Monte Carlo draws per hand of the sample MSE (``mse: mc``).
-    ``uncertainty_pose_gradient: false`` stops the uncertainty terms' gradient into the pose:
-    the pose then trains on the deterministic losses alone.
+    ``adversarial`` > 0 adds HaMeR's pose discriminator (off by default); its real hands are
+    ``data.mocap`` where set, else the batch's own MANO targets, and ``discriminator_norm``
+    divides the real part by the number of ``real`` hands or by the image ``batch`` (the
+    release). ``num_samples`` is ``N``, the Monte Carlo draws per hand of the sample MSE
+    (``mse: mc``). ``nll``: ``paper`` (the equations), ``exact`` or ``release`` (the release's
+    code; :class:`handuq.uncertainty.losses.UncertaintyLoss`). ``uncertainty_target``: the
+    3-D target of the NLL and the sample MSE, ``centroid`` (moved onto the prediction's
+    centroid, :func:`handuq.training.module.uncertainty_target`) or ``none`` (as labelled, the
+    release). ``uncertainty_pose_gradient: false`` stops the uncertainty terms' gradient into
+    the pose: the pose then trains on the deterministic losses alone.
     """
 
     keypoints_3d: float = 0.05
@@ -168,6 +193,8 @@ class LossConfig:
     num_samples: int = NUM_SAMPLES
     mse: str = "mc"
     nll: str = "paper"
+    uncertainty_target: str = "centroid"
+    discriminator_norm: str = "real"
     uncertainty_pose_gradient: bool = True
 
 
@@ -239,15 +266,41 @@ def _paper() -> RunConfig:
     return RunConfig(
         preset="paper",
         model=ModelConfig(preset="hamer", head="ours"),
-        data=DataConfig(
-            train=[DatasetConfig(kind="freihand", root="", split="training")],
-            val=[DatasetConfig(kind="freihand", root="", split="evaluation")],
+        data=DataConfig(  # HaMeR's mix_all, its shards as datasets_tar.yaml lists them
+            train=[
+                DatasetConfig(
+                    kind="hamer_tar",
+                    root=f"dataset_tars/{name}/{{000000..{last:06d}}}.tar",
+                    weight=weight,
+                )
+                for name, last, weight in (
+                    ("freihand-train", 130, 0.25),
+                    ("interhand26m-train", 1056, 0.25),
+                    ("mtc-train", 306, 0.1),
+                    ("rhd-train", 41, 0.05),
+                    ("cocow-train", 36, 0.1),
+                    ("halpe-train", 22, 0.05),
+                    ("mpiinzsl-train", 15, 0.05),
+                    ("ho3d-train", 83, 0.05),
+                    ("h2o3d-train", 60, 0.05),
+                    ("dex-train", 406, 0.05),
+                )
+            ],
+            val=[],
+            mocap="freihand_mocap.npz",
             batch_size=64,
             val_batch_size=64,
             num_workers=8,
         ),
         optim=OptimConfig(lr=1e-6, weight_decay=1e-4, betas=(0.9, 0.999)),
-        loss=LossConfig(lambda_nll=5e-4, lambda_mse=5e-4),
+        loss=LossConfig(
+            lambda_nll=5e-4,
+            lambda_mse=5e-4,
+            adversarial=5e-4,
+            nll="release",
+            uncertainty_target="none",
+            discriminator_norm="batch",
+        ),
         trainer=TrainerConfig(
             max_steps=550_000,
             val_every_steps=10_000,
@@ -507,7 +560,17 @@ def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
         "model.preset": ("model preset", config.model.preset, tuple(MODEL_PRESETS)),
         "model.head": ("head", config.model.head, HEAD_KINDS),
         "loss.mse": ("MSE estimator", config.loss.mse, ("mc", "closed_form")),
-        "loss.nll": ("NLL", config.loss.nll, ("paper", "exact")),
+        "loss.nll": ("NLL", config.loss.nll, NLL_FORMS),
+        "loss.uncertainty_target": (
+            "uncertainty target",
+            config.loss.uncertainty_target,
+            UNCERTAINTY_TARGETS,
+        ),
+        "loss.discriminator_norm": (
+            "discriminator normalisation",
+            config.loss.discriminator_norm,
+            DISCRIMINATOR_NORMS,
+        ),
         "trainer.precision": ("precision", config.trainer.precision, PRECISIONS),
         "trainer.accelerator": ("accelerator", config.trainer.accelerator, ACCELERATORS),
         "trainer.strategy": ("strategy", config.trainer.strategy, strategies),
@@ -546,6 +609,11 @@ def _ranges(config: RunConfig) -> list[tuple[str, Any, bool, str]]:
         (f"loss.{name}", getattr(config.loss, name))
         for name, hint in typing.get_type_hints(LossConfig).items() if hint is float
     ]  # fmt: skip
+    filters = data.hamer_filters
+    finite_non_negative += [
+        (f"data.hamer_filters.{name}", getattr(filters, name))
+        for name, hint in typing.get_type_hints(HamerFilters).items() if hint is float
+    ]  # fmt: skip
     for where, dataset in _datasets(config):
         finite_positive.append((f"{where}.weight", dataset.weight))
         optional.append((f"{where}.subset", dataset.subset))
@@ -566,6 +634,8 @@ def _ranges(config: RunConfig) -> list[tuple[str, Any, bool, str]]:
         ("optim.min_lr_ratio", optim.min_lr_ratio, 0 <= optim.min_lr_ratio <= 1, "in [0, 1]"),
         ("loss.num_samples", config.loss.num_samples,
          0 < config.loss.num_samples <= MAX_NUM_SAMPLES, f"in [1, {MAX_NUM_SAMPLES}]"),
+        ("data.hamer_filters.filter_num_kp", filters.filter_num_kp,
+         0 <= filters.filter_num_kp < NUM_JOINTS, f"in [0, {NUM_JOINTS - 1}]"),
         ("trainer.seed", trainer.seed, 0 <= trainer.seed < SEED_LIMIT,
          f"in [0, {SEED_LIMIT - 1}]"),
     ]  # fmt: skip
@@ -583,6 +653,32 @@ def _validate(config: RunConfig) -> None:
             raise _BadValue([key], f"{key}: unknown {what} {value!r}; valid: {', '.join(valid)}")
     if not config.data.train:
         raise _BadValue(["data.train"], "data.train: at least one training dataset is required")
+    if config.data.hamer_filters.suppress_bad_poses:
+        raise _BadValue(
+            ["data.hamer_filters.suppress_bad_poses"],
+            "data.hamer_filters.suppress_bad_poses needs HaMeR's AMASS pose histogram, which "
+            "handuq does not have; set it false",
+        )
+    if config.loss.uncertainty_target == "none":
+        for where, dataset in _datasets(config):
+            if dataset.kind in CAMERA_FRAME_KINDS:
+                raise _BadValue(
+                    ["loss.uncertainty_target", f"{where}.kind"],
+                    f"loss.uncertainty_target: none compares the prediction (MANO's frame) with "
+                    f"the labels as they are, but {where} ({dataset.kind}) labels joints in the "
+                    "camera frame: every residual would hold the camera translation; use "
+                    "centroid",
+                )
+    if config.loss.nll == "release":
+        from handuq.uncertainty.heads import HEADS
+
+        if not HEADS[config.model.head].in_release:
+            heads = ", ".join(kind for kind, head in HEADS.items() if head.in_release)
+            raise _BadValue(
+                ["loss.nll", "model.head"],
+                f"loss.nll: release needs a head of the paper's release ({heads}), "
+                f"not {config.model.head!r}",
+            )
     for key, value, ok, requirement in _ranges(config):
         if not ok:
             raise _BadValue([key], f"{key} must be {requirement}, got {value}")

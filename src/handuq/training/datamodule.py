@@ -1,14 +1,22 @@
-"""The LightningDataModule: FreiHAND, HO3D and synthetic sets, alone or as a weighted mix.
+"""The LightningDataModule: FreiHAND, HO3D, synthetic and HaMeR's tar sets, alone or as a
+weighted mix, and HaMeR's mocap hands for the pose discriminator.
 
 Training batches follow :class:`~handuq.training.sampling.StepSampler`: the order is a function
 of ``(seed, step)`` only, sharded over the ranks by slices of each global batch, and a resumed
 run starts at the restored global step. Validation shards the set over the ranks
 (:class:`~handuq.training.sampling.ShardSampler`); each sample carries its ``position`` in the
 validation set so the gathered shards can be de-duplicated.
+
+Mocap (``data.mocap``): :attr:`HandDataModule.mocap` is a
+:class:`~handuq.data.mocap.MocapPoses` (or ``None``); the LightningModule draws the real
+hands of a step with ``mocap.batch(count, seed, global_step, rank, world_size)``, a function
+of those numbers alone, so a resumed run draws what the uninterrupted run drew.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
 from collections.abc import Sequence
 
 import lightning.pytorch as pl
@@ -19,12 +27,14 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
 from handuq import signals
 from handuq.data.dataset import HandDataset, MixedDataset
 from handuq.data.freihand import FreiHAND
+from handuq.data.hamer_filters import HamerFilters
 from handuq.data.ho3d import HO3D
+from handuq.data.mocap import MocapPoses
 from handuq.errors import InputError
 from handuq.training.config import DatasetConfig, RunConfig
 from handuq.training.sampling import PassIndexed, ShardSampler, StepSampler
 
-__all__ = ["HandDataModule", "Positioned", "build_dataset"]
+__all__ = ["HandDataModule", "Positioned", "build_dataset", "resolve_path"]
 
 
 def _hands_mean(mano: str | None) -> object:
@@ -35,6 +45,14 @@ def _hands_mean(mano: str | None) -> object:
     return load_mano(mano).hands_mean
 
 
+def resolve_path(path: str, root_dir: str) -> str:
+    """``path`` below ``root_dir`` when it is relative and ``root_dir`` is set (``data.root_dir``),
+    else ``path`` as it is."""
+    if not root_dir or not path or os.path.isabs(path):
+        return path
+    return os.path.join(root_dir, path)
+
+
 def build_dataset(
     dataset: DatasetConfig,
     crop_size: int,
@@ -43,15 +61,20 @@ def build_dataset(
     mano: str | None = None,
     key: str = "data.train.0",
     default_hands: int = 1,
+    root_dir: str = "",
+    hamer_filters: HamerFilters | None = None,
 ) -> Dataset:
-    """One configured dataset as a :class:`HandDataset` of ``crop_size`` crops.
+    """One configured dataset as a :class:`HandDataset` of ``crop_size`` crops (a
+    :class:`~handuq.data.hamer_tars.HamerTarDataset` for ``hamer_tar``).
 
     ``train``: draw HaMeR's augmentation for each item.
     ``mano``: the MANO file whose ``hands_mean`` FreiHAND's stored poses are relative to
     (``None``: the procedural hand, which ``handuq synth`` uses). ``key`` names the dataset's
     config entry in error messages. ``default_hands``: the length of a ``rendered`` set that
-    says ``hands: 0``.
+    says ``hands: 0``. ``root_dir``: the folder a relative ``root`` is read below.
+    ``hamer_filters``: HaMeR's filters of a ``hamer_tar`` set (default ``low1.yaml``'s).
     """
+    dataset = dataclasses.replace(dataset, root=resolve_path(dataset.root, root_dir))
     if dataset.kind == "rendered":
         from handuq.data.rendered import RenderedHands
 
@@ -66,6 +89,14 @@ def build_dataset(
         return FeatureDataset(dataset.root)
     if not dataset.root:
         raise InputError(None, f"the {dataset.kind} dataset needs a folder: set {key}.root")
+    if dataset.kind == "hamer_tar":
+        from handuq.data.hamer_tars import HamerTarDataset
+
+        filters = hamer_filters or HamerFilters()
+        return HamerTarDataset(
+            dataset.root, crop_size=crop_size, train=train, seed=seed, filters=filters,
+            subset=dataset.subset,
+        )  # fmt: skip
     if dataset.kind in ("freihand", "synthetic"):
         source: Sequence = FreiHAND(
             dataset.root, split=dataset.split, subset=dataset.subset, hands_mean=_hands_mean(mano)
@@ -103,6 +134,7 @@ class HandDataModule(pl.LightningDataModule):
         max_steps: optimiser steps of the run (the length of the training order).
         seed: the order's seed.
         num_workers: loader worker processes.
+        mocap: HaMeR's mocap hands (``data.mocap``), read by the LightningModule, or None.
     """
 
     def __init__(
@@ -114,6 +146,7 @@ class HandDataModule(pl.LightningDataModule):
         max_steps: int,
         seed: int = 0,
         num_workers: int = 0,
+        mocap: MocapPoses | None = None,
     ) -> None:
         super().__init__()
         self.train_dataset = train_dataset
@@ -123,14 +156,18 @@ class HandDataModule(pl.LightningDataModule):
         self.max_steps = max_steps
         self.seed = seed
         self.num_workers = num_workers
+        self.mocap = mocap
 
     @classmethod
     def from_config(cls, config: RunConfig, crop_size: int) -> HandDataModule:
         """Build the datasets of ``config.data`` (training ones augmented) at ``crop_size``."""
         data, seed, mano = config.data, config.trainer.seed, config.model.mano
         run_samples = config.trainer.max_steps * data.batch_size
+        where = {"root_dir": data.root_dir, "hamer_filters": data.hamer_filters}
         train_sets = [
-            build_dataset(d, crop_size, data.augment, seed, mano, f"data.train.{i}", run_samples)
+            build_dataset(
+                d, crop_size, data.augment, seed, mano, f"data.train.{i}", run_samples, **where
+            )
             for i, d in enumerate(data.train)
         ]
         if len(train_sets) == 1:
@@ -140,7 +177,7 @@ class HandDataModule(pl.LightningDataModule):
         val: Dataset | None = None
         if data.val:
             val_sets = [
-                build_dataset(d, crop_size, False, seed, mano, f"data.val.{i}", 1000)
+                build_dataset(d, crop_size, False, seed, mano, f"data.val.{i}", 1000, **where)
                 for i, d in enumerate(data.val)
             ]
             val = val_sets[0] if len(val_sets) == 1 else ConcatDataset(val_sets)
@@ -154,6 +191,7 @@ class HandDataModule(pl.LightningDataModule):
             max_steps=config.trainer.max_steps,
             seed=seed,
             num_workers=data.num_workers,
+            mocap=MocapPoses(resolve_path(data.mocap, data.root_dir)) if data.mocap else None,
         )
 
     def _rank(self) -> tuple[int, int]:

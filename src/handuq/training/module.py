@@ -58,6 +58,11 @@ __all__ = [
 ]
 
 
+# mocap hands per image of the batch: HaMeR's TRAIN.NUM_TRAIN_SAMPLES (its mocap loader draws
+# NUM_TRAIN_SAMPLES x BATCH_SIZE hands a step)
+MOCAP_PER_IMAGE = 2
+
+
 class NonFiniteLossError(HandUQError):
     """The training loss became NaN or infinite; the run stopped before the bad update."""
 
@@ -202,8 +207,11 @@ class HandPoseLightning(pl.LightningModule):
 
         The generator's term reads the discriminator through detached parameters, and the
         discriminator's term reads detached predictions, so one optimiser step equals HaMeR's
-        two (its discriminator uses the same AdamW settings). Real samples: the batch's
-        ground-truth MANO poses (hands with ``has_mano``).
+        two (its discriminator uses the same AdamW settings). Real samples: the mocap hands
+        of the batch (``mocap_hand_pose (M, 45)``, ``mocap_betas (M, 10)``, from
+        ``data.mocap``) where present, else the batch's own MANO targets (hands with
+        ``has_mano``); ``loss.discriminator_norm`` divides their part by ``M`` (``real``) or
+        by the image batch (``batch``, the release).
         """
         assert self.discriminator is not None
         batch_size = output.hand_pose.shape[0]
@@ -213,16 +221,20 @@ class HandPoseLightning(pl.LightningModule):
         generator = generator_adversarial_loss(
             functional_call(self.discriminator, frozen, (pose, betas))
         )
-        real = batch["has_mano"] > 0.5
-        real_pose = axis_angle_to_rotmat(
-            batch["mano_hand_pose"][real].to(pose.dtype).reshape(-1, NUM_HAND_POSE_JOINTS, 3)
-        )
-        scores_fake = self.discriminator(pose.detach(), betas.detach())
-        if real.any():
-            scores_real = self.discriminator(real_pose, batch["mano_betas"][real].to(pose.dtype))
-            disc = discriminator_loss(scores_fake, scores_real)
+        if "mocap_hand_pose" in batch:
+            real_axis_angle, real_betas = batch["mocap_hand_pose"], batch["mocap_betas"]
         else:
-            disc = scores_fake.pow(2).sum() / batch_size
+            real = batch["has_mano"] > 0.5
+            real_axis_angle, real_betas = batch["mano_hand_pose"][real], batch["mano_betas"][real]
+        scores_fake = self.discriminator(pose.detach(), betas.detach())
+        scores_real = scores_fake[:0]  # no real hands: the fake part alone
+        if len(real_axis_angle):
+            real_pose = axis_angle_to_rotmat(
+                real_axis_angle.to(pose.dtype).reshape(-1, NUM_HAND_POSE_JOINTS, 3)
+            )
+            scores_real = self.discriminator(real_pose, real_betas.to(pose.dtype))
+        per_batch = self.config.loss.discriminator_norm == "batch"
+        disc = discriminator_loss(scores_fake, scores_real, batch_size if per_batch else None)
         return {"adversarial": generator, "discriminator": disc}
 
     def step(self, batch: dict[str, Tensor], stage: str) -> tuple[Tensor, Any, dict[str, Tensor]]:
@@ -242,7 +254,9 @@ class HandPoseLightning(pl.LightningModule):
                 step_seed(self.config.trainer.seed, self.global_step, self.global_rank)
             )
         mask = batch["mask_joints_3d"]
-        target = uncertainty_target(output.joints_m, batch["joints_m"], mask)
+        target = batch["joints_m"]
+        if self.config.loss.uncertainty_target == "centroid":
+            target = uncertainty_target(output.joints_m, target, mask)
         uncertainty = self.uncertainty_loss(output.distribution, target, mask, generator=generator)
         terms.update({f"uncertainty/{name}": value for name, value in uncertainty.items()})
         loss = terms["deter/loss"] + terms["uncertainty/loss"]
@@ -270,6 +284,8 @@ class HandPoseLightning(pl.LightningModule):
             self.model.backbone.eval()  # batch-norm statistics stay the backbone's
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        if self.discriminator is not None:
+            batch = {**batch, **self._mocap_hands(len(batch["joints_m"]))}
         loss, _, terms = self.step(batch, "train")
         finite = bool(torch.isfinite(loss).item())
         if not self.trainer.strategy.reduce_boolean_decision(finite, all=True):
@@ -280,6 +296,23 @@ class HandPoseLightning(pl.LightningModule):
                 "the last checkpoint in the run folder is intact"
             )
         return loss * self.trainer.world_size
+
+    def _mocap_hands(self, batch_size: int) -> dict[str, Tensor]:
+        """The discriminator's real hands of this step from ``data.mocap``: ``MOCAP_PER_IMAGE``
+        per image of this rank's batch, a function of ``(seed, step, rank)`` (so a resumed run
+        draws the same), as ``mocap_hand_pose (M, 45)`` and ``mocap_betas (M, 10)``; none
+        without a mocap set."""
+        mocap = getattr(self.trainer.datamodule, "mocap", None)
+        if mocap is None:
+            return {}
+        drawn = mocap.batch(
+            MOCAP_PER_IMAGE * batch_size, self.config.trainer.seed, self.global_step,
+            self.global_rank, self.trainer.world_size,
+        )  # fmt: skip
+        return {
+            "mocap_hand_pose": drawn["hand_pose"].to(self.device),
+            "mocap_betas": drawn["betas"].to(self.device),
+        }
 
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         _, output, _ = self.step(batch, "val")

@@ -76,6 +76,7 @@ def deterministic_losses(
     batch_size = output.joints_m.shape[0]
     dtype = output.joints_m.dtype
     has_mano = batch["has_mano"].to(dtype)
+    has_betas = batch["has_betas"].to(dtype) if "has_betas" in batch else has_mano
     gt_orient = axis_angle_to_rotmat(batch["mano_global_orient"].to(dtype).reshape(-1, 1, 3))
     gt_pose = axis_angle_to_rotmat(
         batch["mano_hand_pose"].to(dtype).reshape(-1, NUM_HAND_POSE_JOINTS, 3)
@@ -96,7 +97,7 @@ def deterministic_losses(
             output.hand_pose.reshape(batch_size, NUM_HAND_POSE_JOINTS, 3, 3), gt_pose, has_mano
         ),
         "betas": rotmat_parameter_l2(
-            output.betas.reshape(batch_size, NUM_BETAS), batch["mano_betas"].to(dtype), has_mano
+            output.betas.reshape(batch_size, NUM_BETAS), batch["mano_betas"].to(dtype), has_betas
         ),
     }
     terms["loss"] = sum(getattr(weights, name) * value for name, value in terms.items())
@@ -146,9 +147,14 @@ def generator_adversarial_loss(scores_fake: Tensor) -> Tensor:
     return (scores_fake - 1.0).pow(2).sum() / scores_fake.shape[0]
 
 
-def discriminator_loss(scores_fake: Tensor, scores_real: Tensor) -> Tensor:
-    """``sum D(fake)^2 / B + sum (D(real) - 1)^2 / B``: the discriminator's least-squares loss."""
-    return (
-        scores_fake.pow(2).sum() / scores_fake.shape[0]
-        + (scores_real - 1.0).pow(2).sum() / scores_real.shape[0]
-    )
+def discriminator_loss(
+    scores_fake: Tensor, scores_real: Tensor, real_divisor: int | None = None
+) -> Tensor:
+    """``sum D(fake)^2 / B + sum (D(real) - 1)^2 / R``: the discriminator's least-squares loss
+    for scores ``(B, K)`` and ``(M, K)``. ``R`` is ``real_divisor``, or ``M`` when ``None``
+    (the release divides by the image batch ``B`` while its mocap batch holds ``M = 2 B``);
+    no real hands (``M = 0``) leave the fake part alone."""
+    fake = scores_fake.pow(2).sum() / scores_fake.shape[0]
+    if scores_real.shape[0] == 0:
+        return fake
+    return fake + (scores_real - 1.0).pow(2).sum() / (real_divisor or scores_real.shape[0])

@@ -38,7 +38,14 @@ from torch import Tensor
 
 from handuq.topology import JOINT_DIM
 from handuq.uncertainty.linalg import lower_inverse, symmetrised, tril_inverse_blocked
-from handuq.uncertainty.nll import check_target, diagonal_nll, full_nll, hand_weight
+from handuq.uncertainty.nll import (
+    RELEASE_VARIANCE_FLOOR_M2,
+    check_target,
+    diagonal_nll,
+    full_nll,
+    full_nll_release,
+    hand_weight,
+)
 from handuq.uncertainty.sample_mse import shared_linear_sample_mse
 
 __all__ = [
@@ -262,6 +269,14 @@ class JointGaussian:
         by it."""
         return self.exact_nll(target, joint_mask)
 
+    def release_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """The NLL the paper's released code trains this parameterisation with, per hand
+        ``(B,)`` (``loss.nll: release``); only the release's own heads have one."""
+        raise ValueError(
+            f"{type(self).__name__}: the paper's release has no such head, so no release NLL; "
+            "use loss.nll paper or exact"
+        )
+
     def sample_mse(
         self,
         target: Tensor,
@@ -348,6 +363,10 @@ class DiagonalGaussian(JointGaussian):
         """Paper Eq. 2 on ``(mean, log_var)`` (:func:`~handuq.uncertainty.nll.diagonal_nll`)."""
         return diagonal_nll(self._mean, self.log_var, target, joint_mask)
 
+    def release_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """Eq. 2 with the release's 1e-6 m^2 added to the variance of the squared error."""
+        return diagonal_nll(self._mean, self.log_var, target, joint_mask, RELEASE_VARIANCE_FLOOR_M2)
+
     @_full_precision
     def to_torch(self) -> torch.distributions.MultivariateNormal:
         scale = torch.diag_embed(torch.exp(0.5 * self.log_var))
@@ -420,6 +439,10 @@ class FullGaussian(JointGaussian):
     def paper_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
         """Paper Eq. 4 from the precision Cholesky (:func:`~handuq.uncertainty.nll.full_nll`)."""
         return full_nll(self._mean, self.precision_tril, target, joint_mask)
+
+    def release_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """Twice Eq. 4, whole hands only (:func:`~handuq.uncertainty.nll.full_nll_release`)."""
+        return full_nll_release(self._mean, self.precision_tril, target, joint_mask)
 
     def export_terms(self, full_covariance: bool) -> tuple[Tensor, ...]:
         """The covariance ``L^-T L^-1`` through :func:`tril_inverse_blocked` (no solve)."""
@@ -553,6 +576,11 @@ class SharedLinearGaussian(JointGaussian):
     def paper_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
         """Paper Eq. 2 on the latent ``(mean, log_var)`` before ``W``, as the release."""
         return diagonal_nll(self._mean, self.log_var, target, joint_mask)
+
+    def release_nll(self, target: Tensor, joint_mask: Tensor | None = None) -> Tensor:
+        """The latent Eq. 2 with the release's 1e-6 m^2 added to the variance of the squared
+        error (``HAMER_OURS`` and its ablation feed the latent log-variance to it)."""
+        return diagonal_nll(self._mean, self.log_var, target, joint_mask, RELEASE_VARIANCE_FLOOR_M2)
 
     def sample_mse(
         self, target: Tensor, joint_mask: Tensor | None, num_samples: int, generator: _Generator

@@ -99,6 +99,7 @@ class UncertaintyHead(nn.Module):
     # the loss options (handuq.training.config.LossConfig fields) it trains with in the study
     study_loss: ClassVar[dict[str, Any]] = {}
     in_study: bool = True  # one of handuq demo's variants
+    in_release: bool = False  # the paper's release has it: it can train with loss.nll release
     ablation: bool = False  # an ablation of another head: shown in the ablation tables only
     has_shared_weight: bool = False  # a W shared by every hand (``weight``), as the paper's
     recommended: bool = False  # the head the README recommends (exactly one)
@@ -168,6 +169,7 @@ class DeterministicHead(UncertaintyHead):
 
     kind = "deterministic"
     label = "Deterministic"
+    in_release = True
     predicts_uncertainty = False
 
     @classmethod
@@ -183,6 +185,7 @@ class DiagonalHead(UncertaintyHead):
 
     kind = "diagonal"
     label = "Diagonal"
+    in_release = True
 
     @classmethod
     def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
@@ -211,6 +214,7 @@ class FullHead(UncertaintyHead):
 
     kind = "full"
     label = "Full"
+    in_release = True
     parameter_note = (
         "fewer than the formula: a Cholesky factor needs d_o(d_o+1)/2 outputs, not d_o^2"
     )
@@ -254,6 +258,7 @@ class OursHead(UncertaintyHead):
 
     kind = "ours"
     label = "Ours (paper)"
+    in_release = True
     has_shared_weight = True
     parameter_note = "W (d_o x d_o) shared over the batch, no bias"
 

@@ -35,6 +35,12 @@ Full Eq. 4; ours and its ablation Eq. 2 on ``(mu, l)``, i.e. on the latent varia
 with its exact NLL. The sample MSE applies where the distribution says so
 (``trains_sample_mse``: ours and ours_wo_linear); for the other kinds ``mse`` is zero.
 
+``nll="release"`` is each distribution's ``release_nll``, the forms of the release's code that
+depart from the equations: Diagonal and ours add 1e-6 m^2 to each variance in the squared-error
+part, and Full is twice Eq. 4 and counts a hand only when its confidences sum to ``K``. The
+``paper`` training preset uses it, so that its loss equals the release's term by term
+(``docs/training.md``).
+
 In expectation the sample MSE only shrinks ``W`` (and ``v``) toward zero, so the absolute scale
 of the paper's covariance is not calibrated; ``docs/uncertainty.md`` ("What the sample MSE
 does to W: shrinkage") derives it and says which uses stay meaningful.
@@ -62,11 +68,13 @@ __all__ = [
     "LAMBDA_NLL",
     "LAMBDA_MSE",
     "NUM_SAMPLES",
+    "NLL_FORMS",
 ]
 
 LAMBDA_NLL = 5e-4  # paper Sec. 4.1
 LAMBDA_MSE = 5e-4
 NUM_SAMPLES = 25  # N, Monte Carlo draws per hand of the sample MSE (paper Sec. 4.1)
+NLL_FORMS = ("paper", "exact", "release")  # UncertaintyLoss(nll=...)
 
 
 def exact_nll(
@@ -130,7 +138,10 @@ class UncertaintyLoss(nn.Module):
         num_samples: ``N``, the Monte Carlo draws per hand of ``mse="mc"`` (the paper's 25).
         mse: ``"mc"`` (paper, ``N`` draws from the distribution) or ``"closed_form"`` (same
             expectation and expected gradient, no sampling).
-        nll: ``"paper"`` (see :func:`paper_nll`) or ``"exact"`` (:func:`exact_nll`).
+        nll: ``"paper"`` (see :func:`paper_nll`), ``"exact"`` (:func:`exact_nll`) or
+            ``"release"`` (the release's code: Diagonal and ours add 1e-6 m^2 to the variance
+            of the squared error; Full is twice Eq. 4 over whole hands only; the
+            distribution's ``release_nll``).
         pose_gradient: ``False`` stops the gradient of these terms into the mean (the pose
             then trains on the deterministic losses alone; the uncertainty is fitted around it).
 
@@ -146,14 +157,14 @@ class UncertaintyLoss(nn.Module):
         lambda_mse: float = LAMBDA_MSE,
         num_samples: int = NUM_SAMPLES,
         mse: Literal["mc", "closed_form"] = "mc",
-        nll: Literal["paper", "exact"] = "paper",
+        nll: Literal["paper", "exact", "release"] = "paper",
         pose_gradient: bool = True,
     ) -> None:
         super().__init__()
         if mse not in ("mc", "closed_form"):
             raise ValueError(f"mse: expected 'mc' or 'closed_form', got {mse!r}")
-        if nll not in ("paper", "exact"):
-            raise ValueError(f"nll: expected 'paper' or 'exact', got {nll!r}")
+        if nll not in NLL_FORMS:
+            raise ValueError(f"nll: expected one of {', '.join(NLL_FORMS)}, got {nll!r}")
         if not (math.isfinite(lambda_nll) and math.isfinite(lambda_mse)):
             raise ValueError("lambda_nll, lambda_mse: expected finite weights")
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
@@ -181,6 +192,9 @@ class UncertaintyLoss(nn.Module):
             target = target_joints_m.to(distribution.dtype)
             if self.nll == "paper":
                 nll = paper_nll(distribution, target, joint_mask).sum()
+            elif self.nll == "release":
+                check_target(target, distribution.mean, joint_mask)
+                nll = distribution.release_nll(target, joint_mask).sum()
             else:
                 nll = exact_nll(distribution, target, joint_mask).sum()
             if not distribution.trains_sample_mse:

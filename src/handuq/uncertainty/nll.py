@@ -14,7 +14,17 @@ from torch import Tensor
 
 from handuq.topology import JOINT_DIM
 
-__all__ = ["check_target", "diagonal_nll", "full_nll", "hand_weight"]
+__all__ = [
+    "RELEASE_VARIANCE_FLOOR_M2",
+    "check_target",
+    "diagonal_nll",
+    "full_nll",
+    "full_nll_release",
+    "hand_weight",
+]
+
+# the paper's release adds this to each variance in the squared-error part of its diagonal NLL
+RELEASE_VARIANCE_FLOOR_M2 = 1e-6
 
 
 def check_target(target: Tensor, mean: Tensor, joint_mask: Tensor | None) -> Tensor:
@@ -36,13 +46,20 @@ def hand_weight(mask: Tensor) -> Tensor:
 
 
 def diagonal_nll(
-    mean: Tensor, log_var: Tensor, target: Tensor, joint_mask: Tensor | None = None
+    mean: Tensor,
+    log_var: Tensor,
+    target: Tensor,
+    joint_mask: Tensor | None = None,
+    variance_floor_m2: float = 0.0,
 ) -> Tensor:
     """Paper Eq. 2 per hand ``(B,)``: ``sum m [(y - mu)^2 / (2 exp(l)) + l / 2]``.
 
     Args:
         mean: ``(B, K, 3)`` (m). log_var: ``(B, 3K)`` (log m^2). target: ``(B, K, 3)``.
         joint_mask: ``(B, K)`` per-joint confidence or ``None``.
+        variance_floor_m2: ``e`` added to the variance in the squared-error part only,
+            ``(y - mu)^2 / (2 (exp(l) + e))``; the release's code uses
+            :data:`RELEASE_VARIANCE_FLOOR_M2`, the paper's Eq. 2 none (0: ``exp(-l)`` exactly).
     """
     mask = check_target(target, mean, joint_mask)
     b, k = mask.shape
@@ -51,7 +68,11 @@ def diagonal_nll(
             f"log_var: expected shape ({b}, {k * JOINT_DIM}), got {tuple(log_var.shape)}"
         )
     log_var = log_var.reshape(b, k, JOINT_DIM).to(mean.dtype)
-    per_coord = 0.5 * ((target - mean).square() * torch.exp(-log_var) + log_var)
+    if variance_floor_m2:
+        inverse_variance = 1.0 / (torch.exp(log_var) + variance_floor_m2)
+    else:
+        inverse_variance = torch.exp(-log_var)
+    per_coord = 0.5 * ((target - mean).square() * inverse_variance + log_var)
     return (mask.unsqueeze(-1) * per_coord).sum(dim=(1, 2))
 
 
@@ -66,7 +87,24 @@ def full_nll(
             a hand counts with weight ``min_j m_j``.
     """
     mask = check_target(target, mean, joint_mask)
-    b, k = mask.shape
+    return hand_weight(mask) * _half_mahalanobis_minus_log_det(mean, precision_tril, target)
+
+
+def full_nll_release(
+    mean: Tensor, precision_tril: Tensor, target: Tensor, joint_mask: Tensor | None = None
+) -> Tensor:
+    """The release's Full NLL per hand ``(B,)``: twice Eq. 4, ``||L^T r||^2 - 2 sum log L_ii``,
+    with a hand counted (weight 1) only when its ``K`` confidences sum to exactly ``K``
+    (weight 0 otherwise: one unannotated or fractional joint drops it). Arguments as
+    :func:`full_nll`."""
+    mask = check_target(target, mean, joint_mask)
+    whole = (mask.sum(-1) == mask.shape[-1]).to(mean.dtype)
+    return whole * 2.0 * _half_mahalanobis_minus_log_det(mean, precision_tril, target)
+
+
+def _half_mahalanobis_minus_log_det(mean: Tensor, precision_tril: Tensor, target: Tensor) -> Tensor:
+    """``1/2 ||L^T (y - mu)||^2 - sum_i log L_ii`` per hand ``(B,)``, shapes checked."""
+    b, k = mean.shape[:2]
     d = k * JOINT_DIM
     if tuple(precision_tril.shape) != (b, d, d):
         raise ValueError(
@@ -76,4 +114,4 @@ def full_nll(
     r = (target - mean).reshape(b, 1, d)
     z = (r @ tril).squeeze(1)
     log_det = torch.diagonal(tril, dim1=-2, dim2=-1).log().sum(-1)
-    return hand_weight(mask) * (0.5 * z.square().sum(-1) - log_det)
+    return 0.5 * z.square().sum(-1) - log_det
