@@ -25,8 +25,9 @@ from handuq.training.run import train
 
 SYNTH_SIZE_PX = 96
 JSON_KEYS = {
-    "is_right", "box_xyxy_px", "crop_center_px", "crop_size_px", "K", "frame", "cam_t_m",
-    "joints_m", "joint_cov_m2", "uncertainty_m2", "vertices_m", "joints_2d_px", "joint_cov_2d_px2",
+    "is_right", "side", "detector_score", "box_xyxy_px", "crop_center_px", "crop_size_px", "K",
+    "frame", "cam_t_m", "joints_m", "joint_cov_m2", "uncertainty_m2", "vertices_m", "joints_2d_px",
+    "joint_cov_2d_px2",
 }  # fmt: skip
 
 

@@ -424,7 +424,8 @@ def test_a_non_finite_prediction_is_refused_naming_checkpoint_and_image(files, t
     JSON full of null with exit 0)."""
     checkpoint = files / "overflow.ckpt"
     out = tmp_path / "out"
-    assert _predict(files, out, files / "a.png", files / "b.png", checkpoint=checkpoint.name) == 2
+    args = (files / "a.png", files / "b.png", "--whole-image")  # hand-free images: no detection
+    assert _predict(files, out, *args, checkpoint=checkpoint.name) == 2
     assert _errors(capsys) == [
         f"{checkpoint}: {files / name}: hand 0: joint_cov_m2: NaN or infinite prediction; "
         "nothing written"
@@ -437,7 +438,7 @@ def test_a_hand_behind_the_camera_is_refused(files, tmp_path, capsys):
     """Catches: removing the depth check of ``_check_outputs`` (a hand at negative depth was
     written, its 2-D joints the projection of a point behind the camera)."""
     out = tmp_path / "out"
-    assert _predict(files, out, files / "a.png", checkpoint="behind.ckpt") == 2
+    assert _predict(files, out, files / "a.png", "--whole-image", checkpoint="behind.ckpt") == 2
     [line] = _errors(capsys)
     prefix = f"{files / 'a.png'}: hand 0: predicted behind the camera (joint "
     assert line.startswith(prefix) and line.endswith(" m); check its box and K")

@@ -2,8 +2,12 @@
 
 Example::
 
+    handuq predict photos/ --checkpoint run/last.ckpt --out predictions/
     handuq predict photos/ --checkpoint run/last.ckpt --boxes boxes.json --out predictions/
 
+Without ``--boxes`` (or for an image it does not name) every hand of the image is found, with its
+side, by :class:`handuq.inference.detect.HandDetector` (up to ``--max-hands``; an image without
+hands gives an empty list); ``--whole-image`` instead makes the whole image one right hand.
 For each image ``<stem>.json`` (a list of hands, schema in ``docs/predict.md``) and
 ``<stem>.png`` (skeleton, per-joint 2-D uncertainty ellipses, colourbar), both or neither.
 
@@ -25,19 +29,21 @@ import os
 import reprlib
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from handuq.errors import HandUQError, InputError
 
 if TYPE_CHECKING:
+    from handuq.inference.detect import HandDetector
     from handuq.inference.images import Predictor
 
 HELP = "3-D hands with uncertainty for images: JSON and overlays"
 
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".gif")
 MAX_RESCALE_FACTOR = 10.0
-DEFAULT_MAX_HANDS = 4
+DEFAULT_MAX_HANDS = 4  # handuq.inference.detect.DEFAULT_MAX_HANDS, without importing it
 _UNUSED_KEYS_SHOWN = 5
 
 
@@ -111,7 +117,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--boxes",
         help="JSON: image file name -> hands (see docs/predict.md); "
-        "images it does not name use the whole image as one right hand",
+        "the hands of images it does not name are detected",
+    )
+    parser.add_argument(
+        "--whole-image",
+        action="store_true",
+        help="no detection: an image --boxes does not name is one right hand, the whole image",
     )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument(
@@ -144,7 +155,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--max-hands",
         type=_int_type("_max_hands", 1, 10**6),
         default=DEFAULT_MAX_HANDS,
-        help=f"most hands one image may have in --boxes (default {DEFAULT_MAX_HANDS})",
+        help=f"most hands one image may have in --boxes, and most hands detected "
+        f"(default {DEFAULT_MAX_HANDS})",
     )
 
 
@@ -290,30 +302,44 @@ def _check_output_names(
 
 def _predict_image(
     predictor: Predictor,
+    detector: HandDetector | None,
     image: Path,
     entry: dict[str, Any] | None,
     out: Path,
     args: argparse.Namespace,
 ) -> int:
-    """Predict one image and write ``<stem>.json`` and (unless ``--no-overlay``)
-    ``<stem>.png``, both or neither; returns its number of hands."""
+    """Predict one image (its ``--boxes`` entry, else the hands ``detector`` finds, else the
+    whole image) and write ``<stem>.json`` and (unless ``--no-overlay``) ``<stem>.png``, both
+    or neither; returns its number of hands."""
     from handuq.fileio import atomic_open, write_json
-    from handuq.inference.images import load_image
+    from handuq.inference.images import HandBox, load_image
     from handuq.inference.overlay import OverlayHand, render_overlay
 
     rgb = load_image(image, max_pixels=args.max_pixels)
+    found = None if entry is not None or detector is None else detector.detect(rgb)
+    if entry is not None:
+        boxes = [entry["hands"]]
+    elif found is not None:
+        boxes = [[HandBox(d.box_xyxy_px, d.is_right) for d in found]]
+    else:
+        boxes = None
     try:
         [hands] = predictor.predict(
             [rgb],
-            boxes=None if entry is None else [entry["hands"]],
+            boxes=boxes,
             K=None if entry is None else entry["K"],
             full_covariance=args.full_covariance,
         )
+        if found is not None:
+            hands = [replace(h, detector_score=d.score) for h, d in zip(hands, found, strict=True)]
     except InputError as error:  # the predictor saw an array: name the image file
         raise type(error)(image, error.problem) from None
     png = None
     if not args.no_overlay:
-        drawn = [OverlayHand(h.joints_2d_px, h.joint_cov_2d_px2, h.uncertainty_m2) for h in hands]
+        drawn = [
+            OverlayHand(h.joints_2d_px, h.joint_cov_2d_px2, h.uncertainty_m2, h.is_right)
+            for h in hands
+        ]
         png = render_overlay(rgb, drawn, confidence=args.confidence)
     json_path = out / f"{image.stem}.json"
     write_json(json_path, [hand.to_json() for hand in hands])
@@ -327,6 +353,13 @@ def _predict_image(
     return len(hands)
 
 
+def _detector(max_hands: int) -> HandDetector:
+    """The hand detector (one line and exit 2 when its runtime is not installed)."""
+    from handuq.inference.detect import HandDetector
+
+    return HandDetector(max_hands=max_hands)
+
+
 def run(args: argparse.Namespace) -> int:
     from handuq.fileio import check_writable_folder
     from handuq.inference.images import Predictor
@@ -334,13 +367,16 @@ def run(args: argparse.Namespace) -> int:
     check_device(args.device)
     check_writable_folder(args.out)
     boxes = read_boxes(args.boxes, args.max_hands) if args.boxes else {}
+    images, unlisted = collect_images(args.inputs)
+    # the detector only where an image has no --boxes entry (its runtime is an extra)
+    unboxed = any(_entry_for(image, boxes)[1] is None for image in images)
+    detector = _detector(args.max_hands) if unboxed and not args.whole_image else None
     predictor = Predictor.from_checkpoint(
         args.checkpoint,
         device=args.device,
         rescale_factor=args.rescale_factor,
         max_pixels=args.max_pixels,
     )
-    images, unlisted = collect_images(args.inputs)
     failures: list[str] = []
     for line in unlisted:
         _fail(failures, line)
@@ -348,21 +384,24 @@ def run(args: argparse.Namespace) -> int:
     suffixes = (".json",) if args.no_overlay else (".json", ".png")
     used_keys: set[str] = set()
     written: dict[str, Path] = {}
-    hands_total = 0
+    hands_total = empty = 0
     for image in images:
         key, entry = _entry_for(image, boxes)
         if key is not None:
             used_keys.add(key)
         try:
             _check_output_names(image, out, suffixes, written)
-            hands_total += _predict_image(predictor, image, entry, out, args)
+            hands = _predict_image(predictor, detector, image, entry, out, args)
+            hands_total += hands
+            empty += hands == 0
             written[image.stem] = image
         except Exception as error:  # noqa: BLE001 - one line per image; the others go on
             _fail(failures, _image_failure(image, args.checkpoint, error))
     unused = sorted(set(boxes) - used_keys)
     if unused:
         _fail(failures, _unused_entries(args.boxes, unused))
-    print(_printable(f"wrote {len(written)} image(s), {hands_total} hand(s) to {out}"))
+    no_hand = f" ({empty} without a hand)" if empty else ""
+    print(_printable(f"wrote {len(written)} image(s), {hands_total} hand(s){no_hand} to {out}"))
     if failures:
         print(f"handuq predict: {len(failures)} failure(s):", file=sys.stderr)
         for line in failures:

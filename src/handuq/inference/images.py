@@ -205,6 +205,7 @@ class HandPrediction:
     (21, 2, 2)``: projections through ``K (3, 3)``. ``cam_t_m (3,)``: the model-frame to
     camera-frame translation. ``box_xyxy_px (4,)``: the given box (or the whole image);
     ``crop_center_px (2,)``, ``crop_size_px``: the square crop the network saw.
+    ``detector_score``: the hand detector's score of a detected hand, ``None`` for a given box.
     """
 
     joints_m: np.ndarray
@@ -221,12 +222,15 @@ class HandPrediction:
     crop_center_px: np.ndarray
     crop_size_px: float
     cov_m2: np.ndarray | None = None
+    detector_score: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict of nested lists (the schema of ``docs/predict.md``)."""
         out: dict[str, Any] = {
             "is_right": self.is_right,
+            "side": "right" if self.is_right else "left",
             "box_xyxy_px": self.box_xyxy_px.tolist(),
+            "detector_score": self.detector_score,
             "crop_center_px": self.crop_center_px.tolist(),
             "crop_size_px": float(self.crop_size_px),
             "K": self.K.tolist(),

@@ -29,7 +29,7 @@ from PIL import Image
 
 from handuq.fileio import atomic_open
 from handuq.geometry import covariance_to_ellipse
-from handuq.topology import BONES, NUM_JOINTS
+from handuq.topology import BONES, NUM_JOINTS, ROOT_JOINT
 
 __all__ = ["OverlayHand", "ellipse_polygon", "render_overlay", "save_overlay"]
 
@@ -47,12 +47,14 @@ class OverlayHand:
     """What the overlay draws for one hand.
 
     ``joints_2d_px (21, 2)`` pixels; ``joint_cov_2d_px2 (21, 2, 2)`` projected covariances
-    (px^2); ``uncertainty_m2 (21,)`` per-joint trace of the 3-D covariance (m^2).
+    (px^2); ``uncertainty_m2 (21,)`` per-joint trace of the 3-D covariance (m^2);
+    ``is_right``: its side, written beside its wrist (``None``: not written).
     """
 
     joints_2d_px: np.ndarray
     joint_cov_2d_px2: np.ndarray
     uncertainty_m2: np.ndarray
+    is_right: bool | None = None
 
 
 def ellipse_polygon(
@@ -150,6 +152,19 @@ def render_overlay(
                 )
             )
         axes.scatter(*joints.T, c=colors, s=(2.5 * line_width) ** 2, zorder=3)
+        if hand.is_right is not None:
+            axes.annotate(
+                "right" if hand.is_right else "left",
+                joints[ROOT_JOINT],
+                xytext=(0, -3 * line_width),
+                textcoords="offset points",
+                ha="center",
+                va="top",
+                color="black",
+                fontsize=max(7.0, 4 * line_width),
+                bbox={"boxstyle": "round", "facecolor": "white", "alpha": 0.8, "linewidth": 0},
+                zorder=4,
+            )
 
     bar_axes = figure.add_axes(
         ((image_w + 0.1 * bar_px) / total_w, 0.1, 0.15 * bar_px / total_w, 0.8)
