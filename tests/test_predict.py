@@ -312,6 +312,30 @@ def test_overlay_png(tmp_path, image):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
+def test_the_overlay_writes_each_hands_side_below_its_wrist(image):
+    """The side label is drawn below the wrist only: the overlays of one hand called right, left
+    and unsided differ there (a label's box), and nowhere far from it. Catches the label
+    dropped, drawn for no side, or the two sides drawn alike."""
+    from io import BytesIO
+
+    from handuq.inference.overlay import render_overlay
+
+    joints = np.tile([[60.0, 30.0]], (21, 1)) + np.linspace(0, 20, 21)[:, None] * [0.0, -1.0]
+    joints[0] = [30.0, 40.0]  # the wrist, apart from the other joints
+    cov = np.tile(np.eye(2), (21, 1, 1))
+    drawn = {}
+    for side in (True, False, None):
+        hand = OverlayHand(joints, cov, np.full(21, 1e-5), is_right=side)
+        with Image.open(BytesIO(render_overlay(image, [hand]))) as png:
+            drawn[side] = np.asarray(png.convert("RGB"), dtype=np.int16)
+    scale = drawn[None].shape[0] / image.shape[0]
+    rows, cols = np.nonzero(np.abs(drawn[True] - drawn[None]).sum(-1) > 60)
+    assert len(rows) > 20
+    assert rows.min() >= scale * 40 - 2  # below the wrist (image rows grow downwards)
+    assert np.abs(cols.mean() - scale * 30) < 10 * scale  # centred on it
+    assert np.abs(drawn[True] - drawn[False]).sum() > 0  # "right" and "left" differ
+
+
 # --- the command ------------------------------------------------------------------------
 
 
