@@ -102,14 +102,6 @@ class DetectedHand:
     presence: float
     landmarks_px: np.ndarray
 
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "box_xyxy_px": list(self.box_xyxy_px),
-            "is_right": self.is_right,
-            "score": self.score,
-            "side_score": self.side_score,
-        }
-
 
 @dataclass(frozen=True)
 class _Region:
