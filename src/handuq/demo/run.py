@@ -380,10 +380,8 @@ def run_demo(
         configs[variant.name] = config
         done()
     done = stage("what the shared W learnt")
-    for variant in VARIANTS:
-        if HEADS[variant.head].has_shared_weight:
-            name = variant.name
-            metrics[name]["shared_weight"] = shared_weight_stage(layout, name, configs[name])
+    for name in shared:
+        metrics[name]["shared_weight"] = shared_weight_stage(layout, name, configs[name])
     done()
     baselines = constant_baselines_mm(data_root)
     gates = check_gates(metrics, baselines)

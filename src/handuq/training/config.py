@@ -29,7 +29,7 @@ from typing import Any
 
 import yaml
 
-from handuq.data.hamer_filters import HamerFilters
+from handuq.data.hamer_filters import HamerFilters, check_filters
 from handuq.errors import InputError
 from handuq.fileio import atomic_open, parse_yaml, read_yaml
 from handuq.registry import lookup
@@ -653,12 +653,10 @@ def _validate(config: RunConfig) -> None:
             raise _BadValue([key], f"{key}: unknown {what} {value!r}; valid: {', '.join(valid)}")
     if not config.data.train:
         raise _BadValue(["data.train"], "data.train: at least one training dataset is required")
-    if config.data.hamer_filters.suppress_bad_poses:
-        raise _BadValue(
-            ["data.hamer_filters.suppress_bad_poses"],
-            "data.hamer_filters.suppress_bad_poses needs HaMeR's AMASS pose histogram, which "
-            "handuq does not have; set it false",
-        )
+    try:  # the data layer's own refusal, named as a config key
+        check_filters(config.data.hamer_filters)
+    except ValueError as error:
+        raise _BadValue(["data.hamer_filters"], f"data.hamer_filters.{error}") from None
     if config.loss.uncertainty_target == "none":
         for where, dataset in _datasets(config):
             if dataset.kind in CAMERA_FRAME_KINDS:
