@@ -26,7 +26,7 @@ LAYERS: tuple[frozenset[str], ...] = tuple(
         "training",
         "inference",
         "models",
-        "data evaluation uncertainty",
+        "data evaluation uncertainty temporal",
         "hand weights geometry",
         "fileio safe_load signals",
         "errors topology compiled registry",
