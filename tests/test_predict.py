@@ -103,8 +103,9 @@ def test_predictions_equal_the_evaluation_path(predictor, synth, is_right):
         np.testing.assert_array_equal(crop, sample["img"].numpy())  # the very same crop
         with torch.no_grad():
             out = predictor.model(sample["img"][None])
-            joint_cov = out.distribution.joint_covariance[0].double().numpy()
-            uncertainty = out.distribution.uncertainty[0].double().numpy()
+            distribution = out.distribution.to(torch.float64)  # covariances in float64
+            joint_cov = distribution.joint_covariance[0].numpy()
+            uncertainty = distribution.uncertainty[0].numpy()
         cam_t = cam_crop_to_full(
             out.cam.double(), sample["box_center_px"][None].double(),
             sample["box_size_px"][None].double(), sample["K"][None].double(),

@@ -19,7 +19,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 from tqdm.auto import tqdm
 
-from handuq.geometry import cam_crop_to_full, mirror_covariance_x, mirror_points_x
+from handuq.geometry import mirror_points_x
+from handuq.inference.outputs import hands_from_output
 from handuq.models import HandPoseModel
 
 __all__ = ["DatasetPredictions", "predict_dataset"]
@@ -101,27 +102,24 @@ def predict_dataset(
 
     for batch in tqdm(loader, desc=description, disable=not progress, leave=False):
         output = model(batch["img"].to(device))
-        cam_t = cam_crop_to_full(
-            output.cam.double(),
-            batch["box_center_px"].to(device, torch.float64),
-            batch["box_size_px"].to(device, torch.float64),
-            batch["K"].to(device, torch.float64),
-        )[:, None]
-        # the dataset mirrors left hands into right ones; mirror every output back
+        # the dataset mirrors left hands into right ones; the outputs are mirrored back
+        hands = hands_from_output(
+            output, batch["box_center_px"], batch["box_size_px"], batch["K"],
+            batch["is_right"] >= 0.5, full_covariance,
+        )  # fmt: skip
         left = (batch["is_right"] < 0.5).to(device)
-        add("joints_m", mirror_points_x(output.joints_m.double() + cam_t, left))
-        add("vertices_m", mirror_points_x(output.vertices_m.double() + cam_t, left))
+        add("joints_m", hands.joints_m)
+        add("vertices_m", hands.vertices_m)
         add("gt_joints_m", mirror_points_x(batch["joints_m"].to(device), left))
         add("gt_vertices_m", mirror_points_x(batch["vertices_m"].to(device), left))
         parts.setdefault("index", []).append(batch["index"].numpy())
         for key in _EXTRA_KEYS:
             if key in batch:
                 add(key, batch[key])
-        if output.distribution is not None:
-            distribution = output.distribution.to(torch.float64)
-            add("joint_cov_m2", mirror_covariance_x(distribution.joint_covariance, left))
-            if full_covariance:
-                add("cov_m2", mirror_covariance_x(distribution.covariance, left))
+        if hands.joint_cov_m2 is not None:
+            add("joint_cov_m2", hands.joint_cov_m2)
+        if hands.cov_m2 is not None:
+            add("cov_m2", hands.cov_m2)
     arrays = {key: np.concatenate(values) for key, values in parts.items()}
     return DatasetPredictions(
         joints_m=arrays["joints_m"],

@@ -53,20 +53,14 @@ from handuq.data.crop import crop_affine, hamer_box, warp_affine
 from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD
 from handuq.errors import InputError
 from handuq.fileio import open_regular_file
-from handuq.geometry import (
-    cam_crop_to_full,
-    default_intrinsics,
-    mirror_covariance_x,
-    mirror_points_x,
-    project_covariance,
-    project_points,
-)
+from handuq.geometry import default_intrinsics, project_covariance, project_points
 from handuq.inference.limits import (
     DEFAULT_MAX_PIXELS,
     MAX_ASPECT_RATIO,
     MAX_DECODABLE_PIXELS,
     MIN_SIDE_PX,
 )
+from handuq.inference.outputs import hands_from_output, mirrored_crop_geometry
 from handuq.topology import ROOT_JOINT
 
 __all__ = [
@@ -523,42 +517,37 @@ class Predictor:
     ) -> list[HandPrediction]:
         img = torch.from_numpy(np.stack([c.crop for c in chunk])).to(self.device)
         output = self.model(img)
-        distribution = output.distribution
         f64 = {"dtype": torch.float64, "device": self.device}
-        joints = output.joints_m.to(**f64)
-        vertices = output.vertices_m.to(**f64)
-        cam = output.cam.to(**f64)
-        joint_cov = distribution.joint_covariance.to(**f64)
-        uncertainty = distribution.uncertainty.to(**f64)
-        cov = distribution.covariance.to(**f64) if full_covariance else None
-
-        left = torch.tensor([not c.hand.is_right for c in chunk], device=self.device)
-        joints, vertices = mirror_points_x(joints, left), mirror_points_x(vertices, left)
-        cam = torch.where(left[:, None], cam * cam.new_tensor((1.0, -1.0, 1.0)), cam)  # tx -> -tx
-        joint_cov = mirror_covariance_x(joint_cov, left)
-        if cov is not None:
-            cov = mirror_covariance_x(cov, left)
-
         known = [intrinsics[c.image_index] is not None for c in chunk]
         K = torch.stack(
             [self._camera(images[c.image_index], intrinsics[c.image_index]) for c in chunk]
         )
-        center = torch.as_tensor(np.stack([c.center_px for c in chunk]), **f64)
+        is_right = torch.tensor([c.hand.is_right for c in chunk], device=self.device)
+        width = torch.tensor([images[c.image_index].shape[1] for c in chunk], **f64)
+        center, K_seen = mirrored_crop_geometry(
+            torch.as_tensor(np.stack([c.center_px for c in chunk]), **f64), K, width, is_right
+        )
         size = torch.as_tensor([c.size_px for c in chunk], **f64)
-        cam_t = cam_crop_to_full(cam, center, size, K)
-        joints_cam = joints + cam_t[:, None]
-        _check_outputs(chunk, joints_cam, vertices, joint_cov, cov)
+        hands = hands_from_output(output, center, size, K_seen, is_right, full_covariance)
+        joints_cam, vertices_cam, cam_t = hands.joints_m, hands.vertices_m, hands.cam_t_m
+        joint_cov, uncertainty, cov = hands.joint_cov_m2, hands.uncertainty_m2, hands.cov_m2
+        _check_outputs(chunk, joints_cam, vertices_cam, joint_cov, cov)
         joints_2d = project_points(joints_cam, K)
         joint_cov_2d = project_covariance(joints_cam, joint_cov, K)
-        root = joints[:, ROOT_JOINT : ROOT_JOINT + 1]
+        # without a known K the 3-D outputs are root-relative (the depth is only HaMeR's guess)
+        shift = torch.where(
+            torch.tensor(known, device=self.device)[:, None],
+            torch.zeros_like(cam_t),
+            -joints_cam[:, ROOT_JOINT],
+        )[:, None]
+        joints, vertices = joints_cam + shift, vertices_cam + shift
 
         predictions = []
         for i, item in enumerate(chunk):
-            shift = cam_t[i] if known[i] else -root[i, 0]
             predictions.append(
                 HandPrediction(
-                    joints_m=(joints[i] + shift).cpu().numpy(),
-                    vertices_m=(vertices[i] + shift).cpu().numpy(),
+                    joints_m=joints[i].cpu().numpy(),
+                    vertices_m=vertices[i].cpu().numpy(),
                     joint_cov_m2=joint_cov[i].cpu().numpy(),
                     uncertainty_m2=uncertainty[i].cpu().numpy(),
                     joints_2d_px=joints_2d[i].cpu().numpy(),
