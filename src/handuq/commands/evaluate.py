@@ -6,6 +6,8 @@ Examples::
         --uncertainty cov.npz --out eval/
     handuq evaluate --dataset ho3d --gt ho3d_gt/ --pred ours=ours.json diag=diag.json \\
         --uncertainty ours=ours.npz diag=diag_unc.json --recalibrate-fraction 0.5 --out eval/
+    handuq evaluate --dataset sequences --gt data/video --pred tracks/ --split evaluation \\
+        --out eval_tracks/
 
 Writes ``OUT/metrics.json`` (last, atomically: a failed or stopped run leaves none),
 ``OUT/report.md`` and PNG figures; an output folder that cannot be written is refused before
@@ -21,6 +23,12 @@ the metrics are reported before and after (key ``recalibration``). ``--map NAME=
 linear map of the joints (``(M, 63)`` rows, ``--map-group`` rows per quantity) to the
 cross-joint metrics of every method with a distribution (key ``correlation``), e.g.
 ``--map palm=palm.csv``.
+
+``--dataset sequences`` scores hands tracked through synthetic videos (``handuq track``'s
+``TRACKS/{name}.jsonl`` against ``SEQ_ROOT/{split}/{name}.npz``, every video of ``--split``;
+:func:`handuq.evaluation.tracks.evaluate_tracks`) and writes ``OUT/metrics.json`` (last) and
+``OUT/report.md``; a video whose lines stop early (a stopped run) is scored on its frames, with
+a note on stderr. The options of the single-image datasets do not apply there.
 """
 
 from __future__ import annotations
@@ -59,22 +67,30 @@ def _positive(text: str) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--dataset",
-        choices=("freihand", "ho3d"),
+        choices=("freihand", "ho3d", "sequences"),
         default="freihand",
-        help="convention of every input file (HO3D: its joint order, OpenGL)",
+        help="convention of every input file (HO3D: its joint order, OpenGL); sequences: "
+        "hands tracked through synthetic videos (handuq track against handuq synth's labels)",
     )
     parser.add_argument(
         "--gt",
         required=True,
         type=Path,
-        help="folder with evaluation_xyz.json and evaluation_verts.json",
+        help="folder with evaluation_xyz.json and evaluation_verts.json (sequences: the folder "
+        "of sequences.json)",
     )
     parser.add_argument(
         "--pred",
         required=True,
         nargs="+",
         metavar="[NAME=]FILE",
-        help="pred.json = [xyz_list, verts_list]; NAME=FILE for several methods",
+        help="pred.json = [xyz_list, verts_list]; NAME=FILE for several methods (sequences: "
+        "the folder of handuq track's NAME.jsonl files)",
+    )
+    parser.add_argument(
+        "--split",
+        default=None,
+        help="sequences only: the split of sequences.json to score (default evaluation)",
     )
     parser.add_argument(
         "--uncertainty",
@@ -219,6 +235,10 @@ def _check_finite_metrics(results: dict, named: dict[str, Path]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.dataset == "sequences":
+        return _run_sequences(args)
+    if args.split is not None:
+        raise InputError(None, "--split applies to --dataset sequences only")
     import numpy as np
 
     from handuq.evaluation import evaluate_method, load_inputs, load_uncertainty, plots
@@ -308,3 +328,50 @@ def _write(args, results, plots, render_report, atomic_open, write_json) -> None
         handle.write(render_report(metrics, settings) + "\n")
     single = next(iter(metrics.values())) if len(metrics) == 1 else metrics
     write_json(out / "metrics.json", single, pretty=True)
+
+
+_NOT_FOR_SEQUENCES = {
+    "uncertainty": "--uncertainty",
+    "unpaired": "--unpaired",
+    "recalibrate_fraction": "--recalibrate-fraction",
+    "map": "--map",
+}
+
+
+def _run_sequences(args: argparse.Namespace) -> int:
+    """``--dataset sequences``: ``OUT/metrics.json`` and ``OUT/report.md`` of the tracked
+    videos of one split."""
+    from handuq.evaluation.tracks import evaluate_tracks, tracks_report
+    from handuq.fileio import atomic_open, check_writable_folder, write_json
+
+    for key, option in _NOT_FOR_SEQUENCES.items():
+        if getattr(args, key):
+            raise InputError(None, f"{option} does not apply to --dataset sequences")
+    if len(args.pred) != 1:
+        raise InputError(None, "--pred: give one folder of .jsonl tracks for --dataset sequences")
+    tracks = Path(args.pred[0])
+    if not tracks.is_dir():
+        raise InputError(tracks, "--pred: not a folder of handuq track's .jsonl files")
+    split = "evaluation" if args.split is None else args.split
+    check_writable_folder(args.out)  # before the metrics are computed, not after
+    stale = Path(args.out) / "metrics.json"
+    if stale.is_file():  # a failed run must not leave an earlier run's metrics looking current
+        stale.unlink()
+    metrics = evaluate_tracks(args.gt, split, tracks)
+    for name in metrics["pooled"]["incomplete"]:
+        block = metrics["sequences"][name]
+        print(
+            f"handuq evaluate: note: {tracks / (name + '.jsonl')}: {block['num_frames_scored']} "
+            f"of {block['num_frames']} frames (a stopped run?); scored those",
+            file=sys.stderr,
+        )
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        with atomic_open(args.out / "report.md") as handle:
+            handle.write(tracks_report(metrics) + "\n")
+        write_json(args.out / "metrics.json", metrics, pretty=True)
+    except OSError as error:  # a full disk, say: name the file that failed
+        where = error.filename or args.out
+        raise HandUQError(f"cannot write to {where}: {error.strerror or error}") from None
+    print(f"wrote {args.out / 'metrics.json'} and report.md")
+    return 0
