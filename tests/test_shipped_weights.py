@@ -19,16 +19,18 @@ from handuq.training.pretrain import heldout_metrics
 from handuq.training.run import check_resumable, check_resumed_config
 from handuq.weights import SHIPPED_DIR, manifest, sha256_file, shipped_names
 
-PRESETS = {"handuq-tiny-synth": "tiny-cnn", "handuq-wide-synth": "wide-cnn"}
+PRESETS = {"handuq-tiny-synth": "tiny-cnn", "handuq-wide-synth": "wide-cnn"}  # backbones
+TRACKING = {"handuq-wide-synth-tree": ("wide-cnn", "kinematic_tree")}  # uncertainty heads
+BACKBONES = [name for name in shipped_names() if name in PRESETS]
 RUNS = Path(__file__).resolve().parents[1] / "benchmarks" / "pretrain_runs"
 
 
 def test_the_demos_backbone_and_no_unknown_one_is_shipped():
     assert SHIPPED_BACKBONE in shipped_names()
-    assert set(shipped_names()) <= set(PRESETS)
+    assert set(shipped_names()) == set(PRESETS) | set(TRACKING)
 
 
-@pytest.mark.parametrize("name", shipped_names())
+@pytest.mark.parametrize("name", BACKBONES)
 def test_the_backbone_is_shipped_with_a_complete_manifest(name):
     m = manifest(name)
     assert m["sha256"] == sha256_file(SHIPPED_DIR / m["file"])
@@ -43,7 +45,7 @@ def test_the_backbone_is_shipped_with_a_complete_manifest(name):
     assert m["total_cpu_hours"] == pytest.approx(sum(s["cpu_hours"] for s in stages), abs=2e-3)
 
 
-@pytest.mark.parametrize("name", shipped_names())
+@pytest.mark.parametrize("name", BACKBONES)
 def test_it_scores_its_manifests_pa_mpjpe_on_200_fresh_held_out_hands(name):
     m = manifest(name)["heldout"]
     model = load_model(name).eval()
@@ -55,7 +57,7 @@ def test_it_scores_its_manifests_pa_mpjpe_on_200_fresh_held_out_hands(name):
     assert fresh["mpjpe_mm"] == pytest.approx(m["mpjpe_mm"], rel=0.10)
 
 
-@pytest.mark.parametrize("name", shipped_names())
+@pytest.mark.parametrize("name", BACKBONES)
 def test_a_training_config_loads_it_by_name(name):
     config = load_config(None, [f"model.init_checkpoint={name}", f"model.preset={PRESETS[name]}"])
     assert config.model.init_checkpoint == name
@@ -89,3 +91,24 @@ def test_the_committed_start_of_the_wide_backbones_last_stage_is_the_file_it_sta
     shipped = manifest("handuq-wide-synth")
     assert sha256_file(start) == shipped["init_checkpoint_sha256"]
     assert [s["steps"] for s in shipped["stages"]] == [7500, 10000]
+
+
+@pytest.mark.parametrize("name", sorted(TRACKING))
+def test_the_tracking_checkpoint_is_shipped_with_its_motion_models_and_scores_its_manifest(name):
+    """The default checkpoint of ``track`` and ``predict``: its file matches its manifest,
+    its motion models load, and it still scores its manifest's numbers on 200 fresh hands."""
+    from handuq.inference.tracker import TrackMotion
+
+    m = manifest(name)
+    assert m["sha256"] == sha256_file(SHIPPED_DIR / m["file"])
+    assert (SHIPPED_DIR / m["file"]).stat().st_size == m["bytes"] <= 25 * 2**20
+    assert (m["model"]["preset"], m["model"]["head"]) == TRACKING[name]
+    motion = TrackMotion.from_dict(m["motion"])
+    assert (motion.hand.dim, motion.wrist.dim) == (60, 3)
+    expected = m["heldout_rendered"]
+    model = load_model(name).eval()
+    with torch.no_grad():
+        fresh = heldout_metrics(model, expected["hands"], seed=expected["seed"],
+                                scene=expected["scene"], image_px=expected["image_px"])  # fmt: skip
+    assert fresh["pa_mpjpe_mm"] == pytest.approx(expected["pa_mpjpe_mm"], rel=0.02)
+    assert fresh["mpjpe_mm"] == pytest.approx(expected["mpjpe_mm"], rel=0.02)

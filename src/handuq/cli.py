@@ -32,6 +32,7 @@ COMMANDS: dict[str, str] = {
     "demo": "demo",
     "infer": "infer",
     "predict": "predict",
+    "track": "track",
     "export-onnx": "export_onnx",
 }
 

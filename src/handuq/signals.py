@@ -29,6 +29,7 @@ __all__ = [
     "Stopped",
     "deferred",
     "exit_code",
+    "held",
     "install",
     "loader_worker_init",
     "pool_worker_init",
@@ -51,6 +52,8 @@ class _State:
     deferring = False  # inside a training loop: stop after the current step
     received: int | None = None  # the first stop signal seen while deferring
     forwarded = False  # a SIGTERM we raised ourselves for Lightning, not the user's
+    holding = False  # inside held(): a stop signal is kept until the block ends
+    held: int | None = None  # the first stop signal kept by held()
 
 
 _STATE = _State()
@@ -67,6 +70,10 @@ def exit_code(signum: int) -> int:
 
 
 def _handle(signum: int, frame: FrameType | None) -> None:
+    if _STATE.holding:
+        if _STATE.held is None:
+            _STATE.held = signum
+        return
     if _STATE.deferring:
         if signum == signal.SIGTERM and _STATE.forwarded:
             _STATE.forwarded = False  # our own hand-over to Lightning's handler
@@ -96,6 +103,24 @@ def deferred() -> Iterator[None]:
         yield
     finally:
         _STATE.deferring = False
+
+
+@contextlib.contextmanager
+def held() -> Iterator[None]:
+    """Hold the stop signals while the block runs (a frame's outputs being written, files
+    being completed): the first that arrives meanwhile stops the command (:class:`Stopped`)
+    when the block ends, so nothing is cut half-written. Immediate mode only."""
+    if _STATE.holding:  # nested: the outer block delivers
+        yield
+        return
+    _STATE.holding, _STATE.held = True, None
+    try:
+        yield
+    finally:
+        _STATE.holding = False
+        if _STATE.held is not None:
+            signum, _STATE.held = _STATE.held, None
+            raise Stopped(signum)
 
 
 def received() -> int | None:
