@@ -39,10 +39,13 @@ def main() -> None:
     save_model_checkpoint(model, out, config=None)
     metrics = read_json(args.demo / "eval" / "kinematic_tree" / "metrics.json")
     with torch.no_grad():
-        rendered = heldout_metrics(model, RENDERED["hands"], seed=RENDERED["seed"],
-                                   scene=RENDERED["scene"], image_px=RENDERED["image_px"])  # fmt: skip
+        rendered = heldout_metrics(
+            model, RENDERED["hands"], seed=RENDERED["seed"], scene=RENDERED["scene"],
+            image_px=RENDERED["image_px"],
+        )  # fmt: skip
     motion_file = read_json(args.motion)
-    TrackMotion.from_dict(motion_file["motion"])  # checked before it is shipped
+    for fit in motion_file["motion"].values():
+        TrackMotion.from_dict(fit)  # checked before it is shipped
     manifest = {
         "name": DEFAULT_CHECKPOINT,
         "file": out.name,

@@ -103,8 +103,10 @@ def test_the_tracking_checkpoint_is_shipped_with_its_motion_models_and_scores_it
     assert m["sha256"] == sha256_file(SHIPPED_DIR / m["file"])
     assert (SHIPPED_DIR / m["file"]).stat().st_size == m["bytes"] <= 25 * 2**20
     assert (m["model"]["preset"], m["model"]["head"]) == TRACKING[name]
-    motion = TrackMotion.from_dict(m["motion"])
-    assert (motion.hand.dim, motion.wrist.dim) == (60, 3)
+    assert sorted(m["motion"]) == ["causal", "offline"]
+    for fit in m["motion"].values():
+        motion = TrackMotion.from_dict(fit)
+        assert (motion.hand.dim, motion.wrist.dim) == (60, 3)
     expected = m["heldout_rendered"]
     model = load_model(name).eval()
     with torch.no_grad():

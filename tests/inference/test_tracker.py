@@ -80,7 +80,7 @@ def test_causal_and_offline_fusion_are_the_kalman_filter_and_smoother(hand_image
     """A track seeded with a box: the tracker's causal values are those of
     :func:`kalman_filter` on the track's own observations, and :func:`smooth_offline` gives
     :func:`rts_smoother`'s."""
-    motion = default_motion()
+    motion = default_motion("causal")
     tracker = Tracker(predictor, None, motion, smoother="causal")
     hands = []
     for i, frame in enumerate(clip_frames(hand_image, 8)):
@@ -111,7 +111,7 @@ def test_causal_and_offline_fusion_are_the_kalman_filter_and_smoother(hand_image
 def test_the_crop_follows_the_hand(hand_image, predictor):
     """The hand moves 3 px a frame; the crop box moves with it (the patch tracking), and the
     predicted wrist too."""
-    tracker = Tracker(predictor, None, default_motion(), smoother="none")
+    tracker = Tracker(predictor, None, None, smoother="none")
     crops, wrists = [], []
     for i, frame in enumerate(clip_frames(hand_image, 12)):
         [hand] = tracker.update(frame, i / 30, boxes=[_box(40)] if i == 0 else None)
@@ -123,7 +123,7 @@ def test_the_crop_follows_the_hand(hand_image, predictor):
 
 
 def test_a_hand_that_leaves_ends_its_track(hand_image, predictor):
-    tracker = Tracker(predictor, None, default_motion(), smoother="none")
+    tracker = Tracker(predictor, None, None, smoother="none")
     counts = []
     for i, frame in enumerate(clip_frames(hand_image, 16, step_px=-14, start_px=40)):
         counts.append(len(tracker.update(frame, i / 30, boxes=[_box(40)] if i == 0 else None)))
@@ -132,7 +132,7 @@ def test_a_hand_that_leaves_ends_its_track(hand_image, predictor):
 
 
 def test_two_boxes_on_one_hand_make_one_track(hand_image, predictor):
-    tracker = Tracker(predictor, None, default_motion(), smoother="none")
+    tracker = Tracker(predictor, None, None, smoother="none")
     [frame] = clip_frames(hand_image, 1)
     hands = tracker.update(frame, 0.0, boxes=[_box(40), HandBox((62.0, 77.0, 148.0, 178.0))])
     assert [h.track_id for h in hands] == [0]
@@ -143,7 +143,7 @@ def test_the_detector_starts_the_track_and_the_side_is_decided_over_it(hand_imag
     """MediaPipe calls this rendered right palm left (score 0.98); each detection adds at most
     1 nat to the side vote, the model's own uncertainty of the two readings of the crop more:
     the track is right from its first frame and never flips."""
-    tracker = Tracker(predictor, detector, default_motion(), smoother="none", detect_every=3)
+    tracker = Tracker(predictor, detector, None, smoother="none", detect_every=3)
     frames = clip_frames(hand_image, 9, step_px=1, start_px=96)
     assert [h.is_right for h in detector.detect(frames[0])] == [False]
     sides = []

@@ -4,8 +4,12 @@ Example::
 
     handuq synth --out data/synth --n 2000 --n-eval 400 --seed 0 --workers 2
     handuq synth --out data/easy --n 2000 --in-plane-deg 0 --back-view-rate 0 --clean-fraction 1
+    handuq synth --out data/video --sequences 200 --n-val 8 --n-eval 8 --frames 300 --workers 2
 
 The scene options (defaults: :class:`handuq.data.synth.SceneConfig`) set how hard the data is.
+``--sequences N`` writes synthetic video instead (:mod:`handuq.data.sequences`): ``N``
+training sequences (labels only), ``--n-val`` validation and ``--n-eval`` evaluation sequences
+(videos and labels) of ``--frames`` frames at ``--fps``, ``--width`` x ``--height``.
 """
 
 from __future__ import annotations
@@ -77,16 +81,25 @@ SCENE_HELP = {
     "clean_fraction": "share of images without aleatoric corruption",
     "occluder_scale": "multiplies the occluders' radii",
 }
+# the options of --sequences mode: flag -> (default, help); their ranges are checked in
+# _run_sequences (the counts) and by SequenceConfig (the video's fps and size)
+_SEQUENCE_NUMBERS = {
+    "--n-val": (0, "number of validation sequences (videos and labels)"),
+    "--frames": (90, "frames per sequence"),
+    "--fps": (30, "frames per second"),
+    "--width": (640, "frame width in pixels (even)"),
+    "--height": (480, "frame height in pixels (even)"),
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the command's options."""
     parser.add_argument("--out", required=True, help="output folder (must not exist or be empty)")
     for option in _NUMBERS:
+        required = " (required without --sequences)" if option.default is None else ""
         parser.add_argument(
-            option.flag, type=int, required=option.default is None, default=option.default,
-            help=option.help,
-        )  # fmt: skip
+            option.flag, type=int, default=option.default, help=option.help + required
+        )
     parser.add_argument("--mano", default=None, help="MANO .pkl/.npz (default: procedural hand)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     options = parser.add_argument_group("scene (how hard the data is)")
@@ -95,10 +108,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             "--" + item.name.replace("_", "-"), type=float, default=item.default,
             help=SCENE_HELP[item.name],
         )  # fmt: skip
+    video = parser.add_argument_group("synthetic video (--sequences)")
+    video.add_argument(
+        "--sequences", type=int, default=None, metavar="N",
+        help="write N training sequences of video labels (and --n-val, --n-eval videos) "
+        "instead of images",
+    )  # fmt: skip
+    for flag, (default, help_text) in _SEQUENCE_NUMBERS.items():
+        video.add_argument(flag, type=int, default=None, help=f"{help_text} (default {default})")
+
+
+def _dest(flag: str) -> str:
+    return flag.removeprefix("--").replace("-", "_")
 
 
 def run(args: argparse.Namespace) -> int:
-    """Render the dataset and print where it is."""
+    """Render the dataset (or, with ``--sequences``, the videos) and print where it is."""
+    if args.sequences is not None:
+        return _run_sequences(args)
+    for flag in _SEQUENCE_NUMBERS:
+        if getattr(args, _dest(flag)) is not None:
+            raise HandUQError(f"{flag} applies to --sequences only")
+    if args.n is None:
+        raise HandUQError("the following arguments are required: --n (or --sequences)")
     for option in _NUMBERS:
         option.check(getattr(args, option.dest))
     if args.n + args.n_eval == 0:
@@ -117,4 +149,59 @@ def run(args: argparse.Namespace) -> int:
             scene=scene,
         )
     print(f"wrote {args.n} training and {args.n_eval} evaluation samples to {out}")
+    return 0
+
+
+def _run_sequences(args: argparse.Namespace) -> int:
+    """``--sequences N``: write synthetic video (:func:`generate_sequences`)."""
+    from handuq.data.sequences import MAX_FRAMES, SequenceConfig, generate_sequences
+
+    if args.n is not None:
+        raise HandUQError("--n counts images; with --sequences give the training sequences there")
+    if args.size != 224:
+        raise HandUQError("--size applies to images; give --width and --height with --sequences")
+    for name in SCENE_HELP:
+        default = next(f.default for f in fields(SceneConfig) if f.name == name)
+        if getattr(args, name) != default:
+            raise HandUQError(f"--{name.replace('_', '-')} applies to images, not --sequences")
+    numbers = {
+        flag: default if getattr(args, _dest(flag)) is None else getattr(args, _dest(flag))
+        for flag, (default, _) in _SEQUENCE_NUMBERS.items()
+    }
+    counts = {"--sequences": args.sequences, "--n-val": numbers["--n-val"], "--n-eval": args.n_eval}
+    for flag, value in counts.items():
+        if value < 0:
+            raise HandUQError(f"{flag} must be at least 0, got {value}")
+    if not 2 <= numbers["--frames"] <= MAX_FRAMES:
+        raise HandUQError(f"--frames must be in [2, {MAX_FRAMES}], got {numbers['--frames']}")
+    for option in _NUMBERS:
+        if option.flag in ("--seed", "--workers"):
+            option.check(getattr(args, option.dest))
+    total = sum(counts.values())
+    if total == 0:
+        raise HandUQError("--sequences, --n-val and --n-eval are all 0: nothing to write")
+    try:
+        config = SequenceConfig(
+            fps=numbers["--fps"], width=numbers["--width"], height=numbers["--height"]
+        )
+    except ValueError as error:
+        raise HandUQError(f"--{error}") from None
+    check_writable_folder(args.out)
+    with tqdm(total=total, unit="seq", disable=args.quiet) as bar:
+        out = generate_sequences(
+            args.out,
+            args.sequences,
+            numbers["--n-val"],
+            args.n_eval,
+            frames=numbers["--frames"],
+            seed=args.seed,
+            config=config,
+            workers=args.workers,
+            progress=bar.update,
+            mano=args.mano,
+        )
+    print(
+        f"wrote {args.sequences} training, {numbers['--n-val']} validation and {args.n_eval} "
+        f"evaluation sequences of {numbers['--frames']} frames to {out}"
+    )
     return 0

@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         resolve_checkpoint(args.checkpoint), device=args.device, max_pixels=args.max_pixels
     )
     detector = HandDetector(max_hands=args.max_hands)
-    motion = default_motion()
+    motion = default_motion("causal" if args.smoother == "causal" else "offline")
     settings = {"checkpoint": str(args.checkpoint), "max_hands": args.max_hands,
                 "detect_every": args.detect_every}  # fmt: skip
     for name in args.inputs:

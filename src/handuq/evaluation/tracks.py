@@ -371,12 +371,13 @@ def _parse_hand(hand: Any) -> _Hand:
                 if key in hand:
                     raise _Bad(f"{key} without {joints_key}")
             continue
-        if blocks_key not in hand:
+        if blocks_key not in hand and (output == "raw" or full_key in hand):
             raise _Bad(f"{joints_key} without {blocks_key}")
         joints = _numbers(hand[joints_key], (NUM_JOINTS, JOINT_DIM), joints_key,
                           COORDINATE_LIMIT_M)  # fmt: skip
         parsed.joints_m[output] = joints
-        parsed.blocks_m2[output] = _covariance(hand[blocks_key], block_shape, blocks_key)
+        if blocks_key in hand:  # fused joints may come without a covariance (a smoother's)
+            parsed.blocks_m2[output] = _covariance(hand[blocks_key], block_shape, blocks_key)
         if full_key in hand:
             if output == "raw":
                 cov = _covariance(hand[full_key], (OUT_DIM, OUT_DIM), full_key)
@@ -544,6 +545,8 @@ class _Pair:
 def _hits(gt_joints_m: np.ndarray, hand: _Hand, output: str, where: str) -> dict[str, _Coverage]:
     """Coverage hits of one matched hand's output: ``camera_frame`` always,
     ``wrist_relative`` where the hand has the full covariance."""
+    if output not in hand.blocks_m2:
+        return {}
     joints, blocks = hand.joints_m[output], hand.blocks_m2[output]
     bound = stats.chi2.ppf(COVERAGE_LEVEL, JOINT_DIM)
     try:

@@ -82,17 +82,16 @@ def hand_record(hand: TrackedHand, is_right: bool, full_covariance: bool) -> dic
         "joint_cov_m2": p.joint_cov_m2,
         "joints_2d_px": p.joints_2d_px,
     }
-    if hand.fused_joints_m is not None:
-        record.update(
-            fused_joints_m=hand.fused_joints_m,
-            fused_joint_cov_m2=hand.fused_joint_cov_m2,
-            fused_joints_2d_px=hand.fused_joints_2d_px,
-            fused_joint_cov_2d_px2=hand.fused_joint_cov_2d_px2,
-        )
+    fused = {
+        "fused_joints_m": hand.fused_joints_m,
+        "fused_joint_cov_m2": hand.fused_joint_cov_m2,
+        "fused_joints_2d_px": hand.fused_joints_2d_px,
+        "fused_joint_cov_2d_px2": hand.fused_joint_cov_2d_px2,
+    }
     if full_covariance:
         record["cov_m2"] = p.cov_m2
-        if hand.fused_rel_cov_m2 is not None:
-            record["fused_rel_cov_m2"] = hand.fused_rel_cov_m2
+        fused["fused_rel_cov_m2"] = hand.fused_rel_cov_m2
+    record.update({key: value for key, value in fused.items() if value is not None})
     return record
 
 

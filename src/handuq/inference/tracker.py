@@ -27,15 +27,15 @@ Pipeline, per frame:
    its patch is found nowhere (an NCC under :data:`MIN_PATCH_SCORE`), when
    no detection matched it at ``max_misses`` detection rounds in a row, or when it covers the
    same hand as an older track (box IoU over :data:`DUPLICATE_IOU`).
-4. The side, decided over the track: a side vote in log-odds, whose sign is the track's side
-   (so one frame's evidence does not flip the hand). Each matched detection adds its side's
-   log-odds, at most :data:`DETECTOR_SIDE_CAP`; at a track's first frame and at each detection
-   round the crop is also read as the other side, and the model's own uncertainty votes:
-   ``model_side_weight * log(sigma_left^2 / sigma_right^2)`` (the mean per-joint variance of
-   joints 1-20), since a crop mirrored to the wrong side is a hand the model has not seen
-   (measured on synthetic front views: the model is surer of the true side in 33 of 40 crops,
-   where MediaPipe's handedness called 19 of 21 detected right palms "left"). A side given
-   with a box is kept.
+4. The side, decided over the track: a side vote in log-odds, whose sign is the track's side (so
+   one frame's evidence does not flip the hand). Each matched detection adds its side's
+   log-odds, at most :data:`DETECTOR_SIDE_CAP`; at a track's first :data:`SIDE_CHECK_FRAMES`
+   frames and at each detection round the crop is also read as the other side, and the model's
+   own uncertainty votes: ``model_side_weight * log(sigma_left^2 / sigma_right^2)`` (the mean
+   per-joint variance of joints 1-20), since a crop mirrored to the wrong side is a hand the
+   model has not seen (measured on synthetic front views: the model is surer of the true side in
+   33 of 40 crops of still images and in 87 % of 142 video frames, where MediaPipe's handedness
+   called 19 of 21 detected right palms "left"). A side given with a box is kept.
 5. Fusion (:mod:`handuq.temporal`): the wrist-relative hand (joints 1-20 minus the wrist, 60
    coordinates) with the head's covariance pushed through the same map as the observation
    noise, and the wrist itself (3 coordinates, the wrist's covariance block) each through a
@@ -90,6 +90,7 @@ DUPLICATE_IOU = 0.5
 MODEL_SIDE_WEIGHT = 4.0  # log-odds per unit of log(sigma_left^2 / sigma_right^2)
 DETECTOR_SIDE_CAP = 1.0  # the most log-odds one detection adds to a side vote
 GIVEN_SIDE_LOGIT = 1e6  # a side given with a box is kept
+SIDE_CHECK_FRAMES = 8  # a track's first frames read both ways, for the side vote
 MIN_INSIDE = 0.3
 MIN_PATCH_SCORE = 0.3  # below it the patch is not in the frame any more: the track ends
 SMOOTHERS = ("causal", "offline", "none")
@@ -114,13 +115,16 @@ class TrackMotion:
         return cls(MotionModel.from_dict(data["hand"]), MotionModel.from_dict(data["wrist"]))
 
 
-def default_motion() -> TrackMotion:
-    """The motion models fitted for :data:`DEFAULT_CHECKPOINT` (its manifest's ``motion``),
-    the defaults for any checkpoint (``benchmarks/RESULTS_tracking.md`` says how they were
-    fitted)."""
+def default_motion(mode: str = "offline") -> TrackMotion:
+    """The motion models fitted for :data:`DEFAULT_CHECKPOINT` and fusion ``mode``
+    (``"offline"`` or ``"causal"``; its manifest's ``motion``), the defaults for any
+    checkpoint (``benchmarks/RESULTS_tracking.md`` says how they were fitted)."""
     from handuq.weights import manifest
 
-    return TrackMotion.from_dict(manifest(DEFAULT_CHECKPOINT)["motion"])
+    fits = manifest(DEFAULT_CHECKPOINT)["motion"]
+    if mode not in fits:
+        raise ValueError(f"no motion model for mode {mode!r}; fitted: {sorted(fits)}")
+    return TrackMotion.from_dict(fits[mode])
 
 
 @dataclass
@@ -227,7 +231,7 @@ class Tracker:
         self,
         predictor: Predictor,
         detector: HandDetector | None,
-        motion: TrackMotion,
+        motion: TrackMotion | None,
         smoother: str = "causal",
         max_hands: int = 2,
         detect_every: int = DEFAULT_DETECT_EVERY,
@@ -237,6 +241,8 @@ class Tracker:
     ) -> None:
         if smoother not in ("causal", "none"):
             raise ValueError(f"smoother must be 'causal' or 'none' per frame, got {smoother!r}")
+        if smoother == "causal" and motion is None:
+            raise ValueError("the causal smoother needs a motion model")
         if max_hands < 1 or detect_every < 1:
             raise ValueError("max_hands and detect_every must be at least 1")
         self.predictor = predictor
@@ -271,7 +277,7 @@ class Tracker:
         predictor = Predictor.from_checkpoint(path)
         max_hands = int(kwargs.pop("max_hands", 2))  # type: ignore[call-overload]
         detector = HandDetector(max_hands=max_hands)
-        return cls(predictor, detector, motion or default_motion(), max_hands=max_hands,
+        return cls(predictor, detector, motion or default_motion("causal"), max_hands=max_hands,
                    **kwargs)  # type: ignore[arg-type]  # fmt: skip
 
     @property
@@ -291,8 +297,8 @@ class Tracker:
             self._next_id,
             np.asarray(box, dtype=np.float64),
             0.0,
-            CausalFilter(self.motion.hand, REL_DIM) if causal else None,
-            CausalFilter(self.motion.wrist, JOINT_DIM) if causal else None,
+            CausalFilter(self.motion.hand, REL_DIM) if causal and self.motion else None,
+            CausalFilter(self.motion.wrist, JOINT_DIM) if causal and self.motion else None,
         )
         track.add_logit(side_logit)
         self._next_id += 1
@@ -337,7 +343,7 @@ class Tracker:
         if not self._tracks:
             return []
         K = self._camera(rgb)
-        both = [t.track_id in detected or t.frames == 0 for t in self._tracks]
+        both = [t.track_id in detected or t.frames < SIDE_CHECK_FRAMES for t in self._tracks]
         crops = [HandBox(tuple(t.box_xyxy_px), t.is_right) for t in self._tracks]
         crops += [HandBox(tuple(t.box_xyxy_px), not t.is_right)
                   for t, check in zip(self._tracks, both, strict=True) if check]  # fmt: skip
