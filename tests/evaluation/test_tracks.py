@@ -504,3 +504,23 @@ def test_overlapping_hands_keep_their_tracks(tmp_path):
     result = evaluate_tracks(seq, "training", tracks)["pooled"]
     assert result["identity"]["id_switches"] == 0 and result["identity"]["matches"] == 4
     assert result["raw"]["rr_mpjpe_mm"]["all"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_smoother_without_a_covariance_is_scored_without_coverage(videos, tmp_path):
+    """A smoother's tracks (the 1 euro filter, Savitzky-Golay) carry fused joints without a
+    covariance: their errors are scored, their coverage is undefined."""
+    lines = (videos["tracks"] / "00000.jsonl").read_text().splitlines()
+    smoothed = []
+    for line in lines:
+        frame = json.loads(line)
+        for hand in frame["hands"]:
+            for key in ("fused_joint_cov_m2", "fused_joint_cov_2d_px2", "fused_rel_cov_m2"):
+                hand.pop(key, None)
+        smoothed.append(json.dumps(frame))
+    tracks = tmp_path / "smoothed"
+    tracks.mkdir()
+    (tracks / "00000.jsonl").write_text("\n".join(smoothed) + "\n")
+    fused = evaluate_tracks(videos["seq"], "evaluation", tracks, names=["00000"])["pooled"]["fused"]
+    assert fused["rr_mpjpe_mm"]["all"] == pytest.approx(0.0, abs=1e-9)
+    assert fused["coverage"]["wrist_relative"] is None
+    assert fused["coverage"]["camera_frame"] is None

@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from handuq.errors import HandUQError, InputError
+from handuq.weights import DEFAULT_CHECKPOINT
 
 if TYPE_CHECKING:
     from handuq.inference.detect import HandDetector
@@ -113,7 +114,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="IMAGES_OR_FOLDER",
         help="image files, or folders whose image files are all predicted",
     )
-    parser.add_argument("--checkpoint", required=True, help="a handuq checkpoint (.ckpt)")
+    parser.add_argument(
+        "--checkpoint",
+        default=DEFAULT_CHECKPOINT,
+        help=f"a handuq uncertainty checkpoint (.ckpt; default {DEFAULT_CHECKPOINT}, the "
+        "demo's kinematic tree, trained on synthetic hands only)",
+    )
     parser.add_argument(
         "--boxes",
         help="JSON: image file name -> hands (see docs/predict.md); "

@@ -18,10 +18,10 @@ import math
 from pathlib import Path
 
 from handuq.errors import HandUQError
+from handuq.inference.limits import DEFAULT_MAX_PIXELS
+from handuq.weights import DEFAULT_CHECKPOINT
 
 HELP = "follow every hand through a video and fuse it over time with its covariance"
-DEFAULT_CHECKPOINT = "handuq-wide-synth-tree"  # handuq.inference.tracker.DEFAULT_CHECKPOINT
-MAX_PIXELS_DEFAULT = 40_000_000  # handuq.inference.limits.DEFAULT_MAX_PIXELS
 
 
 def _positive_int(text: str) -> int:
@@ -70,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--intrinsics", type=_positive_float, nargs=4,
                         metavar=("FX", "FY", "CX", "CY"),
                         help="the camera (default: HaMeR's for the frame size)")
-    parser.add_argument("--max-pixels", type=_positive_int, default=MAX_PIXELS_DEFAULT,
+    parser.add_argument("--max-pixels", type=_positive_int, default=DEFAULT_MAX_PIXELS,
                         help="largest frame (width x height), checked before decoding")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")  # fmt: skip

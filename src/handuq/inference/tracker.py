@@ -66,6 +66,7 @@ from handuq.inference.patch_tracking import follow_patch, grey
 from handuq.temporal.kalman import CausalFilter
 from handuq.temporal.motion import MotionModel, wrist_relative
 from handuq.topology import JOINT_DIM, NUM_JOINTS, ROOT_JOINT
+from handuq.weights import DEFAULT_CHECKPOINT
 
 __all__ = [
     "DEFAULT_CHECKPOINT",
@@ -82,7 +83,6 @@ __all__ = [
     "set_fused",
 ]
 
-DEFAULT_CHECKPOINT = "handuq-wide-synth-tree"
 DEFAULT_DETECT_EVERY = 10
 MATCH_IOU = 0.2
 MAX_MISSES = 6

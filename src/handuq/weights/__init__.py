@@ -9,6 +9,12 @@ with the hands it measured them on), and ``stages``: every run behind the weight
 (:func:`handuq.training.pretrain.export_pretrained`). Wherever handuq takes a checkpoint path
 (``model.init_checkpoint`` of a training config, ``--checkpoint``), a shipped name works too:
 :func:`resolve_checkpoint`.
+
+The backbones (``handuq-wide-synth``, ``handuq-tiny-synth``) have a deterministic head; the
+uncertainty checkpoint :data:`DEFAULT_CHECKPOINT` (``handuq-wide-synth-tree``: the kinematic
+tree that ``make demo`` fine-tunes on ``handuq-wide-synth``, trained on synthetic hands only)
+is the default of ``handuq predict`` and ``handuq track``; its manifest records the demo's
+settings, its held-out metrics and the tracker's fitted motion models (``motion``).
 """
 
 from __future__ import annotations
@@ -19,9 +25,17 @@ from pathlib import Path
 from typing import Any
 
 from handuq.errors import InputError
-from handuq.fileio import read_json
 
-__all__ = ["SHIPPED_DIR", "manifest", "resolve_checkpoint", "sha256_file", "shipped_names"]
+__all__ = [
+    "DEFAULT_CHECKPOINT",
+    "SHIPPED_DIR",
+    "manifest",
+    "resolve_checkpoint",
+    "sha256_file",
+    "shipped_names",
+]
+
+DEFAULT_CHECKPOINT = "handuq-wide-synth-tree"
 
 SHIPPED_DIR = Path(__file__).resolve().parent
 
@@ -42,6 +56,8 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
 
 def manifest(name: str) -> dict[str, Any]:
     """The manifest of shipped checkpoint ``name``."""
+    from handuq.fileio import read_json  # not at import: the commands' --help reads this module
+
     if name not in shipped_names():
         raise InputError(name, f"no shipped checkpoint of that name; shipped: {shipped_names()}")
     return read_json(SHIPPED_DIR / f"{name}.json")
