@@ -67,8 +67,11 @@ def make_step(name: str, features: str, batch: dict[str, torch.Tensor]):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--features", required=True, help="a demo's features/training.pt")
-    parser.add_argument("--heads", nargs="+",
-                        default=["deterministic", "diagonal", "full", "ours", "kinematic_tree"])
+    parser.add_argument(
+        "--heads",
+        nargs="+",
+        default=["deterministic", "diagonal", "full", "ours", "kinematic_tree"],
+    )
     parser.add_argument("--warmup", type=int, default=5)
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args()
@@ -92,13 +95,17 @@ def main() -> None:
         for name, seconds in this_pass.items():
             times[name].append(seconds)
             ratios[name].append(seconds / this_pass["diagonal"])
-    print(f"machine: {platform.node()} ({platform.machine()}), 1 torch thread, "
-          f"batch {batch_size}, backbone {SHIPPED_BACKBONE} features, {args.repeats} passes")
+    print(
+        f"machine: {platform.node()} ({platform.machine()}), 1 torch thread, "
+        f"batch {batch_size}, backbone {SHIPPED_BACKBONE} features, {args.repeats} passes"
+    )
     print("| Head | median step (ms CPU) | ratio to Diagonal (median of passes) |")
     print("|---|---|---|")
     for name in steps:
-        print(f"| {name} | {1e3 * statistics.median(times[name]):.1f} |"
-              f" {statistics.median(ratios[name]):.3f} |")
+        print(
+            f"| {name} | {1e3 * statistics.median(times[name]):.1f} |"
+            f" {statistics.median(ratios[name]):.3f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ manifest), the default checkpoint of ``handuq track`` and ``handuq predict``.
 
 The manifest records the demo's command and settings, the checkpoint's held-out metrics from the
 demo's ``eval/kinematic_tree/metrics.json``, and the tracker's motion models (``motion``:
-fitted by ``benchmarks/fit_track_motion.py``, its command in ``motion_fit``).
+fitted by ``benchmarks/track_study.py``, its command in ``motion_fit``).
 """
 
 from __future__ import annotations

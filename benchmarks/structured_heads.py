@@ -116,8 +116,9 @@ def residual_correlations(layout: DemoLayout, name: str = "diagonal") -> tuple[f
     pairs = [(p, c) for c, p in enumerate(JOINT_PARENTS) if p > 0]
     tips = [(a, b) for i, a in enumerate(FINGERTIPS) for b in FINGERTIPS[i + 1 :]]
     return tuple(
-        float(np.mean([np.corrcoef(r[:, a, x], r[:, b, x])[0, 1] for a, b in group
-                       for x in range(3)]))  # fmt: skip
+        float(
+            np.mean([np.corrcoef(r[:, a, x], r[:, b, x])[0, 1] for a, b in group for x in range(3)])
+        )  # fmt: skip
         for group in (pairs, tips)
     )
 
@@ -145,9 +146,9 @@ def main() -> None:
         train_stage(config, layout.run_dir(variant.name), layout.checkpoint(variant.name))
     if args.train_only:
         return
-    names = (*REFERENCES, *(v.name for v in variants)) if args.seed == 0 else [
-        v.name for v in variants
-    ]
+    names = (
+        (*REFERENCES, *(v.name for v in variants)) if args.seed == 0 else [v.name for v in variants]
+    )
     metrics = {v: evaluate_stage(layout, v, preset, args.seed, False) for v in names}
     heads = {**{v: v for v in REFERENCES}, "ours_exact_nll": "ours"}
     labels = {v: v for v in REFERENCES}

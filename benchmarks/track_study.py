@@ -76,8 +76,14 @@ def main() -> None:
         tracked[name] = {split: track_split(predictor, detector, data, split)
                          for split in ("validation", "evaluation")}  # fmt: skip
         print(f"tracked with {name}: {time.time() - started:.0f} s", flush=True)
-    result = study(data, tracked, args.out, methods=tuple(METHODS),
-                   progress=lambda m: print(f"{m}: {time.time() - started:.0f} s", flush=True))
+    result = study(
+        data,
+        tracked,
+        args.out,
+        methods=tuple(METHODS),
+        workers=2,
+        progress=lambda m: print(f"{m}: {time.time() - started:.0f} s", flush=True),
+    )
     summary = {
         "command": "benchmarks/track_study.py " + " ".join(
             f"--{k} {v}" for k, v in vars(args).items()),

@@ -60,7 +60,8 @@ def _make(kind, b, k, gen, dtype=F64):
         dist = LowRankGaussian(mean, log_var, factor)
         cov = torch.stack(
             [
-                torch.diag(log_var[i].exp().sqrt()) @ (factor[i] @ factor[i].T + torch.eye(d))
+                torch.diag(log_var[i].exp().sqrt())
+                @ (factor[i] @ factor[i].T + torch.eye(d))
                 @ torch.diag(log_var[i].exp().sqrt())
                 for i in range(b)
             ]

@@ -8,4 +8,8 @@ def __getattr__(name: str):  # noqa: ANN202 - lazy, so `import handuq` stays lig
         from handuq.inference.images import Predictor
 
         return Predictor
+    if name == "Tracker":
+        from handuq.inference.tracker import Tracker
+
+        return Tracker
     raise AttributeError(f"module 'handuq' has no attribute {name!r}")

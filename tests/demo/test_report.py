@@ -22,6 +22,7 @@ SECTIONS = [
     "Calibration (beyond the paper)",
     "Where correlation pays (beyond the paper)",
     "Visible and occluded joints (synthetic side labels)",
+    "Hands in video",
     "Quality gates",
     "Figures",
     "Stage times (s)",

@@ -46,24 +46,27 @@ def test_demo_writes_every_artefact(demo_out):
 
 def _layout_files(layout: DemoLayout) -> list:
     shared = [v.name for v in VARIANTS if HEADS[v.head].has_shared_weight]
-    return layout.files([v.name for v in VARIANTS], shared)
+    return layout.files([v.name for v in VARIANTS], shared, get_demo_preset("tiny").video.n_eval)
 
 
 def test_the_layout_lists_every_file_the_demo_writes(demo_out):
-    """The files checked before the demo starts are the files it writes, below its data, run
-    folders and figures. Catches a new output left out of :meth:`DemoLayout.files` (a folder in
-    its place would then be found only when the demo writes it, minutes in)."""
-    own = ("data", "runs", "figures")
+    """The files checked before the demo starts are the files it writes, below its data (the
+    video data too), run folders and figures. Catches a new output left out of
+    :meth:`DemoLayout.files` (a folder in its place would then be found only when the demo
+    writes it, minutes in)."""
+    own = ("data", "runs", "figures", "video/data")
     written = {
         path for path in demo_out.rglob("*")
-        if path.is_file() and path.relative_to(demo_out).parts[0] not in own
+        if path.is_file() and not any(path.relative_to(demo_out).is_relative_to(o) for o in own)
     }  # fmt: skip
     assert written == set(_layout_files(DemoLayout(demo_out)))
 
 
 @pytest.mark.parametrize(
-    "taken", ["summary.json", "report.md", "eval/ours/shared_weight.json", "checkpoints/full.ckpt"]
-)
+    "taken",
+    ["summary.json", "report.md", "eval/ours/shared_weight.json", "checkpoints/full.ckpt",
+     "video/study.json", "video/tracks/kalman_full_offline/00000.jsonl"],
+)  # fmt: skip
 def test_a_folder_where_a_demo_file_goes_is_refused_before_any_work(tmp_path, capsys, taken):
     """A folder where one of the demo's files goes: one line naming it, exit 2, at once (for
     ``summary.json`` the whole demo ran, 3 minutes, before its write failed) and nothing
@@ -123,12 +126,15 @@ def test_the_fine_tunes_run_the_presets_head_protocol(demo_out):
 
 
 def test_rerun_skips_finished_stages(demo_out):
-    stamps = {p: p.stat().st_mtime_ns for p in (demo_out / "checkpoints").glob("*.ckpt")}
-    metrics = demo_out / "eval" / "ours" / "metrics.json"
-    before = metrics.stat().st_mtime_ns
+    """Catches a stage redone on a rerun: the checkpoints, the metrics and the video stage's
+    files (its data, tracks, study, overlay and GIF) keep their time stamps."""
+    layout = DemoLayout(demo_out)
+    video = [p for p in layout.video.rglob("*") if p.is_file()] + [layout.video_gif]
+    paths = [*(demo_out / "checkpoints").glob("*.ckpt"), layout.metrics("ours"), *video]
+    assert layout.video_study in paths and layout.video_overlay in paths
+    stamps = {p: p.stat().st_mtime_ns for p in paths}
     assert main(["demo", "--preset", "tiny", "--out", str(demo_out), "--no-progress"]) == 0
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
-    assert metrics.stat().st_mtime_ns == before
 
 
 def test_gates_follow_the_numbers():

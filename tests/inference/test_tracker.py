@@ -240,3 +240,9 @@ def test_a_stop_signal_leaves_complete_files_for_the_frames_done(hand_image, tmp
     with av.open(str(out / "long_overlay.mp4")) as video:
         assert sum(1 for _ in video.decode(video=0)) == len(lines)
     assert not [p for p in os.listdir(out) if p.startswith(".")]
+
+
+def test_tracker_is_exported_at_the_top_level():
+    import handuq
+
+    assert handuq.Tracker is Tracker

@@ -5,6 +5,7 @@ from the model."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -234,6 +235,24 @@ def test_streaming_filter_gives_the_batch_numbers():
         np.testing.assert_array_equal(mean, batch.mean[t])
         np.testing.assert_array_equal(post, batch.cov[t])
     assert live.log_likelihood == batch.log_likelihood
+
+
+@pytest.mark.parametrize("fuse", [kalman_filter, rts_smoother])
+def test_cov_scale_rescales_the_posterior_covariance_only(fuse):
+    """``cov_scale = g`` returns ``diag(sqrt(g)) P diag(sqrt(g))`` with the mean and the
+    likelihood unchanged, in the batch functions and the streaming filter alike."""
+    model, time_s, y, cov = track(d=4, n=20, missing=(0, 5))
+    g = np.array([0.5, 2.0, 1.0, 4.0])
+    plain, scaled = fuse(time_s, y, cov, model), fuse(time_s, y, cov, replace(model, cov_scale=g))
+    np.testing.assert_array_equal(scaled.mean, plain.mean)
+    assert scaled.log_likelihood == plain.log_likelihood
+    root = np.sqrt(g)
+    np.testing.assert_allclose(scaled.cov, root[:, None] * plain.cov * root[None, :], rtol=1e-15)
+    live = CausalFilter(replace(model, cov_scale=g), model.dim)
+    filtered = kalman_filter(time_s, y, cov, replace(model, cov_scale=g))
+    for t in range(len(y)):
+        frame = (None, None) if np.isnan(y[t]).any() else (y[t], cov[t])
+        np.testing.assert_array_equal(live.update(time_s[t], *frame)[1], filtered.cov[t])
 
 
 def test_log_prob_is_the_gaussian_log_density():

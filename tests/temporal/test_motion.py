@@ -1,6 +1,6 @@
 """The model's parameters (validation, JSON), the wrist-relative observation, and the fits:
 the acceleration noise recovered on trajectories drawn from the model, the observation model
-beating its own generating parameters on the validation objective."""
+as accurate as its own generating parameters and calibrated by its one scale."""
 
 from __future__ import annotations
 
@@ -40,6 +40,9 @@ def test_json_round_trip():
     np.testing.assert_array_equal(again.rbar_m2, model.rbar_m2)
     assert again.to_dict() == model.to_dict()
     assert again.dim == 3 and not again.q_m2_s3.flags.writeable
+    np.testing.assert_array_equal(again.cov_scale, np.ones(3))  # the default
+    del data["cov_scale"]
+    np.testing.assert_array_equal(MotionModel.from_dict(data).cov_scale, np.ones(3))
 
 
 @pytest.mark.parametrize(
@@ -59,6 +62,8 @@ def test_json_round_trip():
         ({"rbar_m2": (-np.eye(3)).tolist()}, "rbar_m2: expected a positive definite"),
         ({"rbar_m2": [[1, 0], [0, 1, 0]]}, "rbar_m2: expected a 2-d array"),
         ({"extra": 1.0}, r"unknown fields \['extra'\]"),
+        ({"cov_scale": [1.0, 0.0, 1.0]}, r"cov_scale: expected 3 positive values"),
+        ({"cov_scale": [1.0, 1.0]}, r"cov_scale: expected 3 positive values, got shape \(2,\)"),
     ],
 )
 def test_from_dict_names_the_broken_field(change, message):
@@ -146,37 +151,98 @@ def test_acceleration_noise_refuses_short_or_unordered_tracks():
         fit_acceleration_noise([])
 
 
-def mean_log_density(model, tracks, fuse):
-    values = np.concatenate([fuse(t, y, c, model).log_prob(x) for t, y, c, x in tracks])
-    return np.nanmean(values)
+def mean_point_error(model, tracks, fuse):
+    """The fused mean's mean Euclidean error over all frames (one 3-d point a frame)."""
+    errors = [np.linalg.norm(fuse(t, y, c, model).mean - x, axis=1) for t, y, c, x in tracks]
+    return np.nanmean(np.concatenate(errors))
+
+
+def point_coverage(model, tracks, fuse, mass=0.95):
+    """The share of frames whose true 3-d point lies in the posterior's ``mass`` ellipsoid."""
+    inside = []
+    for t, y, c, x in tracks:
+        fused = fuse(t, y, c, model)
+        for k in np.flatnonzero(~np.isnan(fused.mean).any(axis=1)):
+            r = x[k] - fused.mean[k]
+            inside.append(r @ np.linalg.solve(fused.cov[k], r) <= stats.chi2.ppf(mass, len(r)))
+    return np.mean(inside)
 
 
 @pytest.mark.parametrize("mode, fuse", [("causal", kalman_filter), ("offline", rts_smoother)])
-def test_observation_model_fit_beats_the_generating_parameters(mode, fuse):
-    """On tracks drawn from a model with an offset, the fit (given the true q) scores the
-    validation truth as well as the generating (s, beta, tau_s) do, up to the search's
-    tolerance (1e-3 nats a frame; a scale off by 4 costs more than 0.1), and lands near them."""
+def test_observation_model_fit_finds_the_best_mean_and_calibrates_the_scale(mode, fuse):
+    """On tracks drawn from a model with an offset, given a q ten times too large, the fit's
+    fused mean is as close to the truth as the generating model's (the optimal one, up to the
+    search's tolerance), closer than the observations, and its one scale brings q back to the
+    generating one (within sampling error) and the 95 % coverage to 0.95 on the validation
+    tracks (exactly, up to one point) and on fresh ones (within sampling error)."""
     model = make_model(d=3)
     tracks = simulate_tracks(model, n_tracks=20, n_frames=60, seed=6, missing=0.05)
-    fitted = fit_observation_model(tracks, model.q_m2_s3, mode=mode, sigma_v0_m_s=0.2)
-    generating = replace(fitted, s=model.s, beta=model.beta, tau_s=model.tau_s)
-    best = mean_log_density(fitted, tracks, fuse)
-    assert best >= mean_log_density(generating, tracks, fuse) - 1e-3
-    assert best > mean_log_density(replace(fitted, s=4 * fitted.s), tracks, fuse) + 0.1
-    assert fitted.s == pytest.approx(model.s, rel=0.3)
-    assert 0.2 < fitted.beta < 3.0 and 0.03 < fitted.tau_s < 1.0
-    observed = np.concatenate([c[~np.isnan(y).any(axis=1)] for _, y, c, _ in tracks])
-    np.testing.assert_allclose(fitted.rbar_m2, observed.mean(axis=0), rtol=1e-12)
-    np.testing.assert_array_equal(fitted.q_m2_s3, model.q_m2_s3)
+    fitted = fit_observation_model(tracks, 10 * model.q_m2_s3, mode=mode, sigma_v0_m_s=0.2)
+    best = mean_point_error(fitted, tracks, fuse)
+    assert best <= mean_point_error(model, tracks, fuse) * 1.005
+    observed = np.nanmean(np.concatenate([np.linalg.norm(y - x, axis=1) for _, y, _, x in tracks]))
+    assert best < 0.95 * observed
+    ratio = fitted.q_m2_s3 / model.q_m2_s3
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-12)  # one scale for every noise
+    assert 0.6 < ratio[0] < 1.6
+    assert point_coverage(fitted, tracks, fuse) == pytest.approx(0.95, abs=1.5 / 1140)
+    fresh = simulate_tracks(model, n_tracks=40, n_frames=60, seed=8)
+    assert 0.92 <= point_coverage(fitted, fresh, fuse) <= 0.98
+    seen = np.concatenate([c[~np.isnan(y).any(axis=1)] for _, y, c, _ in tracks])
+    np.testing.assert_allclose(fitted.rbar_m2, seen.mean(axis=0), rtol=1e-12)
+
+
+def test_cov_scale_calibrates_each_point():
+    """Two 3-d points whose stated covariance is right for the first and 4x too small for the
+    second: one scale cannot cover both; the fit's ``cov_scale`` brings each point's 95 %
+    coverage on fresh tracks within sampling error of 0.95 (without it the first point's is
+    above 0.99 and the second's below 0.93), and scales the second point about 4x more."""
+    model = make_model(d=6, beta=0.0)
+
+    def understated(tracks):
+        out = []
+        for t, y, c, x in tracks:
+            c = c.copy()
+            c[:, 3:, :] /= 2.0
+            c[:, :, 3:] /= 2.0  # the second point's variances 4x too small
+            out.append((t, y, c, x))
+        return out
+
+    tracks = understated(simulate_tracks(model, n_tracks=30, n_frames=60, seed=11))
+    fitted = fit_observation_model(tracks, model.q_m2_s3, mode="offline")
+    assert 2.0 < fitted.cov_scale[3] / fitted.cov_scale[0] < 8.0
+    np.testing.assert_array_equal(fitted.cov_scale[:3], fitted.cov_scale[0])
+    fresh = understated(simulate_tracks(model, n_tracks=40, n_frames=60, seed=12))
+
+    def per_point(model):
+        inside = []
+        for t, y, c, x in fresh:
+            fused = rts_smoother(t, y, c, model)
+            for k in range(len(t)):
+                r = (x[k] - fused.mean[k]).reshape(2, 3)
+                blocks = (fused.cov[k][:3, :3], fused.cov[k][3:, 3:])
+                inside.append([ri @ np.linalg.solve(b, ri) <= stats.chi2.ppf(0.95, 3)
+                               for ri, b in zip(r, blocks, strict=True)])  # fmt: skip
+        return np.mean(inside, axis=0)
+
+    for share in per_point(fitted):
+        assert 0.92 <= share <= 0.98
+    first, second = per_point(replace(fitted, cov_scale=None))
+    assert first > 0.99 and second < 0.93
 
 
 def test_observation_model_fit_defaults_and_errors():
     model = make_model(d=2, beta=0.0)
     tracks = simulate_tracks(model, n_tracks=4, n_frames=30, seed=7)
-    fitted = fit_observation_model(tracks, model.q_m2_s3, mode="causal")
+    fitted = fit_observation_model(tracks, model.q_m2_s3, mode="causal", point_dim=1)
     speeds = np.concatenate([np.diff(x, axis=0) / np.diff(t)[:, None] for t, _, _, x in tracks])
-    assert fitted.sigma_v0_m_s == pytest.approx(np.sqrt(np.mean(speeds**2)))
+    scale = fitted.q_m2_s3[0] / model.q_m2_s3[0]  # the calibration's one factor
+    assert fitted.sigma_v0_m_s == pytest.approx(np.sqrt(scale * np.mean(speeds**2)))
     with pytest.raises(ValueError, match="unknown fusion mode 'live'; valid: causal, offline"):
         fit_observation_model(tracks, model.q_m2_s3, mode="live")
     with pytest.raises(ValueError, match=r"sequences\[0\]: expected observations"):
         fit_observation_model([(t, y[:, :1], c, x) for t, y, c, x in tracks], model.q_m2_s3)
+    with pytest.raises(ValueError, match="point_dim: 2 coordinates do not split into points of 3"):
+        fit_observation_model(tracks, model.q_m2_s3)
+    with pytest.raises(ValueError, match=r"coverage: expected a share in \(0, 1\), got 1.0"):
+        fit_observation_model(tracks, model.q_m2_s3, point_dim=1, coverage=1.0)

@@ -45,33 +45,59 @@ def _positive_float(text: str) -> float:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("inputs", nargs="+", metavar="VIDEO_OR_FRAMES_FOLDER",
-                        help="video files (mp4, mkv, webm, avi, mov, ...) or folders of frames")
+    parser.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="VIDEO_OR_FRAMES_FOLDER",
+        help="video files (mp4, mkv, webm, avi, mov, ...) or folders of frames",
+    )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument(
-        "--checkpoint", default=DEFAULT_CHECKPOINT,
+        "--checkpoint",
+        default=DEFAULT_CHECKPOINT,
         help=f"a handuq uncertainty checkpoint (default {DEFAULT_CHECKPOINT}, trained on "
         "synthetic hands only)",
     )
     parser.add_argument(
-        "--smoother", choices=("offline", "causal", "none"), default="offline",
+        "--smoother",
+        choices=("offline", "causal", "none"),
+        default="offline",
         help="offline: Rauch-Tung-Striebel over each whole track (default); causal: each frame "
         "from the frames up to it (live use); none: the model's per-frame output",
     )
-    parser.add_argument("--max-hands", type=_positive_int, default=2,
-                        help="most hands tracked at once (default 2)")
-    parser.add_argument("--detect-every", type=_positive_int, default=10,
-                        help="frames between detection rounds (default 10)")
-    parser.add_argument("--full-covariance", action="store_true",
-                        help="also write each hand's 63x63 and fused 60x60 covariances")
+    parser.add_argument(
+        "--max-hands", type=_positive_int, default=2, help="most hands tracked at once (default 2)"
+    )
+    parser.add_argument(
+        "--detect-every",
+        type=_positive_int,
+        default=10,
+        help="frames between detection rounds (default 10)",
+    )
+    parser.add_argument(
+        "--full-covariance",
+        action="store_true",
+        help="also write each hand's 63x63 and fused 60x60 covariances",
+    )
     parser.add_argument("--no-overlay", action="store_true", help="no overlay video")
-    parser.add_argument("--fps", type=_positive_float,
-                        help="frame rate of a frames folder (default 30), or a video's override")
-    parser.add_argument("--intrinsics", type=_positive_float, nargs=4,
-                        metavar=("FX", "FY", "CX", "CY"),
-                        help="the camera (default: HaMeR's for the frame size)")
-    parser.add_argument("--max-pixels", type=_positive_int, default=DEFAULT_MAX_PIXELS,
-                        help="largest frame (width x height), checked before decoding")
+    parser.add_argument(
+        "--fps",
+        type=_positive_float,
+        help="frame rate of a frames folder (default 30), or a video's override",
+    )
+    parser.add_argument(
+        "--intrinsics",
+        type=_positive_float,
+        nargs=4,
+        metavar=("FX", "FY", "CX", "CY"),
+        help="the camera (default: HaMeR's for the frame size)",
+    )
+    parser.add_argument(
+        "--max-pixels",
+        type=_positive_int,
+        default=DEFAULT_MAX_PIXELS,
+        help="largest frame (width x height), checked before decoding",
+    )
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")  # fmt: skip
 

@@ -9,12 +9,17 @@ The sampled-skeleton figure shows what the per-joint ellipses cannot: whole hand
 each variant's full Gaussian, projected on the image. Independent coordinates (Diagonal) give
 skeletons whose bones stretch and shrink; a covariance that links each joint to its parent
 gives draws that still look like hands.
+
+The video figures (the "Hands in video" stage): one held-out track's error and sigma per frame,
+per-frame output against the fused one, with its corrupted frames shaded; and its video with
+the fused hands drawn, as an ``.mp4`` clip and a GIF of its first seconds.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -25,8 +30,10 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
+from PIL import Image  # noqa: E402
 
 from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD  # noqa: E402
+from handuq.data.sequences import write_video  # noqa: E402
 from handuq.demo.layout import DemoLayout, eval_dataset, load_curves, load_predictions  # noqa: E402
 from handuq.demo.presets import MAIN_HEADS, RECOMMENDED, VARIANTS  # noqa: E402
 from handuq.evaluation.plots import (  # noqa: E402
@@ -42,13 +49,27 @@ from handuq.geometry import (  # noqa: E402
     project_points,
 )
 from handuq.inference.overlay import ellipse_polygon  # noqa: E402
+from handuq.inference.track_output import draw_frame  # noqa: E402
+from handuq.inference.tracker import TrackedHand  # noqa: E402
+from handuq.inference.video import open_frames  # noqa: E402
 from handuq.models import load_model  # noqa: E402
 from handuq.topology import BONES, JOINT_NAMES  # noqa: E402
 
-__all__ = ["crop_intrinsics", "make_figures", "qualitative_panel", "sampled_skeletons"]
+__all__ = [
+    "crop_intrinsics",
+    "make_figures",
+    "plot_video_track",
+    "qualitative_panel",
+    "sampled_skeletons",
+    "write_overlay",
+]
 
 _LABELS = {v.name: v.display for v in VARIANTS}
 SAMPLED_VARIANTS = ("diagonal", RECOMMENDED)  # the sampled-skeleton figure's
+GIF_SECONDS = 3.0  # the overlay GIF's length
+GIF_WIDTH_PX = 320
+GIF_STEP = 2  # every second frame of the video
+GIF_COLOURS = 64  # one palette for every frame, without dithering (a third smaller)
 
 
 def _curves(layout: DemoLayout, names: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
@@ -184,6 +205,84 @@ def sampled_skeletons(
         figure.savefig(tmp, format="png", dpi=150, bbox_inches="tight")
     plt.close(figure)
     return path
+
+
+def _shade(ax, frames: np.ndarray, flags: np.ndarray, **style: object) -> None:  # noqa: ANN001
+    """Shade each run of consecutive ``frames`` where ``flags`` holds (matplotlib options)."""
+    on = np.flatnonzero(flags)
+    if not len(on):
+        return
+    for run in np.split(on, np.flatnonzero(np.diff(on) != 1) + 1):
+        ax.axvspan(frames[run[0]] - 0.5, frames[run[-1]] + 0.5, linewidth=0, **style)
+
+
+def plot_video_track(trace: dict[str, Any], path: Path) -> Path:
+    """One held-out track (:meth:`handuq.demo.video.TrackTrace.to_dict`): its RR error and
+    predicted sigma (mm) per frame, per-frame output against the fused one, with the
+    corrupted frames shaded (the occluded ones darker)."""
+    frames = np.asarray(trace["frames"])
+    figure, axes = plt.subplots(2, 1, figsize=(7.5, 4.6), sharex=True)
+    outputs = (("per_frame", "per frame", "tab:grey"), ("fused", trace["method"], "tab:blue"))
+    for ax, key, label in ((axes[0], "error_mm", "RR error (mm)"),
+                           (axes[1], "sigma_mm", "predicted sigma (mm)")):  # fmt: skip
+        _shade(ax, frames, np.asarray(trace["corrupted"]), color="tab:orange", alpha=0.15)
+        _shade(ax, frames, np.asarray(trace["occluded"]), color="tab:orange", alpha=0.2)
+        for output, name, colour in outputs:
+            ax.plot(frames, trace[key][output], color=colour, linewidth=1.2, label=name)
+        ax.set_ylabel(label, fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in axes:
+        ax.set_ylim(bottom=0.0)
+    axes[0].legend(fontsize=7, loc="upper right")
+    axes[0].set_title(
+        f"held-out video {trace['video']}, track #{trace['track_id']} (shaded: corrupted, "
+        "darker: occluded)", fontsize=8,
+    )  # fmt: skip
+    axes[1].set_xlabel("frame", fontsize=8)
+    with atomic_path(path) as tmp:
+        figure.savefig(tmp, format="png", dpi=120, bbox_inches="tight")
+    plt.close(figure)
+    return path
+
+
+def _gif_frame(rgb: np.ndarray) -> Image.Image:
+    height, width = rgb.shape[:2]
+    size = (GIF_WIDTH_PX, max(1, round(height * GIF_WIDTH_PX / width)))
+    return Image.fromarray(rgb).resize(size, Image.Resampling.LANCZOS)
+
+
+def _save_gif(frames: list[Image.Image], path: Path, duration_ms: int) -> None:
+    """``frames`` as a looping GIF with one palette of :data:`GIF_COLOURS` colours drawn from
+    ten of them (the others mapped onto it without dithering)."""
+    sample = frames[:: max(1, len(frames) // 10)]
+    mosaic = Image.fromarray(np.concatenate([np.asarray(frame) for frame in sample]))
+    palette = mosaic.quantize(colors=GIF_COLOURS)
+    indexed = [frame.quantize(palette=palette, dither=Image.Dither.NONE) for frame in frames]
+    with atomic_path(path) as tmp:
+        indexed[0].save(tmp, format="GIF", save_all=True, append_images=indexed[1:],
+                        duration=duration_ms, loop=0)  # fmt: skip
+
+
+def write_overlay(
+    video: Path, hands: Sequence[list[TrackedHand]], mp4_path: Path, gif_path: Path
+) -> None:
+    """``video`` with ``hands[i]`` drawn on frame ``i`` (each hand's skeleton and 95 %
+    ellipses, its id and side: :func:`~handuq.inference.track_output.draw_frame`), as H.264
+    at ``mp4_path`` and its first :data:`GIF_SECONDS` at :data:`GIF_WIDTH_PX` px wide, every
+    :data:`GIF_STEP`-th frame, as a looping GIF at ``gif_path``."""
+    gif: list[Image.Image] = []
+    with open_frames(video) as source:
+
+        def drawn() -> Iterator[np.ndarray]:
+            for frame in source:
+                now = hands[frame.index]
+                rgb = draw_frame(frame.rgb, now, {h.track_id: h.is_right for h in now})
+                if frame.index < GIF_SECONDS * source.fps and frame.index % GIF_STEP == 0:
+                    gif.append(_gif_frame(rgb))
+                yield rgb
+
+        write_video(mp4_path, drawn(), round(source.fps), source.width, source.height)
+        _save_gif(gif, gif_path, round(1000.0 * GIF_STEP / source.fps))
 
 
 def _pick_samples(layout: DemoLayout, count: int) -> list[int]:

@@ -11,7 +11,15 @@ Output folder ``OUT`` (default ``runs/demo``)::
     OUT/eval/<variant>/curves.npz       its curves (sparsification, PCK, calibration),
     OUT/eval/<variant>/predictions.npz  and the predicted and true joints (+ covariances)
     OUT/eval/ours/shared_weight.json    whether the paper's W learnt anything (its controls)
-    OUT/report.md, OUT/figures/         the paper's tables and figures from this run
+    OUT/video/data/                     synthetic videos with labels (training, validation,
+                                        evaluation: ``handuq.data.sequences``)
+    OUT/video/tracks/<method>/          each method's fused held-out tracks (``handuq track``'s
+                                        ``NAME.jsonl``, ``NAME.json``, ``NAME_sigma.png``)
+    OUT/video/study.json                the video study: every method's scores, the fitted
+                                        settings and motion models, the figure's track
+    OUT/video/overlay.mp4               that track's video with the offline fusion's hands
+    OUT/report.md, OUT/figures/         the paper's tables and figures from this run (with
+                                        ``video_track.png`` and ``video_overlay.gif``)
     OUT/summary.json                    gates, constants and the command that made it
 """
 
@@ -25,6 +33,8 @@ import numpy as np
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.demo.presets import DemoPreset
+from handuq.demo.video import METHODS
+from handuq.inference.track_output import TrackOutputs
 
 __all__ = [
     "DemoLayout",
@@ -33,6 +43,7 @@ __all__ = [
     "eval_dataset",
     "load_curves",
     "load_predictions",
+    "video_names",
 ]
 
 
@@ -76,6 +87,42 @@ class DemoLayout:
         return self.eval_dir(variant) / "shared_weight.json"
 
     @property
+    def video(self) -> Path:
+        return self.out / "video"
+
+    @property
+    def video_data(self) -> Path:
+        return self.video / "data"
+
+    @property
+    def video_tracks(self) -> Path:
+        """The folder of :func:`handuq.demo.video.study`'s ``out``: one folder per method."""
+        return self.video / "tracks"
+
+    @property
+    def video_study(self) -> Path:
+        return self.video / "study.json"
+
+    @property
+    def video_overlay(self) -> Path:
+        return self.video / "overlay.mp4"
+
+    @property
+    def video_track_figure(self) -> Path:
+        return self.figures / "video_track.png"
+
+    @property
+    def video_gif(self) -> Path:
+        return self.figures / "video_overlay.gif"
+
+    def video_track_files(self, method: str, name: str) -> list[Path]:
+        """The files :func:`handuq.demo.video.study` writes for ``method`` and held-out video
+        ``name`` (:class:`~handuq.inference.track_output.TrackOutputs`' names)."""
+        outputs = TrackOutputs(self.video_tracks / method, name, (0, 0), 0.0, {},
+                               full_covariance=True, overlay=False)  # fmt: skip
+        return list(outputs.paths.values())
+
+    @property
     def report(self) -> Path:
         return self.out / "report.md"
 
@@ -87,22 +134,35 @@ class DemoLayout:
     def summary(self) -> Path:
         return self.out / "summary.json"
 
-    def files(self, variants: list[str], shared_weight: list[str]) -> list[Path]:
-        """Every file a run of ``variants`` writes at a fixed path (the figures aside), with
-        ``shared_weight.json`` for those of ``shared_weight``."""
+    def files(self, variants: list[str], shared_weight: list[str], videos: int) -> list[Path]:
+        """Every file a run of ``variants`` writes at a fixed path (the figures and the video
+        data aside), with ``shared_weight.json`` for those of ``shared_weight`` and the tracks
+        of ``videos`` held-out videos."""
         per_variant = (self.checkpoint, self.metrics, self.curves, self.predictions)
         files = [self.settings, self.features, self.report, self.summary]
         files += [path(variant) for variant in variants for path in per_variant]
-        return files + [self.shared_weight(variant) for variant in shared_weight]
+        files += [self.shared_weight(variant) for variant in shared_weight]
+        files += [self.video_study, self.video_overlay]
+        return files + [
+            path for method in METHODS for name in video_names(videos)
+            for path in self.video_track_files(method, name)
+        ]  # fmt: skip
+
+
+def video_names(count: int) -> list[str]:
+    """The names of ``count`` sequences of a split, as :mod:`handuq.data.sequences` names
+    them."""
+    return [f"{index:05d}" for index in range(count)]
 
 
 @dataclass(frozen=True)
 class GateResult:
-    """One quality gate: the measured ``value``, its ``threshold`` and the rule in words."""
+    """One quality gate: the measured ``value``, its ``threshold`` (each ``None`` where the run
+    measured nothing) and the rule in words."""
 
     name: str
-    value: float
-    threshold: float
+    value: float | None
+    threshold: float | None
     passed: bool
     rule: str
 
@@ -111,7 +171,8 @@ class GateResult:
 class DemoResult:
     """A finished run: its metrics per variant, the constants (keys of
     :func:`~handuq.evaluation.baselines.constant_pose_baselines`), gates and stage times, and
-    the backbone's manifest (``None`` for a backbone given as a path)."""
+    the backbone's manifest (``None`` for a backbone given as a path) and the video study's
+    ``video/study.json`` (``None`` where it did not run)."""
 
     out: Path
     preset: DemoPreset
@@ -120,6 +181,7 @@ class DemoResult:
     gates: list[GateResult]
     seconds: dict[str, float] = field(default_factory=dict)
     backbone_manifest: dict | None = None
+    video: dict | None = None
 
     @property
     def layout(self) -> DemoLayout:

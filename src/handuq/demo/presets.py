@@ -25,12 +25,14 @@ __all__ = [
     "DEMO_PRESETS",
     "SHIPPED_BACKBONE",
     "VARIANTS",
+    "VIDEO_CHECKPOINTS",
     "ABLATIONS",
     "MAIN_HEADS",
     "RECOMMENDED",
     "UNCERTAINTY_HEADS",
     "DemoPreset",
     "Variant",
+    "VideoSizes",
     "get_demo_preset",
 ]
 
@@ -84,6 +86,25 @@ UNCERTAINTY_HEADS: tuple[str, ...] = tuple(
     v.name for v in _head_variants() if HEADS[v.head].predicts_uncertainty
 )
 MAIN_HEADS: tuple[str, ...] = tuple(k for k in UNCERTAINTY_HEADS if not HEADS[k].ablation)
+# the checkpoints of the video study (handuq.demo.video.METHODS' names) -> the demo's variants
+VIDEO_CHECKPOINTS: dict[str, str] = {"tree": "kinematic_tree", "diagonal": "diagonal"}
+
+
+@dataclass(frozen=True)
+class VideoSizes:
+    """The synthetic videos of the "Hands in video" stage
+    (:func:`handuq.data.sequences.generate_sequences`, its default design: 640 x 480 at 30 fps).
+
+    Attributes:
+        n_train: training sequences (labels only: the motion prior's true trajectories);
+        n_val: validation videos (each fusion's observation model and the baselines'
+            settings); n_eval: held-out videos (the table); frames: frames per sequence.
+    """
+
+    n_train: int
+    n_val: int
+    n_eval: int
+    frames: int
 
 
 @dataclass(frozen=True)
@@ -114,6 +135,7 @@ class DemoPreset:
         workers: processes rendering the synthetic data; data_workers: loader processes
             feeding the training.
         qualitative: held-out hands in the qualitative panel.
+        video: the synthetic videos of the "Hands in video" stage.
     """
 
     name: str
@@ -126,6 +148,7 @@ class DemoPreset:
     bootstrap: int
     enforce_gates: bool
     expected: str
+    video: VideoSizes
     backbone: str = SHIPPED_BACKBONE
     freeze_backbone: bool = True
     head_lr_scale: float = 1.0
@@ -140,19 +163,22 @@ DEMO_PRESETS: dict[str, DemoPreset] = {
     "tiny": DemoPreset(
         name="tiny", n_train=128, n_eval=64, image_px=128, batch_size=16, finetune_steps=10,
         finetune_lr=3e-4, bootstrap=50, enforce_gates=False,
-        expected="about 1 minute on 2 CPU cores", qualitative=2,
+        expected="about 2 minutes on 2 CPU cores", qualitative=2,
+        video=VideoSizes(n_train=4, n_val=1, n_eval=1, frames=30),
         head_lr_scale=10.0, uncertainty_init="pose_decoder",
     ),
     "quick": DemoPreset(
         name="quick", n_train=6000, n_eval=600, image_px=128, batch_size=32,
         finetune_steps=800, finetune_lr=1e-4, bootstrap=500, enforce_gates=True,
         expected="at most 15 minutes on 2 CPU cores",
+        video=VideoSizes(n_train=20, n_val=4, n_eval=4, frames=90),
         head_lr_scale=10.0, uncertainty_init="pose_decoder",
     ),
     "full": DemoPreset(
         name="full", n_train=32560, n_eval=3960, image_px=128, batch_size=64,
         finetune_steps=20000, finetune_lr=5e-5, bootstrap=1000, enforce_gates=True,
         expected="sized for one GPU (the whole model fine-tuned)",
+        video=VideoSizes(n_train=40, n_val=10, n_eval=16, frames=150),
         freeze_backbone=False, workers=8, data_workers=4, qualitative=8,
     ),
 }  # fmt: skip

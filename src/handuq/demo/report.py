@@ -20,7 +20,14 @@ import torch
 
 from handuq.demo.figures import make_figures
 from handuq.demo.layout import DemoLayout, DemoResult, load_predictions
-from handuq.demo.presets import MAIN_HEADS, RECOMMENDED, UNCERTAINTY_HEADS, VARIANTS
+from handuq.demo.presets import (
+    MAIN_HEADS,
+    RECOMMENDED,
+    UNCERTAINTY_HEADS,
+    VARIANTS,
+    VIDEO_CHECKPOINTS,
+)
+from handuq.demo.video import METHODS, scored_output
 from handuq.evaluation.table import (
     CALIBRATION_ERROR,
     COVERAGE_DIGITS,
@@ -262,6 +269,86 @@ def _backbone_section(result: DemoResult) -> str:
     )
 
 
+_VIDEO_LABELS = {  # METHODS without their mode (a method not here shows its name only)
+    "per_frame": "Per frame (no fusion)",
+    "per_frame_diagonal": "Per frame (no fusion)",
+    "one_euro_mediapipe": "1 euro, MediaPipe's settings",
+    "one_euro_tuned": "1 euro, tuned on validation",
+    "savgol_tuned": "Savitzky-Golay, tuned on validation",
+    "kalman_constant": "Kalman, constant covariance (no uncertainty)",
+    "kalman_diagonal": "Kalman, the head's covariance",
+    "kalman_blocks": "Kalman, the head's per-joint blocks",
+    "kalman_full": "Kalman, the head's full covariance",
+    "kalman_full_floor": "Kalman, the head's full covariance plus the constant one",
+}
+_VIDEO_HEADER = (
+    "Method", "Checkpoint", "RR-MPJPE", "corrupted", "clean", "PA-MPJPE",
+    "accel. error (mm/frame²)", "jitter (mm/frame²)", "bone-length spread", "cov@95 joints",
+    "cov@95 bones", "ID switches", "side flips",
+)  # fmt: skip
+
+
+def _video_label(method: str) -> str:
+    base = method.removesuffix("_causal").removesuffix("_offline")
+    return f"{_VIDEO_LABELS[base]} (`{method}`)" if base in _VIDEO_LABELS else f"`{method}`"
+
+
+def _video_row(method: str, pooled: dict) -> list[str]:
+    """One method's cells: its fused output (the model's own for no fusion)."""
+    out = scored_output(pooled)
+    rr, pa = out.get("rr_mpjpe_mm") or {}, out.get("pa_mpjpe_mm") or {}
+    coverage = (out.get("coverage") or {}).get("wrist_relative") or {}
+    identity = pooled["identity"]
+    return [
+        _video_label(method), _label(VIDEO_CHECKPOINTS[METHODS[method][0]]),
+        *(format_number(rr.get(group), 2) for group in ("all", "corrupted", "clean")),
+        format_number(pa.get("all"), 2),
+        *(format_number(out.get(key), 2)
+          for key in ("accel_error_mm", "jitter_mm", "bone_length_spread_mm")),
+        *(format_number(coverage.get(key), 3) for key in ("joint_pooled", "bone_pooled")),
+        str(identity["id_switches"]), str(identity["side_flips"]),
+    ]  # fmt: skip
+
+
+def _video_table(video: dict | None, mode: str) -> str:
+    """The methods fusing in ``mode`` (``causal``, ``offline``), after the per-frame output."""
+    metrics = (video or {}).get("metrics", {})
+    methods = [m for m in METHODS if METHODS[m][2] in ("none", mode) and m in metrics]
+    return markdown_table(_VIDEO_HEADER, [_video_row(m, metrics[m]) for m in methods])
+
+
+def _video_figures(video: dict | None) -> str:
+    """The figure of the study's track and its overlay GIF, where the stage drew them."""
+    if video is None or video.get("track") is None:
+        return ""
+    track, figures = video["track"], video["figures"]
+    return (
+        f"![Held-out video {track['video']}, track #{track['track_id']}: RR error and sigma "
+        f"per frame, per-frame output against `{track['method']}`; corrupted frames shaded]"
+        f"({figures['track']})\n\n"
+        f"![The same video with `{track['method']}`'s hands and their 95 % ellipses (first "
+        f"seconds; the whole clip: `video/overlay.mp4`)]({figures['overlay']})\n\n"
+    )
+
+
+def _video_fields(result: DemoResult) -> dict[str, str]:
+    """The template's fields of the "Hands in video" section."""
+    video, sizes = result.video, result.preset.video
+    gt = ((video or {}).get("metrics", {}).get("per_frame") or {}).get("gt") or {}
+    return {
+        "video_fps": str(video["fps"]) if video else "-",
+        "video_train": str(sizes.n_train),
+        "video_val": str(sizes.n_val),
+        "video_eval": str(sizes.n_eval),
+        "video_frames": str(sizes.frames),
+        "video_gt_jitter": format_number(gt.get("jitter_mm"), 2),
+        "video_gt_spread": format_number(gt.get("bone_length_spread_mm"), 2),
+        "video_causal_table": _video_table(video, "causal"),
+        "video_offline_table": _video_table(video, "offline"),
+        "video_figures": _video_figures(video),
+    }
+
+
 def _constant_row(label: str, prefix: str, baselines: dict[str, float]) -> list[str]:
     values = {"pa_mpjpe_mm": baselines.get(f"{prefix}_pa_mpjpe_mm")}
     if prefix == "mean_pose":
@@ -347,6 +434,7 @@ def render_report(result: DemoResult, seed: int, command: str, figure_paths: dic
             ("Method", "error, visible", "sigma, visible", "error, occluded", "sigma, occluded"),
             _slices(out, UNCERTAINTY_HEADS),
         ),
+        **_video_fields(result),
         gates_table=markdown_table(
             ("Gate", "Value", "Rule", "Result"),
             [

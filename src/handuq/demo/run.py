@@ -4,6 +4,9 @@ Every variant is fine-tuned from the preset's backbone (the shipped ``handuq-wid
 with ``freeze_backbone`` the backbone's features of the training crops are computed once and
 each variant trains its decoders and heads on them (:mod:`handuq.training.features`).
 
+The last stage, "Hands in video", tracks synthetic videos with the Diagonal and kinematic-tree
+checkpoints and fuses them over time with every method of :data:`handuq.demo.video.METHODS`.
+
 The files a run writes are laid out in :mod:`handuq.demo.layout`.
 """
 
@@ -22,14 +25,32 @@ from tqdm.auto import tqdm
 
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
+from handuq.data.sequences import VIDEO_SPLITS, generate_sequences
 from handuq.data.synth import generate_dataset
+from handuq.demo.figures import plot_video_track, write_overlay
 from handuq.demo.layout import DemoLayout, DemoResult, GateResult, eval_dataset, load_predictions
-from handuq.demo.presets import RECOMMENDED, VARIANTS, DemoPreset, Variant, get_demo_preset
+from handuq.demo.presets import (
+    RECOMMENDED,
+    VARIANTS,
+    VIDEO_CHECKPOINTS,
+    DemoPreset,
+    Variant,
+    get_demo_preset,
+)
 from handuq.demo.report import write_report
 from handuq.demo.shared_weight import shared_weight_report
+from handuq.demo.video import (
+    METHODS,
+    VideoTracks,
+    scored_output,
+    study,
+    track_split,
+    track_trace,
+)
 from handuq.errors import HandUQError
 from handuq.evaluation.baselines import constant_pose_baselines
 from handuq.evaluation.evaluate import evaluate_method
+from handuq.evaluation.table import format_number
 from handuq.evaluation.uncertainty import joint_errors_mm
 from handuq.fileio import (
     atomic_path,
@@ -40,6 +61,8 @@ from handuq.fileio import (
     write_npz,
 )
 from handuq.inference.datasets import DatasetPredictions, predict_dataset
+from handuq.inference.detect import HandDetector
+from handuq.inference.images import Predictor
 from handuq.models import load_model
 from handuq.models.checkpoint import checkpoint_model_spec
 from handuq.training.config import (
@@ -56,12 +79,16 @@ from handuq.training.run import initial_model, train
 from handuq.uncertainty.heads import HEADS
 from handuq.weights import manifest, shipped_names
 
-__all__ = ["QualityGateError", "check_gates", "run_demo", "variant_config"]
+__all__ = ["QualityGateError", "check_gates", "run_demo", "variant_config", "video_gates"]
 
 RECALIBRATION_FRACTION = 0.5  # share of held-out hands that fit the covariance scale
 GATE_POSE_RATIO = 0.6  # a model that sees: at most 0.6 x each constant's error
 GATE_WITHIN_JOINT_RHO = 0.3
 GATE_BONE_COVERAGE = (0.90, 0.98)  # the recommended head's bone-vector 95 % coverage
+# the video study's fusion that its gates, figure and overlay read, and that fusion's 95 %
+# coverage of the wrist-relative joints
+VIDEO_FUSION = "kalman_full_offline"
+GATE_VIDEO_COVERAGE = (0.85, 0.99)
 
 
 class QualityGateError(HandUQError):
@@ -331,6 +358,102 @@ def check_gates(metrics: dict[str, dict], baselines: dict[str, float]) -> list[G
     return gates
 
 
+def video_data_stage(
+    layout: DemoLayout, preset: DemoPreset, seed: int, mano: str | None, progress: bool
+) -> Path:
+    """The synthetic videos (:func:`handuq.data.sequences.generate_sequences`, atomic) unless
+    they are there."""
+    root, sizes = layout.video_data, preset.video
+    if (root / "sequences.json").is_file():
+        return root
+    total = sizes.n_train + sizes.n_val + sizes.n_eval
+    with tqdm(total=total, desc="synthetic videos", unit="seq", disable=not progress) as bar:
+        generate_sequences(
+            root, sizes.n_train, sizes.n_val, sizes.n_eval, frames=sizes.frames, seed=seed,
+            workers=preset.workers, progress=bar.update, mano=mano,
+        )  # fmt: skip
+    return root
+
+
+def track_videos(
+    layout: DemoLayout, seq_root: Path, preset: DemoPreset, progress: bool
+) -> dict[str, dict[str, list[VideoTracks]]]:
+    """Every validation and held-out video tracked without fusion by each checkpoint of
+    :data:`VIDEO_CHECKPOINTS` (:func:`handuq.demo.video.track_split`)."""
+    detector = HandDetector(max_hands=2)
+    total = len(VIDEO_CHECKPOINTS) * (preset.video.n_val + preset.video.n_eval)
+    tracked: dict[str, dict[str, list[VideoTracks]]] = {}
+    with tqdm(total=total, desc="track videos", unit="video", disable=not progress) as bar:
+        for key, variant in VIDEO_CHECKPOINTS.items():
+            predictor = Predictor.from_checkpoint(layout.checkpoint(variant))
+            tracked[key] = {
+                split: track_split(
+                    predictor, detector, seq_root, split, progress=lambda _: bar.update()
+                )
+                for split in VIDEO_SPLITS
+            }
+    return tracked
+
+
+def video_stage(
+    layout: DemoLayout, preset: DemoPreset, seed: int, mano: str | None, progress: bool
+) -> dict:
+    """Hands in video: the videos tracked, every method of :data:`METHODS` fitted and scored
+    (:func:`handuq.demo.video.study`, its tracks in ``OUT/video/tracks``), one held-out
+    track's figure and overlay (:data:`VIDEO_FUSION`); ``OUT/video/study.json`` last."""
+    path = layout.video_study
+    if path.is_file():
+        return read_json(path)
+    seq_root = video_data_stage(layout, preset, seed, mano, progress)
+    tracked = track_videos(layout, seq_root, preset, progress)
+    with tqdm(total=len(METHODS), desc="fuse and score", disable=not progress) as bar:
+        result = study(seq_root, tracked, layout.video_tracks, progress=lambda _: bar.update(),
+                       workers=preset.workers)  # fmt: skip
+    videos = tracked[METHODS[VIDEO_FUSION][0]]["evaluation"]
+    trace = track_trace(seq_root, videos, VIDEO_FUSION, result.motions[VIDEO_FUSION])
+    figures: dict[str, Path] = {}
+    if trace is not None:
+        figures["track"] = plot_video_track(trace.to_dict(), layout.video_track_figure)
+        video = seq_root / "evaluation" / f"{trace.video}.mp4"
+        write_overlay(video, trace.fused.frames, layout.video_overlay, layout.video_gif)
+        figures["overlay"] = layout.video_gif
+    summary = {
+        "fps": read_json(seq_root / "sequences.json")["fps"],
+        "sizes": asdict(preset.video),
+        "checkpoints": VIDEO_CHECKPOINTS,
+        "metrics": result.metrics,
+        "settings": result.settings,
+        "motions": {method: motion.to_dict() for method, motion in result.motions.items()},
+        "track": None if trace is None else trace.to_dict(),
+        "figures": {key: str(p.relative_to(layout.out)) for key, p in figures.items()},
+    }
+    write_json(path, summary, pretty=True)
+    return summary
+
+
+def video_gates(metrics: dict[str, dict]) -> list[GateResult]:
+    """The video study's gates on its pooled held-out ``metrics`` (per method, as
+    :func:`handuq.evaluation.tracks.evaluate_tracks` pools them): :data:`VIDEO_FUSION`'s
+    RR-MPJPE below the per-frame output's, and its fused 95 % coverage of the wrist-relative
+    joints within :data:`GATE_VIDEO_COVERAGE`. A value not measured (no hand scored) fails."""
+    fused = scored_output(metrics.get(VIDEO_FUSION) or {})
+    error = (fused.get("rr_mpjpe_mm") or {}).get("all")
+    reference = (scored_output(metrics.get("per_frame") or {}).get("rr_mpjpe_mm") or {}).get("all")
+    coverage = ((fused.get("coverage") or {}).get("wrist_relative") or {}).get("joint_pooled")
+    low, high = GATE_VIDEO_COVERAGE
+    return [
+        GateResult(
+            f"{VIDEO_FUSION} RR-MPJPE", error, reference,
+            error is not None and reference is not None and error < reference,
+            f"< per frame's {format_number(reference, 2)} mm",
+        ),
+        GateResult(
+            f"{VIDEO_FUSION} fused joint coverage at 95 %", coverage, low,
+            coverage is not None and low <= coverage <= high, f"in [{low}, {high}]",
+        ),
+    ]  # fmt: skip
+
+
 def run_demo(
     preset: str | DemoPreset = "quick",
     out: str | os.PathLike[str] = "runs/demo",
@@ -350,7 +473,8 @@ def run_demo(
     layout = DemoLayout(out)
     check_writable_folder(out)  # the folder and each fixed file, before any work
     shared = [variant.name for variant in VARIANTS if HEADS[variant.head].has_shared_weight]
-    for path in layout.files([variant.name for variant in VARIANTS], shared):
+    variants = [variant.name for variant in VARIANTS]
+    for path in layout.files(variants, shared, preset.video.n_eval):
         check_output_path(path)
     out.mkdir(parents=True, exist_ok=True)
     check_settings(layout, {"preset": asdict(preset), "seed": seed, "mano": mano})
@@ -383,18 +507,23 @@ def run_demo(
     for name in shared:
         metrics[name]["shared_weight"] = shared_weight_stage(layout, name, configs[name])
     done()
+    done = stage("hands in video")
+    video = video_stage(layout, preset, seed, mano, progress)
+    done()
     baselines = constant_baselines_mm(data_root)
-    gates = check_gates(metrics, baselines)
+    gates = check_gates(metrics, baselines) + video_gates(video["metrics"])
     seconds["total"] = round(time.perf_counter() - started, 1)
     result = DemoResult(
-        out, preset, metrics, baselines, gates, seconds, backbone_manifest(preset.backbone)
-    )
+        out, preset, metrics, baselines, gates, seconds, backbone_manifest(preset.backbone),
+        video,
+    )  # fmt: skip
     done = stage("report")
     write_report(result, seed=seed, command=command)
     done()
     for gate in gates:
         verdict = "PASS" if gate.passed else "FAIL"
-        log(f"[gate] {verdict} {gate.name} = {gate.value:.4g} ({gate.rule})")
+        value = "-" if gate.value is None else f"{gate.value:.4g}"
+        log(f"[gate] {verdict} {gate.name} = {value} ({gate.rule})")
     if any(not g.passed for g in gates if g.name.endswith("finite metrics")):
         raise QualityGateError(f"a variant produced non-finite metrics (see {layout.report})")
     failed = [g.name for g in gates if not g.passed]

@@ -14,17 +14,21 @@ Stages (every number from the same per-frame predictions of each checkpoint):
    :func:`~handuq.evaluation.tracks.evaluate_tracks` (the tracks written as ``handuq track``
    writes them, so the command's own scorer reads them).
 
-The methods: per frame (no fusion); the 1 euro filter with MediaPipe's pose settings and with
-the best settings on validation; Savitzky-Golay (offline); and the Kalman model of
-:mod:`handuq.temporal` with four observation covariances: a constant one (the covariance of the
-validation residuals: fusion without uncertainty), Diagonal's, the kinematic tree's per-joint
-blocks and the tree's full covariance.
+The methods: per frame (no fusion; the tree's, and Diagonal's for reference); the 1 euro
+filter with MediaPipe's pose settings and with the best settings on validation;
+Savitzky-Golay (offline); and the Kalman model of :mod:`handuq.temporal` with five observation
+covariances: a constant one (the covariance of the validation residuals: fusion without
+uncertainty), Diagonal's, the kinematic tree's per-joint blocks, the tree's full covariance,
+and the tree's full covariance plus the constant one (a floor for the error the head does not
+predict on video).
 """
 
 from __future__ import annotations
 
 import copy
+import multiprocessing
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,7 +36,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from handuq.evaluation.temporal import box_iou
+from handuq.data.sequences import sequence_labels
+from handuq.evaluation.temporal import box_iou, frame_rr_mpjpe_mm
 from handuq.evaluation.tracks import evaluate_tracks, load_sequence_labels
 from handuq.fileio import read_json
 from handuq.inference.images import Predictor
@@ -56,10 +61,13 @@ from handuq.topology import JOINT_DIM, NUM_JOINTS, ROOT_JOINT
 
 __all__ = [
     "METHODS",
+    "TrackTrace",
     "VideoTracks",
     "fit_motion",
+    "scored_output",
     "study",
     "track_split",
+    "track_trace",
 ]
 
 REL_DIM = (NUM_JOINTS - 1) * JOINT_DIM
@@ -67,13 +75,14 @@ MATCH_IOU = 0.3
 # method -> (checkpoint, observation covariance, smoother); baselines have no covariance
 METHODS: dict[str, tuple[str, str, str]] = {
     "per_frame": ("tree", "none", "none"),
+    "per_frame_diagonal": ("diagonal", "none", "none"),
     "one_euro_mediapipe": ("tree", "none", "causal"),
     "one_euro_tuned": ("tree", "none", "causal"),
     "savgol_tuned": ("tree", "none", "offline"),
     **{f"kalman_{cov}_{mode}": (ckpt, cov, mode)
        for mode in ("causal", "offline")
        for ckpt, cov in (("tree", "constant"), ("diagonal", "diagonal"), ("tree", "blocks"),
-                         ("tree", "full"))},
+                         ("tree", "full"), ("tree", "full_floor"))},
 }  # fmt: skip
 
 
@@ -121,11 +130,14 @@ def track_split(
 
 @dataclass
 class _Run:
-    """A predicted track's consecutive frames matched to one true hand (for fitting)."""
+    """A predicted track's consecutive frames matched to one true hand (for fitting): the
+    frames' indices ``frames (T,)`` and the true hand's index ``hand`` in the labels."""
 
     time_s: np.ndarray
     hands: list[TrackedHand]
     truth_m: np.ndarray  # (T, 21, 3)
+    frames: np.ndarray  # (T,) int
+    hand: int
 
 
 def _tight(points_px: np.ndarray) -> np.ndarray:
@@ -155,7 +167,7 @@ def matched_runs(video: VideoTracks, labels: dict[str, np.ndarray]) -> list[_Run
                 continue
             ts = frames[part]
             out.append(_Run(video.time_s[ts], [items[k][1] for k in part],
-                            labels["joints_m"][ts, gt]))  # fmt: skip
+                            labels["joints_m"][ts, gt], ts, gt))  # fmt: skip
     return out
 
 
@@ -176,6 +188,9 @@ def _observations(hands: list[TrackedHand], kind: str, constant: np.ndarray | No
     elif kind == "constant":
         assert constant is not None
         rel_cov = np.broadcast_to(constant, rel_cov.shape).copy()
+    elif kind == "full_floor":  # the head's covariance plus the validation residuals'
+        assert constant is not None
+        rel_cov = rel_cov + constant
     return rel, rel_cov, wrist, wrist_cov
 
 
@@ -192,22 +207,13 @@ def residual_covariance(runs: list[_Run]) -> np.ndarray:
     return centred.T @ centred / len(stacked) + 1e-10 * np.eye(REL_DIM)
 
 
-def fit_motion(
-    train_labels: Sequence[dict[str, np.ndarray]],
-    runs: list[_Run],
-    kind: str,
-    mode: str,
-    constant: np.ndarray | None = None,
-) -> TrackMotion:
-    """Stage 2 for one Kalman method: ``q`` from the training labels' true trajectories, the
-    rest from the validation ``runs`` (their observations with covariance ``kind``)."""
+def truth_noise(train_labels: Sequence[dict[str, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """``q`` of the hand ``(60,)`` and of the wrist ``(3,)``: the acceleration noise of the
+    training labels' true trajectories (every run of at least 4 frames of a hand)."""
     hand_tracks, wrist_tracks = [], []
     for labels in train_labels:
         for k in range(labels["present"].shape[1]):
-            present = labels["present"][:, k]
-            frames = np.flatnonzero(present)
-            if len(frames) < 4:
-                continue
+            frames = np.flatnonzero(labels["present"][:, k])
             for part in np.split(frames, np.flatnonzero(np.diff(frames) != 1) + 1):
                 if len(part) < 4:
                     continue
@@ -215,17 +221,28 @@ def fit_motion(
                 rel = (joints[:, 1:] - joints[:, :1]).reshape(len(part), -1)
                 hand_tracks.append((labels["time_s"][part], rel))
                 wrist_tracks.append((labels["time_s"][part], joints[:, ROOT_JOINT]))
-    q_hand = fit_acceleration_noise(hand_tracks)
-    q_wrist = fit_acceleration_noise(wrist_tracks)
+    return fit_acceleration_noise(hand_tracks), fit_acceleration_noise(wrist_tracks)
+
+
+def validation_tracks(runs: list[_Run], kind: str, constant: np.ndarray | None) -> tuple:
+    """The validation ``runs`` as :func:`~handuq.temporal.motion.fit_observation_model` takes
+    them, with the observation covariance ``kind``: ``(hand, wrist)`` lists of ``(time_s,
+    observations, obs_cov, truth)``."""
     hand_val, wrist_val = [], []
     for run in runs:
         rel, rel_cov, wrist, wrist_cov = _observations(run.hands, kind, constant)
         truth = (run.truth_m[:, 1:] - run.truth_m[:, :1]).reshape(len(rel), -1)
         hand_val.append((run.time_s, rel, rel_cov, truth))
         wrist_val.append((run.time_s, wrist, wrist_cov, run.truth_m[:, ROOT_JOINT]))
+    return hand_val, wrist_val
+
+
+def fit_motion(q: tuple[np.ndarray, np.ndarray], tracks: tuple, mode: str) -> TrackMotion:
+    """Stage 2 for one Kalman method: the hand's and the wrist's observation models fitted on
+    :func:`validation_tracks`' ``tracks`` with :func:`truth_noise`'s ``q``."""
+    (q_hand, q_wrist), (hand_val, wrist_val) = q, tracks
     hand = fit_observation_model(hand_val, q_hand, mode=mode)
-    wrist = fit_observation_model(wrist_val, q_wrist, mode=mode)
-    return TrackMotion(hand, wrist)
+    return TrackMotion(hand, fit_observation_model(wrist_val, q_wrist, mode=mode))
 
 
 # --------------------------------------------------------------------------- fusion
@@ -259,7 +276,7 @@ def fuse_video(
     for hands in _tracks(fused).values():
         time_s = np.array([h.time_s for h in hands])
         joints = _joints(hands)
-        if method == "per_frame":
+        if method.startswith("per_frame"):
             continue
         if method.startswith("one_euro"):
             params = MEDIAPIPE_ONE_EURO if method == "one_euro_mediapipe" else settings
@@ -315,6 +332,12 @@ class StudyResult:
     motions: dict[str, TrackMotion]
 
 
+def scored_output(pooled: dict[str, Any]) -> dict[str, Any]:
+    """A method's scores (``StudyResult.metrics[method]``) of its output: the fused one, or
+    the model's own for no fusion (``{}`` where no hand was scored)."""
+    return pooled.get("fused") or pooled.get("raw") or {}
+
+
 def _joints(hands: list[TrackedHand]) -> np.ndarray:
     """``(T, 63)`` the hands' predicted camera-frame joints."""
     return np.stack([h.prediction.joints_m for h in hands]).reshape(len(hands), -1)
@@ -326,10 +349,12 @@ def study(
     out: Path,
     methods: Sequence[str] = tuple(METHODS),
     progress: Callable[[str], None] | None = None,
+    workers: int = 1,
 ) -> StudyResult:
     """Stages 2 and 3. ``tracked[checkpoint][split]``: :func:`track_split`'s videos for the
     checkpoints ``tree`` and ``diagonal`` and the splits ``validation`` and ``evaluation``.
-    Writes each method's tracks into ``out/method/`` and returns the scores."""
+    Writes each method's tracks into ``out/method/`` and returns the scores. ``workers > 1``
+    fits the Kalman methods in that many processes (each fit is one thread)."""
     manifest = read_json(seq_root / "sequences.json")
     train_labels = [load_sequence_labels(seq_root / "training" / f"{name}.npz")
                     for name in manifest["splits"]["training"]]  # fmt: skip
@@ -349,18 +374,107 @@ def study(
         settings["one_euro_tuned"], _ = tune_one_euro(baseline_runs)
     if "savgol_tuned" in methods:
         settings["savgol_tuned"], _ = tune_savgol(baseline_runs)
+    q = truth_noise(train_labels)
+    kalman = [m for m in methods if m.startswith("kalman_")]
+    jobs = {m: (q, validation_tracks(runs[METHODS[m][0]], METHODS[m][1], constant), METHODS[m][2])
+            for m in kalman}  # fmt: skip
     motions: dict[str, TrackMotion] = {}
     metrics: dict[str, dict[str, Any]] = {}
-    for method in methods:
-        ckpt, kind, mode = METHODS[method]
-        motion = None
-        if method.startswith("kalman_"):
-            motion = fit_motion(train_labels, runs[ckpt], kind, mode, constant)
-            motions[method] = motion
-        folder = out / method
-        for video in tracked[ckpt]["evaluation"]:
-            write_tracks(fuse_video(video, method, motion, settings.get(method), constant), folder)
-        metrics[method] = evaluate_tracks(seq_root, "evaluation", folder)["pooled"]
-        if progress is not None:
-            progress(method)
+    # spawned: the parent has run torch, whose thread pools a fork would copy mid-state
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max(1, workers), mp_context=context) as pool:
+        fits = {m: pool.submit(fit_motion, *job) for m, job in jobs.items()} if workers > 1 else {}
+        for method in methods:
+            ckpt, _, _ = METHODS[method]
+            motion = None
+            if method in jobs:
+                motion = fits[method].result() if fits else fit_motion(*jobs[method])
+                motions[method] = motion
+            folder = out / method
+            for video in tracked[ckpt]["evaluation"]:
+                fused = fuse_video(video, method, motion, settings.get(method), constant)
+                write_tracks(fused, folder)
+            metrics[method] = evaluate_tracks(seq_root, "evaluation", folder)["pooled"]
+            if progress is not None:
+                progress(method)
     return StudyResult(metrics, settings, motions)
+
+
+# --------------------------------------------------------------------------- one track
+
+
+@dataclass
+class TrackTrace:
+    """One held-out track through its video, per frame (``T`` frames matched to one true
+    hand): ``frames (T,)`` their indices, ``error_mm`` the RR-MPJPE and ``sigma_mm`` the
+    predicted sigma (sqrt of the mean trace over joints 1-20 of the wrist-relative
+    covariance), each ``{"per_frame": (T,), "fused": (T,)}``, and the labels' ``corrupted``
+    and ``occluded`` flags ``(T,)``. ``fused``: the whole video with the fusion's hands."""
+
+    video: str
+    track_id: int
+    method: str
+    frames: np.ndarray
+    error_mm: dict[str, np.ndarray]
+    sigma_mm: dict[str, np.ndarray]
+    corrupted: np.ndarray
+    occluded: np.ndarray
+    fused: VideoTracks
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready, without ``fused``."""
+        return {
+            "video": self.video, "track_id": self.track_id, "method": self.method,
+            "frames": self.frames.tolist(),
+            "error_mm": {k: v.tolist() for k, v in self.error_mm.items()},
+            "sigma_mm": {k: v.tolist() for k, v in self.sigma_mm.items()},
+            "corrupted": self.corrupted.tolist(), "occluded": self.occluded.tolist(),
+        }  # fmt: skip
+
+
+def _rel_sigma_mm(rel_cov_m2: np.ndarray) -> np.ndarray:
+    """``(T,)`` sqrt of the mean trace over joints 1-20 of ``rel_cov_m2 (T, 60, 60)``, mm."""
+    return 1e3 * np.sqrt(np.trace(rel_cov_m2, axis1=-2, axis2=-1) / (NUM_JOINTS - 1))
+
+
+def _pick_run(
+    seq_root: Path, videos: Sequence[VideoTracks]
+) -> tuple[VideoTracks, dict[str, np.ndarray], _Run] | None:
+    """The longest run (:func:`matched_runs`) with corrupted frames of the held-out
+    ``videos``, else the longest; ``None`` where no hand was matched."""
+    candidates = []
+    for video in videos:
+        labels = sequence_labels(seq_root / "evaluation" / f"{video.name}.npz")  # all labels
+        for run in matched_runs(video, labels):
+            corrupted = bool(labels["corrupted"][run.frames, run.hand].any())
+            candidates.append(((corrupted, len(run.frames)), video, labels, run))
+    if not candidates:
+        return None
+    _, video, labels, run = max(candidates, key=lambda candidate: candidate[0])
+    return video, labels, run
+
+
+def track_trace(
+    seq_root: Path, videos: Sequence[VideoTracks], method: str, motion: TrackMotion
+) -> TrackTrace | None:
+    """The per-frame output against Kalman ``method``'s fusion (with ``motion``; not the
+    constant covariance) on the held-out track of :func:`_pick_run`."""
+    picked = _pick_run(seq_root, videos)
+    if picked is None:
+        return None
+    video, labels, run = picked
+    fused = fuse_video(video, method, motion, None, None)
+    by_frame = {(h.frame_index, h.track_id): h for hands in fused.frames for h in hands}
+    smoothed = [by_frame[h.frame_index, h.track_id] for h in run.hands]
+    joints = np.stack([h.prediction.joints_m for h in run.hands])
+    _, rel_cov = wrist_relative(joints, np.stack([h.prediction.cov_m2 for h in run.hands]))
+    fused_joints = np.stack([h.fused_joints_m for h in smoothed])
+    fused_rel_cov = np.stack([h.fused_rel_cov_m2 for h in smoothed])
+    return TrackTrace(
+        video.name, run.hands[0].track_id, method, run.frames,
+        {"per_frame": frame_rr_mpjpe_mm(run.truth_m, joints),
+         "fused": frame_rr_mpjpe_mm(run.truth_m, fused_joints)},
+        {"per_frame": _rel_sigma_mm(rel_cov), "fused": _rel_sigma_mm(fused_rel_cov)},
+        labels["corrupted"][run.frames, run.hand], labels["occluded"][run.frames, run.hand],
+        fused,
+    )  # fmt: skip

@@ -33,6 +33,10 @@ which is the filter's state at ``t0``. Frames before ``t0`` have no posterior (N
 log-likelihood is the sum of the innovation log-densities ``log N(r_t; 0, S_t)`` of the
 observed frames after ``t0`` (the diffuse log-likelihood: ``y_t0`` only places the prior).
 
+The posterior covariance returned is ``diag(sqrt(g)) P diag(sqrt(g))``, ``g`` the model's
+``cov_scale`` (a recalibration per coordinate, fitted on validation; ones return ``P``); the
+mean, the gains and the likelihood do not depend on it.
+
 Cost, with the state covariance ``P (3d, 3d)`` held whole: ``F P F^T`` is done as row and
 column block operations (``P[p] += dt P[v]``, ``P[b] *= a``, the same on the columns) and ``Q``
 is added on three diagonals and the ``b`` block, ``O(d^2)``; the update reads
@@ -112,6 +116,9 @@ class StateSpaceModel(Protocol):
 
     @property
     def sigma_v0_m_s(self) -> float: ...  # prior velocity standard deviation
+
+    @property
+    def cov_scale(self) -> np.ndarray: ...  # (d,) factors of the posterior covariance written
 
 
 @dataclass(frozen=True, eq=False)
@@ -209,7 +216,7 @@ class CausalFilter:
     def _position(self) -> tuple[np.ndarray, np.ndarray]:
         if self._mean is None:
             return np.full(self.d, np.nan), np.full((self.d, self.d), np.nan)
-        return self._mean[self._p].copy(), self._cov[self._p, self._p].copy()
+        return self._mean[self._p].copy(), self._cov[self._p, self._p] * _outer_scale(self.model)
 
     def _step(
         self, time_s: float, y: np.ndarray | None, obs_cov: np.ndarray | None, keep_gain: bool
@@ -362,7 +369,13 @@ def rts_smoother(
         big_lam[:, b] *= a
         big_lam[v] += dt * big_lam[p]
         big_lam[b] *= a
-    return FusionResult(mean, post, filt.log_likelihood)
+    return FusionResult(mean, post * _outer_scale(model), filt.log_likelihood)
+
+
+def _outer_scale(model: StateSpaceModel) -> np.ndarray:
+    """``(d, d)`` ``sqrt(g_i g_j)``: the factors ``diag(sqrt(g)) P diag(sqrt(g))`` applies."""
+    root = np.sqrt(model.cov_scale)
+    return root[:, None] * root[None, :]
 
 
 def _check_shape(name: str, array: np.ndarray, shape: tuple[int, ...]) -> None:

@@ -12,6 +12,8 @@ field             shape   unit     meaning
 ``tau_s``         ()      s        correlation time of the offset
 ``rbar_m2``       (d, d)  m^2      the offset's reference covariance (the mean ``R_t``)
 ``sigma_v0_m_s``  ()      m/s      prior standard deviation of the velocity at the first frame
+``cov_scale``     (d,)    1        factors of the posterior covariance written:
+                                   ``diag(sqrt(g)) P diag(sqrt(g))`` (default ones)
 ================  ======  =======  ==========================================================
 
 **Acceleration noise** (:func:`fit_acceleration_noise`), from true trajectories. With the
@@ -29,16 +31,34 @@ estimate, pooled over sequences (``n = sum (T - 2)``), is ``q_hat = sum z^T M^-1
 ``n q_hat / q ~ chi^2_n`` (relative standard error ``sqrt(2 / n)``). White noise of variance
 ``sigma^2`` on the "true" trajectory adds about ``14.4 sigma^2 / h^3`` (for a constant ``h``).
 
-**Observation model** (:func:`fit_observation_model`), on validation tracks with truth:
-``Rbar`` is the mean ``R_t`` over the observed frames, ``sigma_v0`` the root-mean-square true
-velocity, and ``(s, beta, tau_s)`` maximise the mean log-density of the true ``p_t`` under the
-fused posterior (the filter's for ``mode="causal"``, the smoother's for ``"offline"``). The
-search is L-BFGS-B with finite differences on ``(log s, log beta, log tau_s)``, from
-``s = beta = m / 2`` and ``tau_s`` three frames, ``m`` the mean squared error whitened by
-``R_t`` per coordinate (``E m ~ s + beta``); ``s`` and ``beta`` are bounded to
-``[1e-3 m, 1e3 m]`` and ``tau_s`` to ``[0.25, 1000]`` frames, and a ``beta`` left at its lower
-bound is set to 0 (no offset). Every evaluation is one fusion of all the tracks (about 20 of
-them per fit).
+**Observation model** (:func:`fit_observation_model`), on validation tracks with truth, in
+two steps. ``Rbar`` is the mean ``R_t`` over the observed frames and ``sigma_v0`` the
+root-mean-square true velocity.
+
+1. *The mean.* The fused mean depends only on the ratios of the noises, so with ``q`` held
+   ``(s, beta, tau_s)`` minimise the mean Euclidean error of the fused positions over the
+   points (the ``d`` coordinates in groups of ``point_dim``: the joints), the filter's for
+   ``mode="causal"``, the smoother's for ``"offline"``. The search is L-BFGS-B with finite
+   differences on ``(log s, log beta, log tau_s)``, from ``s = beta = m / 2`` and ``tau_s``
+   three frames, ``m`` the mean squared error whitened by ``R_t`` per coordinate; ``s`` and
+   ``beta`` are bounded to ``[1e-3 m, 1e3 m]`` and ``tau_s`` to ``[0.25, 1000]`` frames, and a
+   ``beta`` left at its lower bound is set to 0 (no offset). Every evaluation is one fusion of
+   all the tracks.
+2. *The scale.* Multiplying every noise (``q``, ``s``, ``beta`` and ``sigma_v0^2``) by one
+   ``c > 0`` leaves the fused mean as it is and multiplies every posterior covariance by
+   ``c``. ``c`` is set so that the ``coverage`` ellipsoid of each point's posterior (its
+   ``point_dim x point_dim`` block) holds the truth at that share of the validation's points:
+   ``c = Q / chi2_k(coverage)``, ``Q`` the ``coverage`` quantile of the points' squared
+   Mahalanobis distances at ``c = 1``. The stored ``q_m2_s3`` is therefore ``c`` times the
+   trajectories' (the network's covariance on video is not the one it was calibrated with on
+   images, and the fusion's own model is an approximation: the fused error is what is
+   calibrated, not each noise).
+3. *The shape.* One scale calibrates the points on average, not each: the network's covariance
+   on video can be too tight at some joints and too loose at others. ``cov_scale`` gives
+   point ``j``'s coordinates ``g_j = Q_j / chi2_k(coverage)``, ``Q_j`` the ``coverage``
+   quantile of that point's squared Mahalanobis distances after step 2, so each point's
+   ellipsoid holds that share of its validation truths. It changes the posterior covariance
+   written, not the filter (its gains, mean and likelihood).
 
 **The observation** (:func:`wrist_relative`): joints 1..20 minus the wrist (``ROOT_JOINT``),
 flattened joint-major, and the covariance pushed through that linear map.
@@ -51,11 +71,12 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
+from scipy import stats
 from scipy.linalg import solveh_banded
 from scipy.optimize import minimize
 
 from handuq.registry import lookup
-from handuq.temporal.kalman import kalman_filter, rts_smoother
+from handuq.temporal.kalman import FusionResult, kalman_filter, rts_smoother
 from handuq.topology import JOINT_DIM, NUM_JOINTS, ROOT_JOINT
 
 __all__ = [
@@ -82,6 +103,7 @@ class MotionModel:
     tau_s: float
     rbar_m2: np.ndarray
     sigma_v0_m_s: float
+    cov_scale: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         q = _float_array("q_m2_s3", self.q_m2_s3, ndim=1)
@@ -102,7 +124,11 @@ class MotionModel:
             raise ValueError("rbar_m2: expected a positive definite matrix") from None
         for name, zero_ok in _SCALARS.items():
             object.__setattr__(self, name, _scalar(name, getattr(self, name), zero_ok))
-        for name, array in (("q_m2_s3", q), ("rbar_m2", rbar)):
+        scale = np.ones(d) if self.cov_scale is None else _float_array(
+            "cov_scale", self.cov_scale, ndim=1)  # fmt: skip
+        if scale.shape != (d,) or not (scale > 0).all():
+            raise ValueError(f"cov_scale: expected {d} positive values, got shape {scale.shape}")
+        for name, array in (("q_m2_s3", q), ("rbar_m2", rbar), ("cov_scale", scale)):
             array.flags.writeable = False
             object.__setattr__(self, name, array)
 
@@ -126,11 +152,11 @@ class MotionModel:
         if not isinstance(data, Mapping):
             raise ValueError(f"motion model: expected a mapping, got {type(data).__name__}")
         names = [f.name for f in fields(cls)]
-        missing = [name for name in names if name not in data]
+        missing = [name for name in names if name not in data and name != "cov_scale"]
         unknown = sorted(set(data) - set(names))
         if missing or unknown:
             raise ValueError(f"motion model: missing fields {missing}, unknown fields {unknown}")
-        return cls(**{name: data[name] for name in names})
+        return cls(**{name: data[name] for name in names if name in data})
 
 
 def _float_array(name: str, value: object, ndim: int) -> np.ndarray:
@@ -229,8 +255,11 @@ def fit_observation_model(
     q_m2_s3: np.ndarray,
     mode: str = "offline",
     sigma_v0_m_s: float | None = None,
+    point_dim: int = JOINT_DIM,
+    coverage: float = 0.95,
 ) -> MotionModel:
-    """The model whose fused posterior gives the true positions the highest mean log-density.
+    """The model whose fused mean is closest to the truth, its posterior scaled to cover it
+    (the module docstring's two steps).
 
     Args:
         sequences: validation tracks ``(time_s (T,), observations (T, d), obs_cov (T, d, d),
@@ -239,6 +268,9 @@ def fit_observation_model(
         q_m2_s3: ``(d,)`` from :func:`fit_acceleration_noise`.
         mode: ``"causal"`` (the filter) or ``"offline"`` (the smoother).
         sigma_v0_m_s: the prior velocity standard deviation; default the RMS true velocity.
+        point_dim: coordinates per point (``d % point_dim == 0``): the errors and the coverage
+            are those of points of this many coordinates.
+        coverage: the share of validation points the posterior's ellipsoid of that mass holds.
 
     Returns:
         The fitted :class:`MotionModel` (``rbar_m2``: the mean observed ``obs_cov``).
@@ -246,12 +278,16 @@ def fit_observation_model(
     fuse = lookup(FUSION_MODES, mode, "fusion mode")
     if not sequences:
         raise ValueError("sequences: expected at least one validation track")
+    if not 0.0 < coverage < 1.0:
+        raise ValueError(f"coverage: expected a share in (0, 1), got {coverage}")
     tracks = [_check_validation(i, *track) for i, track in enumerate(sequences)]
     seen = [~np.isnan(y).any(axis=1) for _, y, _, _ in tracks]
     observed_cov = np.concatenate([cov[k] for (_, _, cov, _), k in zip(tracks, seen, strict=True)])
     if not len(observed_cov):
         raise ValueError("sequences: expected at least one observed frame")
     d = observed_cov.shape[1]
+    if d % point_dim:
+        raise ValueError(f"point_dim: {d} coordinates do not split into points of {point_dim}")
     errors = np.concatenate([(y - x)[k] for (_, y, _, x), k in zip(tracks, seen, strict=True)])
     whitened = np.linalg.solve(observed_cov, errors[..., None])[..., 0]
     total = float(np.einsum("ti,ti->", errors, whitened)) / errors.size  # ~ s + beta
@@ -265,10 +301,13 @@ def fit_observation_model(
         s, beta, tau_s = np.exp(theta)
         return replace(base, s=s, beta=beta, tau_s=tau_s)
 
-    def loss(theta: np.ndarray) -> float:  # minus the mean log-density per frame and coordinate
+    raw_error = float(np.mean(_point_errors(errors, np.zeros_like(errors), point_dim)))
+
+    def loss(theta: np.ndarray) -> float:  # the fused points' mean error / the observations'
         model = with_theta(theta)
-        values = np.concatenate([fuse(t, y, cov, model).log_prob(x) for t, y, cov, x in tracks])
-        return -float(np.nanmean(values)) / d
+        return float(np.nanmean(np.concatenate(
+            [_point_errors(fuse(t, y, cov, model).mean, x, point_dim) for t, y, cov, x in tracks]
+        ))) / raw_error  # fmt: skip
 
     bounds = np.log([[1e-3 * total, 1e3 * total]] * 2 + [[0.25 * frame_s, 1e3 * frame_s]])
     found = minimize(
@@ -276,10 +315,44 @@ def fit_observation_model(
         np.log([total / 2, total / 2, 3 * frame_s]),
         method="L-BFGS-B",
         bounds=bounds,
-        options={"eps": 1e-4, "ftol": 1e-5, "gtol": 5e-3},
+        options={"eps": 1e-3, "ftol": 1e-6, "gtol": 1e-5, "maxiter": 40},
     )
     fitted = with_theta(found.x)
-    return replace(fitted, beta=0.0) if found.x[1] <= bounds[1, 0] + 1e-6 else fitted
+    if found.x[1] <= bounds[1, 0] + 1e-6:
+        fitted = replace(fitted, beta=0.0)
+    distances = np.concatenate(
+        [_point_mahalanobis(fuse(t, y, cov, fitted), x, point_dim) for t, y, cov, x in tracks]
+    )
+    bound = stats.chi2.ppf(coverage, point_dim)
+    c = float(np.nanquantile(distances, coverage) / bound)
+    per_point = np.nanquantile(distances.reshape(-1, d // point_dim), coverage, axis=0)
+    per_point = per_point / (c * bound)
+    return replace(fitted, q_m2_s3=c * fitted.q_m2_s3, s=c * fitted.s, beta=c * fitted.beta,
+                   sigma_v0_m_s=math.sqrt(c) * fitted.sigma_v0_m_s,
+                   cov_scale=np.repeat(per_point, point_dim))  # fmt: skip
+
+
+def _point_errors(mean: np.ndarray, truth: np.ndarray, point_dim: int) -> np.ndarray:
+    """``(T k,)`` (frame-major) the Euclidean error of each point of ``mean (T, d)`` (NaN rows
+    stay NaN)."""
+    n, d = truth.shape
+    return np.linalg.norm((mean - truth).reshape(n, d // point_dim, point_dim), axis=-1).ravel()
+
+
+def _point_mahalanobis(fused: FusionResult, truth: np.ndarray, point_dim: int) -> np.ndarray:
+    """``(T k,)`` (frame-major) the squared Mahalanobis distance of each true point under its
+    block of the posterior (NaN where there is no posterior)."""
+    n, d = truth.shape
+    k = d // point_dim
+    index = np.arange(k)
+    blocks = fused.cov.reshape(n, k, point_dim, k, point_dim)[:, index, :, index, :]
+    blocks = np.moveaxis(blocks, 0, 1)  # (T, k, point_dim, point_dim)
+    residual = (truth - fused.mean).reshape(n, k, point_dim)
+    seen = ~np.isnan(fused.mean).any(axis=1)
+    out = np.full((n, k), np.nan)
+    solved = np.linalg.solve(blocks[seen], residual[seen][..., None])[..., 0]
+    out[seen] = np.einsum("tki,tki->tk", residual[seen], solved)
+    return out.ravel()
 
 
 def _check_truth(
