@@ -7,7 +7,7 @@ Run::
 
 ``--mediapipe-python``: a Python with ``mediapipe==0.10.14`` installed (never handuq's venv);
 it runs ``benchmarks/mediapipe_reference.py`` on the same images. Scenes:
-:func:`handuq.inference.detect_scenes.detection_scenes` (seed 0, 512 x 512). Timings: median
+:func:`handuq.data.detection_scenes.detection_scenes` (seed 0, 512 x 512). Timings: median
 over the scenes, this machine's CPU threads as given by the environment.
 """
 
@@ -23,8 +23,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from handuq.data.detection_scenes import detection_scenes
+from handuq.evaluation.detection import box_iou_xyxy, score_detections
 from handuq.inference.detect import HandDetector
-from handuq.inference.detect_scenes import box_iou_xyxy, detection_scenes, score_detections
 
 REFERENCE = Path(__file__).with_name("mediapipe_reference.py")
 

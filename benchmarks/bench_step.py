@@ -25,6 +25,7 @@ import torch
 
 from handuq.demo.presets import SHIPPED_BACKBONE, VARIANTS, Variant, get_demo_preset
 from handuq.demo.run import variant_config
+from handuq.registry import lookup
 from handuq.training.config import LossConfig
 from handuq.training.features import FeatureDataset
 from handuq.training.module import uncertainty_target
@@ -37,8 +38,9 @@ from handuq.uncertainty.losses import UncertaintyLoss
 def make_step(name: str, features: str, batch: dict[str, torch.Tensor]):
     """A closure running one training step of variant ``name`` on ``batch``."""
     variant = next((v for v in VARIANTS if v.name == name), None)
-    if variant is None:  # a registered head outside the study: its own loss options
-        variant = Variant(name, name, loss=tuple(HEADS[name].study_loss.items()))
+    if variant is None:  # a registered head outside the study: as structured_heads.py trains it
+        lookup(HEADS, name, "head kind")
+        variant = Variant(name, name, loss=(("nll", "exact"), ("uncertainty_pose_gradient", False)))
     preset = get_demo_preset("quick")
     config = variant_config(variant, preset, features, features, 0, None, False)
     model = initial_model(config).train()

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import torch
 
-from handuq.fileio import read_json, write_json
+from handuq.fileio import read_json, sha256_file, write_json
 from handuq.inference.tracker import DEFAULT_CHECKPOINT, TrackMotion
 from handuq.models import load_model, save_model_checkpoint
 from handuq.training.pretrain import heldout_metrics
-from handuq.weights import SHIPPED_DIR, sha256_file
+from handuq.weights import SHIPPED_DIR
 
 HELD_OUT_KEYS = ("n_samples", "mpjpe_mm", "pa_mpjpe_mm", "ausc", "ause", "pearson")
 RENDERED = {"hands": 200, "seed": 20261217, "scene": "front-occluded", "image_px": 128}

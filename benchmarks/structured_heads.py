@@ -43,11 +43,11 @@ from handuq.uncertainty.parameter_table import measured_count
 STOP = (("nll", "exact"), ("uncertainty_pose_gradient", False))
 CANDIDATES: tuple[Variant, ...] = (
     Variant("cand_ours_exact_stop", "ours", loss=STOP, label="Ours, exact NLL, pose grad. stopped"),
-    Variant("cand_low_rank_4", "low_rank", loss=STOP),
-    Variant("cand_low_rank_16", "low_rank_16", loss=STOP),
+    Variant("cand_low_rank_4", "low_rank", loss=STOP, label="Low rank (R = 4) + diagonal"),
+    Variant("cand_low_rank_16", "low_rank_16", loss=STOP, label="Low rank (R = 16) + diagonal"),
     Variant("cand_tree_pose_stopped", "kinematic_tree", loss=STOP,
             label="Kinematic tree, pose grad. stopped"),
-    Variant("kinematic_tree", "kinematic_tree", loss=(("nll", "exact"),)),
+    Variant("kinematic_tree", "kinematic_tree", loss=(("nll", "exact"),), label="Kinematic tree"),
 )  # fmt: skip
 REFERENCES = ("deterministic", "diagonal", "full", "ours", "ours_exact_nll")
 

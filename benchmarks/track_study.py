@@ -85,8 +85,8 @@ def main() -> None:
         progress=lambda m: print(f"{m}: {time.time() - started:.0f} s", flush=True),
     )
     summary = {
-        "command": "benchmarks/track_study.py " + " ".join(
-            f"--{k} {v}" for k, v in vars(args).items()),
+        "command": "benchmarks/track_study.py --out OUT " + " ".join(
+            f"--{k} {v}" for k, v in vars(args).items() if k != "out"),
         "machine": f"{platform.machine()} {platform.platform()}, {os.cpu_count()} cores",
         "wall_s": round(time.time() - started, 1),
         "metrics": result.metrics,

@@ -159,3 +159,21 @@ def test_cycle_finder_sees_lazy_and_relative_imports(tmp_path, files, expected):
 def test_layer_rule_sees_an_upward_import():
     graph = {"handuq.errors": {"handuq.models.hamer"}, "handuq.models.hamer": set()}
     assert upward_imports(graph) == ["handuq.errors -> handuq.models.hamer"]
+
+
+# top-level test files that are about the whole package rather than one module of it
+WHOLE_PACKAGE_TESTS = {"architecture", "cli_inputs", "cli_reliability", "packaging", "readme"}
+
+
+def test_the_tests_mirror_the_code():
+    """``tests/PKG/test_*.py`` for a package ``handuq.PKG``; ``tests/test_NAME.py`` for a
+    top-level module ``handuq.NAME`` or the whole package."""
+    tests = Path(__file__).resolve().parent
+    package = SRC / "handuq"
+    for path in tests.rglob("test_*.py"):
+        folder = path.parent.relative_to(tests)
+        if folder.parts:
+            assert (package / folder).is_dir(), f"{path}: no package for {folder}"
+        else:
+            name = path.stem.removeprefix("test_")
+            assert (package / f"{name}.py").is_file() or name in WHOLE_PACKAGE_TESTS, path

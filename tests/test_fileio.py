@@ -1,5 +1,6 @@
 import errno
 import gc
+import hashlib
 import json
 import os
 import signal
@@ -19,6 +20,7 @@ from handuq.fileio import (
     parse_yaml,
     read_json,
     read_yaml,
+    sha256_file,
     write_json,
     write_npz,
 )
@@ -321,3 +323,12 @@ def test_reading_restores_the_garbage_collector(tmp_path, enabled):
         assert gc.isenabled() == enabled
     finally:
         gc.enable()
+
+
+def test_sha256_file_is_the_digest_of_the_bytes_and_names_an_unreadable_file(tmp_path):
+    data = bytes(range(256)) * 5000  # over one 1 MiB chunk
+    (tmp_path / "blob").write_bytes(data)
+    assert sha256_file(tmp_path / "blob") == hashlib.sha256(data).hexdigest()
+    with pytest.raises(InputError) as info:
+        sha256_file(tmp_path / "missing")
+    assert str(info.value) == f"{tmp_path / 'missing'}: cannot read: No such file or directory"

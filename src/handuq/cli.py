@@ -3,7 +3,8 @@
 Each command module in :mod:`handuq.commands` defines ``HELP`` (one line, the command's help
 and description), ``add_arguments(parser)`` and ``run(args) -> int``. Modules are imported only
 when their command runs, so ``handuq --help`` stays fast: it reads each ``HELP`` from the
-module's source.
+module's source. ``handuq --help`` prints :data:`DESCRIPTION` (for users; this docstring is for
+developers) and the commands in :data:`COMMANDS`' order.
 """
 
 from __future__ import annotations
@@ -20,20 +21,25 @@ from typing import NoReturn
 from handuq import __version__, signals
 from handuq.errors import report_error
 
-# command name -> its module under handuq.commands, in the order ``handuq --help`` lists them
+DESCRIPTION = (
+    "Calibrated, correlation-aware uncertainty for 3D hand pose: predict, track, train, evaluate."
+)
+
+# command name -> its module under handuq.commands, in the order ``handuq --help`` lists them:
+# as a user meets them (the demo, photos, videos), then training and evaluation, then the tools
 COMMANDS: dict[str, str] = {
-    "params": "params",
-    "evaluate": "evaluate",
-    "convert-mano": "convert_mano",
-    "synth": "synth",
-    "import-checkpoint": "import_checkpoint",
-    "train": "train",
-    "pretrain": "pretrain",
     "demo": "demo",
-    "infer": "infer",
     "predict": "predict",
     "track": "track",
+    "synth": "synth",
+    "train": "train",
+    "pretrain": "pretrain",
+    "infer": "infer",
+    "evaluate": "evaluate",
+    "import-checkpoint": "import_checkpoint",
+    "convert-mano": "convert_mano",
     "export-onnx": "export_onnx",
+    "params": "params",
 }
 
 
@@ -62,7 +68,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """Build the parser; only ``command``'s module is imported to add its arguments."""
-    parser = _Parser(prog="handuq", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="handuq", description=DESCRIPTION)
     parser.add_argument("--version", action="version", version=f"handuq {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     for name in COMMANDS:

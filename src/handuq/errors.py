@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Callable, Iterable
 from os import PathLike
+from typing import TypeVar
 
 # what torch's CPU and CUDA allocators say when an allocation fails
 _OUT_OF_MEMORY = re.compile(r"can't allocate memory|out of memory", re.IGNORECASE)
+Item = TypeVar("Item")
+Checked = TypeVar("Checked")
 
 
 class HandUQError(Exception):
@@ -25,6 +29,24 @@ class InputError(HandUQError):
         self.problem = problem
         parts = [p for p in (self.path, None if sample is None else f"sample {sample}") if p]
         super().__init__(": ".join([*parts, problem]))
+
+
+def check_each(
+    path: str | PathLike[str] | None,
+    what: str,
+    items: Iterable[Item],
+    check: Callable[[Item], Checked],
+    sample: int | None = None,
+) -> list[Checked]:
+    """``[check(item) for item in items]``; a ``ValueError`` of item ``k`` becomes an
+    :class:`InputError` of ``path`` (and ``sample``) saying ``{what} {k}: {error}``."""
+    checked = []
+    for k, item in enumerate(items):
+        try:
+            checked.append(check(item))
+        except ValueError as error:
+            raise InputError(path, f"{what} {k}: {error}", sample=sample) from None
+    return checked
 
 
 def report_error(error: Exception) -> str:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import gc
+import hashlib
 import json
 import math
 import os
@@ -39,6 +40,7 @@ __all__ = [
     "MAX_DEPTH",
     "MAX_YAML_VALUES",
     "SMALL_BYTES",
+    "RepeatedKey",
     "atomic_open",
     "atomic_path",
     "check_finite",
@@ -50,6 +52,8 @@ __all__ = [
     "parse_yaml",
     "read_json",
     "read_yaml",
+    "sha256_file",
+    "unique_keys",
     "write_json",
     "write_npz",
 ]
@@ -123,14 +127,14 @@ def read_json(path: str | os.PathLike[str], max_bytes: int = DATA_BYTES) -> Any:
     with _no_garbage_collection():
         try:
             if b"{" in structure:
-                return json.loads(data, object_pairs_hook=_unique_keys)
+                return json.loads(data, object_pairs_hook=unique_keys)
             try:
                 return orjson.loads(data)
             except orjson.JSONDecodeError:
                 return json.loads(data)  # NaN or Infinity, else the error below
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise InputError(path, f"malformed or truncated JSON ({error})") from None
-        except _RepeatedKey as error:
+        except RepeatedKey as error:
             raise InputError(path, f"the key {error.key!r} appears twice in one object") from None
 
 
@@ -154,6 +158,19 @@ _FILE_KINDS = (
     (stat.S_ISCHR, "a character device"),
     (stat.S_ISBLK, "a block device"),
 )
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """The SHA-256 (hex) of a file's bytes, read in 1 MiB chunks; an unreadable file raises
+    :class:`InputError` naming it."""
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as handle:
+            for chunk in iter(lambda: handle.read(1 << 20), b""):
+                digest.update(chunk)
+    except OSError as error:
+        raise InputError(path, f"cannot read: {error.strerror}") from None
+    return digest.hexdigest()
 
 
 def open_regular_file(path: str | os.PathLike[str]) -> IO[bytes]:
@@ -199,16 +216,21 @@ def _depth(structure: bytes) -> int:
     return int(np.cumsum(2 * opens - 1, dtype=np.int32).max())
 
 
-class _RepeatedKey(Exception):
+class RepeatedKey(Exception):
+    """A key that stands twice in one JSON object (``key``), raised by :func:`unique_keys`."""
+
     def __init__(self, key: str) -> None:
+        super().__init__(key)
         self.key = key
 
 
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+def unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    """``json.loads``'s ``object_pairs_hook`` refusing a key twice in one object
+    (:class:`RepeatedKey` names the first key seen again)."""
     result = dict(pairs)
     if len(result) != len(pairs):
         seen: set[str] = set()
-        raise _RepeatedKey(next(k for k, _ in pairs if k in seen or seen.add(k)))
+        raise RepeatedKey(next(k for k, _ in pairs if k in seen or seen.add(k)))
     return result
 
 

@@ -1,5 +1,5 @@
-"""Camera geometry: pinhole projection of points and Gaussians, 2-D ellipses, HaMeR's crop
-camera, left-hand mirroring and HO3D's camera frame.
+"""Camera geometry: pinhole projection of points and Gaussians, 2-D ellipses, box overlap,
+HaMeR's crop camera, left-hand mirroring and HO3D's camera frame.
 
 Convention:
     Camera frame: OpenCV (x right, y down, z forward), metres. Pixels: x right, y down, the
@@ -56,6 +56,7 @@ __all__ = [
     "HAMER_IMAGE_SIZE_PX",
     "MIRROR_X",
     "OPENGL_TO_OPENCV",
+    "box_iou",
     "cam_crop_to_full",
     "chi2_2dof_quantile",
     "covariance_to_ellipse",
@@ -187,6 +188,21 @@ def covariance_to_ellipse(cov_px2: Tensor, confidence: float = 0.95) -> tuple[Te
     semi_axes_px = torch.sqrt(chi2_2dof_quantile(confidence) * eigenvalues)
     angle_rad = 0.5 * torch.atan2(2.0 * b, a - c)
     return semi_axes_px, angle_rad
+
+
+def box_iou(boxes_a_px: np.ndarray, boxes_b_px: np.ndarray) -> np.ndarray:
+    """Intersection over union ``(K, L)`` of ``boxes_a_px (K, 4)`` and ``boxes_b_px (L, 4)``
+    (``x_min, y_min, x_max, y_max``; a single box ``(4,)`` counts as ``K = 1``), float64; 0
+    where the union has no area."""
+    a = np.asarray(boxes_a_px, dtype=np.float64).reshape(-1, 4)[:, None]
+    b = np.asarray(boxes_b_px, dtype=np.float64).reshape(-1, 4)[None]
+    width = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
+    height = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
+    inter = width * height
+    area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
+    area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
+    union = area_a + area_b - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
 def focal_length_px(

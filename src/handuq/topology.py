@@ -40,7 +40,12 @@ BONES: tuple[tuple[int, int], ...] = tuple(
     (parent, child) for child, parent in enumerate(JOINT_PARENTS) if parent >= 0
 )
 
-# MANO's 16 joints: wrist; index 1-3; middle 4-6; little 7-9; ring 10-12; thumb 13-15.
+# MANO's 16 joints: wrist; index 1-3; middle 4-6; little 7-9; ring 10-12; thumb 13-15 (each
+# digit from its base; the thumb's first joint is its CMC).
+MANO_FINGER_JOINTS: dict[str, tuple[int, int, int]] = {
+    name: (1 + 3 * i, 2 + 3 * i, 3 + 3 * i)
+    for i, name in enumerate(("index", "middle", "little", "ring", "thumb"))
+}
 # Fingertip vertex ids appended after them, in the order thumb, index, middle, ring, little.
 FINGERTIP_VERTEX_IDS: tuple[int, int, int, int, int] = (744, 320, 443, 554, 671)  # smplx / HaMeR
 FREIHAND_FINGERTIP_VERTEX_IDS: tuple[int, int, int, int, int] = (744, 320, 443, 555, 672)
@@ -55,3 +60,23 @@ OPENPOSE_TO_HO3D: tuple[int, ...] = (
 )  # fmt: skip
 # HO3D_TO_OPENPOSE[k] is the HO3D slot holding OpenPose joint k (the inverse permutation).
 HO3D_TO_OPENPOSE: tuple[int, ...] = tuple(OPENPOSE_TO_HO3D.index(k) for k in range(NUM_JOINTS))
+
+# A synthetic video's label arrays (written by handuq.data.sequences, read by
+# handuq.evaluation.tracks): name -> (shape, with "T" frames and "Hn" hands; numpy dtype kind).
+SEQUENCE_LABEL_SHAPES: dict[str, tuple[tuple[int | str, ...], str]] = {
+    "time_s": (("T",), "f"),
+    "K": ((3, 3), "f"),
+    "track_id": (("Hn",), "i"),
+    "is_right": (("Hn",), "b"),
+    "present": (("T", "Hn"), "b"),
+    "joints_m": (("T", "Hn", NUM_JOINTS, JOINT_DIM), "f"),
+    "vertices_m": (("T", "Hn", NUM_VERTICES, JOINT_DIM), "f"),
+    "box_xyxy_px": (("T", "Hn", 4), "f"),
+    "visibility": (("T", "Hn", NUM_JOINTS), "b"),
+    "severity": (("T", "Hn"), "f"),
+    "occluded": (("T", "Hn"), "b"),
+    "blur_px": (("T",), "f"),
+    "corrupted": (("T", "Hn"), "b"),
+    "mano_pose": (("T", "Hn", JOINT_DIM * (1 + NUM_HAND_POSE_JOINTS)), "f"),
+    "betas": (("Hn", NUM_BETAS), "f"),
+}

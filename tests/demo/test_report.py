@@ -103,20 +103,20 @@ def test_claims_compare_our_numbers():
     assert next(h for c, h in verdicts.items() if "Table 4" in c) is None  # ablation not run
 
 
-def test_the_main_tables_list_every_main_head_of_the_registry(tmp_path):
-    """Tables 2 and 3 hold every registered study head that is not an ablation, the
-    recommended one included, and no ablation."""
-    from handuq.demo.presets import MAIN_HEADS, RECOMMENDED
+def test_the_main_tables_list_every_main_head_of_the_study(tmp_path):
+    """Tables 2 and 3 hold every head of the study with an uncertainty that is not an
+    ablation, the registry's recommended one included, and no ablation."""
+    from handuq.demo.presets import MAIN_HEADS, RECOMMENDED, STUDY_HEADS
     from handuq.uncertainty.heads import HEADS
 
     assert RECOMMENDED in MAIN_HEADS
     assert set(MAIN_HEADS) == {
-        k for k, cls in HEADS.items()
-        if cls.in_study and cls.predicts_uncertainty and not cls.ablation
-    }  # fmt: skip
+        v.name for v in STUDY_HEADS if HEADS[v.head].predicts_uncertainty and not v.ablation
+    }
+    labels = {v.name: v.display for v in STUDY_HEADS}
     report = render_report(_result(tmp_path), 3, "", {})
     table_2 = report.split("## Table 2")[1].split("## Table 3")[0]
     table_3 = report.split("## Table 3")[1].split("## Tables 4 and 5")[0]
     for kind in MAIN_HEADS:
-        assert f"| {HEADS[kind].label} |" in table_2 and f"| {HEADS[kind].label} |" in table_3
-    assert f"| {HEADS['ours_wo_linear'].label} |" not in table_2
+        assert f"| {labels[kind]} |" in table_2 and f"| {labels[kind]} |" in table_3
+    assert f"| {labels['ours_wo_linear']} |" not in table_2

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from handuq.cli import main
-from handuq.evaluation.io import file_sha256
+from handuq.fileio import sha256_file
 
 from .conftest import make_hands, random_full_cov
 from .files import write_gt, write_pred, write_release_uncertainty
@@ -23,7 +23,7 @@ def inputs(tmp_path_factory):
     write_gt(root / "gt", gt_j, gt_v)
     write_pred(root / "pred.json", pred_j, pred_v)
     np.savez(root / "cov.npz", cov=random_full_cov(N, seed=5),
-             pred_sha256=file_sha256(root / "pred.json"))  # fmt: skip
+             pred_sha256=sha256_file(root / "pred.json"))  # fmt: skip
     rng = np.random.default_rng(6)
     write_release_uncertainty(root / "unc.json", rng.random((N, 21)))
     write_gt(root / "ho3d_gt", gt_j, gt_v, "ho3d")
@@ -93,7 +93,7 @@ def _bad_case(inputs, tmp_path, kind):
     elif kind == "non_psd":
         cov = random_full_cov(N, seed=5)
         cov[9] = -cov[9] + 2 * np.diag(np.diag(cov[9]))  # variances kept, not PSD
-        np.savez(tmp_path / "bad.npz", cov=cov, pred_sha256=file_sha256(pred))
+        np.savez(tmp_path / "bad.npz", cov=cov, pred_sha256=sha256_file(pred))
         unc = ["--uncertainty", tmp_path / "bad.npz"]
     return ["--gt", inputs / "gt", "--pred", pred, *unc, "--out", tmp_path / "out"]
 

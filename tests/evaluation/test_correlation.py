@@ -31,7 +31,7 @@ from handuq.evaluation.correlation import (
     sample_bone_lengths,
     sample_joints_m,
 )
-from handuq.evaluation.io import file_sha256
+from handuq.fileio import sha256_file
 from handuq.topology import BONES, FINGER_JOINTS
 
 from .conftest import make_hands, random_full_cov
@@ -348,7 +348,7 @@ def cli_inputs(tmp_path_factory):
     write_gt(root / "gt", gt_j, gt_v)
     write_pred(root / "pred.json", pred_j, pred_v)
     cov = random_full_cov(30, seed=11)
-    paired = file_sha256(root / "pred.json")
+    paired = sha256_file(root / "pred.json")
     np.savez(root / "full.npz", cov=cov, pred_sha256=paired)
     np.savez(root / "diag.npz", joint_cov=joint_blocks(cov), pred_sha256=paired)
     palm = np.zeros((3, 63))

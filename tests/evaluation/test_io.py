@@ -7,11 +7,11 @@ import pytest
 
 from handuq.errors import InputError
 from handuq.evaluation.io import (
-    file_sha256,
     load_ground_truth,
     load_predictions,
     load_uncertainty,
 )
+from handuq.fileio import sha256_file
 
 from .conftest import make_hands, random_full_cov, random_joint_cov
 from .files import write_gt, write_pred, write_release_uncertainty
@@ -162,7 +162,7 @@ def test_recorded_prediction_digest_must_match_the_prediction_file(tmp_path):
     ours = write_pred(tmp_path / "pred.json", pred_j, pred_v)
     other = write_pred(tmp_path / "other.json", pred_j + 1e-3, pred_v)
     blocks = random_joint_cov(3, seed=2)
-    np.savez(tmp_path / "paired.npz", joint_cov=blocks, pred_sha256=file_sha256(ours))
+    np.savez(tmp_path / "paired.npz", joint_cov=blocks, pred_sha256=sha256_file(ours))
     u = load_uncertainty(tmp_path / "paired.npz", num_hands=3, pred_path=ours)
     np.testing.assert_allclose(u.joint_cov, blocks)
     assert u.paired
@@ -255,7 +255,7 @@ def test_cholesky_factors_of_the_covariance_or_the_precision(tmp_path):
                "precision_tril": np.linalg.cholesky(np.linalg.inv(cov))}  # fmt: skip
     for key, factor in factors.items():
         path = tmp_path / f"{key}.npz"
-        np.savez(path, **{key: factor}, pred_sha256=file_sha256(ours))
+        np.savez(path, **{key: factor}, pred_sha256=sha256_file(ours))
         u = load_uncertainty(path, num_hands=3, pred_path=ours)
         np.testing.assert_allclose(u.cov, cov, rtol=1e-9, atol=1e-18)
         np.testing.assert_allclose(u.scalar, np.trace(u.joint_cov, axis1=2, axis2=3))

@@ -8,8 +8,9 @@ import pytest
 
 from handuq.cli import main
 from handuq.data.crop import hamer_box
-from handuq.inference.detect import HandDetector
-from handuq.inference.detect_scenes import box_iou_xyxy, detection_scenes, score_detections
+from handuq.data.detection_scenes import detection_scenes
+from handuq.evaluation.detection import box_iou_xyxy, score_detections
+from handuq.inference.detect import MODEL_NAMES, HandDetector, detector_dir
 from handuq.inference.palm_anchors import palm_anchors
 from handuq.models import build_model, save_model_checkpoint
 
@@ -154,25 +155,48 @@ def test_without_the_detection_runtime_only_unboxed_photos_need_it(tmp_path, cap
         assert len(json.loads((out / "hand.json").read_text())) == 1
 
 
-def test_an_altered_model_file_is_refused_by_its_sha256(tmp_path, monkeypatch):
+def test_an_altered_model_file_is_refused_by_its_manifests_sha256(tmp_path, monkeypatch):
     """A shipped model changed by one byte (or missing) is one line naming the file and the
-    sha256 it must have, before the runtime reads it. Catches the digest check dropped."""
+    sha256 its manifest records, before the runtime reads it. Catches the digest check
+    dropped."""
     import shutil
 
     import handuq.inference.detect as detect
-    from handuq.errors import HandUQError
+    from handuq.errors import InputError
+    from handuq.fileio import read_json
 
-    for name in detect.MODEL_FILES:
-        shutil.copy(detect.detector_dir() / name, tmp_path / name)
+    for name in detect.MODEL_NAMES:
+        for suffix in (".tflite", ".json"):
+            shutil.copy(detect.detector_dir() / f"{name}{suffix}", tmp_path / f"{name}{suffix}")
     palm = tmp_path / "palm_detection_full.tflite"
     data = bytearray(palm.read_bytes())
     data[len(data) // 2] ^= 0xFF
     palm.write_bytes(bytes(data))
     monkeypatch.setattr(detect, "detector_dir", lambda: tmp_path)
-    expected = detect.MODEL_FILES["palm_detection_full.tflite"][:12]
-    with pytest.raises(HandUQError) as info:
+    expected = read_json(tmp_path / "palm_detection_full.json")["sha256"]
+    with pytest.raises(InputError) as info:
         HandDetector(num_threads=1)
-    assert str(info.value) == f"{palm}: missing or not the shipped model (sha256 {expected}...)"
+    assert (
+        str(info.value) == f"{palm}: sha256 differs from its manifest's {expected}: a damaged file"
+    )
     palm.unlink()
-    with pytest.raises(HandUQError, match="missing or not the shipped model"):
+    with pytest.raises(InputError) as info:
         HandDetector(num_threads=1)
+    assert str(info.value) == (
+        f"{palm}: missing (its manifest palm_detection_full.json has sha256 {expected})"
+    )
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_each_detector_model_has_a_manifest_like_the_shipped_checkpoints(name):
+    """The manifest beside each ``.tflite`` (read by the code that checks the checkpoints')
+    names its file, with its size, the command that extracted it and its licence."""
+    from handuq.fileio import read_json, sha256_file
+    from handuq.weights import checked_file
+
+    manifest = read_json(detector_dir() / f"{name}.json")
+    path = checked_file(detector_dir() / f"{name}.json")
+    assert path == detector_dir() / manifest["file"] == detector_dir() / f"{name}.tflite"
+    assert (manifest["name"], manifest["sha256"]) == (name, sha256_file(path))
+    assert manifest["bytes"] == path.stat().st_size
+    assert manifest["command"].startswith("unzip ") and manifest["license"].startswith("Apache")

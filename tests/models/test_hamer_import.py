@@ -251,6 +251,16 @@ def test_wrong_kind_is_refused_in_one_line(tmp_path, hand_layer, capsys):
     assert err.count("\n") == 1 and str(src) in err and not out.exists()
 
 
+def test_an_unknown_head_kind_is_refused_before_the_file_is_read(tmp_path, capsys):
+    """The registry's one message, before a (possibly multi-GB) checkpoint is opened: the
+    source here does not even exist."""
+    src, out = tmp_path / "absent.ckpt", tmp_path / "m.ckpt"
+    assert main(["import-checkpoint", str(src), "--out", str(out), "--head", "banana"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"unknown head kind 'banana'; valid: {HEAD_KINDS[0]}" in err
+    assert not out.exists()
+
+
 def test_a_handuq_checkpoint_is_not_imported_again(tmp_path, hand_layer):
     path = tmp_path / "model.ckpt"
     save_model_checkpoint(build_model("tiny", head="diagonal", hand_layer=hand_layer), path)

@@ -16,7 +16,7 @@ from handuq.models import (
 )
 from handuq.models.config import ArchitectureConfig
 from handuq.topology import NUM_HAND_POSE_JOINTS, NUM_JOINTS, NUM_VERTICES, OUT_DIM
-from handuq.uncertainty.distributions import JointGaussian
+from handuq.uncertainty.gaussian import JointGaussian
 from handuq.uncertainty.heads import HEAD_KINDS
 
 CPU_PRESETS = [name for name in MODEL_PRESETS if name != "hamer"]  # hamer: see test_checkpoint

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import pytest
 import yaml
@@ -19,8 +18,6 @@ from handuq.training.config import (
     preset_config,
     save_config,
 )
-
-REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize("name", sorted(TRAINING_PRESETS))
@@ -167,7 +164,7 @@ def test_config_dict_is_plain_and_resolves_back():
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("model.head=banana", "model.head: unknown head 'banana'; valid: deterministic, diagonal"),
+        ("model.head=banana", "model.head: unknown head kind 'banana'; valid: deterministic,"),
         ("model.preset=banana", "model.preset: unknown model preset 'banana'; valid: hamer,"),
         ("optim.lr=nan", "optim.lr must be a finite number > 0, got nan"),
         ("optim.lr=inf", "optim.lr must be a finite number > 0, got inf"),
@@ -255,8 +252,6 @@ def test_format_1_configs_hold_num_samples_in_the_loss_section(tmp_path):
     path.write_text(yaml.safe_dump(old))
     assert load_config(path).loss.num_samples == 3
     assert load_config(path, ["loss.num_samples=7"]).loss.num_samples == 7
-    stage2 = load_config(REPO / "benchmarks/pretrain_runs/stage2/config.yaml")
-    assert stage2.preset == "pretrain" and stage2.loss.num_samples == 25
 
 
 def test_a_saved_config_with_a_preset_label_of_its_own_loads(tmp_path):
@@ -281,3 +276,12 @@ def test_the_release_nll_needs_a_head_of_the_release():
         "(deterministic, diagonal, full, ours, ours_wo_linear), not 'low_rank'"
     )
     assert load_config(None, ["loss.nll=release", "model.head=full"]).loss.nll == "release"
+
+
+def test_a_new_run_gets_the_recommended_head_unless_its_preset_says_otherwise():
+    from handuq.uncertainty.heads import recommended_kind
+
+    assert recommended_kind() == "kinematic_tree"
+    for name in ("tiny", "small"):
+        assert preset_config(name).model.head == recommended_kind(), name
+    assert preset_config("paper").model.head == "ours"  # the paper's recipe trains its head

@@ -19,9 +19,10 @@ class _FirstWeights(pl.Callback):
 
 def test_initial_model_is_the_weights_a_run_starts_from(synth_root, tmp_path):
     config = load_config(
-        preset="tiny", overrides=base_overrides(synth_root, **{"trainer.max_steps": 2})
+        preset="tiny",
+        overrides=base_overrides(synth_root, **{"trainer.max_steps": 2, "model.head": "ours"}),
     )
-    assert config.model.head == "ours"
+    assert config.model.head == "ours"  # its shared W: a weight that only the start sets
     first = _FirstWeights()
     last = train(config, tmp_path / "run", callbacks=[first])
     replayed = initial_model(config).uncertainty_head.readout.weight
@@ -29,5 +30,8 @@ def test_initial_model_is_the_weights_a_run_starts_from(synth_root, tmp_path):
     trained = torch.load(last, weights_only=True)["state_dict"]
     moved = trained["model.uncertainty_head.readout.weight"] - replayed
     assert moved.abs().max() > 0  # the run did train W, so the replay is not the end state
-    other = load_config(preset="tiny", overrides=base_overrides(synth_root, **{"trainer.seed": 1}))
+    other = load_config(
+        preset="tiny",
+        overrides=base_overrides(synth_root, **{"trainer.seed": 1, "model.head": "ours"}),
+    )
     assert not torch.equal(initial_model(other).uncertainty_head.readout.weight, replayed)

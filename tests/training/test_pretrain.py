@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from handuq.cli import main
+from handuq.fileio import sha256_file
 from handuq.models import load_model
 from handuq.training.curve import CURVE_COLUMNS, read_curve
-from handuq.weights import sha256_file
+from handuq.training.pretrain import portable_checkpoint_name
+from handuq.weights import SHIPPED_DIR
 
 SMALL = [
     "--set", "data.train.0.hands=64", "--set", "data.val.0.hands=8", "--set",
@@ -185,7 +187,7 @@ def test_an_export_lists_every_stage_even_after_its_start_was_replaced(run, tmp_
         k: before[k] for k in ("seed", "steps", "config")
     }
     assert (two["seed"], two["steps"], two["init_checkpoint_sha256"]) == (1, 2, before["sha256"])
-    assert two["config"]["model"]["init_checkpoint"] == str(first)
+    assert two["config"]["model"]["init_checkpoint"] == first.name  # not this machine's path
     assert after["total_steps"] == before["steps"] + 2
     assert after["total_cpu_hours"] == pytest.approx(one["cpu_hours"] + two["cpu_hours"], abs=2e-3)
     # an earlier checkpoint: the run's whole command, and which of its checkpoints
@@ -232,3 +234,19 @@ def test_export_refuses_a_checkpoint_outside_a_run_or_without_a_step(run, tmp_pa
             assert not out.exists() and not out.with_suffix(".json").exists()
     finally:
         inside.unlink()
+
+
+def test_a_manifest_names_the_start_by_the_projects_names(tmp_path):
+    """Catches: a stage's ``model.init_checkpoint`` written into a manifest as the absolute path
+    of the machine it ran on (``/work/pretrain_runs/...`` in ``handuq-tiny-synth``)."""
+    assert portable_checkpoint_name(None) is None
+    assert portable_checkpoint_name("handuq-tiny-synth") == "handuq-tiny-synth"
+    assert portable_checkpoint_name(str(SHIPPED_DIR / "handuq-tiny-synth.ckpt")) == (
+        "handuq-tiny-synth"
+    )
+    assert portable_checkpoint_name("RUN1/checkpoints/step-008000.ckpt") == (
+        "RUN1/checkpoints/step-008000.ckpt"
+    )
+    inside = tmp_path / "runs" / "a" / "checkpoints" / "last.ckpt"
+    assert portable_checkpoint_name(str(inside), root=tmp_path) == "runs/a/checkpoints/last.ckpt"
+    assert portable_checkpoint_name(str(inside), root=tmp_path / "elsewhere") == "last.ckpt"

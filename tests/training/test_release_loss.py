@@ -22,11 +22,9 @@ from torch import Tensor, nn
 
 from handuq.training.config import LossConfig, preset_config
 from handuq.training.module import HandPoseLightning, step_seed
-from handuq.uncertainty.distributions import (
-    DiagonalGaussian,
-    FullGaussian,
-    SharedLinearGaussian,
-)
+from handuq.uncertainty.heads.diagonal import DiagonalGaussian
+from handuq.uncertainty.heads.full import FullGaussian
+from handuq.uncertainty.heads.ours import SharedLinearGaussian
 
 HERE = Path(__file__).parent / "release_losses"
 INPUTS = dict(np.load(HERE / "inputs.npz", allow_pickle=False))

@@ -101,7 +101,7 @@ def test_resume_with_another_config_is_refused_and_config_yaml_kept(synth_root, 
     assert refused.returncode == 2, refused.stderr[-4000:]
     assert refused.stderr.splitlines()[-1] == (
         f"handuq train: error: {out / 'config.yaml'}: the resumed config differs from this "
-        "run's in model.head (saved 'ours', given 'full'), optim.lr (saved 0.001, given "
+        "run's in model.head (saved 'kinematic_tree', given 'full'), optim.lr (saved 0.001, given "
         "0.0005); resume with the saved config (only trainer.max_steps and "
         "trainer.progress_bar may change) or train into a new run folder"
     )
@@ -213,7 +213,7 @@ def test_cli_reports_weights_that_overflow_in_one_line_with_exit_2(synth_root, t
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("model.head=banana", "model.head: unknown head 'banana'; valid: deterministic,"),
+        ("model.head=banana", "model.head: unknown head kind 'banana'; valid: deterministic,"),
         ("optim.lr=nan", "optim.lr must be a finite number > 0, got nan"),
         ("trainer.precision=bogus", "trainer.precision: unknown precision 'bogus'; valid: auto,"),
     ],

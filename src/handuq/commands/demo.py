@@ -11,6 +11,7 @@ import argparse
 import shlex
 import sys
 
+from handuq.commands.arguments import add_flag
 from handuq.demo.presets import DEMO_PRESETS
 
 HELP = "reproduce the paper's study end to end on the embedded defaults"
@@ -29,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--mano", default=None, help="MANO_RIGHT.pkl or .npz to use instead of the procedural hand"
     )
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_flag(parser, "--no-progress", "no progress bars")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -42,6 +42,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from handuq.commands.arguments import add_choice, add_flag
 from handuq.errors import HandUQError, InputError
 
 HELP = "pose and uncertainty metrics, calibration, report and figures"
@@ -65,12 +66,12 @@ def _positive(text: str) -> int:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
+    add_choice(
+        parser,
         "--dataset",
-        choices=("freihand", "ho3d", "sequences"),
-        default="freihand",
-        help="convention of every input file (HO3D: its joint order, OpenGL); sequences: "
-        "hands tracked through synthetic videos (handuq track against handuq synth's labels)",
+        ("freihand", "ho3d", "sequences"),
+        "convention of every input file (HO3D: its joint order, OpenGL); sequences: hands "
+        "tracked through synthetic videos (handuq track against handuq synth's labels)",
     )
     parser.add_argument(
         "--gt",
@@ -101,16 +102,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "precision_tril (N,63,63) or joint_cov (N,21,3,3) in m^2 and pred_sha256 (the SHA-256 "
         "of the --pred file); names match --pred",
     )
-    parser.add_argument(
+    add_flag(
+        parser,
         "--unpaired",
-        action="store_true",
-        help="accept an .npz uncertainty without pred_sha256 (another tool's), unchecked",
+        "accept an .npz uncertainty without pred_sha256 (another tool's), unchecked",
     )
-    parser.add_argument(
+    add_choice(
+        parser,
         "--alignment",
-        choices=("root", "none", "procrustes"),
-        default="root",
-        help="per-joint error frame of the uncertainty metrics (default root)",
+        ("root", "none", "procrustes"),
+        "per-joint error frame of the uncertainty metrics (default root)",
     )
     parser.add_argument(
         "--bootstrap",

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 
+from handuq.commands.arguments import options_of
 from handuq.errors import HandUQError
 
 HELP = "export a checkpoint with its uncertainty head to ONNX"
@@ -26,9 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out", metavar="OUT.onnx", help="the ONNX file to write")
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help="ONNX opset version")
     parser.add_argument(
-        "--no-full-covariance",
-        action="store_true",
-        help="leave out the (B, 63, 63) cov_m2 output (per-joint blocks only)",
+        "--full-covariance",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="write the (B, 63, 63) cov_m2 output (default); --no-full-covariance leaves it "
+        "out (per-joint blocks only)",
     )
     parser.add_argument(
         "--rtol",
@@ -58,14 +61,8 @@ def run(args: argparse.Namespace) -> int:
     from handuq.inference.onnx_export import export_onnx
 
     _check_arguments(args)
-    report = export_onnx(
-        args.checkpoint,
-        args.out,
-        opset=args.opset,
-        full_covariance=not args.no_full_covariance,
-        atol=args.atol,
-        rtol=args.rtol,
-    )
+    options = options_of(args, "opset", "full_covariance", "atol", "rtol")
+    report = export_onnx(args.checkpoint, args.out, **options)
     print(f"wrote {report.path} (opset {report.opset}); onnxruntime vs PyTorch, max |diff|:")
     for name in report.output_names:
         diff, scale = report.max_abs_diff[name], report.max_abs_value[name]

@@ -10,9 +10,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from handuq.commands.arguments import options_of
 from handuq.models.hamer_import import CheckpointImportError, import_checkpoint
 from handuq.models.presets import MODEL_PRESETS
-from handuq.uncertainty.heads import HEAD_KINDS
 
 HELP = "import a HaMeR or paper-release checkpoint"
 
@@ -25,10 +25,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--head",
-        choices=HEAD_KINDS,
         default=None,
-        help="uncertainty head; default: the one in FILE (plain HaMeR: deterministic); "
-        "a plain HaMeR checkpoint takes any head, freshly initialised",
+        metavar="KIND",
+        help="uncertainty head kind (`handuq params` lists them); default: the one in FILE "
+        "(plain HaMeR: deterministic); a plain HaMeR checkpoint takes any head, freshly "
+        "initialised",
     )
     parser.add_argument(
         "--no-strict",
@@ -40,13 +41,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     try:
-        report = import_checkpoint(
-            args.checkpoint,
-            args.out,
-            preset=args.preset,
-            head=args.head,
-            strict=args.strict,
-        )
+        options = options_of(args, "preset", "head", "strict")
+        report = import_checkpoint(args.checkpoint, args.out, **options)
     except CheckpointImportError as error:
         print(error.report.format(), file=sys.stderr)
         raise

@@ -27,6 +27,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from handuq.commands.arguments import add_flag
 from handuq.errors import HandUQError
 
 if TYPE_CHECKING:
@@ -42,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--split", default="evaluation", help="evaluation (default), training (HO3D: train)"
     )
-    parser.add_argument("--full-covariance", action="store_true", help="also write cov (N,63,63)")
+    add_flag(parser, "--full-covariance", "also write cov (N,63,63)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
     parser.add_argument("--out", required=True, help="output folder")

@@ -12,14 +12,14 @@ For each image ``<stem>.json`` (a list of hands, schema in ``docs/predict.md``) 
 ``<stem>.png`` (skeleton, per-joint 2-D uncertainty ellipses, colourbar), both or neither.
 
 Before the checkpoint is read, one line and exit code 2 refuse: an unavailable ``--device``, an
-output folder that cannot be written, and a ``--boxes`` file with any problem (checked whole:
-its structure, each box's types and coordinates, ``K``, at most ``--max-hands`` hands per
-image). Then each image is one unit: an unreadable file (a dangling or looping symbolic link, a
-FIFO, not an image), an image over ``--max-pixels`` (checked from its header, before decoding)
-or degenerate, a box outside its image, outputs that would overwrite an input, a hand predicted
-behind the camera or a NaN prediction, any error while predicting or writing it: one line naming
-the image, and the other images are still predicted. The failures are listed again at the end
-and the exit code is 2.
+output folder that cannot be written, and a ``--boxes`` file with any problem (checked whole
+by :func:`handuq.inference.boxes.read_boxes`: its structure, each box's types and coordinates,
+``K``, at most ``--max-hands`` hands per image). Then each image is one unit: an unreadable
+file (a dangling or looping symbolic link, a FIFO, not an image), an image over
+``--max-pixels`` (checked from its header, before decoding) or degenerate, a box outside its
+image, outputs that would overwrite an input, a hand predicted behind the camera or a NaN
+prediction, any error while predicting or writing it: one line naming the image, and the other
+images are still predicted. The failures are listed again at the end and the exit code is 2.
 """
 
 from __future__ import annotations
@@ -31,12 +31,14 @@ import sys
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
+from handuq.commands.arguments import add_flag
 from handuq.errors import HandUQError, InputError
 from handuq.weights import DEFAULT_CHECKPOINT
 
 if TYPE_CHECKING:
+    from handuq.inference.boxes import ImageBoxes
     from handuq.inference.detect import HandDetector
     from handuq.inference.images import Predictor
 
@@ -44,7 +46,6 @@ HELP = "3-D hands with uncertainty for images: JSON and overlays"
 
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".gif")
 MAX_RESCALE_FACTOR = 10.0
-DEFAULT_MAX_HANDS = 4  # handuq.inference.detect.DEFAULT_MAX_HANDS, without importing it
 _UNUSED_KEYS_SHOWN = 5
 
 
@@ -106,7 +107,12 @@ def check_device(name: str) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from handuq.inference.limits import DEFAULT_MAX_PIXELS, MAX_DECODABLE_PIXELS, MIN_SIDE_PX
+    from handuq.inference.limits import (
+        DEFAULT_MAX_HANDS,
+        DEFAULT_MAX_PIXELS,
+        MAX_DECODABLE_PIXELS,
+        MIN_SIDE_PX,
+    )
 
     parser.add_argument(
         "inputs",
@@ -125,17 +131,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="JSON: image file name -> hands (see docs/predict.md); "
         "the hands of images it does not name are detected",
     )
-    parser.add_argument(
+    add_flag(
+        parser,
         "--whole-image",
-        action="store_true",
-        help="no detection: an image --boxes does not name is one right hand, the whole image",
+        "no detection: an image --boxes does not name is one right hand, the whole image",
     )
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument(
-        "--full-covariance",
-        action="store_true",
-        help="also write each hand's 63x63 covariance (cov_m2)",
-    )
+    add_flag(parser, "--full-covariance", "also write each hand's 63x63 covariance (cov_m2)")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     parser.add_argument(
         "--rescale-factor",
@@ -149,7 +151,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=0.95,
         help="probability mass inside each overlay ellipse (default 0.95)",
     )
-    parser.add_argument("--no-overlay", action="store_true", help="write the JSON files only")
+    add_flag(parser, "--no-overlay", "write the JSON files only")
     parser.add_argument(
         "--max-pixels",
         type=_int_type("_max_pixels", MIN_SIDE_PX**2, MAX_DECODABLE_PIXELS),
@@ -193,63 +195,6 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
             failures.append(str(InputError(path, "folder holds no image files")))
         paths.extend(found)
     return paths, failures
-
-
-def read_boxes(path: str | Path, max_hands: int) -> dict[str, dict[str, Any]]:
-    """Read and check all of ``boxes.json``: ``{image name: [hand, ...] | {"hands": [...],
-    "K": 3x3}}``.
-
-    A hand is ``{"box": [x0, y0, x1, y1], "is_right": true}`` or ``[x0, y0, x1, y1(,
-    is_right)]`` (:func:`handuq.inference.images.hand_box`), ``K`` a pinhole matrix
-    (:func:`handuq.inference.images.check_intrinsics`); an image has at most ``max_hands``.
-    Returns ``{name: {"hands": [HandBox, ...], "K": (3, 3) array | None}}``; the first problem
-    raises :class:`InputError` naming the file, the entry and the box.
-    """
-    from handuq.fileio import SMALL_BYTES, read_json
-
-    data = read_json(path, max_bytes=SMALL_BYTES)
-    if not isinstance(data, dict):
-        raise InputError(path, "expected an object {image name: hands}")
-    return {str(key): _read_entry(path, str(key), entry, max_hands) for key, entry in data.items()}
-
-
-def _read_entry(path: str | Path, name: str, entry: Any, max_hands: int) -> dict[str, Any]:
-    """One checked entry of ``boxes.json`` (see :func:`read_boxes`)."""
-    from handuq.inference.images import check_intrinsics, hand_box
-
-    where = f"entry {reprlib.repr(name)}"
-    if isinstance(entry, list):
-        entry = {"hands": entry}
-    if (
-        not isinstance(entry, dict)
-        or not isinstance(entry.get("hands"), list)
-        or not set(entry) <= {"hands", "K"}
-    ):
-        raise InputError(path, f"{where}: expected a list of hands or {{'hands': [...], 'K': ...}}")
-    hands = entry["hands"]
-    if len(hands) > max_hands:
-        raise InputError(
-            path, f"{where}: {len(hands)} hands, more than --max-hands {max_hands} (raise it with "
-            f"--max-hands {len(hands)})",
-        )  # fmt: skip
-    checked = []
-    for k, hand in enumerate(hands):
-        try:
-            checked.append(hand_box(hand))
-        except ValueError as error:
-            raise InputError(path, f"{where}: box {k}: {error}") from None
-    try:
-        K = None if entry.get("K") is None else check_intrinsics(entry["K"])
-    except ValueError as error:
-        raise InputError(path, f"{where}: {error}") from None
-    return {"hands": checked, "K": K}
-
-
-def _entry_for(image: Path, boxes: dict[str, dict[str, Any]]) -> tuple[str | None, dict | None]:
-    for key in (str(image), image.name, image.stem):
-        if key in boxes:
-            return key, boxes[key]
-    return None, None
 
 
 def _printable(text: str) -> str:
@@ -310,7 +255,7 @@ def _predict_image(
     predictor: Predictor,
     detector: HandDetector | None,
     image: Path,
-    entry: dict[str, Any] | None,
+    entry: ImageBoxes | None,
     out: Path,
     args: argparse.Namespace,
 ) -> int:
@@ -324,7 +269,7 @@ def _predict_image(
     rgb = load_image(image, max_pixels=args.max_pixels)
     found = None if entry is not None or detector is None else detector.detect(rgb)
     if entry is not None:
-        boxes = [entry["hands"]]
+        boxes = [entry.hands]
     elif found is not None:
         boxes = [[HandBox(d.box_xyxy_px, d.is_right) for d in found]]
     else:
@@ -333,7 +278,7 @@ def _predict_image(
         [hands] = predictor.predict(
             [rgb],
             boxes=boxes,
-            K=None if entry is None else entry["K"],
+            K=None if entry is None else entry.K,
             full_covariance=args.full_covariance,
         )
         if found is not None:
@@ -368,6 +313,7 @@ def _detector(max_hands: int) -> HandDetector:
 
 def run(args: argparse.Namespace) -> int:
     from handuq.fileio import check_writable_folder
+    from handuq.inference.boxes import boxes_for, read_boxes
     from handuq.inference.images import Predictor
 
     check_device(args.device)
@@ -375,7 +321,7 @@ def run(args: argparse.Namespace) -> int:
     boxes = read_boxes(args.boxes, args.max_hands) if args.boxes else {}
     images, unlisted = collect_images(args.inputs)
     # the detector only where an image has no --boxes entry (its runtime is an extra)
-    unboxed = any(_entry_for(image, boxes)[1] is None for image in images)
+    unboxed = any(boxes_for(image, boxes)[1] is None for image in images)
     detector = _detector(args.max_hands) if unboxed and not args.whole_image else None
     predictor = Predictor.from_checkpoint(
         args.checkpoint,
@@ -392,7 +338,7 @@ def run(args: argparse.Namespace) -> int:
     written: dict[str, Path] = {}
     hands_total = empty = 0
     for image in images:
-        key, entry = _entry_for(image, boxes)
+        key, entry = boxes_for(image, boxes)
         if key is not None:
             used_keys.add(key)
         try:

@@ -26,6 +26,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from handuq.commands.arguments import add_flag
+
 HELP = "pre-train a CPU model on hands rendered on the fly, with a learning curve"
 
 
@@ -37,10 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override one config key, e.g. data.train.0.scene=freihand (repeatable)",
     )  # fmt: skip
     parser.add_argument("--max-steps", type=int, help="total optimiser steps")
-    parser.add_argument(
-        "--resume", action="store_true",
-        help="continue from OUT/checkpoints/last.ckpt with OUT/config.yaml",
-    )  # fmt: skip
+    add_flag(parser, "--resume", "continue from OUT/checkpoints/last.ckpt with OUT/config.yaml")
     parser.add_argument(
         "--export",
         type=Path,

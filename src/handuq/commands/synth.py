@@ -20,6 +20,7 @@ from dataclasses import dataclass, fields
 
 from tqdm import tqdm
 
+from handuq.commands.arguments import add_flag, options_of
 from handuq.data.synth import MAX_SIZE_PX, MIN_SIZE_PX, SceneConfig, generate_dataset
 from handuq.errors import HandUQError
 from handuq.fileio import check_writable_folder
@@ -101,7 +102,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
             option.flag, type=int, default=option.default, help=option.help + required
         )
     parser.add_argument("--mano", default=None, help="MANO .pkl/.npz (default: procedural hand)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_flag(parser, "--quiet", "no progress bar")
     options = parser.add_argument_group("scene (how hard the data is)")
     for item in fields(SceneConfig):
         options.add_argument(
@@ -136,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     if args.n + args.n_eval == 0:
         raise HandUQError("--n and --n-eval are both 0: nothing to render")
     try:
-        scene = SceneConfig(**{name: getattr(args, name) for name in SCENE_HELP})
+        scene = SceneConfig(**options_of(args, *SCENE_HELP))
     except ValueError as error:
         raise HandUQError(f"--{str(error).replace('_', '-')}") from None
     check_writable_folder(args.out)  # before the progress bar is drawn
@@ -194,11 +195,9 @@ def _run_sequences(args: argparse.Namespace) -> int:
             numbers["--n-val"],
             args.n_eval,
             frames=numbers["--frames"],
-            seed=args.seed,
             config=config,
-            workers=args.workers,
             progress=bar.update,
-            mano=args.mano,
+            **options_of(args, "seed", "workers", "mano"),
         )
     print(
         f"wrote {args.sequences} training, {numbers['--n-val']} validation and {args.n_eval} "

@@ -17,6 +17,7 @@ import argparse
 import math
 from pathlib import Path
 
+from handuq.commands.arguments import add_choice, add_flag
 from handuq.errors import HandUQError
 from handuq.inference.limits import DEFAULT_MAX_PIXELS
 from handuq.weights import DEFAULT_CHECKPOINT
@@ -58,12 +59,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"a handuq uncertainty checkpoint (default {DEFAULT_CHECKPOINT}, trained on "
         "synthetic hands only)",
     )
-    parser.add_argument(
+    add_choice(
+        parser,
         "--smoother",
-        choices=("offline", "causal", "none"),
-        default="offline",
-        help="offline: Rauch-Tung-Striebel over each whole track (default); causal: each frame "
-        "from the frames up to it (live use); none: the model's per-frame output",
+        ("offline", "causal", "none"),
+        "offline: Rauch-Tung-Striebel over each whole track (default); causal: each frame from "
+        "the frames up to it (live use); none: the model's per-frame output",
     )
     parser.add_argument(
         "--max-hands", type=_positive_int, default=2, help="most hands tracked at once (default 2)"
@@ -74,12 +75,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=10,
         help="frames between detection rounds (default 10)",
     )
-    parser.add_argument(
-        "--full-covariance",
-        action="store_true",
-        help="also write each hand's 63x63 and fused 60x60 covariances",
+    add_flag(
+        parser, "--full-covariance", "also write each hand's 63x63 and fused 60x60 covariances"
     )
-    parser.add_argument("--no-overlay", action="store_true", help="no overlay video")
+    add_flag(parser, "--no-overlay", "no overlay video")
     parser.add_argument(
         "--fps",
         type=_positive_float,
@@ -99,7 +98,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="largest frame (width x height), checked before decoding",
     )
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, ...)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")  # fmt: skip
+    add_flag(parser, "--quiet", "no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -26,6 +26,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from handuq.commands.arguments import add_flag
+
 HELP = "train a model with Lightning"
 
 _TRAINER_FLAGS = ("devices", "num_nodes", "strategy", "precision", "accelerator", "max_steps")
@@ -43,10 +45,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override one config key, e.g. optim.lr=1e-5 (repeatable)",
     )
     parser.add_argument("--out", type=Path, required=True, help="the run folder")
-    parser.add_argument(
+    add_flag(
+        parser,
         "--resume",
-        action="store_true",
-        help="continue from OUT/checkpoints/last.ckpt with OUT/config.yaml (--config/--set may "
+        "continue from OUT/checkpoints/last.ckpt with OUT/config.yaml (--config/--set may "
         "change only trainer.max_steps and trainer.progress_bar)",
     )
     parser.add_argument("--devices", type=int, help="devices per node")

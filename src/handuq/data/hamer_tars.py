@@ -86,7 +86,7 @@ from handuq.data.dataset import (
     load_rgb,
 )
 from handuq.data.hamer_filters import HamerFilters, check_filters
-from handuq.errors import InputError
+from handuq.errors import InputError, check_each
 from handuq.geometry import focal_length_px
 from handuq.safe_load import NUMPY_GLOBALS, RefusedGlobalError, RestrictedUnpickler
 from handuq.topology import NUM_BETAS, NUM_JOINTS, NUM_MANO_JOINTS, NUM_VERTICES
@@ -279,13 +279,7 @@ def parse_hands(payload: bytes, tar: str | os.PathLike[str], member: str) -> lis
         raise InputError(
             tar, f"{member}: expected a list of hand dicts, got {type(records).__name__}"
         )
-    hands = []
-    for k, record in enumerate(records):
-        try:
-            hands.append(_hand(record))
-        except ValueError as error:
-            raise InputError(tar, f"{member}: hand {k}: {error}") from None
-    return hands
+    return check_each(tar, f"{member}: hand", records, _hand)
 
 
 # ---------------------------------------------------------------- shards and tar headers

@@ -103,14 +103,11 @@ from __future__ import annotations
 
 import contextlib
 import functools
-import multiprocessing
 import os
-import signal
 import zipfile
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from fractions import Fraction
-from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
@@ -126,31 +123,27 @@ from handuq.data.corruption import (
     joint_visibility,
     tissue_tolerance,
 )
+from handuq.data.field_ranges import check_ranges, field_ranges, ranged
+from handuq.data.output_folder import check_free_space, check_new_folder, partial_folder
 from handuq.data.render import facing_camera, procedural_background, render_mesh
 from handuq.data.synth import (
     CANONICAL_VIEW,
+    MAX_SIZE_PX,
+    MIN_SIZE_PX,
+    SCENE_RANGES,
     SceneConfig,
-    _decimal_size,
-    _make_folder,
-    _naming_output,
-    _partial_prefix,
-    _portable,
-    _receive,
-    _remove,
-    _stop_signals_blocked,
-    remove_stale_partials,
     sample_parameters,
 )
+from handuq.data.workers import in_processes
 from handuq.errors import InputError
-from handuq.fileio import atomic_open, atomic_path, check_finite, check_writable_folder, write_json
+from handuq.fileio import atomic_open, atomic_path, check_finite, write_json
 from handuq.geometry import MIRROR_X, project_points
 from handuq.hand.mano_io import ManoData
 from handuq.topology import (
     FINGER_JOINTS,
-    NUM_BETAS,
-    NUM_HAND_POSE_JOINTS,
     NUM_JOINTS,
     NUM_VERTICES,
+    SEQUENCE_LABEL_SHAPES,
 )
 
 __all__ = [
@@ -207,37 +200,7 @@ X264_PARAMS = "mbtree=0"
 VERTEX_LABEL_BYTES = NUM_VERTICES * 3 * 4  # one hand's float32 vertices per frame
 POSE_CHUNK = 256
 
-SEQUENCE_RANGES = {  # the values each SequenceConfig field accepts
-    "fps": (1, 240),
-    "width": (32, 2048),
-    "height": (32, 2048),
-    "two_hand_rate": (0.0, 1.0),
-    "enter_exit_rate": (0.0, 1.0),
-    "corrupted_fraction": (0.0, 0.9),
-    "occluder_scale": (0.0, 10.0),
-    "pose_scale": (0.0, 10.0),
-    "turn_std_deg": (0.0, 15.0),
-}
-_INTEGER_FIELDS = ("fps", "width", "height")
-
-# name -> (shape with "T" frames and "Hn" hands, dtype kind) of every label array
-LABEL_SHAPES: dict[str, tuple[tuple[int | str, ...], str]] = {
-    "time_s": (("T",), "f"),
-    "K": ((3, 3), "f"),
-    "track_id": (("Hn",), "i"),
-    "is_right": (("Hn",), "b"),
-    "present": (("T", "Hn"), "b"),
-    "joints_m": (("T", "Hn", NUM_JOINTS, 3), "f"),
-    "vertices_m": (("T", "Hn", NUM_VERTICES, 3), "f"),
-    "box_xyxy_px": (("T", "Hn", 4), "f"),
-    "visibility": (("T", "Hn", NUM_JOINTS), "b"),
-    "severity": (("T", "Hn"), "f"),
-    "occluded": (("T", "Hn"), "b"),
-    "blur_px": (("T",), "f"),
-    "corrupted": (("T", "Hn"), "b"),
-    "mano_pose": (("T", "Hn", 3 + 3 * NUM_HAND_POSE_JOINTS), "f"),
-    "betas": (("Hn", NUM_BETAS), "f"),
-}
+LABEL_SHAPES = SEQUENCE_LABEL_SHAPES  # name -> (shape, dtype kind) of every label array
 _NAN_WHERE_ABSENT = ("joints_m", "vertices_m", "box_xyxy_px")
 
 
@@ -253,28 +216,18 @@ class SequenceConfig:
     from the front view. Each must lie in :data:`SEQUENCE_RANGES`.
     """
 
-    fps: int = 30
-    width: int = 640
-    height: int = 480
-    two_hand_rate: float = 1.0 / 3.0
-    enter_exit_rate: float = 0.25
-    corrupted_fraction: float = 0.3
-    occluder_scale: float = 2.0
-    pose_scale: float = 1.0
-    turn_std_deg: float = 5.0
+    fps: int = ranged(30, 1, 240)
+    width: int = ranged(640, MIN_SIZE_PX, MAX_SIZE_PX)  # the image generator's sizes
+    height: int = ranged(480, MIN_SIZE_PX, MAX_SIZE_PX)
+    two_hand_rate: float = ranged(1.0 / 3.0, 0.0, 1.0)
+    enter_exit_rate: float = ranged(0.25, 0.0, 1.0)
+    corrupted_fraction: float = ranged(0.3, 0.0, 0.9)
+    occluder_scale: float = ranged(2.0, *SCENE_RANGES["occluder_scale"])  # scene()'s
+    pose_scale: float = ranged(1.0, *SCENE_RANGES["pose_scale"])
+    turn_std_deg: float = ranged(5.0, 0.0, 15.0)
 
     def __post_init__(self) -> None:
-        for item in fields(self):
-            value = getattr(self, item.name)
-            if item.name in _INTEGER_FIELDS and (
-                isinstance(value, bool) or not isinstance(value, (int, np.integer))
-            ):
-                raise ValueError(f"{item.name} must be an integer, got {value!r}")
-            if not np.isfinite(value):
-                raise ValueError(f"{item.name} must be finite, got {value}")
-            low, high = SEQUENCE_RANGES[item.name]
-            if not low <= value <= high:
-                raise ValueError(f"{item.name} must be in [{low:g}, {high:g}], got {value}")
+        check_ranges(self)
         for name in ("width", "height"):
             if getattr(self, name) % 2:
                 raise ValueError(f"{name} must be even (yuv420p), got {getattr(self, name)}")
@@ -293,6 +246,7 @@ class SequenceConfig:
         )
 
 
+SEQUENCE_RANGES = field_ranges(SequenceConfig)  # the values each SequenceConfig field accepts
 DEFAULT_CONFIG = SequenceConfig()
 
 
@@ -852,13 +806,7 @@ def draw_sequence(
         present=present,
         visibility=visibility,
         occluded=occluded,
-        severity=corruption.severity,
-        blur_px=corruption.blur_px,
-        blur_angle_rad=corruption.blur_angle_rad,
-        light_gain=corruption.light_gain,
-        gamma=corruption.gamma,
-        noise_sigma=corruption.noise_sigma,
-        occluders=corruption.occluders,
+        **vars(corruption),
         faces=faces,
         look_seed=look_seq,
         frame_seed=frame_seq,
@@ -1059,10 +1007,7 @@ class _Job:
 
 def _check_request(out: Path, counts: dict[str, int], frames: int, seed: int, workers: int) -> None:
     """The checks that cost nothing, before anything is loaded or created."""
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "exists and is a file, not a folder; choose a new output folder")
-    if out.exists() and any(out.iterdir()):
-        raise InputError(out, "output folder exists and is not empty; choose a new one")
+    check_new_folder(out)
     if min(counts.values()) < 0 or sum(counts.values()) == 0:
         got = ", ".join(str(n) for n in counts.values())
         raise InputError(
@@ -1074,19 +1019,6 @@ def _check_request(out: Path, counts: dict[str, int], frames: int, seed: int, wo
         raise InputError(out, f"the seed must be in [0, {2**32 - 1}], got {seed}")
     if workers < 1:
         raise InputError(out, f"workers must be at least 1, got {workers}")
-
-
-def _check_free_space(out: Path, folder: Path, sequences: int, frames: int) -> None:
-    """Refuse a run whose vertex labels alone cannot fit in ``folder``'s free space."""
-    import shutil
-
-    need, free = sequences * frames * VERTEX_LABEL_BYTES, shutil.disk_usage(folder).free
-    if need > free:
-        raise InputError(
-            out,
-            f"{sequences} sequences of {frames} frames need at least {_decimal_size(need)}, "
-            f"but only {_decimal_size(free)} is free there",
-        )
 
 
 def generate_sequences(
@@ -1111,14 +1043,12 @@ def generate_sequences(
     """
     out = Path(out)
     counts = {"training": n_train, "validation": n_val, "evaluation": n_eval}
-    check_writable_folder(out)  # the output-path policy: not in /dev, /proc, /sys
     _check_request(out, counts, frames, seed, workers)
-    remove_stale_partials(out)
-    tmp = out.parent / f"{_partial_prefix(out)}{os.getpid()}"
     mano = None if mano is None else str(mano)
-    try:
-        _make_folder(tmp, out)
-        _check_free_space(out, tmp, sum(counts.values()), frames)
+    with partial_folder(out) as tmp:
+        sequences = sum(counts.values())
+        need = sequences * frames * VERTEX_LABEL_BYTES  # the vertex labels alone
+        check_free_space(out, tmp, need, f"{sequences} sequences of {frames} frames")
         _hand_model(mano)  # a bad MANO file is refused before any process starts
         for split in SPLITS:
             (tmp / split).mkdir()
@@ -1137,13 +1067,6 @@ def generate_sequences(
             "splits": {split: [f"{i:05d}" for i in range(counts[split])] for split in SPLITS},
         }
         write_json(tmp / "sequences.json", manifest, pretty=True)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except OSError as error:
-        raise _naming_output(error, tmp, out) from error
-    finally:
-        _remove(tmp)
     return out
 
 
@@ -1155,57 +1078,14 @@ def _written(job: _Job, tasks: list[tuple[str, int]], workers: int) -> Iterator[
             job.write(*task)
             yield
         return
-    yield from _written_in_processes(job, tasks, workers)
-
-
-def _written_in_processes(job: _Job, tasks: list[tuple[str, int]], workers: int) -> Iterator[None]:
-    """Worker ``r`` writes tasks ``r, r + workers, ...`` and reports each through its own
-    pipe, read in task order (synth's scheme: a worker that dies cannot block the others);
-    whatever ends the generator, the workers are killed and joined before it returns."""
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    context = multiprocessing.get_context(method)
-    processes: list[multiprocessing.process.BaseProcess] = []
-    readers: list[Connection] = []
-    try:
-        for rank in range(workers):
-            reader, writer = context.Pipe(duplex=False)
-            readers.append(reader)
-            process = context.Process(
-                target=_serve, args=(job, tasks[rank::workers], writer), daemon=True
-            )
-            processes.append(process)
-            with _stop_signals_blocked():
-                process.start()
-            writer.close()
-        for position in range(len(tasks)):
-            _receive(readers[position % workers], processes[position % workers])
+    with contextlib.closing(in_processes(_Job.write, job, tasks, workers, _worker_init)) as done:
+        for _ in done:
             yield
-    finally:
-        started = [process for process in processes if process.pid is not None]
-        for process in started:
-            process.kill()
-        for process in started:
-            process.join()
-        for reader in readers:
-            reader.close()
 
 
-def _serve(job: _Job, tasks: list[tuple[str, int]], connection: Connection) -> None:
-    """A worker's life: write its sequences and report each, or the first error, to the main
-    process; stop quietly when the main process no longer reads."""
+def _worker_init() -> None:
+    """Start a writing process: the stop-signal policy of pool workers, one torch thread."""
     import torch
 
-    with connection:
-        try:
-            signals.pool_worker_init()
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, signals.STOP_SIGNALS)
-            torch.set_num_threads(1)
-            for task in tasks:
-                job.write(*task)
-                try:
-                    connection.send(("done", None))
-                except OSError:  # the main process has stopped reading: it is ending us
-                    return
-        except Exception as error:  # noqa: BLE001 - the main process raises it
-            with contextlib.suppress(OSError):
-                connection.send(("error", _portable(error)))
+    signals.pool_worker_init()
+    torch.set_num_threads(1)

@@ -45,15 +45,10 @@ from __future__ import annotations
 
 import contextlib
 import io
-import itertools
-import multiprocessing
 import os
-import pickle
 import shutil
-import signal
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, fields
-from multiprocessing.connection import Connection
 from pathlib import Path
 
 import numpy as np
@@ -67,9 +62,17 @@ from handuq.data.corruption import (
     sample_corruption,
     tissue_tolerance,
 )
+from handuq.data.field_ranges import check_ranges, field_ranges, ranged
+from handuq.data.output_folder import (
+    check_free_space,
+    check_new_folder,
+    partial_folder,
+    remove_stale_partials,
+)
 from handuq.data.render import SKIN_TONES_RGB, procedural_background, render_mesh
-from handuq.errors import HandUQError, InputError
-from handuq.fileio import check_writable_folder, json_bytes
+from handuq.data.workers import in_processes
+from handuq.errors import InputError
+from handuq.fileio import json_bytes
 from handuq.geometry import project_points
 from handuq.hand.mano_io import ManoData
 from handuq.topology import NUM_BETAS
@@ -109,16 +112,6 @@ SPLIT_CODES = {"training": 0, "evaluation": 1}
 _WORKER: dict = {}
 
 
-SCENE_RANGES = {  # the values each SceneConfig field accepts
-    "pose_scale": (0.0, 10.0),
-    "in_plane_deg": (0.0, 180.0),
-    "tilt_std_deg": (0.0, 180.0),
-    "back_view_rate": (0.0, 1.0),
-    "clean_fraction": (0.0, 1.0),
-    "occluder_scale": (0.0, 10.0),
-}
-
-
 @dataclass(frozen=True)
 class SceneConfig:
     """What the generator draws besides the hand itself (defaults: FreiHAND-like data).
@@ -133,21 +126,15 @@ class SceneConfig:
     occluder covers the whole image).
     """
 
-    pose_scale: float = 1.0
-    in_plane_deg: float = 90.0
-    tilt_std_deg: float = 35.0
-    back_view_rate: float = 0.3
-    clean_fraction: float = 0.25
-    occluder_scale: float = 1.0
+    pose_scale: float = ranged(1.0, 0.0, 10.0)
+    in_plane_deg: float = ranged(90.0, 0.0, 180.0)
+    tilt_std_deg: float = ranged(35.0, 0.0, 180.0)
+    back_view_rate: float = ranged(0.3, 0.0, 1.0)
+    clean_fraction: float = ranged(0.25, 0.0, 1.0)
+    occluder_scale: float = ranged(1.0, 0.0, 10.0)
 
     def __post_init__(self) -> None:
-        for item in fields(self):
-            value = getattr(self, item.name)
-            if not np.isfinite(value):
-                raise ValueError(f"{item.name} must be finite, got {value}")
-            low, high = SCENE_RANGES[item.name]
-            if not low <= value <= high:
-                raise ValueError(f"{item.name} must be in [{low:g}, {high:g}], got {value}")
+        check_ranges(self)
 
     def describe(self) -> str:
         """The fields that differ from the defaults, ``name=value`` (``defaults`` if none)."""
@@ -159,6 +146,7 @@ class SceneConfig:
         return ", ".join(changed) or "defaults"
 
 
+SCENE_RANGES = field_ranges(SceneConfig)  # the values each SceneConfig field accepts
 DEFAULT_SCENE = SceneConfig()
 
 
@@ -498,34 +486,9 @@ def estimated_bytes(n_samples: int, size_px: int) -> int:
     return int(n_samples * (LABEL_BYTES_PER_SAMPLE + JPEG_BYTES_PER_PIXEL * size_px**2))
 
 
-def _decimal_size(num_bytes: float) -> str:
-    """``12.3 GB`` and the like (powers of 1000; ``2.5e+22 TB`` beyond)."""
-    if num_bytes < 1000:
-        return f"{num_bytes:.0f} B"
-    for unit in ("kB", "MB", "GB", "TB"):
-        num_bytes /= 1000
-        if num_bytes < 1000:
-            return f"{num_bytes:.1f} {unit}"
-    return f"{num_bytes:.3g} TB"
-
-
-def _check_free_space(out: Path, folder: Path, n_samples: int, size_px: int) -> None:
-    """Refuse a run that cannot fit in the free space of ``folder``'s file system."""
-    need, free = estimated_bytes(n_samples, size_px), shutil.disk_usage(folder).free
-    if need > free:
-        raise InputError(
-            out,
-            f"{n_samples} samples of {size_px} px need at least {_decimal_size(need)}, but "
-            f"only {_decimal_size(free)} is free there",
-        )
-
-
 def _check_request(out: Path, n_train: int, n_eval: int, seed: int, size_px: int) -> None:
     """The checks that cost nothing, before anything is loaded or created."""
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "exists and is a file, not a folder; choose a new output folder")
-    if out.exists() and any(out.iterdir()):
-        raise InputError(out, "output folder exists and is not empty; choose a new one")
+    check_new_folder(out)
     if n_train < 0 or n_eval < 0 or n_train + n_eval == 0:
         raise InputError(
             out, f"need n_train, n_eval >= 0 and at least one sample, got {n_train}, {n_eval}"
@@ -536,15 +499,6 @@ def _check_request(out: Path, n_train: int, n_eval: int, seed: int, size_px: int
         )
     if seed < 0:
         raise InputError(out, f"the seed must be >= 0, got {seed}")
-
-
-def _make_folder(tmp: Path, out: Path) -> None:
-    try:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-        tmp.mkdir(parents=True)
-    except OSError as error:
-        raise InputError(out, f"cannot create the output folder ({error.strerror})") from None
 
 
 def generate_dataset(
@@ -569,13 +523,11 @@ def generate_dataset(
     the hidden folder's. Returns ``out``.
     """
     out = Path(out)
-    check_writable_folder(out)  # the output-path policy: not in /dev, /proc, /sys
     _check_request(out, n_train, n_eval, seed, size_px)
-    remove_stale_partials(out)
-    tmp = out.parent / f"{_partial_prefix(out)}{os.getpid()}"
-    try:
-        _make_folder(tmp, out)
-        _check_free_space(out, tmp, n_train + n_eval, size_px)
+    with partial_folder(out) as tmp:
+        n_samples = n_train + n_eval
+        need = estimated_bytes(n_samples, size_px)
+        check_free_space(out, tmp, need, f"{n_samples} samples of {size_px} px")
         from handuq.hand import load_mano, procedural_mano
 
         mano_data = procedural_mano() if mano is None else load_mano(mano)
@@ -584,72 +536,7 @@ def generate_dataset(
             (tmp / split / "rgb").mkdir(parents=True)
         with contextlib.closing(_rendered(job, workers, mano_data)) as chunks:
             _write_labels(job, chunks, progress)
-        if out.exists():
-            out.rmdir()
-        os.replace(tmp, out)
-    except OSError as error:
-        raise _naming_output(error, tmp, out) from error
-    finally:
-        _remove(tmp)
     return out
-
-
-def _naming_output(error: OSError, tmp: Path, out: Path) -> OSError:
-    """``error`` with the paths inside ``tmp`` (the hidden folder) given as inside ``out``."""
-    names = []
-    for name in (error.filename, error.filename2):
-        if name is not None:
-            path = Path(os.fsdecode(name))
-            name = str(out / path.relative_to(tmp)) if path.is_relative_to(tmp) else str(path)
-            if name not in names:
-                names.append(name)
-    if not names:
-        return error
-    return OSError(error.errno, error.strerror, names[0], None, *names[1:])
-
-
-def _remove(folder: Path) -> None:
-    """Remove ``folder`` if it is there, to the end: a stop signal that comes meanwhile (a
-    second Ctrl-C, say) is raised once the folder is gone."""
-    stop: signals.Stopped | None = None
-    while True:
-        try:
-            if folder.exists():
-                shutil.rmtree(folder, ignore_errors=True)
-            break
-        except signals.Stopped as error:
-            stop = error
-    if stop is not None:
-        raise stop
-
-
-def _partial_prefix(out: Path) -> str:
-    return f".{out.name}.partial-"
-
-
-def remove_stale_partials(out: str | os.PathLike[str]) -> list[Path]:
-    """Remove the hidden ``.OUT.partial-PID`` folders of runs whose process no longer exists
-    (a run killed before it could clean up); returns what was removed."""
-    out = Path(out)
-    removed = []
-    if not out.parent.is_dir():
-        return removed
-    for folder in out.parent.glob(f"{_partial_prefix(out)}*"):
-        pid = folder.name.rsplit("-", 1)[-1]
-        if pid.isdigit() and not _process_exists(int(pid)):
-            shutil.rmtree(folder, ignore_errors=True)
-            removed.append(folder)
-    return removed
-
-
-def _process_exists(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _rendered(job: _Job, workers: int, mano: ManoData) -> Iterator[list[dict]]:
@@ -674,87 +561,6 @@ def _render_here(job: _Job, mano: ManoData) -> Iterator[list[dict]]:
 
 
 def _render_in_processes(job: _Job, workers: int, mano: ManoData) -> Iterator[list[dict]]:
-    """Worker ``r`` renders chunks ``r, r + workers, ...`` and sends them, in order, through a
-    pipe of its own, which this process reads in chunk order (a worker waits while it is a
-    chunk ahead). No lock is shared, so a worker that dies (a stop signal to the process
-    group, the kernel's OOM killer) cannot block the others or this process; whatever ends the
-    generator, its workers are killed and joined before it returns."""
-    # fork (where available) shares the imported modules; spawn re-imports torch per worker.
-    method = "fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn"
-    context = multiprocessing.get_context(method)
-    processes: list[multiprocessing.process.BaseProcess] = []
-    readers: list[Connection] = []
-    try:
-        for rank in range(workers):
-            reader, writer = context.Pipe(duplex=False)
-            readers.append(reader)
-            process = context.Process(
-                target=_serve, args=(job, mano, rank, workers, writer), daemon=True
-            )
-            processes.append(process)
-            with _stop_signals_blocked():
-                process.start()
-            writer.close()
-        for position in range(job.num_chunks()):
-            yield _receive(readers[position % workers], processes[position % workers])
-    finally:
-        started = [process for process in processes if process.pid is not None]
-        for process in started:
-            process.kill()
-        for process in started:
-            process.join()
-        for reader in readers:
-            reader.close()
-
-
-@contextlib.contextmanager
-def _stop_signals_blocked() -> Iterator[None]:
-    """Block the stop signals in this thread while a worker is forked: the worker starts with
-    them blocked and unblocks them once :func:`_worker_init` has set its policy, so that none
-    reaches it with this process's handler."""
-    previous = signal.pthread_sigmask(signal.SIG_BLOCK, signals.STOP_SIGNALS)
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
-
-
-def _serve(job: _Job, mano: ManoData, rank: int, workers: int, connection: Connection) -> None:
-    """A worker's life: render its chunks and send each, or the first error, to the main
-    process; stop quietly when the main process no longer reads."""
-    with connection:
-        try:
-            _worker_init(mano)
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, signals.STOP_SIGNALS)
-            for chunk in itertools.islice(job.chunks(), rank, None, workers):
-                records = _render_chunk(job, *chunk)
-                try:
-                    connection.send(("records", records))
-                except OSError:  # the main process has stopped reading: it is ending us
-                    return
-        except Exception as error:  # noqa: BLE001 - the main process raises it
-            with contextlib.suppress(OSError):
-                connection.send(("error", _portable(error)))
-
-
-def _portable(error: Exception) -> Exception:
-    """``error`` if it survives pickling, else a :class:`HandUQError` with its message."""
-    try:
-        pickle.loads(pickle.dumps(error))
-    except Exception:  # noqa: BLE001 - any exception that does not round-trip
-        return HandUQError(str(error))
-    return error
-
-
-def _receive(reader: Connection, process: multiprocessing.process.BaseProcess) -> list[dict]:
-    """The next chunk from ``process``; its error raised here."""
-    try:
-        kind, value = reader.recv()
-    except EOFError:
-        process.join()
-        raise HandUQError(
-            f"a rendering process ended before its samples were done (exit code {process.exitcode})"
-        ) from None
-    if kind == "error":
-        raise value
-    return value
+    """Every chunk's annotations, in order, rendered by ``workers`` processes
+    (:func:`handuq.data.workers.in_processes`)."""
+    return in_processes(_render_chunk, job, list(job.chunks()), workers, _worker_init, (mano,))

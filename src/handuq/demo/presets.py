@@ -7,8 +7,8 @@ pose decoder and the uncertainty heads learning at ``head_lr_scale`` times the r
 fine-tunes the whole model and is sized for one GPU. The loss weights are the paper's. Why
 these settings: ``benchmarks/RESULTS_demo_heads.md``.
 
-The variants are one per registered head of the study (:data:`handuq.uncertainty.heads.HEADS`,
-each with its own ``study_loss``) and the paper's ablations of its head.
+The variants: the heads of the study (:data:`STUDY_HEADS`, each with the loss options it trains
+with and the name its tables give it) and the paper's ablations of its head (:data:`ABLATIONS`).
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ __all__ = [
     "ABLATIONS",
     "MAIN_HEADS",
     "RECOMMENDED",
+    "STUDY_HEADS",
     "UNCERTAINTY_HEADS",
     "DemoPreset",
     "Variant",
@@ -51,26 +52,27 @@ class Variant:
     head: str
     num_samples: int = NUM_SAMPLES
     loss: tuple[tuple[str, object], ...] = ()
-    label: str = ""
+    label: str = ""  # how the tables and figures name it
+    ablation: bool = False  # an ablation of another head: in the ablation tables only
 
     @property
     def display(self) -> str:
-        return self.label or HEADS[self.head].label or self.name
+        return self.label or self.name
 
     @property
     def loss_options(self) -> dict[str, object]:
         return dict(self.loss)
 
 
-def _head_variants() -> tuple[Variant, ...]:
-    """One variant per registered head of the study, trained with the head's own loss options."""
-    return tuple(
-        Variant(kind, kind, loss=tuple(cls.study_loss.items()))
-        for kind, cls in HEADS.items()
-        if cls.in_study
-    )
-
-
+# the heads the study trains, in its tables' order, each with its loss options
+STUDY_HEADS: tuple[Variant, ...] = (
+    Variant("deterministic", "deterministic", label="Deterministic"),
+    Variant("diagonal", "diagonal", label="Diagonal"),
+    Variant("full", "full", label="Full"),
+    Variant("ours", "ours", label="Ours (paper)"),
+    Variant("ours_wo_linear", "ours_wo_linear", label="Ours w/o W", ablation=True),
+    Variant("kinematic_tree", "kinematic_tree", loss=(("nll", "exact"),), label="Kinematic tree"),
+)
 # the paper's ablations of its head: the number of samples (Table 7), and its exact NLL
 ABLATIONS: tuple[Variant, ...] = (
     Variant("ours_n1", "ours", num_samples=1, label="Ours, N = 1"),
@@ -79,13 +81,15 @@ ABLATIONS: tuple[Variant, ...] = (
     Variant("ours_exact_nll", "ours", loss=(("nll", "exact"),),
             label="Ours, exact NLL (beyond the paper)"),
 )  # fmt: skip
-VARIANTS: tuple[Variant, ...] = _head_variants() + ABLATIONS
+VARIANTS: tuple[Variant, ...] = STUDY_HEADS + ABLATIONS
 RECOMMENDED = recommended_kind()  # the variant the demo's correlation gates read
 # the study's heads with an uncertainty, and those of them in the main tables and figures
 UNCERTAINTY_HEADS: tuple[str, ...] = tuple(
-    v.name for v in _head_variants() if HEADS[v.head].predicts_uncertainty
+    v.name for v in STUDY_HEADS if HEADS[v.head].predicts_uncertainty
 )
-MAIN_HEADS: tuple[str, ...] = tuple(k for k in UNCERTAINTY_HEADS if not HEADS[k].ablation)
+MAIN_HEADS: tuple[str, ...] = tuple(
+    v.name for v in STUDY_HEADS if v.name in UNCERTAINTY_HEADS and not v.ablation
+)
 # the checkpoints of the video study (handuq.demo.video.METHODS' names) -> the demo's variants
 VIDEO_CHECKPOINTS: dict[str, str] = {"tree": "kinematic_tree", "diagonal": "diagonal"}
 

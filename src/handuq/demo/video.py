@@ -37,9 +37,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from handuq.data.sequences import sequence_labels
-from handuq.evaluation.temporal import box_iou, frame_rr_mpjpe_mm
+from handuq.evaluation.temporal import frame_rr_mpjpe_mm
 from handuq.evaluation.tracks import evaluate_tracks, load_sequence_labels
 from handuq.fileio import read_json
+from handuq.geometry import box_iou
 from handuq.inference.images import Predictor
 from handuq.inference.track_output import TrackOutputs
 from handuq.inference.tracker import DEFAULT_DETECT_EVERY, TrackedHand, Tracker, TrackMotion

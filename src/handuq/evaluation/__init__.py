@@ -42,7 +42,6 @@ from handuq.evaluation.temporal import (
     bone_covariance_m2,
     bone_length_spread_mm,
     bone_length_std_mm,
-    box_iou,
     frame_mpjpe_mm,
     frame_pa_mpjpe_mm,
     frame_rr_mpjpe_mm,
@@ -62,6 +61,7 @@ from handuq.evaluation.uncertainty import (
     spearman,
     uncertainty_metrics,
 )
+from handuq.geometry import box_iou
 
 __all__ = [
     "ALIGNMENTS",

@@ -27,7 +27,6 @@ variances > 0 and at most :data:`VARIANCE_LIMIT_M2`.
 from __future__ import annotations
 
 import array
-import hashlib
 import json
 import os
 import sys
@@ -42,7 +41,7 @@ from scipy.linalg import solve_triangular
 from handuq import signals
 from handuq.errors import InputError
 from handuq.evaluation.calibration import joint_blocks
-from handuq.fileio import read_json
+from handuq.fileio import read_json, sha256_file
 from handuq.geometry import ho3d_to_handuq_covariance, ho3d_to_handuq_points
 from handuq.topology import HO3D_TO_OPENPOSE, JOINT_DIM, NUM_JOINTS, NUM_VERTICES, OUT_DIM
 
@@ -54,7 +53,6 @@ __all__ = [
     "GT_VERTICES_FILE",
     "PRED_SHA256_KEY",
     "PredictedUncertainty",
-    "file_sha256",
     "load_ground_truth",
     "load_inputs",
     "load_predictions",
@@ -337,23 +335,11 @@ def _covariance_from_factor(factor: np.ndarray, path: Path, key: str) -> np.ndar
         return np.swapaxes(inverse, -1, -2) @ inverse
 
 
-def file_sha256(path: str | os.PathLike[str]) -> str:
-    """The SHA-256 (hex) of a file's bytes, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
-    try:
-        with open(path, "rb") as handle:
-            for chunk in iter(lambda: handle.read(1 << 20), b""):
-                digest.update(chunk)
-    except OSError as error:
-        raise InputError(path, f"cannot read: {error.strerror}") from None
-    return digest.hexdigest()
-
-
 def _check_pairing(path: Path, recorded: np.ndarray, pred_path: Path) -> None:
     """Refuse ``path`` when its ``pred_sha256`` entry is not the digest of ``pred_path``."""
     if recorded.ndim != 0 or recorded.dtype.kind != "U":
         raise InputError(path, f"{PRED_SHA256_KEY}: expected a hex string, got {recorded!r}")
-    if str(recorded) != file_sha256(pred_path):
+    if str(recorded) != sha256_file(pred_path):
         raise InputError(
             path,
             f"{PRED_SHA256_KEY} does not match {pred_path}: the two files come from different runs",

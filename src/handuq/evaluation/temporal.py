@@ -30,6 +30,7 @@ from handuq.evaluation.calibration import joint_mahalanobis_sq
 from handuq.evaluation.correlation import bone_lengths_m, bone_map
 from handuq.evaluation.pose import M_TO_MM, point_errors
 from handuq.evaluation.uncertainty import CORRELATION_JOINTS
+from handuq.geometry import box_iou
 from handuq.topology import BONES, JOINT_DIM, NUM_JOINTS
 
 __all__ = [
@@ -41,7 +42,6 @@ __all__ = [
     "bone_covariance_m2",
     "bone_length_spread_mm",
     "bone_length_std_mm",
-    "box_iou",
     "frame_mpjpe_mm",
     "frame_pa_mpjpe_mm",
     "frame_rr_mpjpe_mm",
@@ -388,20 +388,6 @@ class IdentityMetrics:
     def side_error_rate(self) -> float:
         """``side_errors / matches`` (NaN without matches)."""
         return self.side_errors / self.matches if self.matches else float("nan")
-
-
-def box_iou(boxes_a_px: np.ndarray, boxes_b_px: np.ndarray) -> np.ndarray:
-    """Intersection over union ``(K, L)`` of ``boxes_a_px (K, 4)`` and ``boxes_b_px (L, 4)``
-    (``x_min, y_min, x_max, y_max``); 0 where the union has no area."""
-    a = np.asarray(boxes_a_px, dtype=np.float64).reshape(-1, 4)[:, None]
-    b = np.asarray(boxes_b_px, dtype=np.float64).reshape(-1, 4)[None]
-    width = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-    height = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-    inter = width * height
-    area_a = (a[..., 2] - a[..., 0]) * (a[..., 3] - a[..., 1])
-    area_b = (b[..., 2] - b[..., 0]) * (b[..., 3] - b[..., 1])
-    union = area_a + area_b - inter
-    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
 
 def _match_frame(

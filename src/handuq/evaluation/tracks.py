@@ -67,15 +67,20 @@ from handuq.evaluation.temporal import (
     track_coverage,
 )
 from handuq.evaluation.uncertainty import CORRELATION_JOINTS
-from handuq.fileio import DATA_BYTES, SMALL_BYTES, open_regular_file, read_json
+from handuq.fileio import (
+    DATA_BYTES,
+    SMALL_BYTES,
+    RepeatedKey,
+    open_regular_file,
+    read_json,
+    unique_keys,
+)
 from handuq.topology import (
     JOINT_DIM,
-    NUM_BETAS,
-    NUM_HAND_POSE_JOINTS,
     NUM_JOINTS,
-    NUM_VERTICES,
     OUT_DIM,
     ROOT_JOINT,
+    SEQUENCE_LABEL_SHAPES,
 )
 
 __all__ = [
@@ -92,24 +97,11 @@ __all__ = [
 MANIFEST_FILE = "sequences.json"
 COVERAGE_LEVEL = 0.95
 MAX_LINE_BYTES = SMALL_BYTES  # a frame of two hands with --full-covariance is about 0.4 MB
-# the labels of one video: name -> (shape, with "T" frames and "Hn" hands; numpy dtype kinds),
-# as handuq.data.sequences writes them (evaluation may not import data: the same layer)
+# the labels of one video (topology.SEQUENCE_LABEL_SHAPES, as handuq.data.sequences writes
+# them), its track ids of any integer kind
 LABEL_SHAPES: dict[str, tuple[tuple[int | str, ...], str]] = {
-    "time_s": (("T",), "f"),
-    "K": ((3, 3), "f"),
+    **SEQUENCE_LABEL_SHAPES,
     "track_id": (("Hn",), "iu"),
-    "is_right": (("Hn",), "b"),
-    "present": (("T", "Hn"), "b"),
-    "joints_m": (("T", "Hn", NUM_JOINTS, JOINT_DIM), "f"),
-    "vertices_m": (("T", "Hn", NUM_VERTICES, JOINT_DIM), "f"),
-    "box_xyxy_px": (("T", "Hn", 4), "f"),
-    "visibility": (("T", "Hn", NUM_JOINTS), "b"),
-    "severity": (("T", "Hn"), "f"),
-    "occluded": (("T", "Hn"), "b"),
-    "blur_px": (("T",), "f"),
-    "corrupted": (("T", "Hn"), "b"),
-    "mano_pose": (("T", "Hn", JOINT_DIM * (1 + NUM_HAND_POSE_JOINTS)), "f"),
-    "betas": (("Hn", NUM_BETAS), "f"),
 }
 _SCORED_LABELS = ("time_s", "K", "track_id", "is_right", "present", "joints_m", "box_xyxy_px",
                   "corrupted")  # fmt: skip
@@ -290,18 +282,6 @@ class _Bad(Exception):
     """A problem of one value of a line, completed with the file and the line by the reader."""
 
 
-class _RepeatedKey(Exception):
-    pass
-
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    result = dict(pairs)
-    if len(result) != len(pairs):
-        seen: set[str] = set()
-        raise _RepeatedKey(next(k for k, _ in pairs if k in seen or seen.add(k)))
-    return result
-
-
 def _numbers(value: Any, shape: tuple[int, ...], key: str, limit: float | None) -> np.ndarray:
     """``value`` as a float64 array of ``shape``: JSON numbers only (no booleans, strings or
     nulls), finite, and within ``limit`` in absolute value when given."""
@@ -390,15 +370,15 @@ def _parse_hand(hand: Any) -> _Hand:
 
 def _parse_line(line: bytes, frame: int, time_s: np.ndarray, tolerance_s: float) -> list[_Hand]:
     try:
-        record = json.loads(line.decode("utf-8"), object_pairs_hook=_unique_keys)
+        record = json.loads(line.decode("utf-8"), object_pairs_hook=unique_keys)
     except UnicodeDecodeError as error:
         raise _Bad(f"not UTF-8 text (byte {error.start})") from None
     except json.JSONDecodeError as error:
         raise _Bad(f"not valid JSON ({error.msg})") from None
     except RecursionError:
         raise _Bad("not valid JSON (nested too deeply)") from None
-    except _RepeatedKey as error:
-        raise _Bad(f"the key {error.args[0]!r} appears twice in one object") from None
+    except RepeatedKey as error:
+        raise _Bad(f"the key {error.key!r} appears twice in one object") from None
     if not isinstance(record, dict):
         raise _Bad('expected an object {"frame", "time_s", "hands"}')
     missing = [key for key in ("frame", "time_s", "hands") if key not in record]

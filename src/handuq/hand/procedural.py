@@ -35,7 +35,6 @@ from handuq.hand.mesh import DIGIT_RING, surface
 from handuq.hand.skeleton import (
     BONE_LENGTH_RANGES_M,
     HAND_LENGTH_M,
-    MANO_FINGER_JOINTS,
     PALM_FINGERS,
     RADIAL,
     SEGMENT_RATIOS,
@@ -57,6 +56,7 @@ from handuq.topology import (
     FINGERTIP_VERTEX_IDS,
     FREIHAND_FINGERTIP_VERTEX_IDS,
     HO3D_FINGERTIP_VERTEX_IDS,
+    MANO_FINGER_JOINTS,
     NUM_BETAS,
     NUM_MANO_JOINTS,
     NUM_VERTICES,

@@ -18,14 +18,13 @@ from functools import cache
 
 import numpy as np
 
-from handuq.topology import NUM_MANO_JOINTS
+from handuq.topology import MANO_FINGER_JOINTS, NUM_MANO_JOINTS
 
 __all__ = [
     "BONE_LENGTH_RANGES_M",
     "DISTAL",
     "DORSAL",
     "HAND_LENGTH_M",
-    "MANO_FINGER_JOINTS",
     "PALM_FINGERS",
     "RADIAL",
     "SEGMENT_RATIOS",
@@ -39,14 +38,6 @@ __all__ = [
 
 HAND_LENGTH_M = 0.185
 
-# Digits in MANO's joint order; the thumb's first joint is its CMC.
-MANO_FINGER_JOINTS: dict[str, tuple[int, int, int]] = {
-    "index": (1, 2, 3),
-    "middle": (4, 5, 6),
-    "little": (7, 8, 9),
-    "ring": (10, 11, 12),
-    "thumb": (13, 14, 15),
-}
 TIP_ORDER = ("thumb", "index", "middle", "ring", "little")  # order of FINGERTIP_VERTEX_IDS
 
 # Buchholz et al. (1992), joint-centre segment lengths / hand length. Fingers: proximal,

@@ -22,8 +22,8 @@ from functools import cache
 
 import numpy as np
 
-from handuq.hand.skeleton import DORSAL, MANO_FINGER_JOINTS, RADIAL, digit_direction
-from handuq.topology import NUM_MANO_JOINTS
+from handuq.hand.skeleton import DORSAL, RADIAL, digit_direction
+from handuq.topology import MANO_FINGER_JOINTS, NUM_MANO_JOINTS
 
 __all__ = ["flexion_axes", "hands_mean", "pose_basis", "pose_component_std", "synergy_covariance"]
 

@@ -10,8 +10,9 @@ Example::
 
 Pipeline (MediaPipe 0.10.14's ``HandLandmarkTrackingCpu`` for still images, model complexity
 1, re-implemented in numpy; the two ``.tflite`` models ship in ``handuq/weights/detect/``
-with their Apache-2.0 licence and run through ``ai-edge-litert``, ``pip install
-handuq[detect]``):
+with their Apache-2.0 licence and a manifest each (``NAME.json``: sha256, size, source; checked
+by :func:`handuq.weights.checked_file` before the runtime reads the file), and run through
+``ai-edge-litert``, ``pip install handuq[detect]``):
 
 1. Palms: the image letterboxed to 192 x 192 (zero border, RGB in [0, 1]) through
    ``palm_detection_full.tflite``, its 2016 anchors decoded and merged by weighted NMS
@@ -46,9 +47,10 @@ import numpy as np
 
 from handuq.data.crop import warp_affine
 from handuq.errors import HandUQError
+from handuq.geometry import box_iou
+from handuq.inference.limits import DEFAULT_MAX_HANDS
 from handuq.inference.palm_anchors import (
     INPUT_PX,
-    box_iou,
     decode_palms,
     palm_anchors,
     weighted_nms,
@@ -56,30 +58,24 @@ from handuq.inference.palm_anchors import (
 from handuq.topology import NUM_JOINTS
 
 __all__ = [
-    "DEFAULT_MAX_HANDS",
     "DetectedHand",
     "HandDetector",
-    "MODEL_FILES",
+    "MODEL_NAMES",
     "detector_dir",
 ]
 
-DEFAULT_MAX_HANDS = 4
 LANDMARK_PX = 224
 ROI_SCALE = 2.6
 ROI_SHIFT_Y = -0.5  # times the palm box's height, along the hand's up direction
 ROI_ASSOCIATION_IOU = 0.5
 WRIST_KEYPOINT, MIDDLE_BASE_KEYPOINT = 0, 2
-MODEL_FILES = {  # name -> sha256 (from mediapipe-0.10.14's wheel, see weights/detect/README.md)
-    "palm_detection_full.tflite": (
-        "1b14e9422c6ad006cde6581a46c8b90dd573c07ab7f3934b5589e7cea3f89a54"
-    ),
-    "hand_landmark_full.tflite": "11c272b891e1a99ab034208e23937a8008388cf11ed2a9d776ed3d01d0ba00e3",
-}
+PALM_MODEL, LANDMARK_MODEL = "palm_detection_full", "hand_landmark_full"
+MODEL_NAMES = (PALM_MODEL, LANDMARK_MODEL)  # each is NAME.tflite and its manifest NAME.json
 _INSTALL_HINT = "hand detection needs ai-edge-litert: pip install 'handuq[detect]'"
 
 
 def detector_dir() -> Path:
-    """The folder of the shipped detector models."""
+    """The folder of the shipped detector models and their manifests."""
     from handuq.weights import SHIPPED_DIR
 
     return SHIPPED_DIR / "detect"
@@ -144,16 +140,15 @@ def _letterbox(width: int, height: int) -> tuple[float, np.ndarray]:
     return scale, (INPUT_PX - scale * np.array([width, height])) / 2.0
 
 
-def _load_interpreter(path: Path, num_threads: int) -> Any:
+def _load_interpreter(name: str, num_threads: int) -> Any:
+    """The runtime of shipped model ``name``, its file checked against its manifest."""
     try:
         from ai_edge_litert.interpreter import Interpreter
     except ImportError:
         raise HandUQError(_INSTALL_HINT) from None
-    from handuq.weights import sha256_file
+    from handuq.weights import checked_file
 
-    expected = MODEL_FILES[path.name]
-    if not path.is_file() or sha256_file(path) != expected:
-        raise HandUQError(f"{path}: missing or not the shipped model (sha256 {expected[:12]}...)")
+    path = checked_file(detector_dir() / f"{name}.json")
     with _quiet_stderr():  # the runtime prints an "INFO: Created ... delegate" line
         interpreter = Interpreter(model_path=os.fspath(path), num_threads=num_threads)
         interpreter.allocate_tensors()
@@ -178,8 +173,8 @@ def _quiet_stderr() -> Iterator[None]:
 class _Model:
     """A ``.tflite`` model with one float input: ``run(x (1, S, S, 3)) -> {name: array}``."""
 
-    def __init__(self, path: Path, num_threads: int) -> None:
-        self.interpreter = _load_interpreter(path, num_threads)
+    def __init__(self, name: str, num_threads: int) -> None:
+        self.interpreter = _load_interpreter(name, num_threads)
         [self.input] = self.interpreter.get_input_details()
         self.outputs = {d["name"]: d["index"] for d in self.interpreter.get_output_details()}
 
@@ -212,9 +207,8 @@ class HandDetector:
         self.max_hands = int(max_hands)
         self.min_score = float(min_score)
         self.min_presence = float(min_presence)
-        folder = detector_dir()
-        self._palm = _Model(folder / "palm_detection_full.tflite", num_threads)
-        self._landmark = _Model(folder / "hand_landmark_full.tflite", num_threads)
+        self._palm = _Model(PALM_MODEL, num_threads)
+        self._landmark = _Model(LANDMARK_MODEL, num_threads)
         self._anchors = palm_anchors()
 
     def detect(self, image_rgb: np.ndarray) -> list[DetectedHand]:
@@ -267,7 +261,7 @@ class HandDetector:
             region = _Region((box[:2] + box[2:]) / 2.0 + shift, ROI_SCALE * float(size_wh.max()),
                              rotation, palm.score)  # fmt: skip
             regions = [
-                r for r in regions if box_iou(r.box(), region.box()[None])[0] <= ROI_ASSOCIATION_IOU
+                r for r in regions if box_iou(r.box(), region.box())[0, 0] <= ROI_ASSOCIATION_IOU
             ]
             regions.append(region)
         return regions

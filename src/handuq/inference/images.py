@@ -51,7 +51,7 @@ from PIL import Image, UnidentifiedImageError
 
 from handuq.data.crop import crop_affine, hamer_box, warp_affine
 from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD
-from handuq.errors import InputError
+from handuq.errors import InputError, check_each
 from handuq.fileio import open_regular_file
 from handuq.geometry import default_intrinsics, project_covariance, project_points
 from handuq.inference.limits import (
@@ -334,15 +334,13 @@ def _image_hands(
     :class:`InputError` naming the image and the box's index."""
     if given is None:
         return [None]
-    hands = []
-    for k, hand in enumerate(given):
-        try:
-            box = hand_box(hand)
-            _check_box_in_image(box, image_rgb)
-        except ValueError as error:
-            raise InputError(where, f"box {k}: {error}", sample=index) from None
-        hands.append(box)
-    return hands
+
+    def checked(hand: Any) -> HandBox:
+        box = hand_box(hand)
+        _check_box_in_image(box, image_rgb)
+        return box
+
+    return check_each(where, "box", given, checked, sample=index)
 
 
 @dataclass

@@ -216,8 +216,9 @@ def verify_onnx(
 def export_model(
     model: nn.Module,
     out_path: str | os.PathLike[str],
-    full_covariance: bool = True,
+    *,
     opset: int = DEFAULT_OPSET,
+    full_covariance: bool = True,
     atol: float = 0.0,
     rtol: float = 1e-4,
     verify_batch: int = 3,
@@ -270,6 +271,7 @@ def supported_opsets_text() -> str:
 def export_onnx(
     checkpoint: str | os.PathLike[str],
     out_path: str | os.PathLike[str],
+    *,
     opset: int = DEFAULT_OPSET,
     full_covariance: bool = True,
     atol: float = 0.0,
@@ -281,4 +283,6 @@ def export_onnx(
     from handuq.inference.loading import load_uncertainty_model
 
     model = load_uncertainty_model(checkpoint)
-    return export_model(model, out_path, full_covariance, opset, atol, rtol)
+    return export_model(
+        model, out_path, opset=opset, full_covariance=full_covariance, atol=atol, rtol=rtol
+    )

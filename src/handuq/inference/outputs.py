@@ -13,7 +13,7 @@ Convention:
 
 Numerics:
     The distribution is cast to float64 *before* any covariance is formed
-    (:meth:`~handuq.uncertainty.distributions.JointGaussian.to`): a precision factor's
+    (:meth:`~handuq.uncertainty.gaussian.JointGaussian.to`): a precision factor's
     inverse in float32 keeps only about ``c^2 * 6e-8`` of its digits (condition number ``c``;
     about 5e6 for the kinematic tree), and anything that inverts the covariance again (the
     Mahalanobis distance, the log-determinant, the video fusion) needs the float64 one.

@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from handuq.geometry import box_iou
+
 __all__ = [
     "INPUT_PX",
     "MIN_SUPPRESSION_IOU",
     "PalmDetection",
-    "box_iou",
     "decode_palms",
     "palm_anchors",
     "weighted_nms",
@@ -74,14 +75,6 @@ def decode_palms(
     return boxes, keypoints, scores[keep]
 
 
-def box_iou(box: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """IoU ``(N,)`` of ``box (4,)`` with ``boxes (N, 4)``, all x0, y0, x1, y1."""
-    low, high = np.maximum(box[:2], boxes[:, :2]), np.minimum(box[2:], boxes[:, 2:])
-    inter = np.prod(np.clip(high - low, 0.0, None), axis=1)
-    area = np.prod(box[2:] - box[:2]) + np.prod(boxes[:, 2:] - boxes[:, :2], axis=1) - inter
-    return np.where(area > 0, inter / np.maximum(area, 1e-12), 0.0)
-
-
 def weighted_nms(
     boxes: np.ndarray,
     keypoints: np.ndarray,
@@ -96,7 +89,7 @@ def weighted_nms(
     remaining = np.arange(len(scores))
     palms = []
     while remaining.size:
-        overlap = box_iou(boxes[remaining[0]], boxes[remaining]) > min_suppression_iou
+        overlap = box_iou(boxes[remaining[0]], boxes[remaining])[0] > min_suppression_iou
         overlap[0] = True
         group, remaining = remaining[overlap], remaining[~overlap]
         weights = scores[group] / scores[group].sum()

@@ -59,7 +59,7 @@ import numpy as np
 import torch
 from scipy.optimize import linear_sum_assignment
 
-from handuq.geometry import default_intrinsics, project_covariance, project_points
+from handuq.geometry import box_iou, default_intrinsics, project_covariance, project_points
 from handuq.inference.detect import HandDetector
 from handuq.inference.images import HandBox, HandPrediction, Predictor, check_intrinsics
 from handuq.inference.patch_tracking import follow_patch, grey
@@ -79,7 +79,6 @@ __all__ = [
     "TrackMotion",
     "TrackedHand",
     "Tracker",
-    "box_iou_xyxy",
     "set_fused",
 ]
 
@@ -168,16 +167,6 @@ def _observation(
     [rel], [rel_cov] = wrist_relative(prediction.joints_m[None], cov[None])
     wrist = slice(ROOT_JOINT * JOINT_DIM, ROOT_JOINT * JOINT_DIM + JOINT_DIM)
     return rel, 0.5 * (rel_cov + rel_cov.T), prediction.joints_m[ROOT_JOINT], cov[wrist, wrist]
-
-
-def box_iou_xyxy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``(N, M)`` IoU of boxes ``a (N, 4)`` and ``b (M, 4)`` (x0, y0, x1, y1)."""
-    a, b = np.asarray(a, dtype=np.float64)[:, None], np.asarray(b, dtype=np.float64)[None]
-    w = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-    h = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-    inter = w * h
-    area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])  # noqa: E731
-    return inter / np.maximum(area(a) + area(b) - inter, 1e-12)
 
 
 def _inside_fraction(box: np.ndarray, width: int, height: int) -> float:
@@ -381,7 +370,7 @@ class Tracker:
         found = self.detector.detect(rgb)
         boxes = np.array([h.box_xyxy_px for h in found]).reshape(-1, 4)
         tracks = np.array([t.box_xyxy_px for t in self._tracks]).reshape(-1, 4)
-        iou = box_iou_xyxy(tracks, boxes)
+        iou = box_iou(tracks, boxes)
         matched_tracks: set[int] = set()
         used: set[int] = set()
         if iou.size:
@@ -422,7 +411,7 @@ def _without_duplicates(
     """Drop the younger of two tracks whose boxes overlap by more than :data:`DUPLICATE_IOU`
     (two tracks on one hand)."""
     boxes = np.array([t.box_xyxy_px for t, _ in chosen]).reshape(-1, 4)
-    iou = box_iou_xyxy(boxes, boxes)
+    iou = box_iou(boxes, boxes)
     keep = []
     for i, (track, _) in enumerate(chosen):
         older = [j for j, (t, _) in enumerate(chosen) if t.track_id < track.track_id]

@@ -1,5 +1,5 @@
 """HaMeR with an uncertainty head: ViT backbone -> MANO decoder -> hand layer, plus a second
-decoder whose token is read out as a :class:`~handuq.uncertainty.distributions.JointGaussian`.
+decoder whose token is read out as a :class:`~handuq.uncertainty.gaussian.JointGaussian`.
 
 Data flow for ``img (B, 3, crop, crop)``::
 
@@ -35,8 +35,8 @@ from handuq.models.convnet import ConvNet
 from handuq.models.decoder import TransformerDecoder
 from handuq.models.mano_head import ManoHead, ManoParams, mean_pose_rot6d
 from handuq.models.vit import ViT
-from handuq.uncertainty.distributions import JointGaussian
-from handuq.uncertainty.heads import UncertaintyHead, make_head
+from handuq.uncertainty.gaussian import JointGaussian
+from handuq.uncertainty.heads import UncertaintyHead, make_head, recommended_kind
 
 __all__ = [
     "HandPoseModel",
@@ -142,7 +142,8 @@ class HandPoseModel(nn.Module):
 
     Args:
         config: the sizes.
-        head: uncertainty head kind, one of :data:`handuq.uncertainty.heads.HEAD_KINDS`.
+        head: uncertainty head kind, one of :data:`handuq.uncertainty.heads.HEAD_KINDS`;
+            ``None``: the recommended one (:func:`~handuq.uncertainty.heads.recommended_kind`).
         hand_layer: a :class:`HandLayer`, a MANO file path, or ``None`` (procedural hand).
         preset: the preset name, recorded in checkpoints.
     """
@@ -150,20 +151,20 @@ class HandPoseModel(nn.Module):
     def __init__(
         self,
         config: ArchitectureConfig,
-        head: str = "ours",
+        head: str | None = None,
         hand_layer: HandLayer | str | PathLike[str] | None = None,
         preset: str | None = None,
     ) -> None:
         super().__init__()
         self.config = config
         self.preset = preset
-        self.head_kind = head
+        self.head_kind = recommended_kind() if head is None else head
         self.mano_path = None if isinstance(hand_layer, HandLayer | None) else str(hand_layer)
         if not isinstance(hand_layer, HandLayer):
             hand_layer = build_hand_layer(hand_layer)
         self.backbone = build_backbone(config)
         self.mano_head = build_mano_head(config, hand_layer.hands_mean)
-        self.uncertainty_head = build_uncertainty_head(config, head)
+        self.uncertainty_head = build_uncertainty_head(config, self.head_kind)
         self.hand_layer = hand_layer.requires_grad_(False)  # MANO is fixed, never trained
 
     @property

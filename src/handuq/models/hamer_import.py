@@ -41,8 +41,9 @@ from handuq.models.checkpoint import abbreviate_keys, handuq_metadata, write_che
 from handuq.models.config import ArchitectureConfig
 from handuq.models.hamer import build_backbone, build_mano_head, build_uncertainty_head
 from handuq.models.presets import get_preset
+from handuq.registry import lookup
 from handuq.safe_load import read_checkpoint
-from handuq.uncertainty.heads import HEAD_KINDS
+from handuq.uncertainty.heads import HEADS
 from handuq.weights import resolve_checkpoint
 
 __all__ = [
@@ -249,12 +250,11 @@ def map_state_dict(
         are listed in ``report.fresh`` and absent from ``state``.
 
     Raises:
-        InputError: ``head`` differs from the source's head, or is unknown.
+        InputError: ``head`` differs from the source's head.
+        ValueError: ``head`` is not a registered kind.
     """
     source_head = infer_head_kind(source.keys(), path)
     target_head = source_head if head is None else head
-    if target_head not in HEAD_KINDS:
-        raise InputError(path, f"unknown head {target_head!r}; valid: {', '.join(HEAD_KINDS)}")
     if source_head != "deterministic" and target_head != source_head:
         raise InputError(
             path, f"holds a {source_head!r} uncertainty head, cannot import it as {target_head!r}"
@@ -336,6 +336,8 @@ def import_checkpoint(
         CheckpointImportError: a strict import with missing / unexpected / mismatched keys.
     """
     config = get_preset(preset)
+    if head is not None:
+        lookup(HEADS, head, "head kind")  # before a multi-GB file is read
     checkpoint = read_checkpoint(resolve_checkpoint(src))
     if isinstance(checkpoint, Mapping) and "handuq" in checkpoint:
         raise InputError(src, "is already a handuq checkpoint; load it with load_model")

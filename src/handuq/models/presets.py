@@ -55,14 +55,15 @@ def get_preset(name: str) -> ArchitectureConfig:
 
 def build_model(
     preset: str = "tiny",
-    head: str = "ours",
+    head: str | None = None,
     hand_layer: object | str | PathLike[str] | None = None,
 ) -> HandPoseModel:
     """Build a freshly initialised :class:`HandPoseModel` of size ``preset`` with ``head``.
 
     Args:
         preset: one of :data:`MODEL_PRESETS`.
-        head: an uncertainty head kind (:data:`handuq.uncertainty.heads.HEAD_KINDS`).
+        head: an uncertainty head kind (:data:`handuq.uncertainty.heads.HEAD_KINDS`);
+            ``None``: the recommended one.
         hand_layer: a :class:`handuq.hand.HandLayer`, a path to a MANO file (recorded in saved
             checkpoints), or ``None`` for the procedural hand.
     """

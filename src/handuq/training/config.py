@@ -83,12 +83,19 @@ SEED_LIMIT = 2**32  # NumPy's and Lightning's seeds are unsigned 32-bit
 COUNT_LIMIT = 2**31  # counts (batch sizes, steps, workers) are below torch's 32-bit index range
 
 
+def _recommended_head() -> str:
+    """The registry's recommended head kind, a new run's default."""
+    from handuq.uncertainty.heads import recommended_kind
+
+    return recommended_kind()
+
+
 @dataclass
 class ModelConfig:
     """Which model to build (:func:`handuq.models.build_model`) and where its weights start."""
 
     preset: str = "tiny"
-    head: str = "ours"
+    head: str = field(default_factory=_recommended_head)  # the paper preset: "ours"
     mano: str | None = None  # MANO .pkl/.npz; None: the procedural hand
     init_checkpoint: str | None = None  # a handuq checkpoint or a shipped name (handuq.weights)
     freeze_backbone: bool = False  # train the decoders and heads only
@@ -558,7 +565,7 @@ def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
     strategies = ("auto", *StrategyRegistry.available_strategies())
     choices = {
         "model.preset": ("model preset", config.model.preset, tuple(MODEL_PRESETS)),
-        "model.head": ("head", config.model.head, HEAD_KINDS),
+        "model.head": ("head kind", config.model.head, HEAD_KINDS),
         "loss.mse": ("MSE estimator", config.loss.mse, ("mc", "closed_form")),
         "loss.nll": ("NLL", config.loss.nll, NLL_FORMS),
         "loss.uncertainty_target": (

@@ -13,7 +13,8 @@ A run that starts from ``model.init_checkpoint`` records, when it starts, what i
 from in ``RUN/lineage.json`` (:func:`init_lineage`: the file's sha256 and, where a manifest
 describes it, the stages that made it), so that the export lists every stage behind the
 weights even when the starting file has been replaced since (as when a stage continues the
-shipped weights and is exported over them).
+shipped weights and is exported over them). A manifest names that file by the project's names,
+never by this machine's (:func:`portable_checkpoint_name`).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ __all__ = [
     "export_pretrained",
     "heldout_metrics",
     "init_lineage",
+    "portable_checkpoint_name",
     "pretrain",
     "rendered_baselines",
 ]
@@ -108,8 +110,8 @@ def init_lineage(init_checkpoint: str | os.PathLike[str]) -> dict[str, Any]:
     beside the file (``X.json`` for ``X.ckpt``; a shipped name's manifest) when its ``sha256``
     is the file's (a manifest without ``stages`` is one stage), else ``None``: a history
     handuq does not know."""
-    from handuq.fileio import read_json
-    from handuq.weights import resolve_checkpoint, sha256_file
+    from handuq.fileio import read_json, sha256_file
+    from handuq.weights import resolve_checkpoint
 
     path = resolve_checkpoint(init_checkpoint)
     if not path.is_file():
@@ -125,6 +127,31 @@ def init_lineage(init_checkpoint: str | os.PathLike[str]) -> dict[str, Any]:
         if isinstance(described, dict) and described.get("sha256") == sha256:
             stages = described.get("stages") or [_stage(described, 1)]
     return {"init_checkpoint": str(init_checkpoint), "sha256": sha256, "stages": stages}
+
+
+def portable_checkpoint_name(
+    checkpoint: str | None, root: str | os.PathLike[str] | None = None
+) -> str | None:
+    """``checkpoint`` (a ``model.init_checkpoint``) as a manifest names it, by the project's
+    names rather than this machine's: a shipped checkpoint by its name (also when given as its
+    file), a relative path as it is, an absolute path inside ``root`` (default: the working
+    directory, the repository root for its ``make`` targets) relative to it, any other by its
+    file name (the manifest's ``init_checkpoint_sha256`` names the file exactly)."""
+    from handuq.weights import SHIPPED_DIR, shipped_names
+
+    if checkpoint is None or checkpoint in shipped_names():
+        return checkpoint
+    path = Path(checkpoint)
+    if path.suffix == ".ckpt" and path.stem in shipped_names():
+        if path.resolve() == (SHIPPED_DIR / path.name).resolve():
+            return path.stem
+    if not path.is_absolute():
+        return checkpoint
+    base = Path(os.path.abspath(Path.cwd() if root is None else root))
+    try:
+        return Path(os.path.abspath(path)).relative_to(base).as_posix()
+    except ValueError:
+        return path.name
 
 
 def _stage(manifest: dict[str, Any], number: int) -> dict[str, Any]:
@@ -181,10 +208,9 @@ def export_pretrained(
     config, seed, steps and hours; a stage's ``model.init_checkpoint`` is the file of sha256
     ``init_checkpoint_sha256``, the export of the stage before it. ``total_steps`` and
     ``total_cpu_hours`` sum them."""
-    from handuq.fileio import read_json, write_json
+    from handuq.fileio import read_json, sha256_file, write_json
     from handuq.models import load_model, save_model_checkpoint
     from handuq.safe_load import read_checkpoint
-    from handuq.weights import sha256_file
 
     checkpoint, out = Path(checkpoint), Path(out)
     run_dir = checkpoint.parent.parent
@@ -201,7 +227,9 @@ def export_pretrained(
         raise InputError(checkpoint, "not a training checkpoint: it holds no global_step")
     step = state["global_step"]
     model = load_model(checkpoint).eval()
-    save_model_checkpoint(model, out, config=config_to_dict(config))
+    recorded = config_to_dict(config)  # what the weights came from, by the project's names
+    recorded["model"]["init_checkpoint"] = portable_checkpoint_name(config.model.init_checkpoint)
+    save_model_checkpoint(model, out, config=recorded)
     rows = [r for r in read_curve(run_dir / "curve.csv") if r["step"] <= step]
     hours = checkpoint_hours(state, rows)
     train_data = config.data.train[0]
@@ -218,7 +246,7 @@ def export_pretrained(
         "command": f"handuq pretrain --config CONFIG --out RUN --max-steps {max_steps}",
         "checkpoint": f"RUN/checkpoints/{checkpoint.name}",
         **({"init_checkpoint_sha256": lineage["sha256"]} if lineage else {}),
-        "config": config_to_dict(config),
+        "config": recorded,
         "model": {"preset": config.model.preset, "head": config.model.head},
         "seed": config.trainer.seed,
         "steps": step,

@@ -54,7 +54,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from handuq.uncertainty.distributions import JointGaussian
+from handuq.uncertainty.gaussian import JointGaussian
 from handuq.uncertainty.nll import check_target, diagonal_nll, full_nll
 
 __all__ = [
@@ -98,7 +98,7 @@ def sample_mse_mc(
 
     ``1/N sum_n sum_j m_j ||y_j - s_nj||^2`` with ``s = distribution.rsample((N,))``,
     ``N = num_samples``, computed by the distribution's ``sample_mse`` (for
-    :class:`~handuq.uncertainty.distributions.SharedLinearGaussian` the same standard normal
+    :class:`~handuq.uncertainty.heads.ours.SharedLinearGaussian` the same standard normal
     draws go through :func:`handuq.uncertainty.sample_mse.shared_linear_sample_mse`, which never
     forms ``mu + W z_n``).
     """

@@ -5,7 +5,7 @@ Convention:
     ``weight W (d, d)`` shared by the batch or ``None`` (``W = I``), ``mask (B, d)``
     per-coordinate weights or ``None``; ``eps (N, B, d)`` are ``N`` independent standard
     normal draws per hand, drawn here with one ``torch.randn`` from ``generator`` (the call
-    :meth:`~handuq.uncertainty.distributions.SharedLinearGaussian.rsample` makes, so the same
+    :meth:`~handuq.uncertainty.heads.ours.SharedLinearGaussian.rsample` makes, so the same
     generator
     state gives the same draws). With ``s = exp(l / 2)`` and ``z_n = s * eps_n`` the per-hand
     loss ``(B,)`` is::
@@ -15,7 +15,7 @@ Convention:
         q = sum_n ||W z_n||_m^2                 (the only O(N d^2) part).
 
     This is the same function of the same draws as ``mean + W z`` from
-    :meth:`~handuq.uncertainty.distributions.SharedLinearGaussian.rsample` followed by the squared
+    :meth:`~handuq.uncertainty.heads.ours.SharedLinearGaussian.rsample` followed by the squared
     error
     (``handuq.uncertainty.losses._sample_mse_of_draws``, the reference it is tested against),
     without the

@@ -15,11 +15,15 @@ uncertainty checkpoint :data:`DEFAULT_CHECKPOINT` (``handuq-wide-synth-tree``: t
 tree that ``make demo`` fine-tunes on ``handuq-wide-synth``, trained on synthetic hands only)
 is the default of ``handuq predict`` and ``handuq track``; its manifest records the demo's
 settings, its held-out metrics and the tracker's fitted motion models (``motion``).
+
+The hand detector's models (``detect/NAME.tflite``, :mod:`handuq.inference.detect`) have
+manifests of the same kind beside them (``detect/NAME.json``: ``file``, ``sha256``, ``bytes``,
+the ``command`` that extracted it and its ``source``). :func:`checked_file` reads any of these
+manifests and checks the file it names.
 """
 
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 from typing import Any
@@ -29,9 +33,9 @@ from handuq.errors import InputError
 __all__ = [
     "DEFAULT_CHECKPOINT",
     "SHIPPED_DIR",
+    "checked_file",
     "manifest",
     "resolve_checkpoint",
-    "sha256_file",
     "shipped_names",
 ]
 
@@ -45,15 +49,6 @@ def shipped_names() -> list[str]:
     return sorted(p.stem for p in SHIPPED_DIR.glob("*.ckpt") if p.with_suffix(".json").is_file())
 
 
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex sha256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def manifest(name: str) -> dict[str, Any]:
     """The manifest of shipped checkpoint ``name``."""
     from handuq.fileio import read_json  # not at import: the commands' --help reads this module
@@ -63,14 +58,26 @@ def manifest(name: str) -> dict[str, Any]:
     return read_json(SHIPPED_DIR / f"{name}.json")
 
 
-def resolve_checkpoint(name_or_path: str | os.PathLike[str]) -> Path:
-    """A shipped checkpoint's file for its name (its sha256 checked against the manifest),
-    else the path itself."""
-    text = str(name_or_path)
-    if text not in shipped_names():
-        return Path(name_or_path)
-    path = SHIPPED_DIR / f"{text}.ckpt"
-    expected = manifest(text)["sha256"]
+def checked_file(manifest_path: str | os.PathLike[str]) -> Path:
+    """The file that the manifest at ``manifest_path`` names (its ``file``, beside it); a
+    missing file, or one whose sha256 is not the manifest's ``sha256``, raises
+    :class:`InputError` naming the file."""
+    from handuq.fileio import SMALL_BYTES, read_json, sha256_file
+
+    manifest_path = Path(manifest_path)
+    described = read_json(manifest_path, max_bytes=SMALL_BYTES)
+    path, expected = manifest_path.parent / described["file"], described["sha256"]
+    if not path.is_file():
+        raise InputError(path, f"missing (its manifest {manifest_path.name} has sha256 {expected})")
     if sha256_file(path) != expected:
         raise InputError(path, f"sha256 differs from its manifest's {expected}: a damaged file")
     return path
+
+
+def resolve_checkpoint(name_or_path: str | os.PathLike[str]) -> Path:
+    """A shipped checkpoint's file for its name (:func:`checked_file` of its manifest), else
+    the path itself."""
+    text = str(name_or_path)
+    if text not in shipped_names():
+        return Path(name_or_path)
+    return checked_file(SHIPPED_DIR / f"{text}.json")

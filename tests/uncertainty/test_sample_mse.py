@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from handuq.uncertainty.distributions import SharedLinearGaussian
+from handuq.uncertainty.heads.ours import SharedLinearGaussian
 from handuq.uncertainty.losses import _sample_mse_of_draws, sample_mse_mc
 from handuq.uncertainty.sample_mse import _use_gram, shared_linear_sample_mse
 

@@ -1,28 +1,32 @@
 """Checkpoints kept in the repository still load: every shipped backbone (its file matches its
 manifest, and it still scores what the manifest says on freshly rendered held-out hands: a
-corrupted, truncated or swapped file fails) and the committed resumable pre-training runs
-``benchmarks/pretrain_runs/stage2`` and ``stage4`` (read only, never written)."""
+corrupted, truncated or swapped file fails), the shipped tracking checkpoint, and a resumable
+pre-training run of checkpoint format 1 (``tests/weights/format1_run``, read only, never
+written). The pre-training states kept under ``benchmarks/pretrain_runs`` are checked by
+``benchmarks/check_pretrain_runs.py``."""
 
 from __future__ import annotations
 
-from pathlib import Path
+import re
+from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import pytest
 import torch
 
 from handuq.demo.presets import SHIPPED_BACKBONE
+from handuq.fileio import read_json, sha256_file
 from handuq.models import build_model, load_model
 from handuq.models.checkpoint import init_from_checkpoint
 from handuq.training.callbacks import AtomicCheckpointIO
 from handuq.training.config import load_config
 from handuq.training.pretrain import heldout_metrics
 from handuq.training.run import check_resumable, check_resumed_config
-from handuq.weights import SHIPPED_DIR, manifest, sha256_file, shipped_names
+from handuq.weights import SHIPPED_DIR, manifest, shipped_names
 
 PRESETS = {"handuq-tiny-synth": "tiny-cnn", "handuq-wide-synth": "wide-cnn"}  # backbones
 TRACKING = {"handuq-wide-synth-tree": ("wide-cnn", "kinematic_tree")}  # uncertainty heads
 BACKBONES = [name for name in shipped_names() if name in PRESETS]
-RUNS = Path(__file__).resolve().parents[1] / "benchmarks" / "pretrain_runs"
+FORMAT1_RUN = Path(__file__).resolve().parent / "format1_run"
 
 
 def test_the_demos_backbone_and_no_unknown_one_is_shipped():
@@ -69,28 +73,19 @@ def test_a_training_config_loads_it_by_name(name):
         assert torch.equal(value, shipped[f"backbone.{key}"])
 
 
-@pytest.mark.parametrize("stage", ["stage2", "stage4"])
-def test_the_committed_pretraining_run_is_accepted_by_the_resume_reader(stage):
-    folder = RUNS / stage
-    last = folder / "last.ckpt"
+def test_a_committed_format_1_pretraining_run_is_accepted_by_the_resume_reader():
+    """The state of a run written before the config's format 2 (``num_samples`` under
+    ``model``): a run in progress stays resumable across format changes."""
+    last = FORMAT1_RUN / "last.ckpt"
     check_resumable(last)
-    config = load_config(folder / "config.yaml", [])
-    check_resumed_config(config, folder, last)
+    config = load_config(FORMAT1_RUN / "config.yaml", [])
+    assert config.preset == "pretrain" and config.loss.num_samples == 25
+    check_resumed_config(config, FORMAT1_RUN, last)
     checkpoint = AtomicCheckpointIO().load_checkpoint(last)
     assert checkpoint["global_step"] > 0 and checkpoint["optimizer_states"]
     assert checkpoint["handuq"]["config"] is not None
     model = load_model(last)
     assert (model.preset, model.head_kind) == (config.model.preset, config.model.head)
-
-
-def test_the_committed_start_of_the_wide_backbones_last_stage_is_the_file_it_started_from():
-    """``benchmarks/pretrain_runs/wide-cnn/step-007500-export.ckpt`` is what stage 2 of
-    ``handuq-wide-synth`` started from (its manifest's ``init_checkpoint_sha256``), so that
-    stage can be rerun from the repository."""
-    start = RUNS / "wide-cnn" / "step-007500-export.ckpt"
-    shipped = manifest("handuq-wide-synth")
-    assert sha256_file(start) == shipped["init_checkpoint_sha256"]
-    assert [s["steps"] for s in shipped["stages"]] == [7500, 10000]
 
 
 @pytest.mark.parametrize("name", sorted(TRACKING))
@@ -114,3 +109,41 @@ def test_the_tracking_checkpoint_is_shipped_with_its_motion_models_and_scores_it
                                 scene=expected["scene"], image_px=expected["image_px"])  # fmt: skip
     assert fresh["pa_mpjpe_mm"] == pytest.approx(expected["pa_mpjpe_mm"], rel=0.02)
     assert fresh["mpjpe_mm"] == pytest.approx(expected["mpjpe_mm"], rel=0.02)
+
+
+def _strings(value):
+    if isinstance(value, dict):
+        value = list(value.values())
+    if isinstance(value, list):
+        for item in value:
+            yield from _strings(item)
+    elif isinstance(value, str):
+        yield value
+
+
+def _absolute_paths(text):
+    """The words of ``text`` (split at spaces and ``=``) that are absolute paths."""
+    words = re.split(r"[\s=]+", text)
+    return [w for w in words if PurePosixPath(w).is_absolute() or PureWindowsPath(w).is_absolute()
+            or w.startswith("~")]  # fmt: skip
+
+
+def test_absolute_paths_are_found_in_values_and_commands():
+    command = "--set model.init_checkpoint=/work/run/step.ckpt"
+    assert _absolute_paths(command) == ["/work/run/step.ckpt"]
+    assert _absolute_paths(r"C:\runs\a.ckpt") and _absolute_paths("~/runs/a.ckpt")
+    assert _absolute_paths("handuq pretrain --out RUN2 --set x=RUN1/checkpoints/s.ckpt") == []
+
+
+MANIFESTS = sorted(SHIPPED_DIR.rglob("*.json"))
+
+
+@pytest.mark.parametrize(
+    "path", MANIFESTS, ids=[p.relative_to(SHIPPED_DIR).as_posix() for p in MANIFESTS]
+)
+def test_no_shipped_manifest_names_a_path_of_the_machine_it_was_made_on(path):
+    """A manifest names what its weights came from by the project's names (a shipped name,
+    ``RUN/...``, a path relative to the repository), in its values and in its commands.
+    Catches: ``handuq-tiny-synth``'s stage 2 recording ``/work/pretrain_runs/...``."""
+    found = [w for text in _strings(read_json(path)) for w in _absolute_paths(text)]
+    assert found == []

@@ -9,6 +9,12 @@ the whitened residual ``w = S^-1 r`` and the capacitance ``C = I_R + G^T G`` (Wo
     r^T Sigma^-1 r = ||w||^2 - ||L^-1 G^T w||^2,     C = L L^T        O(d R + R^3)
     log det Sigma  = sum l + 2 sum log diag(L)
     a draw         = S (G eps_R + eps_d)                               R + d normals
+
+==================  ==============================================  ===================
+kind                handuq readout                                  release key
+==================  ==============================================  ===================
+low_rank[_16]       ``log_var`` (F -> d), ``factor`` (F -> d R)     beyond the paper
+==================  ==============================================  ===================
 """
 
 from __future__ import annotations
@@ -16,17 +22,12 @@ from __future__ import annotations
 import functools
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-from handuq.uncertainty.distributions import (
-    LOG_2PI,
-    JointGaussian,
-    _check_shape,
-    _full_precision,
-    _promote,
-)
+from handuq.uncertainty.gaussian import LOG_2PI, JointGaussian, check_shape, full_precision, promote
+from handuq.uncertainty.heads.base import UncertaintyHead, register_head
 
-__all__ = ["LowRankGaussian"]
+__all__ = ["LowRank16Head", "LowRankGaussian", "LowRankHead"]
 
 
 class LowRankGaussian(JointGaussian):
@@ -40,10 +41,10 @@ class LowRankGaussian(JointGaussian):
 
     def __init__(self, mean: Tensor, log_var: Tensor, factor: Tensor) -> None:
         super().__init__(mean)
-        _check_shape("log_var", log_var, (self.batch_size, self.dim))
-        _check_shape("factor", factor, (self.batch_size, self.dim, None))
-        self.log_var = _promote(log_var).to(self.dtype)
-        self.factor = _promote(factor).to(self.dtype)
+        check_shape("log_var", log_var, (self.batch_size, self.dim))
+        check_shape("factor", factor, (self.batch_size, self.dim, None))
+        self.log_var = promote(log_var).to(self.dtype)
+        self.factor = promote(factor).to(self.dtype)
 
     def _parameters(self) -> tuple[Tensor, Tensor, Tensor]:
         return self._mean, self.log_var, self.factor
@@ -58,30 +59,30 @@ class LowRankGaussian(JointGaussian):
         return torch.exp(0.5 * self.log_var)
 
     @functools.cached_property
-    @_full_precision
+    @full_precision
     def cov_factor(self) -> Tensor:
         """``S G (B, d, R)`` (m), torch's ``cov_factor``."""
         return self._std.unsqueeze(-1) * self.factor
 
     @functools.cached_property
-    @_full_precision
+    @full_precision
     def covariance(self) -> Tensor:
         factor = self.cov_factor
         return factor @ factor.mT + torch.diag_embed(self.log_var.exp())
 
     @functools.cached_property
-    @_full_precision
+    @full_precision
     def variance(self) -> Tensor:
         return self.cov_factor.square().sum(-1) + self.log_var.exp()
 
     @functools.cached_property
-    @_full_precision
+    @full_precision
     def _capacitance_tril(self) -> Tensor:
         """``L (B, R, R)`` with ``L L^T = I + G^T G``."""
         eye = torch.eye(self.rank, device=self.device, dtype=self.dtype)
         return torch.linalg.cholesky(eye + self.factor.mT @ self.factor)
 
-    @_full_precision
+    @full_precision
     def log_prob(self, value: Tensor) -> Tensor:
         w = self._flat_residual(value) / self._std
         projected = self.factor.mT @ w.unsqueeze(-1)  # (B, R, 1)
@@ -101,8 +102,43 @@ class LowRankGaussian(JointGaussian):
         correlated = (self.factor @ shared.permute(1, 2, 0)).permute(2, 0, 1)  # (S, B, d)
         return self._std * (correlated + own)
 
-    @_full_precision
+    @full_precision
     def to_torch(self) -> torch.distributions.LowRankMultivariateNormal:
         return torch.distributions.LowRankMultivariateNormal(
             self.flat_mean, cov_factor=self.cov_factor, cov_diag=self.log_var.exp()
         )
+
+
+@register_head
+class LowRankHead(UncertaintyHead):
+    """A low-rank plus diagonal covariance of rank :attr:`rank` (:class:`LowRankGaussian`):
+    ``log_var = Linear(F, d)`` and the dimensionless ``factor = Linear(F, d R)``.
+
+    ``factor`` keeps PyTorch's default initialisation: at ``G = 0`` the NLL's gradient with
+    respect to ``G`` is zero, so a zero start would never leave the diagonal model.
+    """
+
+    kind = "low_rank"
+    rank = 4
+    parameter_note = "beyond the paper: d_o (R + 1) outputs"
+
+    @classmethod
+    def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
+        return f"d_f d_o ({cls.rank} + 2)", d_f * d_o * (cls.rank + 2)
+
+    def __init__(self, in_features: int, **kwargs) -> None:
+        super().__init__(in_features, **kwargs)
+        self.log_var = nn.Linear(in_features, self.out_dim)
+        self.factor = nn.Linear(in_features, self.out_dim * self.rank)
+
+    def distribution(self, features: Tensor, mean: Tensor) -> LowRankGaussian:
+        factor = self.factor(features).reshape(features.shape[0], self.out_dim, self.rank)
+        return LowRankGaussian(mean, self.log_var(features), factor)
+
+
+@register_head
+class LowRank16Head(LowRankHead):
+    """:class:`LowRankHead` of rank 16."""
+
+    kind = "low_rank_16"
+    rank = 16

@@ -1,4 +1,5 @@
-"""Synthetic photos with known hands, for measuring a hand detector (:mod:`.detect`).
+"""Synthetic photos with known hands, for measuring a hand detector
+(:mod:`handuq.inference.detect`; scored by :mod:`handuq.evaluation.detection`).
 
 Each scene is a ``size_px x size_px`` textured background
 (:func:`handuq.data.render.procedural_background`) with 0, 1 or 2 rendered hands pasted at
@@ -14,13 +15,18 @@ is within 60 degrees of the direction to the camera or away from it, ``"edge"`` 
 The procedural hand's palm and back look much alike, so a mirrored right palm is also a
 plausible right back: only the side of a hand whose view is known *and shown* is decidable,
 and a detector's side is scored on palm views (see ``benchmarks/bench_detect.py``).
+
+Example::
+
+    from handuq.data.detection_scenes import detection_scenes
+
+    scenes = detection_scenes(24, seed=7)
+    scenes[0].image_rgb, scenes[0].hands  # (512, 512, 3) uint8, tuple of SceneHand
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from PIL import Image
@@ -31,12 +37,9 @@ from handuq.geometry import project_points
 
 __all__ = [
     "DetectionScene",
-    "DetectionScores",
     "SceneHand",
-    "box_iou_xyxy",
     "detection_scenes",
     "render_hand",
-    "score_detections",
 ]
 
 RENDER_PX = 320  # a hand is rendered at this size, then scaled to its place
@@ -213,72 +216,3 @@ def detection_scenes(
         pixels = np.rint(np.clip(image, 0.0, 1.0) * 255.0).astype(np.uint8)
         scenes.append(DetectionScene(pixels, tuple(hands)))
     return scenes
-
-
-def box_iou_xyxy(a: Sequence[float], b: Sequence[float]) -> float:
-    """IoU of two boxes ``(x0, y0, x1, y1)``."""
-    x0, y0 = max(a[0], b[0]), max(a[1], b[1])
-    x1, y1 = min(a[2], b[2]), min(a[3], b[3])
-    inter = max(0.0, x1 - x0) * max(0.0, y1 - y0)
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
-@dataclass(frozen=True)
-class DetectionScores:
-    """A detector against the truth of :func:`detection_scenes`.
-
-    A true hand is matched to the unmatched found box of highest IoU with its joints' box
-    (greedy, true hands in order); ``recall`` is the share matched at IoU >= 0.5 and
-    ``mean_iou`` the mean best IoU over all true hands (0 for a missed one);
-    ``false_per_empty_image`` the found hands per hand-free image; ``side_accuracy_palm`` the
-    share of matched palm-view hands given the right side (``side_accuracy_back``: back views,
-    ``side_accuracy_all``: every view).
-    """
-
-    hands: int
-    recall: float
-    mean_iou: float
-    false_per_empty_image: float
-    side_accuracy_palm: float
-    side_accuracy_back: float
-    side_accuracy_all: float
-    palm_hands_matched: int
-    back_hands_matched: int
-
-
-def score_detections(
-    scenes: Sequence[DetectionScene], found: Sequence[Sequence[Any]], min_iou: float = 0.5
-) -> DetectionScores:
-    """Score ``found`` (per scene, hands with ``box_xyxy_px`` and ``is_right``)."""
-    ious, sides, empty, false = [], [], 0, 0
-    by_view: dict[str, list[bool]] = {"palm": [], "back": [], "edge": []}
-    for scene, hands in zip(scenes, found, strict=True):
-        if not scene.hands:
-            empty += 1
-            false += len(hands)
-        free = list(range(len(hands)))
-        for truth in scene.hands:
-            overlaps = [box_iou_xyxy(truth.joints_box_xyxy_px, hands[k].box_xyxy_px) for k in free]
-            best = int(np.argmax(overlaps)) if overlaps else -1
-            ious.append(overlaps[best] if overlaps else 0.0)
-            if overlaps and overlaps[best] >= min_iou:
-                correct = bool(hands[free.pop(best)].is_right) == truth.is_right
-                sides.append(correct)
-                by_view[truth.view].append(correct)
-    matched = np.asarray(ious) >= min_iou
-    return DetectionScores(
-        hands=len(ious),
-        recall=float(matched.mean()) if ious else float("nan"),
-        mean_iou=float(np.mean(ious)) if ious else float("nan"),
-        false_per_empty_image=false / empty if empty else float("nan"),
-        side_accuracy_palm=_share(by_view["palm"]),
-        side_accuracy_back=_share(by_view["back"]),
-        side_accuracy_all=_share(sides),
-        palm_hands_matched=len(by_view["palm"]),
-        back_hands_matched=len(by_view["back"]),
-    )
-
-
-def _share(flags: list[bool]) -> float:
-    return float(np.mean(flags)) if flags else float("nan")

@@ -1,4 +1,5 @@
-"""A Gaussian whose precision follows the hand's kinematic tree: O(d) parameters, exact density.
+"""handuq's kinematic tree: a precision that follows the hand's skeleton, O(d) parameters and
+an exact density.
 
 The residual ``r`` of the joints is the root's (the wrist's) translation plus the joints' residual
 relative to the root, ``s_j = r_j - r_root``, and on that part each joint follows its parent
@@ -26,6 +27,13 @@ root's children). Hence, all O(d) per hand without a factorisation::
 ``A = 0`` gives root-relative joints independent of each other; ``A_j = I`` with a small noise
 makes a child follow its parent, so that the bone vectors ``r_j - r_p(j) = e_j`` are much
 tighter than the joints themselves. The covariance ``U^-1 U^-T`` is dense.
+
+==================  ==============================================  ===================
+kind                handuq readout                                  release key
+==================  ==============================================  ===================
+kinematic_tree      ``noise_log_std`` (F -> d), ``noise_offdiag``   beyond the paper
+                    (F -> d), ``link`` (F -> 9 x 15)
+==================  ==============================================  ===================
 """
 
 from __future__ import annotations
@@ -34,20 +42,15 @@ import functools
 from collections.abc import Sequence
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from handuq.topology import JOINT_DIM, JOINT_PARENTS
-from handuq.uncertainty.distributions import (
-    LOG_2PI,
-    JointGaussian,
-    _check_shape,
-    _full_precision,
-    _promote,
-    terms_of_covariance,
-)
+from handuq.uncertainty import gaussian
+from handuq.uncertainty.gaussian import LOG_2PI, JointGaussian, check_shape, full_precision, promote
+from handuq.uncertainty.heads.base import UncertaintyHead, register_head
 from handuq.uncertainty.linalg import lower_inverse, symmetrised, tril_inverse_blocked
 
-__all__ = ["KinematicTreeGaussian", "linked_joints", "tree_levels"]
+__all__ = ["KinematicTreeGaussian", "KinematicTreeHead", "linked_joints", "roots_of", "tree_levels"]
 
 
 def tree_levels(parents: Sequence[int]) -> list[list[int]]:
@@ -111,12 +114,12 @@ class KinematicTreeGaussian(JointGaussian):
         )
         self._root_index = torch.tensor(roots_of(self.parents), device=self.device)
         self._is_root = torch.tensor([p < 0 for p in self.parents], device=self.device)
-        _check_shape("noise_tril", noise_tril, (b, k, JOINT_DIM, JOINT_DIM))
-        _check_shape("link", link, (b, k, JOINT_DIM, JOINT_DIM))
-        self.noise_tril = torch.tril(_promote(noise_tril).to(self.dtype))
+        check_shape("noise_tril", noise_tril, (b, k, JOINT_DIM, JOINT_DIM))
+        check_shape("link", link, (b, k, JOINT_DIM, JOINT_DIM))
+        self.noise_tril = torch.tril(promote(noise_tril).to(self.dtype))
         linked = torch.tensor(linked_joints(self.parents), device=self.device, dtype=torch.long)
         acts = torch.zeros(k, dtype=torch.bool, device=self.device).index_fill(0, linked, True)
-        self.link = torch.where(acts[:, None, None], _promote(link).to(self.dtype), 0.0)
+        self.link = torch.where(acts[:, None, None], promote(link).to(self.dtype), 0.0)
 
     def _parameters(self) -> tuple[Tensor, Tensor, Tensor]:
         return self._mean, self.noise_tril, self.link
@@ -132,7 +135,7 @@ class KinematicTreeGaussian(JointGaussian):
 
     # --- the factor --------------------------------------------------------------------
     @functools.cached_property
-    @_full_precision
+    @full_precision
     def precision_factor(self) -> Tensor:
         """``U = D T (B, d, d)``, block lower triangular, with ``precision = U^T U``."""
         b, k = self.batch_size, self.num_joints
@@ -149,22 +152,22 @@ class KinematicTreeGaussian(JointGaussian):
 
     # --- statistics --------------------------------------------------------------------
     @functools.cached_property
-    @_full_precision
+    @full_precision
     def covariance(self) -> Tensor:
         return symmetrised(self.scale_tril @ self.scale_tril.mT)
 
     @functools.cached_property
-    @_full_precision
+    @full_precision
     def variance(self) -> Tensor:
         return self.scale_tril.square().sum(-1)
 
     @functools.cached_property
-    @_full_precision
+    @full_precision
     def scale_tril(self) -> Tensor:
         """``U^-1 (B, d, d)``, lower triangular: the covariance's Cholesky factor."""
         return lower_inverse(self.precision_factor)
 
-    @_full_precision
+    @full_precision
     def log_prob(self, value: Tensor) -> Tensor:
         r = self._flat_residual(value).reshape(self.batch_size, self.num_joints, JOINT_DIM)
         z = (self.noise_tril @ self._innovation(r)[..., None]).squeeze(-1)
@@ -185,11 +188,67 @@ class KinematicTreeGaussian(JointGaussian):
         draws = relative + torch.where(is_root[:, None], own, 0.0)[:, :, self._root_index]
         return draws.reshape(s, b, self.dim)
 
-    @_full_precision
+    @full_precision
     def to_torch(self) -> torch.distributions.MultivariateNormal:
         return torch.distributions.MultivariateNormal(self.flat_mean, scale_tril=self.scale_tril)
 
     def export_terms(self, full_covariance: bool) -> tuple[Tensor, ...]:
         """The covariance ``U^-1 U^-T`` through :func:`tril_inverse_blocked` (no solve)."""
         scale = tril_inverse_blocked(self.precision_factor)
-        return terms_of_covariance(scale @ scale.mT, full_covariance)
+        return gaussian.terms_of_covariance(scale @ scale.mT, full_covariance)
+
+
+@register_head
+class KinematicTreeHead(UncertaintyHead):
+    """A precision that follows the kinematic tree (:class:`KinematicTreeGaussian`).
+
+    Per joint ``j`` (parents :data:`handuq.topology.JOINT_PARENTS`): ``noise_log_std`` gives
+    ``a_j (3,)``, ``noise_offdiag`` the strictly-lower entries ``n_j (3,)`` of a unit lower
+    triangle, so ``D_j = diag(exp(-a_j)) (I + N_j)`` (``a`` a log standard deviation, as the
+    Full head's); ``link`` gives ``A_j (3, 3)`` for the 15 joints below the wrist's children
+    (:func:`linked_joints`). ``noise_offdiag`` and ``link`` start
+    at zero, so a fresh head has independent wrist-relative joints with diagonal noise.
+    ``2 d + 9 x 15 = 261`` outputs, against Full's 2016.
+    """
+
+    kind = "kinematic_tree"
+    recommended = True
+    parameter_note = "beyond the paper: 2 d_o + 9 x 15 outputs, O(d_o) log-det and draws"
+
+    @classmethod
+    def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
+        links = JOINT_DIM * JOINT_DIM * len(linked_joints(JOINT_PARENTS))
+        return f"d_f (3 d_o + {links})", d_f * (3 * d_o + links)
+
+    def __init__(self, in_features: int, **kwargs) -> None:
+        super().__init__(in_features, **kwargs)
+        k, d = self.num_joints, self.out_dim
+        if k != len(JOINT_PARENTS):
+            raise ValueError(
+                f"out_dim: the kinematic tree head needs the {len(JOINT_PARENTS)} joints"
+                f" ({3 * len(JOINT_PARENTS)} outputs), got {d}"
+            )
+        linked = linked_joints(JOINT_PARENTS)
+        self.noise_log_std = nn.Linear(in_features, d)
+        self.noise_offdiag = nn.Linear(in_features, d)
+        self.link = nn.Linear(in_features, JOINT_DIM * JOINT_DIM * len(linked))
+        for layer in (self.noise_offdiag, self.link):
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+        rows, cols = torch.tril_indices(JOINT_DIM, JOINT_DIM, offset=-1)
+        self.register_buffer("_tril_rows", rows, persistent=False)
+        self.register_buffer("_tril_cols", cols, persistent=False)
+        self.register_buffer("_linked", torch.tensor(linked), persistent=False)
+
+    def distribution(self, features: Tensor, mean: Tensor) -> KinematicTreeGaussian:
+        b, k = features.shape[0], self.num_joints
+        # the factor in at least float32, also under a bfloat16 autocast (its log-det is exp'd)
+        dtype = torch.promote_types(features.dtype, torch.float32)
+        log_std = self.noise_log_std(features).to(dtype).reshape(b, k, JOINT_DIM)
+        offdiag = self.noise_offdiag(features).to(dtype).reshape(b, k, JOINT_DIM)
+        unit = torch.eye(JOINT_DIM, dtype=dtype, device=offdiag.device).repeat(b, k, 1, 1)
+        unit[:, :, self._tril_rows, self._tril_cols] = offdiag
+        noise_tril = torch.exp(-log_std).unsqueeze(-1) * unit
+        links = self.link(features).to(dtype).reshape(b, -1, JOINT_DIM, JOINT_DIM)
+        link = links.new_zeros(b, k, JOINT_DIM, JOINT_DIM).index_copy(1, self._linked, links)
+        return KinematicTreeGaussian(mean, noise_tril, link)

@@ -5,20 +5,21 @@ import pytest
 import torch
 from torch import nn
 
-from handuq.uncertainty.distributions import DiagonalGaussian, FullGaussian, SharedLinearGaussian
 from handuq.uncertainty.heads import (
     HEAD_KINDS,
     HEADS,
-    FullHead,
     UncertaintyHead,
     make_head,
     parameter_count,
     recommended_kind,
     trainable_parameters,
 )
-from handuq.uncertainty.kinematic import KinematicTreeGaussian
+from handuq.uncertainty.heads.diagonal import DiagonalGaussian
+from handuq.uncertainty.heads.full import FullGaussian, FullHead
+from handuq.uncertainty.heads.kinematic_tree import KinematicTreeGaussian
+from handuq.uncertainty.heads.low_rank import LowRankGaussian
+from handuq.uncertainty.heads.ours import SharedLinearGaussian
 from handuq.uncertainty.losses import UncertaintyLoss
-from handuq.uncertainty.low_rank import LowRankGaussian
 
 IN_FEATURES = 32
 
@@ -40,7 +41,6 @@ def test_registry_lists_the_kinds_and_rejects_unknown_ones():
         "low_rank", "low_rank_16",
     )  # fmt: skip
     assert recommended_kind() == "kinematic_tree"
-    assert all(HEADS[kind].label for kind in HEAD_KINDS)
     with pytest.raises(ValueError) as info:
         make_head("diag", IN_FEATURES)
     for kind in HEAD_KINDS:

@@ -9,15 +9,13 @@ from hypothesis import strategies as st
 from torch.distributions import MultivariateNormal
 
 from handuq.topology import JOINT_PARENTS
-from handuq.uncertainty.distributions import (
-    DiagonalGaussian,
-    FullGaussian,
-    JointGaussian,
-    SharedLinearGaussian,
-)
-from handuq.uncertainty.heads import make_head
-from handuq.uncertainty.kinematic import KinematicTreeGaussian, tree_levels
-from handuq.uncertainty.low_rank import LowRankGaussian
+from handuq.uncertainty.gaussian import JointGaussian
+from handuq.uncertainty.heads import HEAD_KINDS, HEADS, make_head
+from handuq.uncertainty.heads.diagonal import DiagonalGaussian
+from handuq.uncertainty.heads.full import FullGaussian
+from handuq.uncertainty.heads.kinematic_tree import KinematicTreeGaussian, tree_levels
+from handuq.uncertainty.heads.low_rank import LowRankGaussian
+from handuq.uncertainty.heads.ours import SharedLinearGaussian
 
 F64 = torch.float64
 
@@ -104,7 +102,19 @@ def _tree_covariance_loop(noise, link, parents):
     return cov
 
 
+# the kinds with an independent reference in _make: every distribution class of the registry
 KINDS = ("diagonal", "full", "ours", "ours_wo_linear", "kinematic_tree", "low_rank")
+
+
+def test_every_registered_distribution_has_an_independent_reference():
+    """A head whose Gaussian is a new class needs its reference here (its contract is checked
+    for every registered head in ``tests/uncertainty/test_contract.py``)."""
+    gen = torch.Generator().manual_seed(0)
+    referenced = {type(_make(kind, 1, 21, gen)[0]) for kind in KINDS}
+    for kind in HEAD_KINDS:
+        if HEADS[kind].predicts_uncertainty:
+            _, dist = make_head(kind, 4)(torch.randn(1, 4))
+            assert type(dist) in referenced, kind
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -138,22 +148,6 @@ def test_diagonal_log_prob_by_hand():
     # each coordinate is one standard deviation away: -1/2 (3 + log(1*4*0.25) + 3 log 2 pi)
     expected = -0.5 * (3.0 + 0.0 + 3.0 * math.log(2 * math.pi))
     assert DiagonalGaussian(mean, log_var).log_prob(y).item() == pytest.approx(expected)
-
-
-@pytest.mark.parametrize("kind", KINDS)
-def test_rsample_empirical_covariance_matches(kind):
-    gen = torch.Generator().manual_seed(7)
-    dist, cov = _make(kind, 2, 3, gen)
-    n = 40_000
-    draws = dist.rsample((n,), generator=gen).reshape(n, 2, 9)
-    centred = draws - draws.mean(0)
-    empirical = torch.einsum("nbi,nbj->bij", centred, centred) / (n - 1)
-    # standard error of a sample covariance entry: sqrt((S_ii S_jj + S_ij^2) / n)
-    var = torch.diagonal(cov, dim1=-2, dim2=-1)
-    stderr = torch.sqrt((var.unsqueeze(-1) * var.unsqueeze(-2) + cov.square()) / n)
-    assert ((empirical - cov).abs() <= 5 * stderr).all()
-    mean_err = (draws.mean(0) - dist.mean.reshape(2, 9)).abs()
-    assert (mean_err <= 5 * torch.sqrt(var / n)).all()
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -345,18 +339,6 @@ def test_log_prob_gradcheck(kind):
     assert torch.autograd.gradcheck(fn, inputs)
 
 
-@pytest.mark.parametrize(
-    "kind", ["diagonal", "full", "ours", "ours_wo_linear", "kinematic_tree", "low_rank"]
-)
-def test_to_float64_keeps_the_distribution(kind):
-    torch.manual_seed(3)
-    head = make_head(kind, 16, regress_mean=True)
-    _, dist = head(torch.randn(4, 16))
-    wide = dist.to(torch.float64)
-    assert type(wide) is type(dist) and wide.dtype == torch.float64
-    torch.testing.assert_close(wide.covariance.float(), dist.covariance, rtol=1e-4, atol=1e-7)
-
-
 def test_kinematic_tree_precision_is_sparse_on_the_tree_and_draws_solve_the_factor():
     gen = torch.Generator().manual_seed(5)
     dist, _ = _make("kinematic_tree", 2, 21, gen)
@@ -412,30 +394,6 @@ def test_low_rank_matches_torch_low_rank_multivariate_normal():
     y = dist.mean + 0.05 * torch.randn(3, 21, 3, generator=gen, dtype=F64)
     torch.testing.assert_close(dist.log_prob(y), reference.log_prob(y.reshape(3, 63)))
     torch.testing.assert_close(dist.covariance, reference.covariance_matrix)
-
-
-@pytest.mark.parametrize("kind", KINDS)
-def test_export_terms_equal_the_distribution(kind):
-    gen = torch.Generator().manual_seed(2)
-    dist, _ = _make(kind, 2, 21, gen)
-    joint_cov, uncertainty, cov = dist.export_terms(full_covariance=True)
-    torch.testing.assert_close(cov, dist.covariance)
-    torch.testing.assert_close(joint_cov, dist.joint_covariance)
-    torch.testing.assert_close(uncertainty, dist.uncertainty)
-    assert len(dist.export_terms(full_covariance=False)) == 2
-
-
-@pytest.mark.parametrize("kind", KINDS)
-def test_detach_mean_stops_only_the_mean_gradient(kind):
-    gen = torch.Generator().manual_seed(4)
-    dist, _ = _make(kind, 2, 4, gen)
-    params = [p.detach().clone().requires_grad_(True) if p is not None else None
-              for p in dist._parameters()]  # fmt: skip
-    rebuilt = type(dist)(*params, **dist._options()).detach_mean()
-    y = params[0].detach() + 0.01
-    rebuilt.log_prob(y).sum().backward()
-    assert params[0].grad is None
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in params[1:] if p is not None)
 
 
 @pytest.mark.parametrize("kind", KINDS)

@@ -2,6 +2,7 @@
 
 import contextlib
 import copy
+import inspect
 import io
 import types
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from handuq.cli import main
+from handuq.cli import build_parser, main
 from handuq.errors import HandUQError, InputError
 from handuq.inference.onnx_export import (
     OUTPUT_NAMES,
@@ -188,6 +189,25 @@ def test_deterministic_and_foreign_checkpoints_are_refused(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(text) in err[0]
     assert not list(tmp_path.glob("*.onnx"))
+
+
+@pytest.mark.parametrize(
+    ("flags", "full_covariance"),
+    [([], True), (["--full-covariance"], True), (["--no-full-covariance"], False)],
+)
+def test_full_covariance_flag_matches_predict_and_infer(flags, full_covariance):
+    """``--full-covariance`` as ``predict`` and ``infer`` spell it; ``cov_m2`` by default."""
+    args = build_parser("export-onnx").parse_args(["export-onnx", "a.ckpt", "b.onnx", *flags])
+    assert args.full_covariance is full_covariance
+
+
+def test_export_functions_take_the_same_keyword_options():
+    """Catches: ``export_onnx`` and ``export_model`` ordering their options differently."""
+    options = ["opset", "full_covariance", "atol", "rtol"]
+    for function in (export_onnx, export_model):
+        parameters = inspect.signature(function).parameters
+        keyword_only = [n for n, p in parameters.items() if p.kind is p.KEYWORD_ONLY]
+        assert keyword_only[: len(options)] == options, function.__name__
 
 
 @pytest.mark.slow

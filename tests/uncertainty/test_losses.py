@@ -6,8 +6,10 @@ import pytest
 import torch
 from torch.distributions import MultivariateNormal
 
-from handuq.uncertainty.distributions import DiagonalGaussian, FullGaussian, SharedLinearGaussian
 from handuq.uncertainty.heads import HEAD_KINDS, make_head
+from handuq.uncertainty.heads.diagonal import DiagonalGaussian
+from handuq.uncertainty.heads.full import FullGaussian
+from handuq.uncertainty.heads.ours import SharedLinearGaussian
 from handuq.uncertainty.losses import (
     LAMBDA_MSE,
     LAMBDA_NLL,
