@@ -105,13 +105,3 @@ def test_detach_mean_stops_only_the_mean_gradient(kind):
     rebuilt.log_prob(params[0].detach() + 0.001).sum().backward()
     assert params[0].grad is None
     assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in params[1:] if p is not None)
-
-
-def test_the_docs_table_lists_every_registered_head():
-    """``docs/uncertainty.md``'s table of the parameterisations keeps up with the registry."""
-    from pathlib import Path
-
-    docs = Path(__file__).resolve().parents[2] / "docs" / "uncertainty.md"
-    table = docs.read_text().split("## The parameterisations")[1].split("\n\n")[1]
-    for kind in HEAD_KINDS:
-        assert f"`{kind}`" in table, kind

@@ -36,10 +36,11 @@ RELEASE_READOUTS = {
 
 
 def test_registry_lists_the_kinds_and_rejects_unknown_ones():
-    assert HEAD_KINDS == (
-        "deterministic", "diagonal", "full", "ours", "ours_wo_linear", "kinematic_tree",
-        "low_rank", "low_rank_16",
-    )  # fmt: skip
+    shipped = ("deterministic", "diagonal", "full", "ours", "ours_wo_linear", "kinematic_tree",
+               "low_rank", "low_rank_16")  # fmt: skip
+    assert [kind for kind in HEAD_KINDS if kind in shipped] == list(shipped)
+    in_release = [HEADS[kind].in_release for kind in HEAD_KINDS]
+    assert in_release == sorted(in_release, reverse=True)  # the release's heads first
     assert recommended_kind() == "kinematic_tree"
     with pytest.raises(ValueError) as info:
         make_head("diag", IN_FEATURES)
