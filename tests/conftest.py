@@ -1,8 +1,16 @@
-"""Shared by every test: under ``pytest -n 2 --dist loadgroup`` (``make test``) the tests that
-share an expensive fixture run in one worker, so that it is built once: those of one file that
-read a module-scoped fixture, and every test of the demo's session run."""
+"""Shared by every test: under ``pytest -n 2 --dist loadgroup`` (``make test``) each worker
+computes with one thread, and the tests that share an expensive fixture run in one worker, so
+that it is built once: those of one file that read a module-scoped fixture, and every test of
+the demo's session run."""
+
+import os
 
 import pytest
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # two workers on two cores: one math thread each, and in the commands they start
+    for _variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_variable, "1")
 
 # session fixtures costing minutes: every test that reads one runs in the same worker
 _ONE_WORKER_SESSION_FIXTURES = ("demo_out",)

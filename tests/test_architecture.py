@@ -28,7 +28,8 @@ LAYERS: tuple[frozenset[str], ...] = tuple(
         "models",
         "data evaluation uncertainty temporal",
         "hand weights geometry",
-        "fileio safe_load signals",
+        "safe_load",
+        "fileio signals",
         "errors topology compiled registry",
     )
 )

@@ -5,6 +5,8 @@ import json
 import os
 import signal
 import stat
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,13 +18,20 @@ from handuq.fileio import (
     check_output_path,
     check_writable_file,
     check_writable_folder,
+    hold_folder,
     json_bytes,
+    lock_file,
+    open_bounded,
+    open_npz,
+    open_regular_file,
     parse_yaml,
     read_json,
+    read_npy,
     read_yaml,
     sha256_file,
     write_json,
     write_npz,
+    write_together,
 )
 from handuq.signals import Stopped
 
@@ -331,4 +340,135 @@ def test_sha256_file_is_the_digest_of_the_bytes_and_names_an_unreadable_file(tmp
     assert sha256_file(tmp_path / "blob") == hashlib.sha256(data).hexdigest()
     with pytest.raises(InputError) as info:
         sha256_file(tmp_path / "missing")
-    assert str(info.value) == f"{tmp_path / 'missing'}: cannot read: No such file or directory"
+    assert str(info.value) == f"{tmp_path / 'missing'}: file not found"
+
+
+def test_a_held_folder_refuses_a_second_writer_and_leaves_nothing(tmp_path):
+    """Catches: a second ``hold_folder`` of one folder (the second ``train`` into one run
+    folder) taken while the first still holds it."""
+    out = tmp_path / "new" / "out"
+    with hold_folder(out):
+        assert lock_file(out) == tmp_path / "new" / ".out.lock"
+        assert not out.exists()  # the lock makes no folder look like a run
+        with pytest.raises(InputError, match="another handuq command is writing") as refused:
+            with hold_folder(tmp_path / "new" / ".." / "new" / "out"):
+                pass
+        assert refused.value.path == str(tmp_path / "new" / ".." / "new" / "out")
+        probe = subprocess.run(
+            [sys.executable, "-c", f"from handuq.fileio import hold_folder\n"
+             f"with hold_folder({str(out)!r}): pass"],
+            capture_output=True, text=True,
+        )  # fmt: skip
+        assert probe.returncode != 0 and "another handuq command" in probe.stderr
+    assert list(tmp_path.iterdir()) == []  # the lock file and the folder made for it are gone
+    with hold_folder(out):  # free again
+        pass
+
+
+def test_a_socket_is_named_as_a_socket(tmp_path):
+    """os.open fails on a socket (ENXIO): the refusal says what it is, not "cannot open"."""
+    import socket
+
+    with socket.socket(socket.AF_UNIX) as sock:
+        sock.bind(str(tmp_path / "s"))
+        with pytest.raises(InputError, match=r"/s: is a socket, not a regular file$"):
+            open_regular_file(tmp_path / "s")
+
+
+def test_open_bounded_refuses_a_file_over_its_bound_before_reading(tmp_path):
+    (tmp_path / "big").write_bytes(bytes(101))
+    with open_bounded(tmp_path / "big", 101) as handle:
+        assert len(handle.read()) == 101
+    with pytest.raises(InputError, match=r"big: 101 bytes, more than the 100 this file may hold"):
+        open_bounded(tmp_path / "big", 100)
+
+
+def _npy_header(shape: tuple[int, ...]) -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        buffer, {"descr": "<f8", "fortran_order": False, "shape": shape}
+    )
+    return buffer.getvalue()
+
+
+def test_array_headers_claiming_more_than_the_file_holds_are_refused_before_allocating(tmp_path):
+    """A 200-byte .npy or .npz member claiming 256 TiB: refused naming the file and the member,
+    not a MemoryError (numpy allocates the claimed array before reading into it)."""
+    import zipfile
+
+    claim = (2**45,)
+    (tmp_path / "a.npy").write_bytes(_npy_header(claim) + bytes(64))
+    with zipfile.ZipFile(tmp_path / "a.npz", "w") as archive:
+        archive.writestr("cov.npy", _npy_header(claim) + bytes(64))
+    with pytest.raises(InputError, match=r"a\.npy: the array: its header claims shape \(35184"):
+        read_npy(tmp_path / "a.npy", 2**20)
+    with pytest.raises(InputError, match=r"a\.npz: cov\.npy: its header claims shape \(35184"):
+        with open_npz(tmp_path / "a.npz", 2**20):
+            pass
+    np.save(tmp_path / "b.npy", np.arange(6.0))
+    np.savez(tmp_path / "b.npz", cov=np.arange(6.0))
+    assert read_npy(tmp_path / "b.npy", 2**20).tolist() == list(range(6))
+    with open_npz(tmp_path / "b.npz", 2**20) as archive:
+        assert archive["cov"].tolist() == list(range(6))
+    np.savez_compressed(tmp_path / "c.npz", cov=np.zeros(1000))  # 8 kB in 0.3 kB
+    with pytest.raises(InputError, match=r"c\.npz: cov\.npy: claims 8128 bytes, more than the"):
+        with open_npz(tmp_path / "c.npz", 2000):
+            pass
+
+
+def _failing_fsync(monkeypatch, failing_call):
+    """``os.fsync`` failing on its ``failing_call``-th call as a full disk does (ENOSPC, no
+    file name)."""
+    calls = []
+    sync = os.fsync
+
+    def fsync(fd):
+        calls.append(fd)
+        if len(calls) == failing_call:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        sync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+
+
+@pytest.mark.parametrize("failing_call", [1, 2])
+def test_files_written_together_land_all_or_none(tmp_path, monkeypatch, failing_call):
+    """Catches: writing a set one file at a time (a full disk on the second file left the
+    first: predict's JSON without its PNG); the old versions stay, nothing temporary does."""
+    png, record = tmp_path / "out" / "a.png", tmp_path / "out" / "a.json"
+    write_together({png: b"new png", record: b"[1]"})
+    assert png.read_bytes() == b"new png" and record.read_bytes() == b"[1]"
+    png.unlink()
+    record.write_bytes(b"[0]")
+    _failing_fsync(monkeypatch, failing_call)
+    with pytest.raises(OSError) as error:
+        write_together({png: b"newer png", record: b"[2]"})
+    failed = png if failing_call == 1 else record
+    assert error.value.filename == str(failed) and error.value.errno == errno.ENOSPC
+    assert not png.exists() and record.read_bytes() == b"[0]"
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["a.json"]
+
+
+def test_a_rename_failing_part_way_removes_the_files_already_renamed(tmp_path, monkeypatch):
+    png, record = tmp_path / "a.png", tmp_path / "a.json"
+    replace = os.replace
+
+    def replace_once(source, target):
+        if Path(target) == record:
+            raise OSError(errno.EIO, "Input/output error")
+        replace(source, target)
+
+    monkeypatch.setattr(os, "replace", replace_once)
+    with pytest.raises(OSError, match="Input/output error") as error:
+        write_together({png: b"png", record: b"[]"})
+    assert error.value.filename == str(record)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_target_that_is_not_a_file_refuses_the_whole_set(tmp_path):
+    (tmp_path / "a.png").mkdir()
+    with pytest.raises(InputError, match="a.png"):
+        write_together({tmp_path / "a.json": b"[]", tmp_path / "a.png": b"png"})
+    assert [p.name for p in tmp_path.iterdir()] == ["a.png"]

@@ -32,6 +32,7 @@ from handuq.safe_load import (
     Opaque,
     RefusedGlobalError,
     RestrictedUnpickler,
+    expanded_size,
     read_checkpoint,
     unpickle,
 )
@@ -90,7 +91,7 @@ def test_unpickle_refuses_a_forbidden_global_naming_the_file(tmp_path, module, n
 
 
 def test_unpickle_reports_unreadable_files_by_name(tmp_path):
-    with pytest.raises(InputError, match="cannot read file"):
+    with pytest.raises(InputError, match="is a folder, not a regular file"):
         unpickle(tmp_path)
     broken = tmp_path / "broken.pkl"
     broken.write_bytes(b"\x80\x02not a pickle")
@@ -218,3 +219,44 @@ def test_python2_numpy_array_pickle(tmp_path):
     loaded = unpickle(path)
     assert loaded["a"].dtype == np.float64
     np.testing.assert_array_equal(loaded["a"], [1.5, -2.0, 3.25])
+
+
+def _laughs(depth: int) -> list:
+    value: list = [0.0]
+    for _ in range(depth):
+        value = [value, value]
+    return value
+
+
+def test_expanded_size_counts_each_reference_and_a_cycle_once():
+    assert expanded_size(_laughs(3), 10**6) == 2**4 - 1 + 2**3  # lists, then the floats
+    shared = [1, 2]
+    assert expanded_size({"a": shared, "b": (shared, shared)}, 100) == 1 + 2 + 3 + (
+        1 + 2 * 3
+    )  # the dict, its keys, then its values
+    cycle: list = []
+    cycle.append(cycle)
+    assert expanded_size(cycle, 100) == 2
+    assert expanded_size(_laughs(60), 1000) == 1001  # capped: the count stays a small integer
+    deep: list = []
+    for _ in range(100_000):  # nesting deeper than Python's recursion limit
+        deep = [deep]
+    assert expanded_size(deep, 10**6) == 100_001
+
+
+def test_a_billion_laughs_pickle_is_refused_within_a_second(tmp_path):
+    """A 300-byte pickle of repeated references expanding to 2**40 values (numpy walked it
+    into an array for minutes before a MemoryError): refused when loaded, naming the file."""
+    import time
+
+    path = tmp_path / "laughs.pkl"
+    path.write_bytes(pickle.dumps([{"keypoints_2d": _laughs(40)}]))
+    started = time.perf_counter()
+    with pytest.raises(InputError, match=r"laughs\.pkl: .*more than the 10,000,000 values"):
+        unpickle(path)
+    with pytest.raises(pickle.UnpicklingError, match="billion-laughs"):
+        RestrictedUnpickler(io.BytesIO(path.read_bytes()), NUMPY_GLOBALS).load()
+    assert time.perf_counter() - started < 1.0
+    fine = {"shapedirs": np.zeros((778, 3, 10)), "rows": [[1.0] * 63] * 1000}
+    path.write_bytes(pickle.dumps(fine))
+    assert unpickle(path)["rows"] == fine["rows"]

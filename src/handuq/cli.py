@@ -11,15 +11,17 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import importlib
 import importlib.util
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import NoReturn
 
 from handuq import __version__, signals
-from handuq.errors import report_error
+from handuq.errors import held_warnings, report_error
 
 DESCRIPTION = (
     "Calibrated, correlation-aware uncertainty for 3D hand pose: predict, track, train, evaluate."
@@ -41,6 +43,16 @@ COMMANDS: dict[str, str] = {
     "export-onnx": "export_onnx",
     "params": "params",
 }
+
+# the commands that write an output folder (``args.out``): each holds that folder's lock
+# (:func:`handuq.fileio.hold_folder`) from before its checks to its end, so that a second
+# writer of the folder is refused in one line; ``pretrain --export`` only reads its run folder
+WRITES_FOLDER = frozenset(
+    {"demo", "predict", "track", "synth", "train", "pretrain", "infer", "evaluate"}
+)
+# the variables by which a distributed launch (Lightning's, torchrun, SLURM) numbers its
+# processes: only the first process holds the lock; the others write the folder it holds
+_RANK_VARIABLES = ("RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK", "SLURM_PROCID")
 
 
 def _load(name: str):  # noqa: ANN202 - returns a module
@@ -84,19 +96,25 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     The signal policy is installed first, so a stop while a command's module is still being
     imported (torch takes seconds) ends like any other stop: one line, exit ``128 + signum``.
+    Other libraries' warnings are held (:func:`~handuq.errors.held_warnings`): shown after a
+    command that succeeded, dropped when it fails or is stopped.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if a in COMMANDS), None)
     prog = f"handuq {command}" if command else "handuq"
     signals.install()
-    try:
-        return _dispatch(argv, command)
-    except signals.Stopped as stop:
-        print(f"{prog}: stopped by {signals.signal_name(stop.signum)}", file=sys.stderr)
-        return signals.exit_code(stop.signum)
-    except Exception as error:  # noqa: BLE001 - every error is one line; see report_error
-        print(f"{prog}: error: {report_error(error)}", file=sys.stderr)
-        return 2
+    with held_warnings() as held:  # other libraries' warnings: shown on success only
+        try:
+            code = _dispatch(argv, command)
+        except signals.Stopped as stop:
+            print(f"{prog}: stopped by {signals.signal_name(stop.signum)}", file=sys.stderr)
+            return signals.exit_code(stop.signum)
+        except Exception as error:  # noqa: BLE001 - every error is one line; see report_error
+            print(f"{prog}: error: {report_error(error)}", file=sys.stderr)
+            return 2
+    if code == 0:
+        held.show()
+    return code
 
 
 def _dispatch(argv: list[str], command: str | None) -> int:
@@ -107,7 +125,22 @@ def _dispatch(argv: list[str], command: str | None) -> int:
     if args.command is None:
         build_parser().print_help()
         return 2
-    return int(_load(args.command).run(args) or 0)
+    with contextlib.ExitStack() as stack:
+        if (folder := _output_folder(args)) is not None:
+            from handuq.fileio import hold_folder  # numpy and YAML: not for ``handuq --help``
+
+            stack.enter_context(hold_folder(folder))
+        return int(_load(args.command).run(args) or 0)
+
+
+def _output_folder(args: argparse.Namespace) -> str | None:
+    """The folder ``args``' command writes, whose lock it must hold (:data:`WRITES_FOLDER`);
+    ``None`` for a command that writes none and in a distributed launch's later processes."""
+    if args.command not in WRITES_FOLDER or getattr(args, "export", None) is not None:
+        return None
+    if any(os.environ.get(name, "0") != "0" for name in _RANK_VARIABLES):
+        return None
+    return args.out
 
 
 if __name__ == "__main__":

@@ -6,17 +6,23 @@ is removed on every exception, :class:`BaseException` included (a stop signal ra
 :class:`handuq.signals.Stopped`). Every write passes :func:`check_output_path`: a target is a
 regular file or nothing (never a device, a link, a folder), outside ``/dev``, ``/proc`` and
 ``/sys``. :func:`check_writable_folder` and :func:`check_writable_file` apply it, and refuse an
-unwritable output, before a command starts its work.
+unwritable output, before a command starts its work. An output folder has one writer at a
+time: :func:`hold_folder` locks it for a command's whole run.
 
 Everything written as JSON or ``.npz`` is checked finite first (:func:`check_finite`, naming
 the value). Every JSON and YAML file is read within bounds: its size, its nesting depth, and
-no key twice in one mapping (:func:`read_json`, :func:`read_yaml`).
+no key twice in one mapping (:func:`read_json`, :func:`read_yaml`). Every file a command reads
+is opened by :func:`open_regular_file` (a FIFO, a device or a socket is refused without
+blocking), with a size bound by :func:`open_bounded`; ``.npy`` and ``.npz`` inputs by
+:func:`read_npy` and :func:`open_npz`, which refuse an array header claiming more bytes than
+are stored before numpy allocates the array.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import fcntl
 import gc
 import hashlib
 import json
@@ -35,6 +41,7 @@ import yaml
 from handuq.errors import InputError
 
 __all__ = [
+    "npy_header",
     "CONFIG_BYTES",
     "DATA_BYTES",
     "MAX_DEPTH",
@@ -47,15 +54,21 @@ __all__ = [
     "check_output_path",
     "check_writable_file",
     "check_writable_folder",
+    "hold_folder",
     "json_bytes",
+    "lock_file",
+    "open_bounded",
+    "open_npz",
     "open_regular_file",
     "parse_yaml",
     "read_json",
+    "read_npy",
     "read_yaml",
     "sha256_file",
     "unique_keys",
     "write_json",
     "write_npz",
+    "write_together",
 ]
 
 SMALL_BYTES = 16 * 2**20  # boxes, settings, manifests
@@ -107,6 +120,45 @@ def atomic_open(path: str | os.PathLike[str], mode: str = "w") -> Iterator[IO[An
         os.fsync(handle.fileno())
 
 
+def write_together(files: Mapping[str | os.PathLike[str], bytes]) -> None:
+    """Write ``files[path]`` to each ``path`` as one set: all of them, or none.
+
+    Each goes to a temporary file beside its target first (written and synced); only once all
+    are written are they renamed onto their targets, in the order given. A failure while
+    writing (a full disk, an unwritable target, a signal) removes every temporary file and
+    leaves the targets as they were; one while renaming removes the targets already renamed as
+    well. Every target passes :func:`check_output_path`; an :class:`OSError` is re-raised
+    naming the target it was writing (``PATH: problem``, one line).
+    """
+    staged: list[tuple[Path, Path]] = []
+    renamed: list[Path] = []
+    target = Path()
+    try:
+        for path, data in files.items():
+            target = Path(path)
+            check_output_path(target)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+            staged.append((Path(tmp), target))
+            with open(fd, "wb") as handle:
+                os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; the usual permissions
+                handle.write(data)
+                handle.flush()
+                os.fsync(fd)
+        for tmp, target in staged:  # ``target``: the file a failed rename names
+            os.replace(tmp, target)
+            renamed.append(target)
+    except BaseException as error:
+        for done in renamed:
+            done.unlink(missing_ok=True)
+        if isinstance(error, OSError):
+            raise OSError(error.errno, error.strerror or str(error), str(target)) from error
+        raise
+    finally:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+
+
 def read_json(path: str | os.PathLike[str], max_bytes: int = DATA_BYTES) -> Any:
     """Parse a JSON file within bounds; a missing, unreadable, oversized, too deeply nested or
     malformed file, or one with a key twice in one object, raises :class:`InputError` naming it.
@@ -141,10 +193,7 @@ def read_json(path: str | os.PathLike[str], max_bytes: int = DATA_BYTES) -> Any:
 def _read_bounded(path: Path, max_bytes: int) -> bytes:
     """The bytes of the regular file ``path`` (:func:`open_regular_file`), refused (naming it)
     when over ``max_bytes``, before reading them."""
-    with open_regular_file(path) as handle:
-        size = os.fstat(handle.fileno()).st_size
-        if size > max_bytes:
-            raise InputError(path, f"{size} bytes, more than the {max_bytes} this file may hold")
+    with open_bounded(path, max_bytes) as handle:
         try:
             return handle.read()
         except OSError as error:
@@ -162,10 +211,10 @@ _FILE_KINDS = (
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
     """The SHA-256 (hex) of a file's bytes, read in 1 MiB chunks; an unreadable file raises
-    :class:`InputError` naming it."""
+    :class:`InputError` naming it (anything but a regular file too)."""
     digest = hashlib.sha256()
     try:
-        with open(path, "rb") as handle:
+        with open_regular_file(path) as handle:
             for chunk in iter(lambda: handle.read(1 << 20), b""):
                 digest.update(chunk)
     except OSError as error:
@@ -186,14 +235,95 @@ def open_regular_file(path: str | os.PathLike[str]) -> IO[bytes]:
     except OSError as error:
         if error.errno == errno.ELOOP:
             raise InputError(path, "symbolic link loop") from None
+        with contextlib.suppress(OSError):  # a socket cannot be opened: name what it is
+            _refuse_other_kind(path, os.stat(path).st_mode)
         raise InputError(path, f"cannot open ({error.strerror})") from None
     mode = os.fstat(fd).st_mode
     if not stat.S_ISREG(mode):
         os.close(fd)
-        kind = next((name for test, name in _FILE_KINDS if test(mode)), "something else")
-        raise InputError(path, f"is {kind}, not a regular file")
+        _refuse_other_kind(path, mode)
     os.set_blocking(fd, True)
     return os.fdopen(fd, "rb")
+
+
+def open_bounded(path: str | os.PathLike[str], max_bytes: int) -> IO[bytes]:
+    """:func:`open_regular_file`, refused (:class:`InputError` naming ``path``) when the file
+    holds more than ``max_bytes`` bytes, before any is read."""
+    handle = open_regular_file(path)
+    size = os.fstat(handle.fileno()).st_size
+    if size > max_bytes:
+        handle.close()
+        raise InputError(path, f"{size} bytes, more than the {max_bytes} this file may hold")
+    return handle
+
+
+def read_npy(path: str | os.PathLike[str], max_bytes: int) -> np.ndarray:
+    """The array of the ``.npy`` file ``path`` (no pickle), read through :func:`open_bounded`;
+    a header claiming more bytes than the file holds raises :class:`InputError` naming it
+    before anything is allocated. A broken file raises numpy's ``ValueError`` or ``OSError``,
+    for the caller to name."""
+    with open_bounded(path, max_bytes) as handle:
+        _check_claim(handle, os.fstat(handle.fileno()).st_size, path, "the array")
+        handle.seek(0)
+        return np.load(handle, allow_pickle=False)
+
+
+@contextlib.contextmanager
+def open_npz(path: str | os.PathLike[str], max_bytes: int) -> Iterator[Any]:
+    """The ``.npz`` archive ``path`` opened by ``np.load`` (no pickle) through
+    :func:`open_bounded`, once every member's header is checked: a member claiming more bytes
+    than the archive stores for it, or than ``max_bytes``, raises :class:`InputError` naming
+    ``path`` before any array is allocated. A broken archive raises ``ValueError``,
+    ``OSError``, ``EOFError`` or ``zipfile.BadZipFile``, for the caller to name."""
+    with open_bounded(path, max_bytes) as handle:
+        if handle.read(2) != b"PK":  # np.load would read anything else as a .npy or a pickle
+            raise ValueError("not an .npz archive (a zip file)")
+        handle.seek(0)
+        with np.load(handle, allow_pickle=False) as archive:
+            for info in archive.zip.infolist():
+                if info.file_size > max_bytes:
+                    raise InputError(
+                        path,
+                        f"{info.filename}: claims {info.file_size} bytes, more than the "
+                        f"{max_bytes} this file may hold",
+                    )
+                with archive.zip.open(info) as stream:
+                    _check_claim(stream, info.file_size, path, info.filename)
+            yield archive
+
+
+def npy_header(stream: IO[bytes], what: str) -> tuple[tuple[int, ...], np.dtype]:
+    """``(shape, dtype)`` from the ``.npy`` header at the start of ``stream`` (nothing else is
+    read); ``ValueError`` naming ``what`` for a format version numpy cannot read."""
+    version = np.lib.format.read_magic(stream)
+    if version == (1, 0):
+        shape, _, dtype = np.lib.format.read_array_header_1_0(stream)
+    elif version == (2, 0):
+        shape, _, dtype = np.lib.format.read_array_header_2_0(stream)
+    else:
+        raise ValueError(f"{what}: .npy format version {version} not supported")
+    return shape, dtype
+
+
+def _check_claim(stream: IO[bytes], stored: int, path: str | os.PathLike[str], what: str) -> None:
+    """Refuse a ``.npy`` header (at the start of ``stream``) whose shape and dtype claim more
+    than the ``stored`` bytes of its file or member."""
+    shape, dtype = npy_header(stream, what)
+    claimed = math.prod(shape) * dtype.itemsize
+    if claimed > stored:
+        raise InputError(
+            path,
+            f"{what}: its header claims shape {shape} of {dtype} ({claimed:.3g} bytes), more "
+            f"than the {stored} bytes stored",
+        )
+
+
+def _refuse_other_kind(path: str | os.PathLike[str], mode: int) -> None:
+    """Raise :class:`InputError` naming ``path`` and its kind unless ``mode`` is a regular
+    file's."""
+    if not stat.S_ISREG(mode):
+        kind = next((name for test, name in _FILE_KINDS if test(mode)), "something else")
+        raise InputError(path, f"is {kind}, not a regular file")
 
 
 def _structure(data: bytes) -> bytes:
@@ -475,3 +605,81 @@ def _check_folder(folder: Path, named: Path) -> None:
     except OSError as error:
         problem = error.strerror or str(error)
         raise InputError(named, f"cannot write in {existing} ({problem})") from None
+
+
+def lock_file(folder: str | os.PathLike[str]) -> Path:
+    """The lock file of the output folder ``folder``: ``.NAME.lock`` beside it (in the folder
+    its links lead to), never inside it, so that a lock makes no folder look non-empty or like
+    a run, and a folder that does not exist yet has one too."""
+    real = Path(os.path.realpath(folder))
+    return real.parent / f".{real.name}.lock"
+
+
+@contextlib.contextmanager
+def hold_folder(folder: str | os.PathLike[str]) -> Iterator[None]:
+    """Hold the one writer's lock of the output folder ``folder`` while the block runs.
+
+    The lock is an exclusive ``fcntl.flock`` on :func:`lock_file`; a second writer, in this
+    process or another, is refused at once with :class:`InputError` naming ``folder``. The
+    kernel drops the lock with the process (a signal, a kill), so a lock file left behind
+    holds nothing; the block's end removes it, and the parent folders made for it if they are
+    still empty. A folder whose parent cannot be made or written is not locked: the command's
+    own check refuses it, as no writer can write there.
+    """
+    _check_place(Path(folder))  # no lock file in /dev, /proc or /sys
+    path = lock_file(folder)
+    made = _make_parents(path.parent)
+    try:
+        handle = _locked(path, folder) if path.parent.is_dir() else None
+        try:
+            yield
+        finally:
+            if handle is not None:
+                path.unlink(missing_ok=True)  # still held: no one else has it meanwhile
+                handle.close()
+    finally:
+        for parent in made:
+            with contextlib.suppress(OSError):
+                parent.rmdir()
+
+
+def _locked(path: Path, folder: str | os.PathLike[str]) -> IO[bytes] | None:
+    """``path`` opened and locked (``None`` where it cannot be created); the lock is taken
+    again when the file was replaced meanwhile (a writer ending removes it)."""
+    while True:
+        try:
+            handle = open(path, "ab")  # noqa: SIM115 - held until the block of hold_folder ends
+        except OSError:
+            return None
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.close()
+            raise InputError(
+                folder, f"another handuq command is writing this folder (it holds {path})"
+            ) from None
+        try:
+            same = os.path.samestat(os.stat(path), os.fstat(handle.fileno()))
+        except FileNotFoundError:
+            same = False
+        if same:
+            return handle
+        handle.close()
+
+
+def _make_parents(folder: Path) -> list[Path]:
+    """Make ``folder`` and its missing parents; returns those made, innermost first."""
+    missing = []
+    while not folder.exists() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    made = []
+    for parent in reversed(missing):
+        try:
+            parent.mkdir()
+        except FileExistsError:
+            continue
+        except OSError:
+            break
+        made.insert(0, parent)
+    return made

@@ -15,6 +15,11 @@ reader                     allow-list                                        oth
                            stand-ins: :mod:`handuq.hand.mano_io`)
 :func:`read_checkpoint`    torch's ``weights_only`` list                     :class:`Opaque`
 =========================  ================================================  ===============
+
+Every reader is bounded in what a pickle expands to: :meth:`RestrictedUnpickler.load` refuses
+an object whose shared containers, counted each time they are referenced, hold more than
+:data:`MAX_PICKLE_VALUES` values (a "billion laughs": walking it into arrays took minutes and
+gigabytes), before anything walks it.
 """
 
 from __future__ import annotations
@@ -32,15 +37,22 @@ from typing import IO, Any
 import numpy as np
 
 from handuq.errors import InputError
+from handuq.fileio import open_regular_file
 
 __all__ = [
+    "MAX_PICKLE_VALUES",
     "NUMPY_GLOBALS",
+    "ExpansionError",
     "Opaque",
     "RefusedGlobalError",
     "RestrictedUnpickler",
+    "expanded_size",
     "read_checkpoint",
     "unpickle",
 ]
+
+
+MAX_PICKLE_VALUES = 10**7  # a MANO model or a data.pyd holds thousands; arrays count once
 
 
 class RefusedGlobalError(pickle.UnpicklingError):
@@ -73,6 +85,18 @@ class RestrictedUnpickler(pickle.Unpickler):
         self.allowed = allowed
         self.stand_in = stand_in
 
+    def load(self) -> Any:
+        """The unpickled object, once :func:`expanded_size` shows that walking it (as numpy
+        does, converting nested lists) visits at most :data:`MAX_PICKLE_VALUES` values.
+
+        Raises:
+            ExpansionError: a pickle of repeated references (a "billion laughs").
+        """
+        loaded = super().load()
+        if expanded_size(loaded, MAX_PICKLE_VALUES) > MAX_PICKLE_VALUES:
+            raise ExpansionError
+        return loaded
+
     def find_class(self, module: str, name: str) -> Any:
         key = f"{module}.{name}"
         if key in self.allowed:
@@ -80,6 +104,52 @@ class RestrictedUnpickler(pickle.Unpickler):
         if self.stand_in is None:
             raise RefusedGlobalError(key)
         return self.stand_in
+
+
+class ExpansionError(pickle.UnpicklingError):
+    """A pickle whose repeated references expand to more than :data:`MAX_PICKLE_VALUES`."""
+
+    def __init__(self) -> None:
+        super().__init__(
+            f"its repeated references expand to more than the {MAX_PICKLE_VALUES:,} values "
+            "a pickle may hold: a billion-laughs pickle"
+        )
+
+
+_CONTAINERS = (list, tuple, dict, set, frozenset)
+
+
+def _children(value: Any) -> Any:
+    """The values ``value`` holds, for :func:`expanded_size` (empty for a leaf)."""
+    if isinstance(value, dict):
+        return [*value.keys(), *value.values()]
+    if isinstance(value, _CONTAINERS):
+        return value
+    if isinstance(value, np.ndarray) and value.dtype == object:
+        return value.reshape(-1)
+    return ()
+
+
+def expanded_size(obj: Any, limit: int) -> int:
+    """The number of values in ``obj`` with every shared container counted each time it is
+    referenced (a cycle's back-reference once), each container walked once; capped at
+    ``limit + 1``. Iterative: the nesting may be deep."""
+    sizes: dict[int, int] = {}
+    stack: list[tuple[Any, bool]] = [(obj, False)]
+    while stack:
+        value, walked = stack.pop()
+        if walked:
+            total = 1 + sum(sizes.get(id(child), 1) for child in _children(value))
+            sizes[id(value)] = min(total, limit + 1)
+            continue
+        if id(value) in sizes:
+            continue
+        children = _children(value)
+        sizes[id(value)] = 1  # until its children are counted: a cycle counts once
+        if len(children):
+            stack.append((value, True))
+            stack.extend((child, False) for child in children if id(child) not in sizes)
+    return sizes[id(obj)]
 
 
 def _multiarray_attr(name: str) -> Any:
@@ -130,9 +200,11 @@ def unpickle(path: str | os.PathLike[str], allowed: Mapping[str, Any] = NUMPY_GL
     """
     path = Path(path)
     try:
-        with open(path, "rb") as handle:
+        with open_regular_file(path) as handle:
             return RestrictedUnpickler(handle, allowed, encoding="latin1").load()
-    except RefusedGlobalError as error:
+    except InputError:
+        raise
+    except (RefusedGlobalError, ExpansionError) as error:
         raise InputError(path, str(error)) from None
     except OSError as error:
         raise InputError(path, f"cannot read file ({error.strerror or error})") from None
@@ -182,8 +254,7 @@ def read_checkpoint(path: str | os.PathLike[str], map_location: Any = "cpu") -> 
     from torch._weights_only_unpickler import _get_allowed_globals
 
     path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such checkpoint file")
+    open_regular_file(path).close()  # a FIFO, a device, a socket or a folder is refused
     try:
         return torch.load(path, map_location=map_location, weights_only=True, mmap=True)
     except Exception:  # noqa: BLE001 - retried below, where a real failure is reported

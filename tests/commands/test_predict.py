@@ -264,7 +264,7 @@ def test_wrong_checkpoints_are_refused_by_name(tmp_path, checkpoint):
     deterministic = tmp_path / "deterministic.ckpt"
     save_model_checkpoint(_tiny_model("deterministic"), deterministic)
     cases = [(text, "checkpoint"), (other, "handuq"), (future, "format_version"),
-             (deterministic, "deterministic"), (tmp_path / "missing.ckpt", "no such")]  # fmt: skip
+             (deterministic, "deterministic"), (tmp_path / "missing.ckpt", "file not found")]  # fmt: skip
     for path, problem in cases:
         with pytest.raises(InputError, match=problem) as info:
             Predictor.from_checkpoint(path)
@@ -450,3 +450,37 @@ def test_cli_unavailable_device_is_one_line(tmp_path, synth, checkpoint, capsys,
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--device" in err[0]
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("failing_call", [1, 2], ids=["the PNG", "the JSON"])
+def test_cli_a_full_disk_leaves_neither_the_json_nor_the_png(
+    tmp_path, capsys, monkeypatch, failing_call
+):
+    """Catches: writing the JSON before the PNG is written (``--full-covariance`` on a full
+    disk left JSON files without their PNG): each image's outputs land as a set or not at all."""
+    import errno
+    import os
+
+    photo = tmp_path / "photo.png"
+    Image.fromarray(np.random.default_rng(0).integers(0, 256, (64, 80, 3), np.uint8)).save(photo)
+    checkpoint = tmp_path / "tiny.ckpt"
+    save_model_checkpoint(build_model("tiny"), checkpoint)
+    out = tmp_path / "out"
+    calls, sync = [], os.fsync
+
+    def fsync(fd):  # the disk fills up on the image's first or second output file
+        calls.append(fd)
+        if len(calls) == failing_call:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        sync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    argv = ["predict", str(photo), "--checkpoint", str(checkpoint), "--whole-image"]
+    code = main([*argv, "--full-covariance", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    failed = out / ("photo.png" if failing_call == 1 else "photo.json")
+    lines = err.splitlines()
+    assert lines[0].startswith("handuq predict: error: ") and f"{failed}: " in lines[0]
+    assert "No space left on device" in lines[0] and "Traceback" not in err
+    assert list(out.iterdir()) == []

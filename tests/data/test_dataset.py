@@ -63,12 +63,12 @@ def test_corrupt_image_is_skipped_and_counted(tmp_path):
     write_freihand(tmp_path, n=3)
     (tmp_path / "training/rgb/00000001.jpg").write_bytes(b"not a jpeg")
     ds = HandDataset(FreiHAND(tmp_path, hands_mean=MEAN), crop_size=32)
-    skipped = r"00000001.jpg: sample 1: cannot read image .*\(skipped; 1 so far\)"
+    skipped = r"00000001.jpg: sample 1: not an image file .*\(skipped; 1 so far\)"
     with pytest.warns(UserWarning, match=skipped):
         sample = ds[1]
     assert sample["index"] == 2 and ds.skipped == 1
     strict = HandDataset(FreiHAND(tmp_path, hands_mean=MEAN), crop_size=32, on_corrupt="raise")
-    with pytest.raises(InputError, match=r"00000001.jpg: sample 1: cannot read image"):
+    with pytest.raises(InputError, match=r"00000001.jpg: sample 1: not an image file"):
         strict[1]
     (tmp_path / "training/rgb/00000002.jpg").unlink()
     with pytest.raises(InputError, match="00000002.jpg.*not found"):

@@ -593,9 +593,24 @@ def _with_hand(**changes: object) -> bytes:
         ({"data.pyd": pickle.dumps({"not": "a list"}), "jpg": b"x"},
          "k.data.pyd: expected a list of hand dicts, got dict"),
         ({"data.pyd": b"\x80\x04garbage", "jpg": b"x"}, "k.data.pyd: not a readable pickle"),
+        ({"data.pyd": _with_hand(keypoints_2d=np.full((21, 3), "1.0")), "jpg": b"x"},
+         r"k.data.pyd: hand 0: keypoints_2d: expected numbers, got an array of dtype <U3"),
+        ({"data.pyd": _with_hand(has_betas=10**400), "jpg": b"x"},
+         "k.data.pyd: hand 0: has_betas: expected numbers, got an integer beyond float64"),
+        ({"data.pyd": _with_hand(betas=[True] * 10), "jpg": b"x"},
+         "k.data.pyd: hand 0: betas: expected numbers, got list of dtype bool"),
+        ({"data.pyd": _with_hand(scale=np.array([0.0, 0.0])), "jpg": b"x"},
+         "k.data.pyd: hand 0: scale: 0 is not > 0"),
+        ({"data.pyd": _with_hand(scale=np.array([-0.2, -0.2])), "jpg": b"x"},
+         "k.data.pyd: hand 0: scale: -0.2 is not > 0"),
+        ({"data.pyd": _with_hand(has_betas=np.float32(2)), "jpg": b"x"},
+         r"k.data.pyd: hand 0: has_betas: 2 is not in \[0, 1\]"),
+        ({"data.pyd": _with_hand(keypoints_2d=np.full((21, 3), 1e300)), "jpg": b"x"},
+         "k.data.pyd: hand 0: keypoints_2d: 1e\\+300 is beyond \\+-1e\\+06"),
     ],
     ids=["no data.pyd", "no jpg", "shape", "NaN", "inf", "missing key", "not a number",
-         "not a list", "broken pickle"],
+         "not a list", "broken pickle", "text numbers", "int beyond float64", "bools",
+         "zero scale", "negative scale", "flag out of range", "huge keypoints"],
 )  # fmt: skip
 def test_bad_samples_are_one_line_naming_the_tar_and_member(tmp_path, members, problem):
     files.write_shards(tmp_path / "set", [[files.TarSample("k", members)]])
@@ -623,11 +638,11 @@ def test_an_unreadable_jpeg_is_skipped_or_raised_when_read(tmp_path, on_corrupt)
     files.write_shards(tmp_path / "set", [[bad, good]])
     dataset = HamerTarDataset(tmp_path / "set", crop_size=CROP, on_corrupt=on_corrupt)
     if on_corrupt == "raise":
-        with pytest.raises(InputError, match="bad.jpg: cannot read image") as error:
+        with pytest.raises(InputError, match="bad.jpg: not an image file") as error:
             dataset[0]
         assert error.value.sample == 0
         return
-    with pytest.warns(UserWarning, match="bad.jpg: cannot read image"):
+    with pytest.warns(UserWarning, match="bad.jpg: not an image file"):
         sample = dataset[0]
     assert int(sample["index"]) == 1 and dataset.skipped == 1
 

@@ -280,6 +280,8 @@ def _bad_map(tmp_path, kind):
         rows = rows.copy()
         rows[4, 7] = np.nan
         return _map_file(tmp_path, "n.npy", rows), "row 4: NaN or infinite value"
+    if kind == "huge":  # finite, but M C M^T overflows: "Eigenvalues did not converge"
+        return _map_file(tmp_path, "h.csv", np.full((3, 63), 1e300)), "row 0: 1e+300 is beyond"
     if kind == "pickle":
         path = tmp_path / "p.npy"
         np.save(path, np.array([{"a": 1}], dtype=object), allow_pickle=True)
@@ -314,6 +316,7 @@ def _bad_map(tmp_path, kind):
     [
         "shape",
         "nan",
+        "huge",
         "pickle",
         "multiple",
         "dependent",
@@ -391,3 +394,54 @@ def test_evaluate_cli_refuses_bad_maps(cli_inputs, tmp_path, capsys, args, messa
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
     assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def _old_blocks(map_: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """The diagonal blocks as the whole ``(N, Q g, Q g)`` mapped covariance gave them."""
+    q, g, _ = map_.shape
+    flat = map_.reshape(q * g, 63)
+    whole = flat @ root_frame_cov(cov) @ flat.T
+    split = whole.reshape(len(cov), q, g, q, g)
+    return split[:, np.arange(q), :, np.arange(q), :].transpose(1, 0, 2, 3)
+
+
+def _mahalanobis(residual: np.ndarray, map_: np.ndarray, blocks: np.ndarray) -> float:
+    q, g, _ = map_.shape
+    rel = (residual - residual[:, :1]).reshape(len(residual), 63) @ map_.reshape(q * g, 63).T
+    values = rel.reshape(len(residual), q, g, 1)
+    return float((values * np.linalg.solve(blocks, values)).sum(axis=(-2, -1)).mean())
+
+
+def test_a_large_map_takes_memory_for_its_blocks_not_its_square():
+    """3,000 rows (1,000 quantities) over 10 hands: the whole mapped covariance would be
+    10 x 3000 x 3000 float64 (720 MB); only the 3 x 3 blocks are read, and formed."""
+    import tracemalloc
+
+    gt, _, pred, _ = make_hands(10, seed=4)
+    cov = random_full_cov(10, seed=5)
+    map_ = np.random.default_rng(6).normal(size=(1000, 3, 63))
+    tracemalloc.start()
+    try:
+        metrics = derived_metrics(pred - gt, cov, {"m": map_})["m"]
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 100 * 2**20, f"{peak / 2**20:.0f} MiB"
+    assert metrics["nll"] is None and metrics["rank"] == 60
+    small = map_[:120]  # 360 rows: the old whole covariance is 10 MB
+    expected = _mahalanobis(pred - gt, small, _old_blocks(small, cov))
+    got = derived_metrics(pred - gt, cov, {"m": small})["m"]["mean_mahalanobis_sq"]
+    assert got == pytest.approx(expected, rel=1e-12)
+
+
+def test_a_small_map_is_evaluated_as_before_bit_for_bit():
+    """Up to 63 rows the whole covariance is formed as before (its NLL reads it)."""
+    gt, _, pred, _ = make_hands(6, seed=7)
+    cov = random_full_cov(6, seed=8)
+    map_ = np.random.default_rng(9).normal(size=(21, 3, 63))
+    metrics = derived_metrics(pred - gt, cov, {"m": map_})["m"]
+    blocks = _old_blocks(map_, cov)
+    chol = np.linalg.cholesky(blocks)
+    rel = (pred - gt - (pred - gt)[:, :1]).reshape(6, 63) @ map_.reshape(63, 63).T
+    z = np.linalg.solve(chol, rel.reshape(6, 21, 3)[..., None])[..., 0]
+    assert metrics["mean_mahalanobis_sq"] == float((z * z).sum(axis=-1).mean())

@@ -450,3 +450,28 @@ def test_loader_processes_take_the_pool_worker_policy(tmp_path, monkeypatch):
     _, preds = io.load_inputs(tmp_path / "gt", [tmp_path / "a.json"], processes=2)
     ignored, default = int(signal.SIG_IGN), int(signal.SIG_DFL)
     assert preds[0][1] == [ignored, ignored, default]
+
+
+def test_a_full_covariance_and_its_joint_blocks_must_agree(tmp_path):
+    """``handuq infer --full-covariance`` writes ``cov`` and ``joint_cov``: read as one
+    distribution when they agree (to float32 rounding), refused naming the sample when not."""
+    from handuq.evaluation.correlation import joint_blocks
+
+    cov = random_full_cov(3, seed=1)
+    blocks = joint_blocks(cov)
+    np.savez(tmp_path / "same.npz", cov=cov, joint_cov=blocks.astype(np.float32))
+    u = load_uncertainty(tmp_path / "same.npz", "freihand", 3)
+    np.testing.assert_allclose(u.joint_cov, blocks)
+    np.testing.assert_allclose(u.cov, cov)
+    contradicting = blocks.copy()
+    contradicting[1, 4] *= 2.0
+    np.savez(tmp_path / "both.npz", cov=cov, joint_cov=contradicting)
+    _expect(r"both.npz: sample 1: joint_cov contradicts the 3x3 joint blocks of cov \(they "
+            r"differ by up to \S+ m\^2\): give one distribution", 1,
+            lambda: load_uncertainty(tmp_path / "both.npz"))  # fmt: skip
+    np.savez(tmp_path / "short.npz", cov=cov, joint_cov=blocks[:2])
+    _expect("cov has 3 samples but joint_cov 2", None,
+            lambda: load_uncertainty(tmp_path / "short.npz"))  # fmt: skip
+    np.savez(tmp_path / "two.npz", cov=cov, cov_tril=np.linalg.cholesky(cov))
+    _expect("holds both cov and cov_tril: give one distribution", None,
+            lambda: load_uncertainty(tmp_path / "two.npz"))  # fmt: skip

@@ -229,16 +229,14 @@ def test_any_error_in_one_image_spares_the_others(files, tmp_path, capsys, monke
 def test_an_image_is_written_whole_or_not_at_all(files, tmp_path, capsys, monkeypatch):
     """Catches: leaving ``<stem>.json`` when writing ``<stem>.png`` fails (a full disk left the
     JSON of an image reported as failed)."""
-    from handuq import fileio
+    fsync = os.fsync
 
-    atomic_open = fileio.atomic_open
+    def full_disk_for_png(fd):  # the temporary file of the PNG, `.a.png.XXXX.tmp`, fills the disk
+        if ".png." in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(28, "No space left on device")
+        fsync(fd)
 
-    def full_disk_for_png(path, mode="w"):
-        if str(path).endswith(".png"):
-            raise OSError(28, "No space left on device", str(path))
-        return atomic_open(path, mode)
-
-    monkeypatch.setattr(fileio, "atomic_open", full_disk_for_png)
+    monkeypatch.setattr(os, "fsync", full_disk_for_png)
     out = tmp_path / "out"
     assert _predict(files, out, files / "a.png") == 2
     assert _errors(capsys) == [f"{files / 'a.png'}: {out / 'a.png'}: No space left on device"]

@@ -4,6 +4,7 @@ import contextlib
 import copy
 import inspect
 import io
+import logging
 import types
 
 import numpy as np
@@ -11,12 +12,13 @@ import pytest
 import torch
 
 from handuq.cli import build_parser, main
-from handuq.errors import HandUQError, InputError
+from handuq.errors import HandUQError, InputError, report_error
 from handuq.inference.onnx_export import (
     OUTPUT_NAMES,
     SUPPORTED_OPSETS,
     OnnxExport,
     OnnxMismatchError,
+    _quiet_exporter,
     export_model,
     export_onnx,
     run_onnx,
@@ -73,6 +75,42 @@ def test_an_exporter_writing_another_opset_is_refused(tmp_path, monkeypatch):
     with pytest.raises(HandUQError, match="wrote opset 18, not 19"):
         export_model(_tiny("ours"), tmp_path / "x.onnx", opset=19)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_full_disk_names_the_output(tmp_path, monkeypatch):
+    """onnx's writer raises ENOSPC without a file name. Catches: the error line
+    ``No space left on device`` naming no path."""
+    import errno
+
+    def save(path):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    program = types.SimpleNamespace(model=types.SimpleNamespace(opset_imports={"": 19}), save=save)
+    monkeypatch.setattr(torch.onnx, "export", lambda *args, **kwargs: program)
+    with pytest.raises(OSError) as caught:
+        export_model(_tiny("ours"), tmp_path / "x.onnx", opset=19)
+    line = report_error(caught.value)
+    assert line == f"{tmp_path / 'x.onnx'}: cannot write the ONNX file (No space left on device)"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_exporters_log_lines_are_silenced():
+    """onnx_ir logs "Attribute type is ambiguous ..." on every export. Catches: only torch's
+    logger quieted, the line printed before every export's report."""
+    names = ("onnx_ir._convenience", "onnxscript.ir", "torch.onnx._internal")
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    for name in names:
+        logging.getLogger(name).addHandler(handler)
+    try:
+        with _quiet_exporter():
+            for name in names:
+                logging.getLogger(name).warning("Attribute type is ambiguous")
+    finally:
+        for name in names:
+            logging.getLogger(name).removeHandler(handler)
+    assert records == []
 
 
 def test_the_library_refuses_an_unsupported_opset(tmp_path):

@@ -64,7 +64,7 @@ def test_foreign_files_are_refused_by_name(tmp_path, hand_layer):
     for read in (load_model, checkpoint_model_spec):
         with pytest.raises(InputError, match="format_version 2, expected 1"):
             read(path)
-    with pytest.raises(InputError, match="no such checkpoint file"):
+    with pytest.raises(InputError, match="missing.ckpt: file not found"):
         load_model(tmp_path / "missing.ckpt")
     (tmp_path / "junk.ckpt").write_text("not a checkpoint")
     with pytest.raises(InputError, match="not a readable torch checkpoint"):

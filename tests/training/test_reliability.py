@@ -398,3 +398,35 @@ def test_a_device_this_machine_lacks_is_one_line_and_no_folder(synth_root, tmp_p
         "num_nodes=1, strategy=auto here: No supported gpu backend found!"
     ]
     assert not out.exists()
+
+
+def test_lightnings_signal_line_and_pils_bomb_warning_stay_off_stderr():
+    """Catches: Lightning's ``[rank: 0] Received SIGTERM: 15`` before handuq's stop line, and
+    PIL's 2-line DecompressionBombWarning during training."""
+    import logging
+    import warnings
+
+    from PIL import Image
+
+    from handuq.training.run import _quiet_lightning
+
+    connector = logging.getLogger("lightning.pytorch.trainer.connectors.signal_connector")
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    connector.addHandler(handler)
+    try:
+        with warnings.catch_warnings(record=True) as shown:
+            warnings.simplefilter("always")
+            with _quiet_lightning():
+                connector.info("[rank: 0] Received SIGTERM: 15")
+                warnings.warn(
+                    "Image size (100000000 pixels) exceeds limit of 89478485 pixels, could be "
+                    "decompression bomb DOS attack.",
+                    Image.DecompressionBombWarning,
+                    stacklevel=1,
+                )
+    finally:
+        connector.removeHandler(handler)
+    assert shown == [] and records == []
+    assert connector.level == logging.NOTSET  # restored afterwards

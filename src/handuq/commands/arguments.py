@@ -7,7 +7,7 @@ import argparse
 from collections.abc import Sequence
 from typing import Any
 
-__all__ = ["add_choice", "add_flag", "options_of"]
+__all__ = ["add_choice", "add_flag", "options_of", "path_text"]
 
 
 def add_flag(parser: argparse._ActionsContainer, flag: str, help: str) -> None:
@@ -25,3 +25,12 @@ def add_choice(
 def options_of(args: argparse.Namespace, *names: str) -> dict[str, Any]:
     """``{name: args.name}`` of the parsed options ``names``, to pass on as keywords."""
     return {name: getattr(args, name) for name in names}
+
+
+def path_text(text: str) -> str:
+    """The argparse ``type`` of every path argument: the text, refused if empty (an empty path
+    is the current folder to :class:`pathlib.Path`: ``predict ''`` would read every photo
+    there)."""
+    if not text:
+        raise argparse.ArgumentTypeError("an empty path")
+    return text

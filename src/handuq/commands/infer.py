@@ -27,7 +27,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from handuq.commands.arguments import add_flag
+from handuq.commands.arguments import add_flag, path_text
 from handuq.errors import HandUQError
 
 if TYPE_CHECKING:
@@ -37,16 +37,18 @@ HELP = "predict a whole FreiHAND / HO3D / synthetic split for handuq evaluate"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="a handuq checkpoint (.ckpt)")
+    parser.add_argument(
+        "--checkpoint", type=path_text, required=True, help="a handuq checkpoint (.ckpt)"
+    )
     parser.add_argument("--dataset", choices=("freihand", "ho3d", "synthetic"), required=True)
-    parser.add_argument("--root", required=True, help="the dataset folder")
+    parser.add_argument("--root", type=path_text, required=True, help="the dataset folder")
     parser.add_argument(
         "--split", default="evaluation", help="evaluation (default), training (HO3D: train)"
     )
     add_flag(parser, "--full-covariance", "also write cov (N,63,63)")
     parser.add_argument("--batch-size", type=int, default=32)
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ...")
-    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--out", type=path_text, required=True, help="output folder")
 
 
 def _check_arguments(args: argparse.Namespace) -> None:

@@ -33,8 +33,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from handuq.commands.arguments import add_flag
-from handuq.errors import HandUQError, InputError
+from handuq.commands.arguments import add_flag, path_text
+from handuq.errors import HandUQError, InputError, printable
 from handuq.weights import DEFAULT_CHECKPOINT
 
 if TYPE_CHECKING:
@@ -117,17 +117,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "inputs",
         nargs="+",
+        type=path_text,
         metavar="IMAGES_OR_FOLDER",
         help="image files, or folders whose image files are all predicted",
     )
     parser.add_argument(
         "--checkpoint",
+        type=path_text,
         default=DEFAULT_CHECKPOINT,
         help=f"a handuq uncertainty checkpoint (.ckpt; default {DEFAULT_CHECKPOINT}, the "
         "demo's kinematic tree, trained on synthetic hands only)",
     )
     parser.add_argument(
         "--boxes",
+        type=path_text,
         help="JSON: image file name -> hands (see docs/predict.md); "
         "the hands of images it does not name are detected",
     )
@@ -136,7 +139,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--whole-image",
         "no detection: an image --boxes does not name is one right hand, the whole image",
     )
-    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--out", type=path_text, required=True, help="output folder")
     add_flag(parser, "--full-covariance", "also write each hand's 63x63 covariance (cov_m2)")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
     parser.add_argument(
@@ -197,14 +200,8 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
     return paths, failures
 
 
-def _printable(text: str) -> str:
-    """``text`` with control characters and undecodable bytes of file names escaped, so that a
-    message stays one line and can be printed in any locale."""
-    return "".join(c if c.isprintable() else ascii(c)[1:-1] for c in text)
-
-
 def _fail(failures: list[str], line: str) -> None:
-    line = _printable(line)
+    line = printable(line)
     failures.append(line)
     print(f"handuq predict: error: {line}", file=sys.stderr)
 
@@ -261,8 +258,8 @@ def _predict_image(
 ) -> int:
     """Predict one image (its ``--boxes`` entry, else the hands ``detector`` finds, else the
     whole image) and write ``<stem>.json`` and (unless ``--no-overlay``) ``<stem>.png``, both
-    or neither; returns its number of hands."""
-    from handuq.fileio import atomic_open, write_json
+    or neither (:func:`handuq.fileio.write_together`); returns its number of hands."""
+    from handuq.fileio import check_finite, json_bytes, write_together
     from handuq.inference.images import HandBox, load_image
     from handuq.inference.overlay import OverlayHand, render_overlay
 
@@ -293,14 +290,10 @@ def _predict_image(
         ]
         png = render_overlay(rgb, drawn, confidence=args.confidence)
     json_path = out / f"{image.stem}.json"
-    write_json(json_path, [hand.to_json() for hand in hands])
-    if png is not None:
-        try:
-            with atomic_open(out / f"{image.stem}.png", "wb") as handle:
-                handle.write(png)
-        except BaseException:
-            json_path.unlink(missing_ok=True)
-            raise
+    records = [hand.to_json() for hand in hands]
+    check_finite(records, json_path)
+    overlay = {} if png is None else {out / f"{image.stem}.png": png}
+    write_together({**overlay, json_path: json_bytes(records)})  # the JSON lands last
     return len(hands)
 
 
@@ -353,7 +346,7 @@ def run(args: argparse.Namespace) -> int:
     if unused:
         _fail(failures, _unused_entries(args.boxes, unused))
     no_hand = f" ({empty} without a hand)" if empty else ""
-    print(_printable(f"wrote {len(written)} image(s), {hands_total} hand(s){no_hand} to {out}"))
+    print(printable(f"wrote {len(written)} image(s), {hands_total} hand(s){no_hand} to {out}"))
     if failures:
         print(f"handuq predict: {len(failures)} failure(s):", file=sys.stderr)
         for line in failures:

@@ -17,7 +17,7 @@ import argparse
 import math
 from pathlib import Path
 
-from handuq.commands.arguments import add_choice, add_flag
+from handuq.commands.arguments import add_choice, add_flag, path_text
 from handuq.errors import HandUQError
 from handuq.inference.limits import DEFAULT_MAX_PIXELS
 from handuq.weights import DEFAULT_CHECKPOINT
@@ -49,12 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "inputs",
         nargs="+",
+        type=path_text,
         metavar="VIDEO_OR_FRAMES_FOLDER",
         help="video files (mp4, mkv, webm, avi, mov, ...) or folders of frames",
     )
-    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--out", type=path_text, required=True, help="output folder")
     parser.add_argument(
         "--checkpoint",
+        type=path_text,
         default=DEFAULT_CHECKPOINT,
         help=f"a handuq uncertainty checkpoint (default {DEFAULT_CHECKPOINT}, trained on "
         "synthetic hands only)",

@@ -19,13 +19,11 @@ augmentation, the 3-D labels are turned about the optical axis with the crop (se
 
 from __future__ import annotations
 
-import io
 import warnings
 from collections.abc import Sequence
 
 import numpy as np
 import torch
-from PIL import Image, UnidentifiedImageError
 from PIL.Image import DecompressionBombError
 from torch.utils.data import Dataset
 
@@ -45,6 +43,7 @@ from handuq.data.crop import (
     normalise_crop_points,
     warp_affine,
 )
+from handuq.data.image_io import read_rgb
 from handuq.data.sample import RawSample
 from handuq.errors import InputError
 from handuq.geometry import project_points
@@ -73,22 +72,14 @@ def load_rgb(
     data: bytes | None = None,
     member: str = "",
 ) -> np.ndarray:
-    """Read an image as ``(H, W, 3)`` uint8 RGB, from the file ``path`` or, given ``data``,
-    from those bytes (the ``member`` of the archive ``path``); an unreadable image raises
+    """Read an image as ``(H, W, 3)`` uint8 RGB, upright, by the one reader
+    (:func:`handuq.data.image_io.read_rgb`), from the file ``path`` or, given ``data``, from
+    those bytes (the ``member`` of the archive ``path``); an unreadable image raises
     :class:`InputError` naming the file (and the member) and the sample."""
-    where = f"{member}: " if member else ""
     try:
-        with Image.open(path if data is None else io.BytesIO(data)) as image:
-            return np.asarray(image.convert("RGB"))
-    except FileNotFoundError:
-        raise InputError(path, "image not found", sample=sample) from None
-    except (
-        UnidentifiedImageError,
-        OSError,
-        SyntaxError,
-        ValueError,
-        DecompressionBombError,
-    ) as error:
+        return read_rgb(path, data=data, member=member, sample=sample)
+    except DecompressionBombError as error:
+        where = f"{member}: " if member else ""
         raise InputError(path, f"{where}cannot read image ({error})", sample=sample) from None
 
 

@@ -51,7 +51,9 @@ Refused, each as one :class:`~handuq.errors.InputError` line naming the tar and 
 a pickle global off the allow-list, a truncated tar or one without its end-of-archive block,
 a bad tar header, a ``.jpg`` without its ``.data.pyd`` or the reverse, a hand with a missing
 key, a wrong shape or a NaN or infinite label (HaMeR's loss would turn any of them into NaN:
-every label is multiplied by its mask, and ``0 * NaN`` is NaN). An unreadable JPEG is met
+every label is multiplied by its mask, and ``0 * NaN`` is NaN), a label that is not numbers
+(text such as ``'1.0'``, an object, an integer beyond float64), a magnitude beyond
+:data:`MAX_LABEL`, a box ``scale`` not > 0 or a flag outside ``[0, 1]``. An unreadable JPEG is met
 only when read; like :class:`HandDataset`, the next readable item is returned instead
 (``on_corrupt="skip"``) or the error raised (``"raise"``).
 """
@@ -116,6 +118,7 @@ MAX_SHARDS = 100_000  # a brace pattern expanding beyond this is a typo
 OPEN_SHARDS = 32  # file handles each process keeps open (HaMeR's mix has ~2,200 shards)
 POSE_DIM = 3 * NUM_MANO_JOINTS  # hand_pose (48,): global orientation, then 15 joints
 BOX_UNIT_PX = 200.0  # HaMeR's scale is the box side / 200
+MAX_LABEL = 1e6  # no data.pyd number is larger: pixels, metres, radians, betas, confidences
 _KEY_EXT = re.compile(r"^((?:.*/|)[^./]+)\.([^/]*)$")  # webdataset's key / extension split
 _RANGE = re.compile(r"^(-?\d+)\.\.(-?\d+)$")
 
@@ -197,11 +200,40 @@ _SHAPES: dict[str, tuple[int, ...]] = {
 _FLAGS = ("right", "has_hand_pose", "has_betas")
 
 
-def _numbers(value: Any, what: str) -> np.ndarray:
+def _numbers(value: Any, what: str, kinds: str = "iuf") -> np.ndarray:
+    """``value`` as float64 when it holds real numbers of dtype kinds ``kinds`` (``b`` for the
+    flags): text (``'1.0'``), objects and integers beyond float64 are refused, not converted."""
     try:
-        return np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+        array = np.asarray(value)
+    except (TypeError, ValueError, OverflowError):  # ragged lists
         raise ValueError(f"{what}: expected numbers, got {type(value).__name__}") from None
+    if array.dtype.kind not in kinds:
+        raise ValueError(f"{what}: expected numbers, got {_described(value, array)}")
+    return array.astype(np.float64)
+
+
+def _described(value: Any, array: np.ndarray) -> str:
+    if isinstance(value, int) and not isinstance(value, bool):
+        return "an integer beyond float64"  # numpy holds it as an object
+    if isinstance(value, np.ndarray):
+        return f"an array of dtype {value.dtype}"
+    return f"{type(value).__name__} of dtype {array.dtype}"
+
+
+def _range_problem(arrays: dict[str, np.ndarray]) -> str | None:
+    """What in a hand's finite ``arrays`` is out of range, or ``None``: any magnitude beyond
+    :data:`MAX_LABEL`, a box ``scale`` not > 0 (a negative one would crop a mirrored box), a
+    flag outside ``[0, 1]``."""
+    for name, array in arrays.items():
+        if np.abs(array).max() > MAX_LABEL:
+            value = array.reshape(-1)[np.argmax(np.abs(array))]
+            return f"{name}: {value:.3g} is beyond +-{MAX_LABEL:g} (no label is that large)"
+    if not (arrays["scale"] > 0).all():
+        return f"scale: {arrays['scale'].min():g} is not > 0 (the box's side / {BOX_UNIT_PX:g})"
+    for name in _FLAGS:
+        if not 0 <= arrays[name].item() <= 1:
+            return f"{name}: {arrays[name].item():g} is not in [0, 1]"
+    return None
 
 
 def _reprojection_loss(extra: Any) -> float | None:
@@ -216,10 +248,7 @@ def _reprojection_loss(extra: Any) -> float | None:
         raise ValueError(f"extra_info.fitting_loss: expected a dict, got {type(losses).__name__}")
     if losses.get("reprojection_loss") is None:
         return None
-    try:
-        value = np.asarray(losses["reprojection_loss"], dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError("extra_info.fitting_loss.reprojection_loss: not a number") from None
+    value = _numbers(losses["reprojection_loss"], "extra_info.fitting_loss.reprojection_loss")
     if value.size != 1:
         raise ValueError(
             f"extra_info.fitting_loss.reprojection_loss: expected one number, got {value.shape}"
@@ -233,7 +262,8 @@ def _hand(record: Any) -> HamerHand:
     missing = [k for k in (*_SHAPES, "scale", *_FLAGS) if k not in record]
     if missing:
         raise ValueError(f"no {', '.join(missing)}")
-    arrays = {name: _numbers(record[name], name) for name in (*_SHAPES, "scale", *_FLAGS)}
+    arrays = {name: _numbers(record[name], name) for name in (*_SHAPES, "scale")}
+    arrays.update({name: _numbers(record[name], name, kinds="biuf") for name in _FLAGS})
     for name, shape in _SHAPES.items():
         if arrays[name].shape != shape:
             raise ValueError(f"{name}: expected shape {shape}, got {arrays[name].shape}")
@@ -246,6 +276,8 @@ def _hand(record: Any) -> HamerHand:
         bad = next(name for name, a in arrays.items() if not np.isfinite(a).all())
         count = int(np.sum(~np.isfinite(arrays[bad])))
         raise ValueError(f"{bad}: {count} NaN or infinite values")
+    if (problem := _range_problem(arrays)) is not None:
+        raise ValueError(problem)
     scale = arrays["scale"].reshape(-1)
     return HamerHand(
         keypoints_2d=arrays["keypoints_2d"],

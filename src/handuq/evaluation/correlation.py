@@ -17,6 +17,7 @@ Convention:
 
 from __future__ import annotations
 
+import io
 import os
 import warnings
 import zipfile
@@ -38,6 +39,7 @@ from handuq.evaluation.calibration import (
 )
 from handuq.evaluation.pose import M_TO_MM
 from handuq.evaluation.uncertainty import CORRELATION_JOINTS
+from handuq.fileio import SMALL_BYTES, open_bounded, open_npz, read_npy
 from handuq.topology import BONES, FINGER_JOINTS, JOINT_DIM, NUM_JOINTS, OUT_DIM
 
 __all__ = [
@@ -62,8 +64,11 @@ __all__ = [
 FINGERTIPS: tuple[int, ...] = tuple(joints[-1] for joints in FINGER_JOINTS.values())
 NUM_SAMPLES = 64  # joint vectors drawn per hand by sample_bone_lengths
 _SAMPLE_CHUNK = 256  # hands per batch of samples (bounds the memory of the draws)
+_BLOCK_CHUNK_VALUES = 2**22  # float64 values of M C per batch of hands (32 MiB)
 _LOG_MM = float(np.log(M_TO_MM))
 _MAP_SUFFIXES = (".npy", ".npz", ".txt", ".csv")
+MAP_LIMIT = 1e6  # a map's weights, at most: M C M^T stays far from float64's overflow
+MAP_BYTES = SMALL_BYTES  # 16 MiB: 30,000 rows as text, 33,000 as float64
 
 
 def _point_map(weights: np.ndarray) -> np.ndarray:
@@ -132,15 +137,20 @@ def _rank_problem(map_: np.ndarray) -> str | None:
 
 
 def _read_map(path: Path) -> np.ndarray:
+    """The numbers of the map file ``path``, a regular file of at most :data:`MAP_BYTES`."""
     suffix = path.suffix.lower()
     if suffix == ".npy":
-        return np.load(path, allow_pickle=False)
+        return read_npy(path, MAP_BYTES)
     if suffix == ".npz":
-        with np.load(path, allow_pickle=False) as archive:
+        with open_npz(path, MAP_BYTES) as archive:
             if "map" not in archive.files:
                 raise InputError(path, f"expected an array named 'map', found {archive.files}")
             return archive["map"]
-    with open(path) as handle, warnings.catch_warnings():  # comma- or whitespace-separated
+    with (
+        open_bounded(path, MAP_BYTES) as raw,
+        io.TextIOWrapper(raw, encoding="utf-8") as handle,
+        warnings.catch_warnings(),
+    ):  # comma- or whitespace-separated
         warnings.simplefilter("ignore")  # "input contained no data": refused by the caller
         return np.loadtxt((line.replace(",", " ") for line in handle), ndmin=2)
 
@@ -152,7 +162,8 @@ def load_map(path: str | os.PathLike[str], group: int = JOINT_DIM) -> np.ndarray
     one quantity, in metres like the joints): ``.npy`` (read without pickle), ``.npz`` with an
     array ``map``, or ``.txt`` / ``.csv`` text (comma- or whitespace-separated, ``#``
     comments). ``(Q, group, 63)`` arrays are read as they are. Raises
-    :class:`~handuq.errors.InputError` naming the file, the problem and the row.
+    :class:`~handuq.errors.InputError` naming the file, the problem and the row: a NaN or
+    infinite weight, or one beyond :data:`MAP_LIMIT` (``1e300``: the covariances would overflow).
     """
     if group < 1:
         raise ValueError(f"group must be >= 1, got {group}")
@@ -176,6 +187,11 @@ def load_map(path: str | os.PathLike[str], group: int = JOINT_DIM) -> np.ndarray
     bad = ~np.isfinite(values).all(axis=1)
     if bad.any():
         raise InputError(path, f"row {int(np.argmax(bad))}: NaN or infinite value")
+    large = np.abs(values).max(axis=1) > MAP_LIMIT
+    if large.any():
+        row = int(np.argmax(large))
+        value = values[row, np.argmax(np.abs(values[row]))]
+        raise InputError(path, f"row {row}: {value:.3g} is beyond +-{MAP_LIMIT:g}")
     if len(values) % group:
         raise InputError(path, f"{len(values)} rows are not a multiple of the group size {group}")
     map_ = values.astype(np.float64).reshape(-1, group, OUT_DIM)
@@ -272,14 +288,17 @@ def _map_summary(
     q, g, _ = map_.shape
     flat = map_.reshape(q * g, OUT_DIM)
     values = _root_residual(residual_m).reshape(n, OUT_DIM) @ flat.T  # (N, Q g)
-    cov = flat @ rel_cov @ flat.T  # (N, Q g, Q g)
-    split = cov.reshape(n, q, g, q, g)
-    blocks = split[:, np.arange(q), :, np.arange(q), :].transpose(1, 0, 2, 3)  # (N, Q, g, g)
+    rank = int(np.linalg.matrix_rank(flat[:, JOINT_DIM:]))
+    if q * g <= OUT_DIM:  # the whole (N, Q g, Q g) covariance is small, and read by the NLL
+        cov = flat @ rel_cov @ flat.T
+        split = cov.reshape(n, q, g, q, g)
+        blocks = split[:, np.arange(q), :, np.arange(q), :].transpose(1, 0, 2, 3)
+    else:  # rank <= 60 < Q g: no NLL, so only the diagonal blocks are formed
+        blocks = _diagonal_blocks(map_, rel_cov)
     m2, logdet = _whiten(values.reshape(n, q, g), blocks, f"map {name!r}")
     half_logdet_mm = 0.5 * logdet + g * _LOG_MM  # log sqrt det, in mm^g
     covered = {level: m2 <= stats.chi2.ppf(level, g) for level in levels}
     observed = {level: float(hits.mean()) for level, hits in covered.items()}
-    rank = int(np.linalg.matrix_rank(flat[:, JOINT_DIM:]))
     nll = None
     if rank == q * g:
         joint_m2, joint_logdet = _whiten(values, cov, f"map {name!r} (all quantities)")
@@ -303,6 +322,19 @@ def _map_summary(
         ci["coverage"] = {f"{level:g}": value for level, value in ci["coverage"].items()}
         out["ci"] = ci
     return out
+
+
+def _diagonal_blocks(map_: np.ndarray, rel_cov: np.ndarray) -> np.ndarray:
+    """``M_q C M_q^T (N, Q, g, g)`` of ``map_ (Q, g, 63)`` and ``rel_cov (N, 63, 63)``, a chunk
+    of hands at a time: the memory grows with the blocks, not with ``(Q g)^2``."""
+    q, g, _ = map_.shape
+    flat = map_.reshape(q * g, OUT_DIM)
+    blocks = np.empty((len(rel_cov), q, g, g))
+    step = max(1, _BLOCK_CHUNK_VALUES // (q * g * OUT_DIM))
+    for start in range(0, len(rel_cov), step):
+        half = (flat @ rel_cov[start : start + step]).reshape(-1, q, g, OUT_DIM)  # M_q C
+        blocks[start : start + step] = np.einsum("nqgk,qhk->nqgh", half, map_)
+    return blocks
 
 
 def derived_metrics(

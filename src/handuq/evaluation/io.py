@@ -13,9 +13,11 @@ Formats:
     paper release's JSON (``[[u_0, u_1, ...]]``, a list holding one list with 21 numbers per
     sample) or ``.npz`` with ``cov (N, 63, 63)``, a lower Cholesky factor of it
     ``cov_tril`` (``C = L L^T``) or of the precision ``precision_tril`` (``C^-1 = L L^T``),
-    or ``joint_cov (N, 21, 3, 3)``, and ``pred_sha256``: the SHA-256 (hex) of the bytes of the
-    ``pred.json`` the covariances belong to (``handuq infer`` writes it; a different prediction
-    file is refused, and so is an archive without the entry unless ``unpaired`` is given).
+    or ``joint_cov (N, 21, 3, 3)`` (or one of the three and ``joint_cov``, its 3x3 joint
+    blocks: they must agree, :func:`_check_agreement`), and ``pred_sha256``: the SHA-256 (hex)
+    of the bytes of the ``pred.json`` the covariances belong to (``handuq infer`` writes it; a
+    different prediction file is refused, and so is an archive without the entry unless
+    ``unpaired`` is given).
 
 Checked at read time, naming the file and the sample: JSON numbers only where numbers belong
 (``true``, strings and ``null`` are refused, not read as 1, a number or NaN), finite values,
@@ -41,7 +43,7 @@ from scipy.linalg import solve_triangular
 from handuq import signals
 from handuq.errors import InputError
 from handuq.evaluation.calibration import joint_blocks
-from handuq.fileio import read_json, sha256_file
+from handuq.fileio import DATA_BYTES, open_npz, read_json, sha256_file
 from handuq.geometry import ho3d_to_handuq_covariance, ho3d_to_handuq_points
 from handuq.topology import HO3D_TO_OPENPOSE, JOINT_DIM, NUM_JOINTS, NUM_VERTICES, OUT_DIM
 
@@ -63,7 +65,9 @@ DATASETS = ("freihand", "ho3d")
 GT_JOINTS_FILE = "evaluation_xyz.json"
 GT_VERTICES_FILE = "evaluation_verts.json"
 _SYMMETRY_RTOL = 1e-6
-# the .npz entries of a full distribution, (N, 63, 63) each, in order of preference: the
+# joint_cov and a full covariance in one file: float32 rounding apart at most (of the largest entry)
+_AGREEMENT_RTOL = 1e-5
+# the .npz entries of a full distribution, (N, 63, 63) each, at most one in a file: the
 # covariance, its lower Cholesky factor, the lower Cholesky factor of the precision
 FULL_KEYS = ("cov", "cov_tril", "precision_tril")
 # the .npz entry naming, by its SHA-256, the pred.json file the covariances belong to
@@ -215,6 +219,8 @@ def load_ground_truth(gt_dir: str | os.PathLike[str], dataset: str = "freihand")
     """``(joints (N, 21, 3), vertices (N, 778, 3))`` from ``gt_dir``'s two evaluation files."""
     _check_dataset(dataset)
     gt_dir = Path(gt_dir)
+    if gt_dir.exists() and not gt_dir.is_dir():  # a file, a FIFO, a device: named itself
+        raise InputError(gt_dir, f"not a folder (of {GT_JOINTS_FILE} and {GT_VERTICES_FILE})")
     joints_path, vertices_path = gt_dir / GT_JOINTS_FILE, gt_dir / GT_VERTICES_FILE
     joints = _points(read_json(joints_path), joints_path, NUM_JOINTS, "joints")
     vertices = _points(read_json(vertices_path), vertices_path, NUM_VERTICES, "vertices")
@@ -346,15 +352,47 @@ def _check_pairing(path: Path, recorded: np.ndarray, pred_path: Path) -> None:
         )
 
 
+def _covariance_array(arrays: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:
+    """Entry ``key`` as float64 of its shape (``(N, 21, 3, 3)`` for ``joint_cov``, else
+    ``(N, 63, 63)``), real numbers only."""
+    expected = (NUM_JOINTS, JOINT_DIM, JOINT_DIM) if key == "joint_cov" else (OUT_DIM, OUT_DIM)
+    if arrays[key].dtype.kind not in "fiu":  # a bool, complex or string array is no covariance
+        raise InputError(path, f"{key}: expected real numbers, got dtype {arrays[key].dtype}")
+    values = np.asarray(arrays[key], dtype=np.float64)
+    if values.ndim != 1 + len(expected) or values.shape[1:] != expected:
+        shape = ", ".join(map(str, expected))
+        raise InputError(path, f"{key}: expected shape (N, {shape}), got {values.shape}")
+    return values
+
+
+def _check_agreement(path: Path, key: str, blocks: np.ndarray, joint_cov: np.ndarray) -> None:
+    """A file giving both a full distribution (``key``, its 3x3 joint ``blocks (N, 21, 3, 3)``)
+    and ``joint_cov (N, 21, 3, 3)`` must give one: the two may differ by rounding
+    (:data:`_AGREEMENT_RTOL` of the sample's largest entry), not more."""
+    if len(blocks) != len(joint_cov):
+        raise InputError(
+            path, f"{key} has {len(blocks)} samples but joint_cov {len(joint_cov)}: give one"
+        )
+    difference = np.abs(blocks - joint_cov).max(axis=(1, 2, 3))
+    scale = np.maximum(np.abs(blocks).max(axis=(1, 2, 3)), np.abs(joint_cov).max(axis=(1, 2, 3)))
+    bad = np.flatnonzero(difference > _AGREEMENT_RTOL * scale)
+    if len(bad):
+        i = int(bad[0])
+        raise InputError(
+            path,
+            f"joint_cov contradicts the 3x3 joint blocks of {key} (they differ by up to "
+            f"{difference[i]:.3g} m^2): give one distribution",
+            sample=i,
+        )
+
+
 def _distribution_uncertainty(
     path: Path, dataset: str, pred_path: Path | None, unpaired: bool
 ) -> PredictedUncertainty:
     keys = (*FULL_KEYS, "joint_cov", PRED_SHA256_KEY)
     try:
-        with np.load(path, allow_pickle=False) as archive:
+        with open_npz(path, DATA_BYTES) as archive:
             arrays = {key: archive[key] for key in keys if key in archive.files}
-    except FileNotFoundError:
-        raise InputError(path, "file not found") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as error:
         raise InputError(path, f"not a readable .npz archive ({error})") from None
     paired = pred_path is not None and PRED_SHA256_KEY in arrays
@@ -367,37 +405,36 @@ def _distribution_uncertainty(
             f"the SHA-256 of that file's bytes as {PRED_SHA256_KEY} (handuq infer writes it) "
             "or give --unpaired to evaluate the two unchecked",
         )
-    key = next((k for k in (*FULL_KEYS, "joint_cov") if k in arrays), None)
-    if key is None:
+    full = [k for k in FULL_KEYS if k in arrays]
+    if not full and "joint_cov" not in arrays:
         raise InputError(
             path,
             "expected an array named 'cov', 'cov_tril' or 'precision_tril' (N, 63, 63) or "
             "'joint_cov' (N, 21, 3, 3)",
         )
-    expected = (NUM_JOINTS, JOINT_DIM, JOINT_DIM) if key == "joint_cov" else (OUT_DIM, OUT_DIM)
-    if arrays[key].dtype.kind not in "fiu":  # a bool, complex or string array is no covariance
-        raise InputError(path, f"{key}: expected real numbers, got dtype {arrays[key].dtype}")
-    values = np.asarray(arrays[key], dtype=np.float64)
-    if values.ndim != 1 + len(expected) or values.shape[1:] != expected:
-        shape = "x".join(map(str, expected))
-        raise InputError(
-            path, f"{key}: expected shape (N, {shape.replace('x', ', ')}), got {values.shape}"
-        )
-    if key in FULL_KEYS:
+    if len(full) > 1:
+        raise InputError(path, f"holds both {full[0]} and {full[1]}: give one distribution")
+    cov, blocks = None, None
+    if full:
+        key = full[0]
+        values = _covariance_array(arrays, key, path)
         if key != "cov":
             values = _covariance_from_factor(values, path, key)
         cov = _check_covariance(values, path, key)
-        if dataset == "ho3d":
-            cov = ho3d_to_handuq_covariance(cov)
         blocks = joint_blocks(cov)
-    else:
+    if "joint_cov" in arrays:
+        values = _covariance_array(arrays, "joint_cov", path)
         n = len(values)
         flat = values.reshape(n * NUM_JOINTS, JOINT_DIM, JOINT_DIM)
-        blocks = _check_covariance(flat, path, key, group=NUM_JOINTS)
-        blocks = blocks.reshape(n, NUM_JOINTS, JOINT_DIM, JOINT_DIM)
-        if dataset == "ho3d":
-            blocks = ho3d_to_handuq_covariance(blocks)
-        cov = None
+        checked = _check_covariance(flat, path, "joint_cov", group=NUM_JOINTS)
+        checked = checked.reshape(n, NUM_JOINTS, JOINT_DIM, JOINT_DIM)
+        if blocks is None:
+            blocks = checked
+        else:
+            _check_agreement(path, full[0], blocks, checked)
+    if dataset == "ho3d":
+        cov = None if cov is None else ho3d_to_handuq_covariance(cov)
+        blocks = ho3d_to_handuq_covariance(blocks)
     scalar = np.trace(blocks, axis1=-2, axis2=-1)
     return PredictedUncertainty(scalar=scalar, joint_cov=blocks, cov=cov, paired=paired)
 

@@ -71,6 +71,7 @@ from handuq.fileio import (
     DATA_BYTES,
     SMALL_BYTES,
     RepeatedKey,
+    npy_header,
     open_regular_file,
     read_json,
     unique_keys,
@@ -149,14 +150,10 @@ def _member_headers(archive: Any, path: Path) -> dict[str, tuple[tuple[int, ...]
     for member in archive.zip.namelist():
         name = member[:-4] if member.endswith(".npy") else member
         with archive.zip.open(member) as stream:
-            version = np.lib.format.read_magic(stream)
-            if version == (1, 0):
-                shape, _, dtype = np.lib.format.read_array_header_1_0(stream)
-            elif version == (2, 0):
-                shape, _, dtype = np.lib.format.read_array_header_2_0(stream)
-            else:
-                raise InputError(path, f"{name}: .npy format version {version} not supported")
-        headers[name] = (shape, dtype)
+            try:
+                headers[name] = npy_header(stream, name)
+            except ValueError as error:
+                raise InputError(path, str(error)) from None
     return headers
 
 

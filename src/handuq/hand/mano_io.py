@@ -25,13 +25,14 @@ import numpy as np
 import scipy.sparse as sp
 
 from handuq.errors import InputError
-from handuq.fileio import write_npz
+from handuq.fileio import open_npz, write_npz
 from handuq.safe_load import NUMPY_GLOBALS, unpickle
 from handuq.topology import NUM_BETAS, NUM_FACES, NUM_MANO_JOINTS, NUM_VERTICES
 
 __all__ = ["ALLOWED_GLOBALS", "ManoData", "load_mano", "save_mano_npz"]
 
 _NUM_POSE = 3 * (NUM_MANO_JOINTS - 1)  # 45
+MANO_BYTES = 2**28  # a MANO model is about 20 MB (posedirs 6890 x 3 x 135 float64)
 # key -> (shape, dtype kind) as in MANO_RIGHT.pkl ("f" float, "i" integer)
 _SCHEMA: dict[str, tuple[tuple[int, ...], str]] = {
     "v_template": ((NUM_VERTICES, 3), "f"),
@@ -214,7 +215,7 @@ def _read_pickle(path: Path) -> Any:
 
 def _load_npz(path: Path) -> dict[str, Any]:
     try:
-        with np.load(path, allow_pickle=False) as archive:
+        with open_npz(path, MANO_BYTES) as archive:
             return {key: archive[key] for key in archive.files}
     except (ValueError, OSError, zipfile.BadZipFile, EOFError) as error:
         raise InputError(path, f"not a readable MANO .npz ({error})") from None

@@ -39,20 +39,18 @@ import math
 import numbers
 import os
 import reprlib
-import struct
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Union
 
 import numpy as np
 import torch
-from PIL import Image, UnidentifiedImageError
+from PIL import Image
 
 from handuq.data.crop import crop_affine, hamer_box, warp_affine
 from handuq.data.dataset import IMAGE_MEAN, IMAGE_STD
+from handuq.data.image_io import read_rgb, rgb_array
 from handuq.errors import InputError, check_each
-from handuq.fileio import open_regular_file
 from handuq.geometry import default_intrinsics, project_covariance, project_points
 from handuq.inference.limits import (
     DEFAULT_MAX_PIXELS,
@@ -248,15 +246,17 @@ def load_image(
     """``(H, W, 3)`` uint8 RGB from a path, an array or a PIL image.
 
     Arrays must be ``(H, W, 3)`` uint8 (RGB); ``(H, W)`` greyscale and ``(H, W, 4)`` RGBA are
-    converted. Every image must have at most ``max_pixels`` pixels, sides of at least
-    ``MIN_SIDE_PX`` and an aspect ratio of at most ``MAX_ASPECT_RATIO``; a file's size is
-    checked from its header, before it is decoded. Files that are not regular files holding a
-    readable image, and images of another size, raise :class:`InputError` naming the file (or,
-    for arrays and PIL images, ``index`` as the sample).
+    converted; files and PIL images of any mode are brought to 8-bit RGB by their real range
+    and turned upright by their EXIF orientation (:mod:`handuq.data.image_io`). Every image must
+    have at most ``max_pixels`` pixels, sides of at least ``MIN_SIDE_PX`` and an aspect ratio of
+    at most ``MAX_ASPECT_RATIO``; a file's size is checked from its header, before it is decoded.
+    Files that are not regular files holding a readable image, and images of another size,
+    raise :class:`InputError` naming the file (or, for arrays and PIL images, ``index`` as the
+    sample).
     """
     if isinstance(image, Image.Image):
         _check_size(*image.size, max_pixels, None, index)
-        return np.asarray(image.convert("RGB"))
+        return rgb_array(image, sample=index)
     if isinstance(image, np.ndarray):
         if image.dtype != np.uint8:
             raise InputError(None, f"image array must be uint8, got {image.dtype}", sample=index)
@@ -271,27 +271,17 @@ def load_image(
     return _read_image_file(image, max_pixels)
 
 
-_DECODE_ERRORS = (OSError, SyntaxError, ValueError, EOFError, struct.error)
-
-
 def _read_image_file(path: str | os.PathLike[str], max_pixels: int) -> np.ndarray:
-    """Decode an image file (its first frame) to ``(H, W, 3)`` uint8 RGB; the size is checked
-    from the header first. PIL's warnings about odd files are not printed."""
-    with open_regular_file(path) as handle, warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            with Image.open(handle) as image:
-                _check_size(*image.size, max_pixels, path, None)
-                return np.asarray(image.convert("RGB"))
-        except Image.DecompressionBombError:
-            raise InputError(
-                path, f"image of more than {MAX_DECODABLE_PIXELS} pixels, over the limit of "
-                f"{max_pixels} pixels (--max-pixels)",
-            ) from None  # fmt: skip
-        except UnidentifiedImageError:
-            raise InputError(path, "not an image file (PIL knows no such format)") from None
-        except _DECODE_ERRORS as error:
-            raise InputError(path, f"cannot read image ({error})") from None
+    """Decode an image file (its first frame, upright) to ``(H, W, 3)`` uint8 RGB by the one
+    reader (:func:`handuq.data.image_io.read_rgb`); the size is checked from the header
+    first."""
+    try:
+        return read_rgb(path, check_size=lambda w, h: _check_size(w, h, max_pixels, path, None))
+    except Image.DecompressionBombError:
+        raise InputError(
+            path, f"image of more than {MAX_DECODABLE_PIXELS} pixels, over the limit of "
+            f"{max_pixels} pixels (--max-pixels)",
+        ) from None  # fmt: skip
 
 
 def _check_size(

@@ -114,18 +114,26 @@ def _kinematic_tree_as_constant(model: nn.Module) -> Iterator[None]:
             layer.register_buffer("parents", parents)
 
 
+# the loggers of the exporter and its libraries: torch's ("torchvision is not installed"),
+# onnx_ir's and onnxscript's ("Attribute type is ambiguous ...", on every export)
+_EXPORTER_LOGGERS = ("torch.onnx", "onnx_ir", "onnxscript")
+
+
 @contextlib.contextmanager
 def _quiet_exporter() -> Iterator[None]:
-    """Silence the exporter's warnings and log lines (e.g. "torchvision is not installed")."""
-    logger = logging.getLogger("torch.onnx")
-    level = logger.level
-    logger.setLevel(logging.ERROR)
+    """Silence the exporter's warnings and the log lines of :data:`_EXPORTER_LOGGERS` below
+    ``ERROR``."""
+    loggers = [logging.getLogger(name) for name in _EXPORTER_LOGGERS]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.ERROR)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             yield
     finally:
-        logger.setLevel(level)
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
 
 
 class OnnxExport(nn.Module):
@@ -255,7 +263,14 @@ def export_model(
         written = program.model.opset_imports.get("")
         if written != opset:
             raise HandUQError(f"{out_path.name}: the exporter wrote opset {written}, not {opset}")
-        program.save(str(tmp_path))
+        try:
+            with _quiet_exporter():
+                program.save(str(tmp_path))
+        except OSError as error:  # a full disk: onnx's writer names no file
+            problem = error.strerror or str(error)
+            raise OSError(
+                error.errno, f"cannot write the ONNX file ({problem})", str(out_path)
+            ) from None
         diffs, scales = verify_onnx(module, tmp_path, check, atol, rtol)
         for produced in sorted(Path(tmp).iterdir()):  # the graph, and its .data if any
             os.replace(produced, out_path.parent / produced.name)

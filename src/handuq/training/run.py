@@ -324,8 +324,11 @@ def train(
     return last
 
 
-# Lightning's warnings about what handuq does on purpose
+# Lightning's (and PIL's) warnings about what handuq does on purpose
 _LIGHTNING_NOISE = (
+    # PIL's DecompressionBombWarning, 2 lines: a large training photo is read like any other
+    # (PIL itself refuses one over twice its limit); forked loader workers inherit the filter
+    r".*Image size \(\d+ pixels\) exceeds limit",
     ".*resuming from a checkpoint that ended",  # the sampler resumes from the global step
     ".*smaller than the logging interval",  # handuq logs every log_every_steps steps itself
     ".*Total length of .* across ranks is zero",  # data.val = [], no validation
@@ -333,18 +336,29 @@ _LIGHTNING_NOISE = (
 )
 
 
+# Lightning's information lines: the devices it found, tips, why it stopped; the signal
+# connector's "[rank: 0] Received SIGTERM: 15" before handuq's own stop line
+_LIGHTNING_LOGGERS = (
+    "lightning.pytorch.utilities.rank_zero",
+    "lightning.pytorch.trainer.connectors.signal_connector",
+)
+
+
 @contextlib.contextmanager
 def _quiet_lightning() -> Iterator[None]:
-    """Keep Lightning's start-up information (the devices it found, tips, why it stopped) and
-    the warnings of :data:`_LIGHTNING_NOISE` off stderr, so that an error is the one line it
-    should be; Lightning's other warnings still show."""
-    logger = logging.getLogger("lightning.pytorch.utilities.rank_zero")
-    level = logger.level
-    logger.setLevel(logging.WARNING)
+    """Keep the information lines of :data:`_LIGHTNING_LOGGERS` and the warnings of
+    :data:`_LIGHTNING_NOISE` off stderr, so that an error is the one line it should be;
+    Lightning's other warnings are shown after a run that succeeds
+    (:func:`handuq.errors.held_warnings`)."""
+    loggers = [logging.getLogger(name) for name in _LIGHTNING_LOGGERS]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.WARNING)
     try:
         with warnings.catch_warnings():
             for message in _LIGHTNING_NOISE:
                 warnings.filterwarnings("ignore", message=message)
             yield
     finally:
-        logger.setLevel(level)
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
