@@ -264,7 +264,8 @@ def test_wrong_checkpoints_are_refused_by_name(tmp_path, checkpoint):
     deterministic = tmp_path / "deterministic.ckpt"
     save_model_checkpoint(_tiny_model("deterministic"), deterministic)
     cases = [(text, "checkpoint"), (other, "handuq"), (future, "format_version"),
-             (deterministic, "deterministic"), (tmp_path / "missing.ckpt", "file not found")]  # fmt: skip
+             (deterministic, "deterministic"),
+             (tmp_path / "missing.ckpt", "file not found")]  # fmt: skip
     for path, problem in cases:
         with pytest.raises(InputError, match=problem) as info:
             Predictor.from_checkpoint(path)

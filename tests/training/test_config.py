@@ -285,3 +285,11 @@ def test_a_new_run_gets_the_recommended_head_unless_its_preset_says_otherwise():
     for name in ("tiny", "small"):
         assert preset_config(name).model.head == recommended_kind(), name
     assert preset_config("paper").model.head == "ours"  # the paper's recipe trains its head
+
+
+def test_the_strategies_accepted_without_lightning_are_lightnings_own():
+    from lightning.pytorch.strategies import StrategyRegistry
+
+    from handuq.training.config import COMMON_STRATEGIES
+
+    assert set(COMMON_STRATEGIES) <= {"auto", *StrategyRegistry.available_strategies()}

@@ -60,14 +60,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from handuq.training.run import train
-
     overrides = list(args.overrides)
     for name in _TRAINER_FLAGS:
         value = getattr(args, name)
         if value is not None:
             overrides.append(f"trainer.{name}={value}")
-    return run_resumable("train", args, overrides, train)
+    return run_resumable("train", args, overrides, _train)
+
+
+def _train(*args, **kwargs) -> Path:
+    """:func:`handuq.training.run.train`, imported once the config has been checked."""
+    from handuq.training.run import train
+
+    return train(*args, **kwargs)
 
 
 def run_resumable(
@@ -85,11 +90,8 @@ def run_resumable(
     after the current step: the checkpoint is saved, one line says how to resume, and the
     exit code is ``128 + signum`` (130 for Ctrl-C, 143 for SIGTERM).
     """
-    from lightning.pytorch.utilities.exceptions import SIGTERMException
-
     from handuq import signals
-    from handuq.training.config import load_config
-    from handuq.training.run import CONFIG_FILE, stop_report
+    from handuq.training.config import CONFIG_FILE, load_config
 
     config_path = args.config
     if config_path is None and args.resume and (args.out / CONFIG_FILE).is_file():
@@ -97,7 +99,11 @@ def run_resumable(
     preset = getattr(args, "preset", None)
     if preset is None and config_path is None:
         preset = default_preset
-    config = load_config(config_path, overrides, preset=preset)
+    config = load_config(config_path, overrides, preset=preset)  # refused before Lightning loads
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+    from handuq.training.run import stop_report
+
     try:
         last = fit(config, args.out, resume=args.resume)
     except SIGTERMException:  # Lightning's stop after a step, whichever signal it was

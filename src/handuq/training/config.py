@@ -83,6 +83,12 @@ SEED_LIMIT = 2**32  # NumPy's and Lightning's seeds are unsigned 32-bit
 COUNT_LIMIT = 2**31  # counts (batch sizes, steps, workers) are below torch's 32-bit index range
 
 
+CONFIG_FILE = "config.yaml"  # a run folder's resolved config
+# trainer.strategy values accepted without importing Lightning (its registry has each of them)
+COMMON_STRATEGIES = ("auto", "ddp", "ddp_spawn", "ddp_fork", "ddp_notebook", "fsdp", "deepspeed",
+                     "single_device")  # fmt: skip
+
+
 def _recommended_head() -> str:
     """The registry's recommended head kind, a new run's default."""
     from handuq.uncertainty.heads import recommended_kind
@@ -556,13 +562,15 @@ def _datasets(config: RunConfig) -> list[tuple[str, DatasetConfig]]:
 
 def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
     """``key -> (what it names, value, valid values)`` for every key with a fixed set of values."""
-    from lightning.pytorch.strategies import StrategyRegistry
-
     from handuq.data.rendered import SCENES
     from handuq.models.presets import MODEL_PRESETS
     from handuq.uncertainty.heads import HEAD_KINDS
 
-    strategies = ("auto", *StrategyRegistry.available_strategies())
+    strategies: Sequence[str] = COMMON_STRATEGIES
+    if config.trainer.strategy not in strategies:  # the rest only Lightning knows, by importing it
+        from lightning.pytorch.strategies import StrategyRegistry
+
+        strategies = ("auto", *StrategyRegistry.available_strategies())
     choices = {
         "model.preset": ("model preset", config.model.preset, tuple(MODEL_PRESETS)),
         "model.head": ("head kind", config.model.head, HEAD_KINDS),

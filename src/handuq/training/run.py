@@ -42,6 +42,7 @@ from handuq.training.callbacks import (
     step_checkpoints,
 )
 from handuq.training.config import (
+    CONFIG_FILE,
     RunConfig,
     config_from_dict,
     config_to_dict,
@@ -66,7 +67,6 @@ __all__ = [
     "train",
 ]
 
-CONFIG_FILE = "config.yaml"
 # What a resumed run may change: extending it keeps the sample order (seed and step only).
 RESUME_MAY_CHANGE = ("trainer.max_steps", "trainer.progress_bar")
 SIGTERM_EXIT_CODE = 128 + signal.SIGTERM  # a run stopped by SIGTERM is unfinished: not 0
