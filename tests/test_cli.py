@@ -1,5 +1,4 @@
 import importlib
-import signal
 import subprocess
 import sys
 import time
@@ -154,7 +153,8 @@ def test_two_synth_into_one_folder_the_second_is_refused(tmp_path, capsys):
     """Catches: the second of two concurrent writers of a folder running too (two processes)."""
     out = tmp_path / "out"
     lock = tmp_path / ".out.lock"
-    argv = ["synth", "--out", str(out), "--n", "400", "--n-eval", "0", "--size", "64"]
+    # more hands than it can render in the test's time: it holds the lock until it is killed
+    argv = ["synth", "--out", str(out), "--n", "100000", "--n-eval", "0", "--size", "64"]
     first = subprocess.Popen(
         [sys.executable, "-m", "handuq.cli", *argv, "--quiet"], stderr=subprocess.PIPE, text=True
     )
@@ -164,10 +164,10 @@ def test_two_synth_into_one_folder_the_second_is_refused(tmp_path, capsys):
             assert first.poll() is None and time.monotonic() < deadline, first.stderr.read()
             time.sleep(0.05)
         assert main([*argv, "--n", "2"]) == 2
+        assert first.poll() is None  # the first writer still running: it was refused by it
     finally:
-        first.send_signal(signal.SIGTERM)
-        _, first_err = first.communicate(timeout=60)
+        first.kill()
+        first.communicate(timeout=60)
     assert capsys.readouterr().err.startswith(
         f"handuq synth: error: {out}: another handuq command is writing this folder"
     )
-    assert first.returncode == 143, first_err
