@@ -86,6 +86,21 @@ def _umask() -> int:
     return mask
 
 
+def _temporary_beside(target: Path) -> Path:
+    """A new empty temporary file in ``target``'s folder (made if missing), with the usual
+    permissions, after :func:`check_output_path` of ``target``."""
+    check_output_path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    try:
+        os.close(fd)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return Path(tmp)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; rename it onto ``path`` on success.
@@ -94,13 +109,8 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     naming ``path``, so that the one-line error of the CLI says which file failed.
     """
     target = Path(path)
-    check_output_path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    tmp_path = Path(tmp)
+    tmp_path = _temporary_beside(target)
     try:  # from here on every exit, a signal's included, removes the temporary file
-        os.close(fd)
-        os.chmod(tmp_path, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
         yield tmp_path
         os.replace(tmp_path, target)
     except OSError as error:
@@ -136,15 +146,12 @@ def write_together(files: Mapping[str | os.PathLike[str], bytes]) -> None:
     try:
         for path, data in files.items():
             target = Path(path)
-            check_output_path(target)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-            staged.append((Path(tmp), target))
-            with open(fd, "wb") as handle:
-                os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; the usual permissions
+            tmp = _temporary_beside(target)
+            staged.append((tmp, target))
+            with open(tmp, "wb") as handle:
                 handle.write(data)
                 handle.flush()
-                os.fsync(fd)
+                os.fsync(handle.fileno())
         for tmp, target in staged:  # ``target``: the file a failed rename names
             os.replace(tmp, target)
             renamed.append(target)
