@@ -8,7 +8,7 @@ features into OUT once, then fine-tunes one head per setting on them, as ``make 
 
 OUT's data and features belong to one backbone (``--backbone``, default the shipped one), one
 training-set size (``--n-train``, default the preset's 6,000) and one scene (``--scene``, a
-name of :data:`handuq.data.rendered.SCENES`, default the preset's ``front-occluded``, with
+name of :data:`handuq.data.scenes.SCENES`, default the preset's ``front-occluded``, with
 its ``clean_fraction`` and ``occluder_scale`` replaced by ``--clean-fraction`` and
 ``--occluder-scale`` when given) and one seed (``--seed``, the data's and the fine-tunes',
 default the demo's 0): use a new OUT for another.
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import torch
 
-from handuq.data.rendered import SCENES
+from handuq.data.scenes import SCENES
 from handuq.demo.layout import DemoLayout, load_predictions
 from handuq.demo.presets import SHIPPED_BACKBONE, VARIANTS, get_demo_preset
 from handuq.demo.run import (

@@ -5,7 +5,7 @@ Run from the repository root (about 3 minutes per variant on 2 idle CPU cores)::
     .venv/bin/python benchmarks/probe_learnability.py --work runs/probe \\
         --out benchmarks/RESULTS_learnability.md
 
-For each :class:`handuq.data.synth.SceneConfig` variant it renders ``--n-train`` /
+For each :class:`handuq.data.scenes.SceneConfig` variant it renders ``--n-train`` /
 ``--n-eval`` hands (reused when the folder exists), crops them as training does
 (:class:`handuq.data.dataset.HandDataset`, no augmentation), shrinks the crops to
 ``--probe-px`` and trains a small CNN (0.69 M parameters: five conv blocks, batch norm,
@@ -36,7 +36,8 @@ from torch import nn
 
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
-from handuq.data.synth import NUM_PCA, SceneConfig, generate_dataset
+from handuq.data.scenes import SceneConfig
+from handuq.data.synth import NUM_PCA, generate_dataset
 from handuq.evaluation.pose import pose_metrics
 from handuq.fileio import atomic_open
 from handuq.hand import HandLayer, procedural_mano

@@ -30,7 +30,7 @@ LAYERS: tuple[frozenset[str], ...] = tuple(
         "hand weights geometry",
         "safe_load",
         "fileio signals",
-        "errors topology compiled registry",
+        "errors topology compiled registry lazy",
     )
 )
 

@@ -60,14 +60,18 @@ Setup = Callable[[Path], None]
 @dataclass(frozen=True)
 class SignalPlan:
     """Send ``signum`` once ``after_glob`` (relative to the case folder) matches, or
-    ``after_seconds`` after the start; to the whole process group (Ctrl-C) with ``group``.
-    ``training``: expect the stop-at-step line and check its resume command."""
+    ``after_seconds`` after the start, then ``delay`` seconds more; to the whole process group
+    (Ctrl-C) with ``group``. ``training``: expect the stop-at-step line and check its resume
+    command. ``may_finish``: the signal comes as the command ends, so exit 0 with nothing on
+    stderr (it came after the exit code was decided) is right too."""
 
     signum: int
     after_glob: str = ""
     after_seconds: float = 0.0
+    delay: float = 0.0
     group: bool = False
     training: bool = False
+    may_finish: bool = False
 
 
 @dataclass(frozen=True)
@@ -76,7 +80,8 @@ class Case:
     ``argv``, ``outputs``, ``protected`` and ``absent``. ``outputs``: paths (relative to the
     case folder, or absolute) the command may create or change, everything below them
     included, but ``protected`` paths; ``absent``: paths that must not exist afterwards.
-    ``expect``: ``refuse`` (exit 2), ``ok`` (exit 0) or ``either``."""
+    ``expect``: ``refuse`` (exit 2), ``ok`` (exit 0) or ``either``; ``max_seconds``: the most
+    the command may take."""
 
     name: str
     klass: str
@@ -88,6 +93,7 @@ class Case:
     absent: tuple[str, ...] = ()
     timeout: float = 120.0
     plan: SignalPlan | None = None
+    max_seconds: float | None = None  # a refusal that must come this fast (wall clock)
 
     @property
     def command(self) -> str:

@@ -64,7 +64,9 @@ def exit_problems(case: Case, rc: int | None) -> list[str]:
         return [f"killed by {signal.Signals(-rc).name}"]
     if case.plan is not None:
         want = 128 + case.plan.signum
-        return [] if rc == want else [f"exit {rc}, expected {want}"]
+        if rc == want or (rc == 0 and case.plan.may_finish):
+            return []
+        return [f"exit {rc}, expected {want}" + (" or 0" if case.plan.may_finish else "")]
     allowed = {"refuse": (2,), "ok": (0,), "either": (0, 2)}[case.expect]
     if rc in allowed:
         return []

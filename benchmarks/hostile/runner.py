@@ -182,6 +182,8 @@ def run_signalled(
     while True:
         elapsed = time.monotonic() - started
         if process.poll() is not None:
+            if plan.may_finish:  # it ended between two looks for the moment: try again
+                return finish(process, out, err, log, started, 0.0, [LATE])
             problems.append(f"it ended (exit {process.returncode}) before the signal was due")
             break
         if elapsed > case.timeout:
@@ -193,7 +195,11 @@ def run_signalled(
             else (elapsed >= plan.after_seconds)
         )
         if due:
+            if plan.delay:
+                time.sleep(plan.delay)
             if process.poll() is not None:  # it finished while this loop waited for a core
+                if plan.may_finish and plan.delay:  # the end itself is what the case tries
+                    return finish(process, out, err, log, started, 0.0, [])
                 return finish(process, out, err, log, started, 0.0, [LATE])
             if plan.group:
                 kill_group(process.pid, plan.signum)
@@ -218,6 +224,8 @@ def signal_problems(
     if plan is None or run.rc is None or any("before the signal" in p for p in run.problems):
         return []
     lines = meaningful_lines(run.stderr)
+    if plan.may_finish and run.rc == 0:  # the signal came after the exit code was decided
+        return [f"exit 0 but {len(lines)} stderr lines"] if lines else []
     last = lines[-1] if lines else ""
     name = signal.Signals(plan.signum).name
     if not plan.training:
@@ -314,6 +322,8 @@ def run_case(case: Case, index: int, ctx: Context, attempt: int = 1) -> dict[str
         run.problems + exit_problems(case, run.rc) + stderr_problems(case, run.rc, run.stderr)
     )
     problems += signal_problems(case, run, cdir, env, log, ctx)
+    if case.max_seconds is not None and run.seconds > case.max_seconds:
+        problems.append(f"took {run.seconds:.2f} s, over {case.max_seconds:g} s")
     after = snapshot(cdir)
     changes = changed_paths(before, after)
     problems += file_problems(case, cdir, changes, after)

@@ -96,22 +96,35 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     The signal policy is installed first, so a stop while a command's module is still being
     imported (torch takes seconds) ends like any other stop: one line, exit ``128 + signum``.
-    Other libraries' warnings are held (:func:`~handuq.errors.held_warnings`): shown after a
-    command that succeeded, dropped when it fails or is stopped.
+    When the command has ended, :func:`handuq.signals.finish` hands the rest of the process's
+    life (the interpreter's shutdown) to the policy's exit check. Other libraries' warnings are
+    held (:func:`~handuq.errors.held_warnings`): shown after a command that succeeded, dropped
+    when it fails or is stopped.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if a in COMMANDS), None)
     prog = f"handuq {command}" if command else "handuq"
-    signals.install()
+    signals.install(prog)
+    try:
+        try:
+            return _run(argv, command, prog)
+        finally:
+            signals.finish()
+    except signals.Stopped as stop:  # a second stop while the first, or an error, was reported
+        return signals.report(prog, stop.signum)
+
+
+def _run(argv: list[str], command: str | None, prog: str) -> int:
     with held_warnings() as held:  # other libraries' warnings: shown on success only
         try:
             code = _dispatch(argv, command)
         except signals.Stopped as stop:
-            print(f"{prog}: stopped by {signals.signal_name(stop.signum)}", file=sys.stderr)
-            return signals.exit_code(stop.signum)
+            return signals.report(prog, stop.signum)
         except Exception as error:  # noqa: BLE001 - every error is one line; see report_error
             print(f"{prog}: error: {report_error(error)}", file=sys.stderr)
             return 2
+    if (signum := signals.stopped()) is not None:  # a stop some library caught and dropped
+        return signals.report(prog, signum)
     if code == 0:
         held.show()
     return code

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import re
 import sys
@@ -32,6 +33,10 @@ class InputError(HandUQError):
         self.problem = problem
         parts = [p for p in (self.path, None if sample is None else f"sample {sample}") if p]
         super().__init__(printable(": ".join([*parts, problem])))
+
+
+class NonFinitePrediction(InputError):
+    """A network's output for a hand holds a NaN or an infinity: the checkpoint's fault."""
 
 
 def printable(text: str) -> str:
@@ -140,3 +145,18 @@ def _issued_by_handuq() -> bool:
         frame = frame.f_back
     name = "" if frame is None else str(frame.f_globals.get("__name__", ""))
     return name == "handuq" or name.startswith("handuq.")
+
+
+@contextlib.contextmanager
+def quiet_loggers(names: Iterable[str], level: int) -> Iterator[None]:
+    """Within the block the loggers ``names`` drop their lines below ``level`` (a
+    ``logging`` level); their own levels come back after it."""
+    loggers = [logging.getLogger(name) for name in names]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(level)
+    try:
+        yield
+    finally:
+        for logger, previous in zip(loggers, levels, strict=True):
+            logger.setLevel(previous)

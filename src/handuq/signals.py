@@ -15,12 +15,29 @@ Worker processes never act on a stop signal themselves: :func:`loader_worker_ini
 workers, which the main process shuts down after its save) ignores all three;
 :func:`pool_worker_init` (``multiprocessing`` pools) ignores SIGINT and SIGHUP and keeps
 SIGTERM's default, the signal with which ``Pool.terminate`` ends its workers silently.
+
+The policy holds for the process's whole life, not only while a command runs:
+
+- a :class:`Stopped` raised where Python cannot propagate it (a destructor, a weakref callback
+  such as the import system's module locks) is not printed as ``Exception ignored``: the
+  signal is delivered again, so it stops the command in the code that runs next;
+- once the command has ended (:func:`finish`; the interpreter then shuts down: pool workers are
+  joined, ``atexit`` callbacks run) a stop signal is recorded, and the last ``atexit`` callback
+  reports it (``PROG: stopped by SIGNAL``, exit ``128 + signum``). That callback then ignores
+  the three signals: one that arrives later still would find Python's handlers gone (the
+  interpreter restores the default action, which kills without a line) and the exit code
+  already decided.
 """
 
 from __future__ import annotations
 
+import _thread
+import atexit
 import contextlib
+import os
 import signal
+import sys
+import threading
 from collections.abc import Iterator
 from types import FrameType
 
@@ -29,12 +46,15 @@ __all__ = [
     "Stopped",
     "deferred",
     "exit_code",
+    "finish",
     "held",
     "install",
     "loader_worker_init",
     "pool_worker_init",
     "received",
+    "report",
     "signal_name",
+    "stopped",
 ]
 
 STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
@@ -54,6 +74,14 @@ class _State:
     forwarded = False  # a SIGTERM we raised ourselves for Lightning, not the user's
     holding = False  # inside held(): a stop signal is kept until the block ends
     held: int | None = None  # the first stop signal kept by held()
+    stopped: int | None = None  # the first stop raised as Stopped (even one caught and dropped)
+    finished = False  # the command has ended: a stop signal is recorded for the exit check
+    late: int | None = None  # the first stop signal after the command ended
+    reported = False  # the stop line has been printed
+    prog = "handuq"  # the program name of the exit check's line
+    redelivering = False  # inside the unraisable hook, which must not raise
+    exit_check = False  # the exit check is registered (once a process)
+    unraisable_hook = sys.unraisablehook  # the hook in place before ours
 
 
 _STATE = _State()
@@ -70,6 +98,13 @@ def exit_code(signum: int) -> int:
 
 
 def _handle(signum: int, frame: FrameType | None) -> None:
+    if _STATE.finished:
+        if _STATE.late is None:
+            _STATE.late = signum
+        return
+    if _STATE.redelivering:
+        _redeliver(signum)
+        return
     if _STATE.holding:
         if _STATE.held is None:
             _STATE.held = signum
@@ -84,14 +119,75 @@ def _handle(signum: int, frame: FrameType | None) -> None:
                 _STATE.forwarded = True
                 signal.raise_signal(signal.SIGTERM)
             return
+    if _STATE.stopped is None:
+        _STATE.stopped = signum
     raise Stopped(signum)
 
 
-def install() -> None:
-    """Handle the three stop signals in this (the main) process by the policy above."""
+def _deliver_again(unraisable: sys.UnraisableHookArgs) -> None:
+    """``sys.unraisablehook``: a :class:`Stopped` that Python had to drop is delivered again, a
+    millisecond later, to the code the main thread runs then; anything else goes to the hook
+    that was in place."""
+    if not isinstance(unraisable.exc_value, Stopped):
+        _STATE.unraisable_hook(unraisable)
+        return
+    _STATE.redelivering = True  # a delivery while this hook runs is scheduled again, too
+    try:
+        _redeliver(unraisable.exc_value.signum)
+    finally:
+        _STATE.redelivering = False
+
+
+def _redeliver(signum: int) -> None:
+    threading.Timer(0.001, _thread.interrupt_main, (signum,)).start()
+
+
+def _exit_check() -> None:
+    """The last ``atexit`` callback: ignore the stop signals from now on, and report one that
+    came after the command ended (its line, exit ``128 + signum``)."""
+    for signum in STOP_SIGNALS:
+        signal.signal(signum, signal.SIG_IGN)
+    if _STATE.finished and _STATE.late is not None and not _STATE.reported:
+        code = report(_STATE.prog, _STATE.late)
+        for stream in (sys.stdout, sys.stderr):
+            stream.flush()
+        os._exit(code)
+
+
+def report(prog: str, signum: int, line: str | None = None) -> int:
+    """Print ``line`` (by default ``PROG: stopped by SIGNAL``), once a command: a later signal
+    adds no line; return the exit code ``128 + signum``."""
+    if not _STATE.reported:
+        print(line or f"{prog}: stopped by {signal_name(signum)}", file=sys.stderr)
+        _STATE.reported = True
+    return exit_code(signum)
+
+
+def install(prog: str = "handuq") -> None:
+    """Handle the three stop signals in this (the main) process by the policy above; ``prog``
+    names the program in the line of a stop that comes after the command ended."""
     _STATE.deferring, _STATE.received, _STATE.forwarded = False, None, False
+    _STATE.stopped, _STATE.finished, _STATE.late, _STATE.prog = None, False, None, prog
+    _STATE.reported = False
+    if sys.unraisablehook is not _deliver_again:
+        _STATE.unraisable_hook, sys.unraisablehook = sys.unraisablehook, _deliver_again
+    if not _STATE.exit_check:  # registered first, it runs after every later atexit callback
+        atexit.register(_exit_check)
+        _STATE.exit_check = True
     for signum in STOP_SIGNALS:
         signal.signal(signum, _handle)
+
+
+def finish() -> None:
+    """The command has ended: from now on a stop signal is recorded, not raised, and the exit
+    check reports it when the interpreter has shut down."""
+    _STATE.finished = True
+
+
+def stopped() -> int | None:
+    """The first stop signal raised as :class:`Stopped` since :func:`install`, even if the
+    exception was caught and dropped on its way."""
+    return _STATE.stopped
 
 
 @contextlib.contextmanager

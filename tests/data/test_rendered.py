@@ -8,7 +8,8 @@ import torch
 
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
-from handuq.data.rendered import SCENES, RenderedHands, get_scene
+from handuq.data.rendered import RenderedHands
+from handuq.data.scenes import SCENES, get_scene
 from handuq.data.synth import generate_dataset
 
 

@@ -13,7 +13,7 @@ from scipy.ndimage import binary_dilation
 
 import handuq.data.sequences as sequences
 from handuq.cli import main
-from handuq.data.rendered import SCENES
+from handuq.data.scenes import SCENES
 from handuq.data.sequences import (
     JOINT_SPEED_BOUND_M_S,
     LABEL_SHAPES,

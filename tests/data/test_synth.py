@@ -22,9 +22,9 @@ from handuq.cli import main
 from handuq.data.dataset import HandDataset
 from handuq.data.freihand import FreiHAND
 from handuq.data.render import rasterize
+from handuq.data.scenes import SceneConfig
 from handuq.data.synth import (
     CANONICAL_VIEW,
-    SceneConfig,
     generate_dataset,
     sample_orientation,
     sample_parameters,

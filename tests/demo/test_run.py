@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from handuq.cli import main
-from handuq.data.rendered import SCENES
+from handuq.data.scenes import SCENES
 from handuq.demo.layout import DemoLayout
 from handuq.demo.presets import SHIPPED_BACKBONE, VARIANTS, get_demo_preset
 from handuq.demo.run import check_gates, check_settings

@@ -39,7 +39,7 @@ def test_every_image_reader_of_the_package_is_the_one_reader(tmp_path):
     """Catches: a call site decoding with ``convert("RGB")`` by itself (predict and track's
     ``load_image``, the datasets' ``load_rgb``)."""
     from handuq.data.dataset import load_rgb
-    from handuq.inference.images import load_image
+    from handuq.inference.inputs import load_image
 
     grey = np.arange(32 * 48, dtype=np.uint16).reshape(32, 48) % 256
     path = tmp_path / "sixteen.png"

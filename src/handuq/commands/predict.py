@@ -14,7 +14,9 @@ For each image ``<stem>.json`` (a list of hands, schema in ``docs/predict.md``) 
 Before the checkpoint is read, one line and exit code 2 refuse: an unavailable ``--device``, an
 output folder that cannot be written, and a ``--boxes`` file with any problem (checked whole
 by :func:`handuq.inference.boxes.read_boxes`: its structure, each box's types and coordinates,
-``K``, at most ``--max-hands`` hands per image). Then each image is one unit: an unreadable
+``K``, at most ``--max-hands`` hands per image). The detector and the checkpoint are loaded for
+the first image that can be read, so images that cannot are refused without either (and
+without torch: well under a second). Then each image is one unit: an unreadable
 file (a dangling or looping symbolic link, a FIFO, not an image), an image over
 ``--max-pixels`` (checked from its header, before decoding) or degenerate, a box outside its
 image, outputs that would overwrite an input, a hand predicted behind the camera or a NaN
@@ -38,6 +40,8 @@ from handuq.errors import HandUQError, InputError, printable
 from handuq.weights import DEFAULT_CHECKPOINT
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from handuq.inference.boxes import ImageBoxes
     from handuq.inference.detect import HandDetector
     from handuq.inference.images import Predictor
@@ -90,6 +94,8 @@ def _int_type(name: str, low: int, high: int) -> Callable[[str], int]:
 
 def check_device(name: str) -> None:
     """Refuse, in one line, a torch device that is malformed or not available here."""
+    if name == "cpu":  # always there; torch is imported only for another device
+        return
     import torch
 
     try:
@@ -179,7 +185,7 @@ def collect_images(inputs: list[str]) -> tuple[list[Path], list[str]]:
     """Image paths from files and folders (a folder's entries with image suffixes, sorted).
 
     Whatever is not a folder is an image to read: the reader
-    (:func:`handuq.inference.images.load_image`) says what is wrong with a missing file, a
+    (:func:`handuq.inference.inputs.load_image`) says what is wrong with a missing file, a
     dangling or looping symbolic link, a FIFO. Returns the paths and one failure line per
     folder that cannot be listed or holds no image files.
     """
@@ -210,8 +216,7 @@ def _image_failure(image: Path, checkpoint: str, error: Exception) -> str:
     """The failure line of one image: a non-finite prediction names the checkpoint, then the
     image; an :class:`InputError` about the image names it already; any other error (an output
     file, memory) is the CLI's one-line report after the image."""
-    from handuq.errors import report_error
-    from handuq.inference.images import NonFinitePrediction
+    from handuq.errors import NonFinitePrediction, report_error
 
     if isinstance(error, NonFinitePrediction):
         return str(InputError(checkpoint, f"{image}: {error.problem}; nothing written"))
@@ -252,18 +257,19 @@ def _predict_image(
     predictor: Predictor,
     detector: HandDetector | None,
     image: Path,
+    rgb: np.ndarray,
     entry: ImageBoxes | None,
     out: Path,
     args: argparse.Namespace,
 ) -> int:
-    """Predict one image (its ``--boxes`` entry, else the hands ``detector`` finds, else the
-    whole image) and write ``<stem>.json`` and (unless ``--no-overlay``) ``<stem>.png``, both
-    or neither (:func:`handuq.fileio.write_together`); returns its number of hands."""
+    """Predict one image ``rgb (H, W, 3)`` read from ``image`` (its ``--boxes`` entry, else the
+    hands ``detector`` finds, else the whole image) and write ``<stem>.json`` and (unless
+    ``--no-overlay``) ``<stem>.png``, both or neither (:func:`handuq.fileio.write_together`);
+    returns its number of hands."""
     from handuq.fileio import check_finite, json_bytes, write_together
-    from handuq.inference.images import HandBox, load_image
+    from handuq.inference.inputs import HandBox
     from handuq.inference.overlay import OverlayHand, render_overlay
 
-    rgb = load_image(image, max_pixels=args.max_pixels)
     found = None if entry is not None or detector is None else detector.detect(rgb)
     if entry is not None:
         boxes = [entry.hands]
@@ -307,7 +313,7 @@ def _detector(max_hands: int) -> HandDetector:
 def run(args: argparse.Namespace) -> int:
     from handuq.fileio import check_writable_folder
     from handuq.inference.boxes import boxes_for, read_boxes
-    from handuq.inference.images import Predictor
+    from handuq.inference.inputs import load_image
 
     check_device(args.device)
     check_writable_folder(args.out)
@@ -315,13 +321,8 @@ def run(args: argparse.Namespace) -> int:
     images, unlisted = collect_images(args.inputs)
     # the detector only where an image has no --boxes entry (its runtime is an extra)
     unboxed = any(boxes_for(image, boxes)[1] is None for image in images)
-    detector = _detector(args.max_hands) if unboxed and not args.whole_image else None
-    predictor = Predictor.from_checkpoint(
-        args.checkpoint,
-        device=args.device,
-        rescale_factor=args.rescale_factor,
-        max_pixels=args.max_pixels,
-    )
+    predictor: Predictor | None = None
+    detector: HandDetector | None = None
     failures: list[str] = []
     for line in unlisted:
         _fail(failures, line)
@@ -336,7 +337,22 @@ def run(args: argparse.Namespace) -> int:
             used_keys.add(key)
         try:
             _check_output_names(image, out, suffixes, written)
-            hands = _predict_image(predictor, detector, image, entry, out, args)
+            rgb = load_image(image, max_pixels=args.max_pixels)
+        except Exception as error:  # noqa: BLE001 - one line per image; the others go on
+            _fail(failures, _image_failure(image, args.checkpoint, error))
+            continue
+        if predictor is None:  # loaded for the first readable image: a bad one is refused fast
+            from handuq.inference.images import Predictor
+
+            detector = _detector(args.max_hands) if unboxed and not args.whole_image else None
+            predictor = Predictor.from_checkpoint(
+                args.checkpoint,
+                device=args.device,
+                rescale_factor=args.rescale_factor,
+                max_pixels=args.max_pixels,
+            )
+        try:
+            hands = _predict_image(predictor, detector, image, rgb, entry, out, args)
             hands_total += hands
             empty += hands == 0
             written[image.stem] = image

@@ -56,21 +56,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
     from handuq.commands.train import run_resumable
     from handuq.errors import InputError
-    from handuq.training.pretrain import pretrain
 
     if args.threads < 1:
         raise InputError(None, f"--threads must be at least 1, got {args.threads}")
-    torch.set_num_threads(args.threads)
     if args.export is not None:
+        _set_threads(args.threads)
         return _export(args)
     overrides = list(args.overrides)
     if args.max_steps is not None:
         overrides.append(f"trainer.max_steps={args.max_steps}")
-    return run_resumable("pretrain", args, overrides, pretrain, default_preset="pretrain")
+
+    def fit(*fit_args, **fit_kwargs) -> Path:
+        """:func:`handuq.training.pretrain.pretrain`, imported once the config is checked."""
+        from handuq.training.pretrain import pretrain
+
+        _set_threads(args.threads)
+        return pretrain(*fit_args, **fit_kwargs)
+
+    return run_resumable("pretrain", args, overrides, fit, default_preset="pretrain")
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
 
 
 def _export(args: argparse.Namespace) -> int:

@@ -6,7 +6,7 @@ Example::
     handuq synth --out data/easy --n 2000 --in-plane-deg 0 --back-view-rate 0 --clean-fraction 1
     handuq synth --out data/video --sequences 200 --n-val 8 --n-eval 8 --frames 300 --workers 2
 
-The scene options (defaults: :class:`handuq.data.synth.SceneConfig`) set how hard the data is.
+The scene options (defaults: :class:`handuq.data.scenes.SceneConfig`) set how hard the data is.
 ``--sequences N`` writes synthetic video instead (:mod:`handuq.data.sequences`): ``N``
 training sequences (labels only), ``--n-val`` validation and ``--n-eval`` evaluation sequences
 (videos and labels) of ``--frames`` frames at ``--fps``, ``--width`` x ``--height``.
@@ -21,7 +21,8 @@ from dataclasses import dataclass, fields
 from tqdm import tqdm
 
 from handuq.commands.arguments import add_flag, options_of
-from handuq.data.synth import MAX_SIZE_PX, MIN_SIZE_PX, SceneConfig, generate_dataset
+from handuq.data.scenes import SceneConfig
+from handuq.data.synth import MAX_SIZE_PX, MIN_SIZE_PX, generate_dataset
 from handuq.errors import HandUQError
 from handuq.fileio import check_writable_folder
 from handuq.training.config import SEED_LIMIT

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import signal
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -107,7 +106,7 @@ def run_resumable(
     try:
         last = fit(config, args.out, resume=args.resume)
     except SIGTERMException:  # Lightning's stop after a step, whichever signal it was
-        print(stop_report(command, args.out), file=sys.stderr)
-        return signals.exit_code(signals.received() or signal.SIGTERM)
+        signum = signals.received() or signal.SIGTERM
+        return signals.report(f"handuq {command}", signum, stop_report(command, args.out))
     print(last)
     return 0

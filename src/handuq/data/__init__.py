@@ -5,6 +5,8 @@ Every source yields :class:`RawSample` records; :class:`HandDataset` turns any o
 sample dict of ``docs/ARCHITECTURE.md`` and :class:`MixedDataset` mixes several by weight.
 """
 
+from handuq.lazy import lazy_names
+
 __all__ = [
     "HO3D",
     "FreiHAND",
@@ -28,9 +30,4 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):  # noqa: ANN202 - any of __all__
-    if name not in _LAZY:
-        raise AttributeError(f"module 'handuq.data' has no attribute {name!r}")
-    import importlib
-
-    return getattr(importlib.import_module(f"handuq.data.{_LAZY[name]}"), name)
+__getattr__ = lazy_names(__name__, _LAZY)

@@ -32,7 +32,8 @@ import numpy as np
 from PIL import Image
 
 from handuq.data.render import procedural_background, render_mesh
-from handuq.data.synth import SceneConfig, sample_parameters
+from handuq.data.scenes import SceneConfig
+from handuq.data.synth import sample_parameters
 from handuq.geometry import project_points
 
 __all__ = [

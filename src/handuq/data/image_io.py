@@ -1,7 +1,7 @@
 """The one image reader: any image file PIL opens to ``(H, W, 3)`` uint8 RGB, upright.
 
 Every command reads its images here (``predict`` and ``track``'s photos and frames through
-:func:`handuq.inference.images.load_image`, the datasets' images through
+:func:`handuq.inference.inputs.load_image`, the datasets' images through
 :func:`handuq.data.dataset.load_rgb`). Each mode is brought to 8 bits by its real range, not
 clipped at 255:
 

@@ -6,20 +6,14 @@ sample ``i`` of ``split`` (:func:`handuq.data.synth.render_scenes`, seeded by
 generator's quality and cropped as :class:`handuq.data.dataset.HandDataset` crops a file.
 So item ``i`` is the same hand, view and corruption as image ``i`` of
 ``handuq synth --seed SEED`` with the same scene and size; nothing is written to disk, and
-a pre-training can draw millions of hands without reusing one.
-
-Named scenes (:data:`SCENES`): ``freihand`` (the generator's FreiHAND-like defaults),
-``front`` (hands seen from the front, fingers up: no in-plane turn, no tilt, no back views)
-and ``front-occluded`` (those views, 70 % of the images clean and the rest corrupted with
-occluders of twice the default radius: the demo's data, where the corruption is what makes a
-hand hard; ``benchmarks/RESULTS_demo_heads.md``).
+a pre-training can draw millions of hands without reusing one. Its scene is a
+:class:`~handuq.data.scenes.SceneConfig` or a name of :data:`handuq.data.scenes.SCENES`.
 """
 
 from __future__ import annotations
 
 import io
 import os
-from dataclasses import replace
 
 import numpy as np
 import torch
@@ -30,23 +24,10 @@ from handuq.data.augment import AugmentConfig, sample_augmentation
 from handuq.data.dataset import DEFAULT_AUGMENT, NO_AUGMENTATION, make_sample
 from handuq.data.freihand import split_mano_params
 from handuq.data.sample import RawSample, check_split
-from handuq.data.synth import JPEG_QUALITY, SPLIT_CODES, SceneConfig, render_scenes, scene_joints
+from handuq.data.scenes import SceneConfig, get_scene
+from handuq.data.synth import JPEG_QUALITY, SPLIT_CODES, render_scenes, scene_joints
 
-__all__ = ["SCENES", "RenderedHands", "get_scene"]
-
-_FRONT = SceneConfig(in_plane_deg=0.0, tilt_std_deg=0.0, back_view_rate=0.0)
-SCENES: dict[str, SceneConfig] = {
-    "freihand": SceneConfig(),
-    "front": _FRONT,
-    "front-occluded": replace(_FRONT, clean_fraction=0.7, occluder_scale=2.0),
-}
-
-
-def get_scene(name: str) -> SceneConfig:
-    """The :class:`SceneConfig` called ``name``; ``ValueError`` lists the valid names."""
-    if name not in SCENES:
-        raise ValueError(f"unknown scene {name!r}; valid scenes: {', '.join(SCENES)}")
-    return SCENES[name]
+__all__ = ["RenderedHands"]
 
 
 class RenderedHands(Dataset):
@@ -57,7 +38,7 @@ class RenderedHands(Dataset):
         seed: the generator's seed (``handuq synth --seed``).
         split: ``"training"`` or ``"evaluation"`` (disjoint draws).
         image_px: side of the rendered image; crop_size: side of the crop.
-        scene: a :class:`SceneConfig` or a name of :data:`SCENES`.
+        scene: a :class:`SceneConfig` or a name of :data:`handuq.data.scenes.SCENES`.
         mano: a MANO ``.pkl`` / ``.npz`` path, or ``None`` for the procedural hand.
         train: draw HaMeR's augmentation per item, seeded by ``(seed, epoch, i)``.
         augment: the augmentation factors.

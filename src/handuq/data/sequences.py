@@ -4,7 +4,7 @@ The default data of the hand tracker (``handuq track``) and of the temporal fusi
 per-frame predicted covariances. Each sequence is drawn from its own seed
 ``(seed, split, index)``; its frames are the procedural hand (or a MANO file) rendered by
 :mod:`handuq.data.render` and corrupted by :mod:`handuq.data.corruption`, so that each hand's
-crop looks like an image of the demo's scene (:data:`handuq.data.rendered.SCENES`
+crop looks like an image of the demo's scene (:data:`handuq.data.scenes.SCENES`
 ``front-occluded``: front views, 70 % clean, occluders of twice the default radius).
 
 Design (the defaults of :class:`SequenceConfig`; fixed from that scene, not from a tracker):
@@ -126,12 +126,11 @@ from handuq.data.corruption import (
 from handuq.data.field_ranges import check_ranges, field_ranges, ranged
 from handuq.data.output_folder import check_free_space, check_new_folder, partial_folder
 from handuq.data.render import facing_camera, procedural_background, render_mesh
+from handuq.data.scenes import SCENE_RANGES, SceneConfig
 from handuq.data.synth import (
     CANONICAL_VIEW,
     MAX_SIZE_PX,
     MIN_SIZE_PX,
-    SCENE_RANGES,
-    SceneConfig,
     sample_parameters,
 )
 from handuq.data.workers import in_processes

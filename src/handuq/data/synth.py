@@ -48,7 +48,7 @@ import io
 import os
 import shutil
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +62,6 @@ from handuq.data.corruption import (
     sample_corruption,
     tissue_tolerance,
 )
-from handuq.data.field_ranges import check_ranges, field_ranges, ranged
 from handuq.data.output_folder import (
     check_free_space,
     check_new_folder,
@@ -70,6 +69,7 @@ from handuq.data.output_folder import (
     remove_stale_partials,
 )
 from handuq.data.render import SKIN_TONES_RGB, procedural_background, render_mesh
+from handuq.data.scenes import DEFAULT_SCENE, SCENE_RANGES, SceneConfig
 from handuq.data.workers import in_processes
 from handuq.errors import InputError
 from handuq.fileio import json_bytes
@@ -110,44 +110,6 @@ LABEL_BYTES_PER_SAMPLE = 25_000
 JPEG_BYTES_PER_PIXEL = 0.25
 SPLIT_CODES = {"training": 0, "evaluation": 1}
 _WORKER: dict = {}
-
-
-@dataclass(frozen=True)
-class SceneConfig:
-    """What the generator draws besides the hand itself (defaults: FreiHAND-like data).
-
-    ``pose_scale`` multiplies the pose prior's component sizes :data:`PCA_STD`;
-    ``in_plane_deg``: turn about the optical axis, uniform in +-this; ``tilt_std_deg``: std of
-    the tilt about a random axis in the image plane (clipped at 2.2 std); ``back_view_rate``:
-    share of hands seen from the back; ``clean_fraction``: share of images without aleatoric
-    corruption; ``occluder_scale``: multiplies the occluders' radii
-    (:func:`handuq.data.corruption.sample_corruption`). Each must lie in its
-    :data:`SCENE_RANGES` (beyond them a pose or a view overflows into NaN joints, or an
-    occluder covers the whole image).
-    """
-
-    pose_scale: float = ranged(1.0, 0.0, 10.0)
-    in_plane_deg: float = ranged(90.0, 0.0, 180.0)
-    tilt_std_deg: float = ranged(35.0, 0.0, 180.0)
-    back_view_rate: float = ranged(0.3, 0.0, 1.0)
-    clean_fraction: float = ranged(0.25, 0.0, 1.0)
-    occluder_scale: float = ranged(1.0, 0.0, 10.0)
-
-    def __post_init__(self) -> None:
-        check_ranges(self)
-
-    def describe(self) -> str:
-        """The fields that differ from the defaults, ``name=value`` (``defaults`` if none)."""
-        changed = [
-            f"{f.name}={getattr(self, f.name):g}"
-            for f in fields(self)
-            if getattr(self, f.name) != f.default
-        ]
-        return ", ".join(changed) or "defaults"
-
-
-SCENE_RANGES = field_ranges(SceneConfig)  # the values each SceneConfig field accepts
-DEFAULT_SCENE = SceneConfig()
 
 
 @dataclass

@@ -15,11 +15,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from handuq.data.rendered import SCENES
-from handuq.data.synth import SceneConfig
+from handuq.data.scenes import SCENES, SceneConfig
 from handuq.registry import lookup
 from handuq.uncertainty.heads import HEADS, recommended_kind
-from handuq.uncertainty.losses import NUM_SAMPLES
+from handuq.uncertainty.loss_settings import NUM_SAMPLES
 
 __all__ = [
     "DEMO_PRESETS",

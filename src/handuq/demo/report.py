@@ -42,7 +42,7 @@ from handuq.evaluation.table import (
 from handuq.evaluation.uncertainty import joint_errors_mm, pearson
 from handuq.fileio import atomic_open, write_json
 from handuq.topology import OUT_DIM
-from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL
+from handuq.uncertainty.loss_settings import LAMBDA_MSE, LAMBDA_NLL
 from handuq.uncertainty.parameter_table import millions, table_rows
 
 __all__ = ["claims", "render_report", "write_report"]

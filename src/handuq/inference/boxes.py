@@ -33,7 +33,7 @@ import numpy as np
 
 from handuq.errors import InputError, check_each
 from handuq.fileio import SMALL_BYTES, read_json
-from handuq.inference.images import HandBox, check_intrinsics, hand_box
+from handuq.inference.inputs import HandBox, check_intrinsics, hand_box
 from handuq.inference.limits import DEFAULT_MAX_HANDS
 
 __all__ = ["ImageBoxes", "boxes_for", "read_boxes"]

@@ -55,7 +55,7 @@ from torch import Tensor, nn
 from torch.onnx._constants import ONNX_MAX_OPSET
 from torch.onnx._internal.exporter._constants import TORCHLIB_OPSET
 
-from handuq.errors import HandUQError
+from handuq.errors import HandUQError, quiet_loggers
 from handuq.uncertainty.linalg import tril_inverse_blocked
 
 __all__ = [
@@ -123,17 +123,9 @@ _EXPORTER_LOGGERS = ("torch.onnx", "onnx_ir", "onnxscript")
 def _quiet_exporter() -> Iterator[None]:
     """Silence the exporter's warnings and the log lines of :data:`_EXPORTER_LOGGERS` below
     ``ERROR``."""
-    loggers = [logging.getLogger(name) for name in _EXPORTER_LOGGERS]
-    levels = [logger.level for logger in loggers]
-    for logger in loggers:
-        logger.setLevel(logging.ERROR)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            yield
-    finally:
-        for logger, level in zip(loggers, levels, strict=True):
-            logger.setLevel(level)
+    with quiet_loggers(_EXPORTER_LOGGERS, logging.ERROR), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
 
 
 class OnnxExport(nn.Module):

@@ -38,7 +38,7 @@ import numpy as np
 
 from handuq.errors import InputError
 from handuq.fileio import open_regular_file
-from handuq.inference.images import load_image
+from handuq.inference.inputs import load_image
 from handuq.inference.limits import DEFAULT_MAX_PIXELS, MIN_SIDE_PX
 
 __all__ = ["DEFAULT_FPS", "Frame", "FrameSource", "VideoDamaged", "open_frames"]

@@ -21,10 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 from os import PathLike
+from typing import TYPE_CHECKING
 
 from handuq.models.config import ArchitectureConfig
-from handuq.models.hamer import HandPoseModel
 from handuq.registry import lookup
+
+if TYPE_CHECKING:  # the model imports torch: only build_model needs it
+    from handuq.models.hamer import HandPoseModel
 
 __all__ = ["MODEL_PRESETS", "build_model", "get_preset"]
 
@@ -67,4 +70,6 @@ def build_model(
         hand_layer: a :class:`handuq.hand.HandLayer`, a path to a MANO file (recorded in saved
             checkpoints), or ``None`` for the procedural hand.
     """
+    from handuq.models.hamer import HandPoseModel
+
     return HandPoseModel(get_preset(preset), head=head, hand_layer=hand_layer, preset=preset)

@@ -34,7 +34,8 @@ from handuq.errors import InputError
 from handuq.fileio import atomic_open, parse_yaml, read_yaml
 from handuq.registry import lookup
 from handuq.topology import NUM_JOINTS
-from handuq.uncertainty.losses import LAMBDA_MSE, LAMBDA_NLL, NLL_FORMS, NUM_SAMPLES
+from handuq.uncertainty.head_kinds import head_kinds, recommended_head, release_heads
+from handuq.uncertainty.loss_settings import LAMBDA_MSE, LAMBDA_NLL, NLL_FORMS, NUM_SAMPLES
 
 __all__ = [
     "ACCELERATORS",
@@ -89,19 +90,12 @@ COMMON_STRATEGIES = ("auto", "ddp", "ddp_spawn", "ddp_fork", "ddp_notebook", "fs
                      "single_device")  # fmt: skip
 
 
-def _recommended_head() -> str:
-    """The registry's recommended head kind, a new run's default."""
-    from handuq.uncertainty.heads import recommended_kind
-
-    return recommended_kind()
-
-
 @dataclass
 class ModelConfig:
     """Which model to build (:func:`handuq.models.build_model`) and where its weights start."""
 
     preset: str = "tiny"
-    head: str = field(default_factory=_recommended_head)  # the paper preset: "ours"
+    head: str = field(default_factory=recommended_head)  # the paper preset: "ours"
     mano: str | None = None  # MANO .pkl/.npz; None: the procedural hand
     init_checkpoint: str | None = None  # a handuq checkpoint or a shipped name (handuq.weights)
     freeze_backbone: bool = False  # train the decoders and heads only
@@ -134,7 +128,7 @@ class DatasetConfig:
     subset: int | None = None  # the first n annotations only
     hands: int = 0  # rendered: how many distinct hands
     image_px: int = 128  # rendered: image side
-    scene: str = "freihand"  # rendered: a name of handuq.data.rendered.SCENES
+    scene: str = "freihand"  # rendered: a name of handuq.data.scenes.SCENES
 
 
 @dataclass
@@ -562,9 +556,8 @@ def _datasets(config: RunConfig) -> list[tuple[str, DatasetConfig]]:
 
 def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
     """``key -> (what it names, value, valid values)`` for every key with a fixed set of values."""
-    from handuq.data.rendered import SCENES
+    from handuq.data.scenes import SCENES
     from handuq.models.presets import MODEL_PRESETS
-    from handuq.uncertainty.heads import HEAD_KINDS
 
     strategies: Sequence[str] = COMMON_STRATEGIES
     if config.trainer.strategy not in strategies:  # the rest only Lightning knows, by importing it
@@ -573,7 +566,7 @@ def _choices(config: RunConfig) -> dict[str, tuple[str, str, Sequence[str]]]:
         strategies = ("auto", *StrategyRegistry.available_strategies())
     choices = {
         "model.preset": ("model preset", config.model.preset, tuple(MODEL_PRESETS)),
-        "model.head": ("head kind", config.model.head, HEAD_KINDS),
+        "model.head": ("head kind", config.model.head, head_kinds()),
         "loss.mse": ("MSE estimator", config.loss.mse, ("mc", "closed_form")),
         "loss.nll": ("NLL", config.loss.nll, NLL_FORMS),
         "loss.uncertainty_target": (
@@ -683,10 +676,8 @@ def _validate(config: RunConfig) -> None:
                     "centroid",
                 )
     if config.loss.nll == "release":
-        from handuq.uncertainty.heads import HEADS
-
-        if not HEADS[config.model.head].in_release:
-            heads = ", ".join(kind for kind, head in HEADS.items() if head.in_release)
+        if config.model.head not in release_heads():
+            heads = ", ".join(release_heads())
             raise _BadValue(
                 ["loss.nll", "model.head"],
                 f"loss.nll: release needs a head of the paper's release ({heads}), "

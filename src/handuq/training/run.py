@@ -30,7 +30,7 @@ from lightning.fabric.utilities.exceptions import MisconfigurationException
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
 from handuq import signals
-from handuq.errors import InputError
+from handuq.errors import InputError, quiet_loggers
 from handuq.fileio import check_output_path, check_writable_folder
 from handuq.models import HandPoseModel, build_model
 from handuq.models.checkpoint import init_from_checkpoint, read_handuq_checkpoint
@@ -350,15 +350,7 @@ def _quiet_lightning() -> Iterator[None]:
     :data:`_LIGHTNING_NOISE` off stderr, so that an error is the one line it should be;
     Lightning's other warnings are shown after a run that succeeds
     (:func:`handuq.errors.held_warnings`)."""
-    loggers = [logging.getLogger(name) for name in _LIGHTNING_LOGGERS]
-    levels = [logger.level for logger in loggers]
-    for logger in loggers:
-        logger.setLevel(logging.WARNING)
-    try:
-        with warnings.catch_warnings():
-            for message in _LIGHTNING_NOISE:
-                warnings.filterwarnings("ignore", message=message)
-            yield
-    finally:
-        for logger, level in zip(loggers, levels, strict=True):
-            logger.setLevel(level)
+    with quiet_loggers(_LIGHTNING_LOGGERS, logging.WARNING), warnings.catch_warnings():
+        for message in _LIGHTNING_NOISE:
+            warnings.filterwarnings("ignore", message=message)
+        yield

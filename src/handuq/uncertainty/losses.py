@@ -55,6 +55,7 @@ import torch
 from torch import Tensor, nn
 
 from handuq.uncertainty.gaussian import JointGaussian
+from handuq.uncertainty.loss_settings import LAMBDA_MSE, LAMBDA_NLL, NLL_FORMS, NUM_SAMPLES
 from handuq.uncertainty.nll import check_target, diagonal_nll, full_nll
 
 __all__ = [
@@ -65,16 +66,7 @@ __all__ = [
     "sample_mse_closed_form",
     "paper_nll",
     "UncertaintyLoss",
-    "LAMBDA_NLL",
-    "LAMBDA_MSE",
-    "NUM_SAMPLES",
-    "NLL_FORMS",
 ]
-
-LAMBDA_NLL = 5e-4  # paper Sec. 4.1
-LAMBDA_MSE = 5e-4
-NUM_SAMPLES = 25  # N, Monte Carlo draws per hand of the sample MSE (paper Sec. 4.1)
-NLL_FORMS = ("paper", "exact", "release")  # UncertaintyLoss(nll=...)
 
 
 def exact_nll(
