@@ -84,6 +84,21 @@ def test_bad_inputs_name_the_file(tmp_path):
         HO3D(tmp_path, "evaluation")
 
 
+@pytest.mark.parametrize("kind", ["fifo", "zero", "latin-1"])
+def test_a_split_list_that_is_not_a_text_file_is_refused_at_once(tmp_path, kind):
+    write_ho3d(tmp_path)
+    listing = tmp_path / "train.txt"
+    listing.unlink()
+    if kind == "fifo":
+        os.mkfifo(listing)  # was read for ever
+    elif kind == "zero":
+        os.symlink("/dev/zero", listing)  # was read until memory ran out
+    else:
+        listing.write_bytes(b"SEQA/0000\xff\n")
+    with pytest.raises(InputError, match="train.txt"):
+        HO3D(tmp_path, "train")
+
+
 class _Exploit:
     def __reduce__(self):
         return (os.system, ("touch pwned",))

@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from handuq.data.sample import RawSample, check_split
 from handuq.errors import InputError
-from handuq.fileio import atomic_path, json_bytes
+from handuq.fileio import SMALL_BYTES, atomic_path, json_bytes, open_bounded
 from handuq.geometry import OPENGL_TO_OPENCV, handuq_to_ho3d_points, ho3d_to_handuq_points
 from handuq.safe_load import unpickle
 from handuq.topology import NUM_JOINTS, NUM_VERTICES
@@ -82,9 +82,14 @@ class HO3D(Sequence[RawSample]):
         self.split = check_split(split, HO3D_SPLITS)
         self.root = Path(root)
         list_path = self.root / f"{split}.txt"
-        if not list_path.is_file():
+        if not list_path.exists():
             raise InputError(list_path, "split list not found")
-        lines = [ln.strip() for ln in list_path.read_text().splitlines() if ln.strip()]
+        with open_bounded(list_path, SMALL_BYTES) as handle:
+            try:
+                text = handle.read().decode("utf-8")
+            except UnicodeDecodeError as error:
+                raise InputError(list_path, f"not UTF-8 text ({error.reason})") from None
+        lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
         frames = []
         for number, line in enumerate(lines):
             parts = line.split("/")

@@ -24,7 +24,8 @@ from typing import Any
 
 import lightning.pytorch as pl
 
-from handuq.fileio import atomic_open, atomic_path
+from handuq.errors import InputError
+from handuq.fileio import SMALL_BYTES, atomic_open, atomic_path, open_bounded
 
 __all__ = ["CURVE_COLUMNS", "LearningCurve", "checkpoint_hours", "plot_curve", "read_curve"]
 
@@ -37,10 +38,15 @@ CURVE_COLUMNS = (
 def read_curve(path: str | os.PathLike[str]) -> list[dict[str, float]]:
     """The rows of a ``curve.csv`` as floats (an empty list if there is no file)."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         return []
-    with open(path, newline="") as handle:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+    with open_bounded(path, SMALL_BYTES) as handle:
+        try:
+            text = handle.read().decode("utf-8")
+            rows = list(csv.DictReader(io.StringIO(text, newline="")))
+            return [{k: float(v) for k, v in row.items()} for row in rows]
+        except (ValueError, TypeError, csv.Error) as error:  # a cell that is not a number
+            raise InputError(path, f"not a learning curve ({error})") from None
 
 
 def plot_curve(rows: list[dict[str, float]], path: str | os.PathLike[str], title: str) -> None:

@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from handuq.errors import InputError
-from handuq.fileio import atomic_path
+from handuq.fileio import DATA_BYTES, atomic_path, open_bounded
 
 __all__ = ["LABEL_KEYS", "FeatureDataset", "extract_features"]
 
@@ -57,12 +57,13 @@ class FeatureDataset(Dataset):
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
-        try:
-            arrays = torch.load(self.path, map_location="cpu", weights_only=True)
-        except FileNotFoundError:
-            raise InputError(self.path, "no such feature file") from None
-        except Exception as error:  # noqa: BLE001 - any failure means "not a feature file"
-            raise InputError(self.path, f"not a readable feature file ({error})") from None
+        with open_bounded(self.path, DATA_BYTES) as handle:
+            try:
+                arrays = torch.load(handle, map_location="cpu", weights_only=True)
+            except Exception as error:  # noqa: BLE001 - any failure means "not a feature file"
+                raise InputError(self.path, f"not a readable feature file ({error})") from None
+        if not isinstance(arrays, dict):
+            raise InputError(self.path, "not a feature file (it holds no dict of tensors)")
         missing = [k for k in ("context", *LABEL_KEYS) if k not in arrays]
         if missing:
             raise InputError(self.path, f"feature file lacks {', '.join(missing)}")

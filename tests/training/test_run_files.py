@@ -1,0 +1,42 @@
+"""The files a run folder and the demo read back (``curve.csv``, a feature file) go through
+the one regular-file reader: a FIFO, ``/dev/zero`` or garbage is one ``InputError`` naming the
+file, at once."""
+
+import os
+
+import pytest
+
+from handuq.errors import InputError
+from handuq.training.curve import read_curve
+from handuq.training.features import FeatureDataset
+
+
+def _hostile(tmp_path, kind):
+    path = tmp_path / f"{kind}.file"
+    if kind == "fifo":
+        os.mkfifo(path)
+    elif kind == "zero":
+        os.symlink("/dev/zero", path)
+    else:
+        path.write_bytes(b"step,val/loss\n1,not a number\n")
+    return path
+
+
+@pytest.mark.parametrize("kind", ["fifo", "zero", "garbage"])
+def test_a_learning_curve_that_is_not_a_file_or_not_numbers_is_refused(tmp_path, kind):
+    path = _hostile(tmp_path, kind)
+    with pytest.raises(InputError) as refused:
+        read_curve(path)
+    assert str(path) in str(refused.value)
+
+
+@pytest.mark.parametrize("kind", ["fifo", "zero", "garbage"])
+def test_a_feature_file_that_is_not_a_file_or_not_tensors_is_refused(tmp_path, kind):
+    path = _hostile(tmp_path, kind)
+    with pytest.raises(InputError) as refused:
+        FeatureDataset(path)
+    assert str(path) in str(refused.value)
+
+
+def test_no_curve_yet_is_no_rows(tmp_path):
+    assert read_curve(tmp_path / "curve.csv") == []
