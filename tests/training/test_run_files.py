@@ -23,18 +23,11 @@ def _hostile(tmp_path, kind):
 
 
 @pytest.mark.parametrize("kind", ["fifo", "zero", "garbage"])
-def test_a_learning_curve_that_is_not_a_file_or_not_numbers_is_refused(tmp_path, kind):
+@pytest.mark.parametrize("reader", [read_curve, FeatureDataset], ids=["curve.csv", "features"])
+def test_a_file_that_is_not_a_file_or_not_its_kind_is_refused(tmp_path, kind, reader):
     path = _hostile(tmp_path, kind)
     with pytest.raises(InputError) as refused:
-        read_curve(path)
-    assert str(path) in str(refused.value)
-
-
-@pytest.mark.parametrize("kind", ["fifo", "zero", "garbage"])
-def test_a_feature_file_that_is_not_a_file_or_not_tensors_is_refused(tmp_path, kind):
-    path = _hostile(tmp_path, kind)
-    with pytest.raises(InputError) as refused:
-        FeatureDataset(path)
+        reader(path)
     assert str(path) in str(refused.value)
 
 
