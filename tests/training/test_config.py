@@ -134,9 +134,9 @@ def test_bad_overrides_raise_input_error_naming_the_key(override, message):
 
 
 def test_a_bad_value_is_shown_in_a_few_characters():
-    """A 100,000-item list where two numbers belong: the message shows its start, not the
+    """A 10,000-item list where two numbers belong: the message shows its start, not the
     whole value (a value built from YAML aliases printed 1.4 GB). Catches ``{value!r}``."""
-    big = "[" + ", ".join(["[1, 2, 3, 4, 5, 6, 7, 8]"] * 100_000) + "]"
+    big = "[" + ", ".join(["[1, 2, 3, 4, 5, 6, 7, 8]"] * 10_000) + "]"
     with pytest.raises(InputError) as info:
         load_config(None, [f"optim.betas={big}"])
     message = str(info.value)

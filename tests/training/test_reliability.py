@@ -49,13 +49,12 @@ def _pretrain_overrides() -> list[str]:
 
 @pytest.mark.parametrize(
     "signum, workers, group",
-    [
-        (signal.SIGTERM, 0, False),
+    [  # SIGTERM to the process alone: train's test_sigterm_saves_a_checkpoint_and_exits_143
         (signal.SIGTERM, 1, True),
         (signal.SIGINT, 1, True),
         (signal.SIGHUP, 0, False),
     ],
-    ids=["sigterm-process", "sigterm-group", "ctrl-c-group", "sighup-process"],
+    ids=["sigterm-group", "ctrl-c-group", "sighup-process"],
 )
 def test_a_stop_signal_saves_pretrain_at_the_step_and_prints_the_resume_command(
     tmp_path, signum, workers, group
@@ -88,10 +87,12 @@ def test_a_stop_signal_saves_pretrain_at_the_step_and_prints_the_resume_command(
 def test_resume_with_another_config_is_refused_and_config_yaml_kept(synth_root, tmp_path):
     """``--resume`` with ``--set`` values other than the run's: exit 2, one line naming
     ``OUT/config.yaml`` and each differing key; ``config.yaml`` and the checkpoint untouched.
-    Extending the run (``--max-steps``) and ``trainer.progress_bar`` are allowed.
+    (That ``--max-steps`` and ``trainer.progress_bar`` may change is
+    :func:`test_check_resumed_config_lists_each_differing_key`'s, and a resume that extends a
+    run is ``tests/training/test_pretrain.py``'s, through the same run_resumable.)
 
     Catches :func:`check_resumed_config` dropped from ``train`` (the resume then succeeds and
-    overwrites ``config.yaml``) and a check that also refuses ``trainer.max_steps``.
+    overwrites ``config.yaml``).
     """
     out = tmp_path / "run"
     run_train(out, base_overrides(synth_root, **{"trainer.max_steps": 2}))
@@ -107,9 +108,6 @@ def test_resume_with_another_config_is_refused_and_config_yaml_kept(synth_root, 
     )
     assert (out / "config.yaml").read_bytes() == saved
     assert global_step(last) == 2
-    extended = train_process(out, ["trainer.progress_bar=true"], "--resume", "--max-steps", "4")
-    assert extended.returncode == 0, extended.stderr[-4000:]
-    assert global_step(last) == 4
 
 
 def test_check_resumed_config_lists_each_differing_key(tmp_path):
