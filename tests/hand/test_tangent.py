@@ -2,12 +2,14 @@
 exact Jacobian against central differences in float64, and the linearised covariance against
 the draws' own (Monte Carlo) moments: equal for small rotations, apart for large ones."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from handuq.hand import HandLayer
+from handuq.hand import HandLayer, procedural_mano
 from handuq.hand.tangent import (
     TANGENT_DIM,
     linearised_covariance,
@@ -20,9 +22,12 @@ from handuq.hand.tangent import (
 
 @pytest.fixture(scope="module")
 def hands():
-    """A float64 procedural hand layer and three posed hands (rotation matrices)."""
-    layer = HandLayer().double()
+    """A float64 hand layer and three posed hands (rotation matrices). The procedural hand has
+    no pose correctives; real MANO has, so this one gets random ones (a few mm per radian)."""
     rng = np.random.default_rng(0)
+    mano = procedural_mano()
+    posedirs = rng.normal(0.0, 2e-3, mano.posedirs.shape)
+    layer = HandLayer(dataclasses.replace(mano, posedirs=posedirs)).double()
     rotvecs = rng.normal(0.0, 0.4, (3, 16, 3))
     rotations = torch.from_numpy(Rotation.from_rotvec(rotvecs.reshape(-1, 3)).as_matrix())
     rotations = rotations.reshape(3, 16, 3, 3)
@@ -69,8 +74,8 @@ def test_the_jacobian_is_the_central_differences(hands):
 
 def test_the_shape_moves_bones_and_the_rotations_do_not(hands):
     """Every draw is a hand: turning the joints keeps every bone between MANO joints at its
-    length (to first order; the fingertips are skinned vertices, moved by MANO's pose
-    correctives by up to about 1e-5 m per radian)."""
+    length (to first order; the fingertips are skinned vertices, which skinning weights and
+    MANO's pose correctives move)."""
     from handuq.topology import BONES, JOINT_NAMES
 
     tips = {j for j, name in enumerate(JOINT_NAMES) if name.endswith("_tip")}
@@ -123,3 +128,15 @@ def test_a_rotation_turns_its_joint_in_the_joints_own_frame(hands):
         expected = layer(rotations[:, :1], rotations[:, 1:], betas).joints_m
         got = perturbed(layer, orient, pose, betas, delta).joints_m
         assert (got - expected).abs().max() < 1e-12
+
+
+def test_the_closed_form_joint_jacobian_is_the_autodiff_one(hands):
+    """Catches a chain, a skinning weight or a pose corrective missed by ``joint_jacobian``
+    (the fingertips' columns hold all three)."""
+    from handuq.hand.tangent import joint_jacobian
+
+    layer, orient, pose, betas = hands
+    exact, _ = tangent_jacobians(layer, orient, pose, betas)
+    fast = joint_jacobian(layer, orient, pose, betas)
+    assert fast.shape == exact.shape == (3, 63, TANGENT_DIM)
+    assert (fast - exact).abs().max() <= 1e-12 * exact.abs().max()

@@ -10,8 +10,10 @@ every ``delta`` gives a MANO hand, whose bone lengths change only with ``dbeta``
 
 A Gaussian ``delta ~ N(0, Sigma)`` pushed through MANO has joints ``f(delta)``; to first order
 their mean is the posed hand and their covariance ``J Sigma J^T`` with ``J = df/d delta`` at
-``delta = 0`` (:func:`tangent_jacobians`, forward-mode autodiff, exact). How far that is from
-the draws' own moments (:func:`monte_carlo_moments`) grows with the rotations' size:
+``delta = 0`` (:func:`tangent_jacobians`, forward-mode autodiff, exact; for the joints alone
+:func:`joint_jacobian` gives the same in closed form, 2.8 MANO forwards' time where autodiff
+takes 260: ``benchmarks/bench_tangent.py``). How far the linearisation is from the draws' own
+moments (:func:`monte_carlo_moments`) grows with the rotations' size:
 ``benchmarks/mano_linearisation.py`` measures it.
 """
 
@@ -27,6 +29,7 @@ from handuq.topology import NUM_BETAS, NUM_HAND_POSE_JOINTS
 __all__ = [
     "NUM_ROTATIONS",
     "TANGENT_DIM",
+    "joint_jacobian",
     "linearised_covariance",
     "monte_carlo_moments",
     "perturbed",
@@ -95,6 +98,93 @@ def tangent_jacobians(
     zero = torch.zeros(TANGENT_DIM, dtype=betas.dtype, device=betas.device)
     jacobian = vmap(jacfwd(posed), in_dims=(None, 0, 0, 0))
     return jacobian(zero, global_orient, hand_pose, betas)
+
+
+def _cross_matrix(x: Tensor) -> Tensor:
+    """``(..., 3)`` -> ``(..., 3, 3)`` with ``[x]_x y = x cross y``."""
+    a, b, c = x.unbind(-1)
+    zero = torch.zeros_like(a)
+    return torch.stack([zero, -c, b, c, zero, -a, -b, a, zero], dim=-1).reshape(*x.shape, 3)
+
+
+def joint_jacobian(
+    layer: HandLayer, global_orient: Tensor, hand_pose: Tensor, betas: Tensor
+) -> Tensor:
+    """The Jacobian at ``delta = 0`` of the 21 joints ``(B, 63, 58)`` (OpenPose order, as
+    :func:`tangent_jacobians` gives it), in closed form through MANO's kinematic chain.
+
+    Turning joint ``m`` by ``omega`` turns its whole subtree about its posed position ``p_m``
+    by the world rotation vector ``G_m omega`` (``G_m`` its world rotation): a MANO joint ``j``
+    below ``m`` moves by ``(G_m omega) x (p_j - p_m)``. A fingertip is a skinned vertex: each
+    of its skinning transforms below ``m`` turns alike, and MANO's pose correctives move its
+    rest position by ``posedirs`` times ``R_m [omega]_x``. The shape moves the rest joints by
+    ``J_regressor shapedirs`` and the tips by ``shapedirs``, carried down the chain.
+    """
+    mano = layer.mano
+    dtype = mano.shapedirs.dtype
+    rotations = torch.cat([global_orient, hand_pose], dim=1).to(dtype)  # (B, 16, 3, 3)
+    betas = betas.to(dtype)
+    batch, parents = betas.shape[0], mano.parents.tolist()
+    shaped = mano.v_template + torch.einsum("vcs,bs->bvc", mano.shapedirs, betas)  # (B, V, 3)
+    rest = torch.einsum("jv,bvc->bjc", mano.J_regressor, shaped)  # (B, 16, 3)
+    rest_rate = torch.einsum("jv,vcs->jcs", mano.J_regressor, mano.shapedirs)  # (16, 3, 10)
+    world, posed, shape_rate = [rotations[:, 0]], [rest[:, 0]], [rest_rate[0].expand(batch, 3, -1)]
+    for k in range(1, NUM_ROTATIONS):
+        up = parents[k]
+        world.append(world[up] @ rotations[:, k])
+        posed.append(posed[up] + (world[up] @ (rest[:, k] - rest[:, up])[..., None])[..., 0])
+        shape_rate.append(shape_rate[up] + world[up] @ (rest_rate[k] - rest_rate[up]))
+    world_g, posed_p = torch.stack(world, 1), torch.stack(posed, 1)  # (B, 16, 3, 3), (B, 16, 3)
+    shape_p = torch.stack(shape_rate, 1)  # (B, 16, 3, 10)
+
+    tips = layer.tip_vertex_ids
+    weights = mano.lbs_weights[tips]  # (5, 16)
+    eye = torch.eye(3, dtype=dtype, device=betas.device)
+    features = (rotations[:, 1:] - eye).reshape(batch, -1)
+    posedirs = mano.posedirs.reshape(-1, mano.v_template.shape[0], 3)[:, tips]  # (135, 5, 3)
+    tip_rest = shaped[:, tips] + torch.einsum("bp,ptc->btc", features, posedirs)  # (B, 5, 3)
+    # each skinning transform's image of the tip's rest position: (B, 5, 16, 3)
+    images = torch.einsum("bkcd,btkd->btkc", world_g, tip_rest[:, :, None] - rest[:, None])
+    images = images + posed_p[:, None]
+    below = [[j for j in range(NUM_ROTATIONS) if _is_below(j, m, parents)] for m in range(16)]
+    jac = torch.zeros(batch, NUM_ROTATIONS + 5, 3, TANGENT_DIM, dtype=dtype, device=betas.device)
+    posedirs_joint = posedirs.reshape(NUM_HAND_POSE_JOINTS, 3, 3, len(tips), 3)  # (15, r, c, 5, 3)
+    for m in range(NUM_ROTATIONS):
+        columns = slice(3 * m, 3 * m + 3)
+        axis_rate = world_g[:, m]  # d(world axis)/d omega: (B, 3, 3)
+        strict = [j for j in below[m] if j != m]
+        if strict:
+            arms = posed_p[:, strict] - posed_p[:, m : m + 1]  # (B, n, 3)
+            jac[:, strict, :, columns] = -_cross_matrix(arms) @ axis_rate[:, None]
+        subtree = below[m]
+        arms = images[:, :, subtree] - posed_p[:, None, m : m + 1]  # (B, 5, n, 3)
+        turned = -_cross_matrix(arms) @ axis_rate[:, None, None]  # (B, 5, n, 3, 3)
+        tip_rate = (weights[None, :, subtree, None, None] * turned).sum(2)  # (B, 5, 3, 3)
+        if m > 0:  # the pose correctives: d(R_m - I)/d omega_i = R_m [e_i]_x
+            generators = _cross_matrix(eye)  # (3, 3, 3): [e_i]_x
+            feature_rate = torch.einsum("brc,icd->bird", rotations[:, m], generators)
+            rest_rate_t = torch.einsum("bird,rdtc->btci", feature_rate, posedirs_joint[m - 1])
+            skinned = torch.einsum("tk,bkcd->btcd", weights, world_g)  # (B, 5, 3, 3)
+            tip_rate = tip_rate + skinned @ rest_rate_t
+        jac[:, NUM_ROTATIONS:, :, columns] = tip_rate
+    jac[:, :NUM_ROTATIONS, :, 3 * NUM_ROTATIONS :] = shape_p
+    tip_shape = torch.einsum(
+        "tk,btkcs->btcs",
+        weights,
+        world_g[:, None] @ (mano.shapedirs[tips][None, :, None] - rest_rate[None, None])
+        + shape_p[:, None],
+    )  # fmt: skip
+    jac[:, NUM_ROTATIONS:, :, 3 * NUM_ROTATIONS :] = tip_shape
+    return jac[:, layer.openpose_order].reshape(batch, -1, TANGENT_DIM)
+
+
+def _is_below(joint: int, top: int, parents: list[int]) -> bool:
+    """Whether ``joint`` is ``top`` or in its subtree."""
+    while joint != -1:
+        if joint == top:
+            return True
+        joint = parents[joint]
+    return False
 
 
 def linearised_covariance(jacobian: Tensor, cov_delta: Tensor) -> Tensor:
