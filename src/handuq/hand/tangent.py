@@ -11,13 +11,15 @@ every ``delta`` gives a MANO hand, whose bone lengths change only with ``dbeta``
 A Gaussian ``delta ~ N(0, Sigma)`` pushed through MANO has joints ``f(delta)``; to first order
 their mean is the posed hand and their covariance ``J Sigma J^T`` with ``J = df/d delta`` at
 ``delta = 0`` (:func:`tangent_jacobians`, forward-mode autodiff, exact; for the joints alone
-:func:`joint_jacobian` gives the same in closed form, 2.8 MANO forwards' time where autodiff
-takes 260: ``benchmarks/bench_tangent.py``). How far the linearisation is from the draws' own
+:func:`joint_jacobian` gives the same in closed form, 2.6 MANO forwards' time where autodiff
+takes 235: ``benchmarks/bench_tangent.py``). How far the linearisation is from the draws' own
 moments (:func:`monte_carlo_moments`) grows with the rotations' size:
 ``benchmarks/mano_linearisation.py`` measures it.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -107,6 +109,85 @@ def _cross_matrix(x: Tensor) -> Tensor:
     return torch.stack([zero, -c, b, c, zero, -a, -b, a, zero], dim=-1).reshape(*x.shape, 3)
 
 
+@dataclass(frozen=True)
+class _Chain:
+    """MANO's kinematic chain at a pose: local and world rotations ``(B, 16, 3, 3)``, the rest
+    joints ``(B, 16, 3)`` and their rate in the shape ``(16, 3, 10)``, the posed joints
+    ``(B, 16, 3)`` and their rate in the shape ``(B, 16, 3, 10)``, the shaped template
+    ``(B, 778, 3)``, and each joint's subtree (itself included)."""
+
+    rotations: Tensor
+    world: Tensor
+    rest: Tensor
+    rest_rate: Tensor
+    posed: Tensor
+    shape_rate: Tensor
+    shaped: Tensor
+    subtrees: tuple[tuple[int, ...], ...]
+
+
+def _chain(layer: HandLayer, global_orient: Tensor, hand_pose: Tensor, betas: Tensor) -> _Chain:
+    mano = layer.mano
+    dtype = mano.shapedirs.dtype
+    rotations = torch.cat([global_orient, hand_pose], dim=1).to(dtype)
+    betas = betas.to(dtype)
+    batch, parents = betas.shape[0], mano.parents.tolist()
+    shaped = mano.v_template + torch.einsum("vcs,bs->bvc", mano.shapedirs, betas)
+    rest = torch.einsum("jv,bvc->bjc", mano.J_regressor, shaped)
+    rest_rate = torch.einsum("jv,vcs->jcs", mano.J_regressor, mano.shapedirs)
+    world, posed, shape_rate = [rotations[:, 0]], [rest[:, 0]], [rest_rate[0].expand(batch, 3, -1)]
+    for k in range(1, NUM_ROTATIONS):
+        up = parents[k]
+        world.append(world[up] @ rotations[:, k])
+        posed.append(posed[up] + (world[up] @ (rest[:, k] - rest[:, up])[..., None])[..., 0])
+        shape_rate.append(shape_rate[up] + world[up] @ (rest_rate[k] - rest_rate[up]))
+    subtrees = tuple(
+        tuple(j for j in range(NUM_ROTATIONS) if _is_below(j, m, parents))
+        for m in range(NUM_ROTATIONS)
+    )
+    return _Chain(rotations, torch.stack(world, 1), rest, rest_rate, torch.stack(posed, 1),
+                  torch.stack(shape_rate, 1), shaped, subtrees)  # fmt: skip
+
+
+def _skinned_jacobian(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> Tensor:
+    """``(B, n, 3, 58)``: the Jacobian of the skinned vertices ``vertex_ids`` (``n`` of them).
+
+    Each of a vertex's skinning transforms below joint ``m`` turns about ``p_m`` by ``G_m
+    omega``; MANO's pose correctives move its rest position by ``posedirs`` times ``R_m
+    [omega]_x``, then skinned; the shape moves its rest position by ``shapedirs`` and each
+    transform's joint by ``J_regressor shapedirs``."""
+    mano = layer.mano
+    batch, count = chain.rest.shape[0], len(vertex_ids)
+    weights = mano.lbs_weights[vertex_ids]  # (n, 16)
+    eye = torch.eye(3, dtype=chain.rest.dtype, device=chain.rest.device)
+    features = (chain.rotations[:, 1:] - eye).reshape(batch, -1)
+    posedirs = mano.posedirs.reshape(-1, mano.v_template.shape[0], 3)[:, vertex_ids]
+    rest = chain.shaped[:, vertex_ids] + torch.einsum("bp,pvc->bvc", features, posedirs)
+    # each skinning transform's image of the rest position: (B, n, 16, 3)
+    images = torch.einsum("bkcd,bvkd->bvkc", chain.world, rest[:, :, None] - chain.rest[:, None])
+    images = images + chain.posed[:, None]
+    skinned = torch.einsum("vk,bkcd->bvcd", weights, chain.world)  # (B, n, 3, 3)
+    generators = _cross_matrix(eye)  # [e_i]_x, (3, 3, 3)
+    posedirs_joint = posedirs.reshape(NUM_HAND_POSE_JOINTS, 3, 3, count, 3)
+    jac = torch.zeros(batch, count, 3, TANGENT_DIM, dtype=rest.dtype, device=rest.device)
+    for m, subtree in enumerate(chain.subtrees):
+        arms = images[:, :, subtree] - chain.posed[:, None, m : m + 1]  # (B, n, s, 3)
+        turned = -_cross_matrix(arms) @ chain.world[:, m, None, None]  # (B, n, s, 3, 3)
+        rate = (weights[None, :, subtree, None, None] * turned).sum(2)  # (B, n, 3, 3)
+        if m > 0:  # the pose correctives: d(R_m - I)/d omega_i = R_m [e_i]_x
+            feature_rate = torch.einsum("brc,icd->bird", chain.rotations[:, m], generators)
+            rest_rate = torch.einsum("bird,rdvc->bvci", feature_rate, posedirs_joint[m - 1])
+            rate = rate + skinned @ rest_rate
+        jac[..., 3 * m : 3 * m + 3] = rate
+    shape_images = chain.world[:, None] @ (
+        mano.shapedirs[vertex_ids][None, :, None] - chain.rest_rate[None, None]
+    )  # (B, n, 16, 3, 10)
+    jac[..., 3 * NUM_ROTATIONS :] = torch.einsum(
+        "vk,bvkcs->bvcs", weights, shape_images + chain.shape_rate[:, None]
+    )
+    return jac
+
+
 def joint_jacobian(
     layer: HandLayer, global_orient: Tensor, hand_pose: Tensor, betas: Tensor
 ) -> Tensor:
@@ -115,67 +196,24 @@ def joint_jacobian(
 
     Turning joint ``m`` by ``omega`` turns its whole subtree about its posed position ``p_m``
     by the world rotation vector ``G_m omega`` (``G_m`` its world rotation): a MANO joint ``j``
-    below ``m`` moves by ``(G_m omega) x (p_j - p_m)``. A fingertip is a skinned vertex: each
-    of its skinning transforms below ``m`` turns alike, and MANO's pose correctives move its
-    rest position by ``posedirs`` times ``R_m [omega]_x``. The shape moves the rest joints by
-    ``J_regressor shapedirs`` and the tips by ``shapedirs``, carried down the chain.
+    below ``m`` moves by ``(G_m omega) x (p_j - p_m)``. The shape moves the rest joints by
+    ``J_regressor shapedirs``, carried down the chain. A fingertip is a skinned vertex: each of
+    its skinning transforms below ``m`` turns alike, MANO's pose correctives move its rest
+    position by ``posedirs`` times ``R_m [omega]_x``, and the shape by ``shapedirs``.
     """
-    mano = layer.mano
-    dtype = mano.shapedirs.dtype
-    rotations = torch.cat([global_orient, hand_pose], dim=1).to(dtype)  # (B, 16, 3, 3)
-    betas = betas.to(dtype)
-    batch, parents = betas.shape[0], mano.parents.tolist()
-    shaped = mano.v_template + torch.einsum("vcs,bs->bvc", mano.shapedirs, betas)  # (B, V, 3)
-    rest = torch.einsum("jv,bvc->bjc", mano.J_regressor, shaped)  # (B, 16, 3)
-    rest_rate = torch.einsum("jv,vcs->jcs", mano.J_regressor, mano.shapedirs)  # (16, 3, 10)
-    world, posed, shape_rate = [rotations[:, 0]], [rest[:, 0]], [rest_rate[0].expand(batch, 3, -1)]
-    for k in range(1, NUM_ROTATIONS):
-        up = parents[k]
-        world.append(world[up] @ rotations[:, k])
-        posed.append(posed[up] + (world[up] @ (rest[:, k] - rest[:, up])[..., None])[..., 0])
-        shape_rate.append(shape_rate[up] + world[up] @ (rest_rate[k] - rest_rate[up]))
-    world_g, posed_p = torch.stack(world, 1), torch.stack(posed, 1)  # (B, 16, 3, 3), (B, 16, 3)
-    shape_p = torch.stack(shape_rate, 1)  # (B, 16, 3, 10)
-
-    tips = layer.tip_vertex_ids
-    weights = mano.lbs_weights[tips]  # (5, 16)
-    eye = torch.eye(3, dtype=dtype, device=betas.device)
-    features = (rotations[:, 1:] - eye).reshape(batch, -1)
-    posedirs = mano.posedirs.reshape(-1, mano.v_template.shape[0], 3)[:, tips]  # (135, 5, 3)
-    tip_rest = shaped[:, tips] + torch.einsum("bp,ptc->btc", features, posedirs)  # (B, 5, 3)
-    # each skinning transform's image of the tip's rest position: (B, 5, 16, 3)
-    images = torch.einsum("bkcd,btkd->btkc", world_g, tip_rest[:, :, None] - rest[:, None])
-    images = images + posed_p[:, None]
-    below = [[j for j in range(NUM_ROTATIONS) if _is_below(j, m, parents)] for m in range(16)]
-    jac = torch.zeros(batch, NUM_ROTATIONS + 5, 3, TANGENT_DIM, dtype=dtype, device=betas.device)
-    posedirs_joint = posedirs.reshape(NUM_HAND_POSE_JOINTS, 3, 3, len(tips), 3)  # (15, r, c, 5, 3)
-    for m in range(NUM_ROTATIONS):
-        columns = slice(3 * m, 3 * m + 3)
-        axis_rate = world_g[:, m]  # d(world axis)/d omega: (B, 3, 3)
-        strict = [j for j in below[m] if j != m]
-        if strict:
-            arms = posed_p[:, strict] - posed_p[:, m : m + 1]  # (B, n, 3)
-            jac[:, strict, :, columns] = -_cross_matrix(arms) @ axis_rate[:, None]
-        subtree = below[m]
-        arms = images[:, :, subtree] - posed_p[:, None, m : m + 1]  # (B, 5, n, 3)
-        turned = -_cross_matrix(arms) @ axis_rate[:, None, None]  # (B, 5, n, 3, 3)
-        tip_rate = (weights[None, :, subtree, None, None] * turned).sum(2)  # (B, 5, 3, 3)
-        if m > 0:  # the pose correctives: d(R_m - I)/d omega_i = R_m [e_i]_x
-            generators = _cross_matrix(eye)  # (3, 3, 3): [e_i]_x
-            feature_rate = torch.einsum("brc,icd->bird", rotations[:, m], generators)
-            rest_rate_t = torch.einsum("bird,rdtc->btci", feature_rate, posedirs_joint[m - 1])
-            skinned = torch.einsum("tk,bkcd->btcd", weights, world_g)  # (B, 5, 3, 3)
-            tip_rate = tip_rate + skinned @ rest_rate_t
-        jac[:, NUM_ROTATIONS:, :, columns] = tip_rate
-    jac[:, :NUM_ROTATIONS, :, 3 * NUM_ROTATIONS :] = shape_p
-    tip_shape = torch.einsum(
-        "tk,btkcs->btcs",
-        weights,
-        world_g[:, None] @ (mano.shapedirs[tips][None, :, None] - rest_rate[None, None])
-        + shape_p[:, None],
-    )  # fmt: skip
-    jac[:, NUM_ROTATIONS:, :, 3 * NUM_ROTATIONS :] = tip_shape
-    return jac[:, layer.openpose_order].reshape(batch, -1, TANGENT_DIM)
+    chain = _chain(layer, global_orient, hand_pose, betas)
+    batch = chain.rest.shape[0]
+    joints = torch.zeros(batch, NUM_ROTATIONS, 3, TANGENT_DIM, dtype=chain.rest.dtype,
+                         device=chain.rest.device)  # fmt: skip
+    for m, subtree in enumerate(chain.subtrees):
+        below = [j for j in subtree if j != m]
+        if below:
+            arms = chain.posed[:, below] - chain.posed[:, m : m + 1]  # (B, n, 3)
+            joints[:, below, :, 3 * m : 3 * m + 3] = -_cross_matrix(arms) @ chain.world[:, m, None]
+    joints[..., 3 * NUM_ROTATIONS :] = chain.shape_rate
+    tips = _skinned_jacobian(layer, chain, layer.tip_vertex_ids)
+    jac = torch.cat([joints, tips], dim=1)[:, layer.openpose_order]
+    return jac.reshape(batch, -1, TANGENT_DIM)
 
 
 def _is_below(joint: int, top: int, parents: list[int]) -> bool:
