@@ -63,10 +63,11 @@ def test_a_signal_during_the_interpreters_shutdown_is_reported_with_its_exit_cod
     # the signal: one stop line and 128 + signum, not an "Exception ignored" traceback, exit 0
     done = _python(f"""
         import atexit, os, sys
-        from handuq import cli
-        code = cli.main(["--version"])
+        from handuq import cli, signals
+        signals.install()  # the exit check registered first, as the console script's is
         atexit.register(lambda: os.kill(os.getpid(), {int(signum)}))
-        sys.exit(code)
+        sys.argv = ["handuq", "--version"]
+        cli.console()
     """)
     assert done.returncode == 128 + signum
     assert done.stderr == f"handuq: stopped by {signal.Signals(signum).name}\n"
@@ -82,7 +83,8 @@ def test_after_the_exit_check_the_stop_signals_are_ignored():
             print([signal.getsignal(s) == signal.SIG_IGN for s in signals.STOP_SIGNALS])
             os.kill(os.getpid(), signal.SIGTERM)
         atexit.register(late)
-        sys.exit(cli.main(["--version"]))
+        sys.argv = ["handuq", "--version"]
+        cli.console()
     """)
     assert (done.returncode, done.stderr) == (0, "")
     assert done.stdout.splitlines()[-1] == "[True, True, True]"
@@ -126,3 +128,22 @@ def test_a_stop_caught_and_dropped_by_a_command_still_ends_it(monkeypatch, capsy
         for signum, handler in previous.items():
             signal.signal(signum, handler)
     assert capsys.readouterr().err == "handuq: stopped by SIGHUP\n"
+
+
+def test_a_command_run_in_process_hands_the_signals_back():
+    """``cli.main`` inside a longer-lived program (a test, a notebook): afterwards a stop signal
+    acts as the program's own handler says, and the process exits with its own code. Catches
+    the command's record-only handler left in place (the signal swallowed, exit 130 later)."""
+    done = _python("""
+        import os, signal, sys, time
+        from handuq import cli
+        cli.main(["--version"])
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1)
+            print("swallowed")
+        except KeyboardInterrupt:
+            print("interrupted")
+        sys.exit(0)
+    """)
+    assert (done.returncode, done.stdout.splitlines()[-1], done.stderr) == (0, "interrupted", "")

@@ -92,26 +92,39 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``handuq`` console script; returns the exit code.
+    """Run one command (``argv``, default ``sys.argv[1:]``) and return its exit code.
 
     The signal policy is installed first, so a stop while a command's module is still being
-    imported (torch takes seconds) ends like any other stop: one line, exit ``128 + signum``.
-    When the command has ended, :func:`handuq.signals.finish` hands the rest of the process's
-    life (the interpreter's shutdown) to the policy's exit check. Other libraries' warnings are
-    held (:func:`~handuq.errors.held_warnings`): shown after a command that succeeded, dropped
-    when it fails or is stopped.
+    imported (torch takes seconds) ends like any other stop: one line, exit ``128 + signum``;
+    the handlers it replaced come back when the command ends (the caller goes on). Other
+    libraries' warnings are held (:func:`~handuq.errors.held_warnings`): shown after a command
+    that succeeded, dropped when it fails or is stopped.
     """
+    return _main(argv, exiting=False)
+
+
+def console() -> NoReturn:
+    """Entry point of the ``handuq`` console script: :func:`main`, then exit with its code.
+    When the command has ended, :func:`handuq.signals.finish` hands the rest of the process's
+    life (the interpreter's shutdown) to the policy's exit check."""
+    sys.exit(_main(None, exiting=True))
+
+
+def _main(argv: Sequence[str] | None, exiting: bool) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if a in COMMANDS), None)
     prog = f"handuq {command}" if command else "handuq"
-    signals.install(prog)
+    previous = signals.install(prog)
     try:
         try:
-            return _run(argv, command, prog)
+            code = _run(argv, command, prog)
         finally:
-            signals.finish()
+            signals.finish()  # a stop from here on is recorded, not raised
     except signals.Stopped as stop:  # a second stop while the first, or an error, was reported
-        return signals.report(prog, stop.signum)
+        code = signals.report(prog, stop.signum)
+    if not exiting and (late := signals.restore(previous)) is not None:
+        code = signals.report(prog, late)
+    return code
 
 
 def _run(argv: list[str], command: str | None, prog: str) -> int:
@@ -157,4 +170,4 @@ def _output_folder(args: argparse.Namespace) -> str | None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

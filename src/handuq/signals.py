@@ -21,9 +21,11 @@ The policy holds for the process's whole life, not only while a command runs:
 - a :class:`Stopped` raised where Python cannot propagate it (a destructor, a weakref callback
   such as the import system's module locks) is not printed as ``Exception ignored``: the
   signal is delivered again, so it stops the command in the code that runs next;
-- once the command has ended (:func:`finish`; the interpreter then shuts down: pool workers are
-  joined, ``atexit`` callbacks run) a stop signal is recorded, and the last ``atexit`` callback
-  reports it (``PROG: stopped by SIGNAL``, exit ``128 + signum``). That callback then ignores
+- once the command has ended (:func:`finish`; in the console script the interpreter then shuts
+  down: pool workers are joined, ``atexit`` callbacks run) a stop signal is recorded, and the
+  last ``atexit`` callback reports it (``PROG: stopped by SIGNAL``, exit ``128 + signum``);
+  a command run inside a longer-lived program gets its caller's handlers back instead
+  (:func:`restore`). The exit check then ignores
   the three signals: one that arrives later still would find Python's handlers gone (the
   interpreter restores the default action, which kills without a line) and the exit code
   already decided.
@@ -34,12 +36,14 @@ from __future__ import annotations
 import _thread
 import atexit
 import contextlib
+import logging
 import os
 import signal
 import sys
 import threading
 from collections.abc import Iterator
 from types import FrameType
+from typing import Any
 
 __all__ = [
     "STOP_SIGNALS",
@@ -53,6 +57,7 @@ __all__ = [
     "pool_worker_init",
     "received",
     "report",
+    "restore",
     "signal_name",
     "stopped",
 ]
@@ -149,6 +154,7 @@ def _exit_check() -> None:
         signal.signal(signum, signal.SIG_IGN)
     if _STATE.finished and _STATE.late is not None and not _STATE.reported:
         code = report(_STATE.prog, _STATE.late)
+        logging.shutdown()  # the callbacks after this one (registered before it) are skipped
         for stream in (sys.stdout, sys.stderr):
             stream.flush()
         os._exit(code)
@@ -158,14 +164,15 @@ def report(prog: str, signum: int, line: str | None = None) -> int:
     """Print ``line`` (by default ``PROG: stopped by SIGNAL``), once a command: a later signal
     adds no line; return the exit code ``128 + signum``."""
     if not _STATE.reported:
+        _STATE.reported = True  # first: a second signal while printing adds no second line
         print(line or f"{prog}: stopped by {signal_name(signum)}", file=sys.stderr)
-        _STATE.reported = True
     return exit_code(signum)
 
 
-def install(prog: str = "handuq") -> None:
+def install(prog: str = "handuq") -> dict[int, Any]:
     """Handle the three stop signals in this (the main) process by the policy above; ``prog``
-    names the program in the line of a stop that comes after the command ended."""
+    names the program in the line of a stop that comes after the command ended. Returns the
+    handlers it replaced, for :func:`restore`."""
     _STATE.deferring, _STATE.received, _STATE.forwarded = False, None, False
     _STATE.stopped, _STATE.finished, _STATE.late, _STATE.prog = None, False, None, prog
     _STATE.reported = False
@@ -174,8 +181,17 @@ def install(prog: str = "handuq") -> None:
     if not _STATE.exit_check:  # registered first, it runs after every later atexit callback
         atexit.register(_exit_check)
         _STATE.exit_check = True
-    for signum in STOP_SIGNALS:
-        signal.signal(signum, _handle)
+    return {signum: signal.signal(signum, _handle) for signum in STOP_SIGNALS}
+
+
+def restore(previous: dict[int, Any]) -> int | None:
+    """Put back the handlers :func:`install` replaced (a command run inside a longer-lived
+    program, such as a test, hands the signals back when it ends); returns the stop signal
+    recorded since :func:`finish`, if one came, for the caller to report."""
+    for signum, handler in previous.items():
+        signal.signal(signum, signal.SIG_DFL if handler is None else handler)
+    late, _STATE.finished, _STATE.late = _STATE.late, False, None
+    return late
 
 
 def finish() -> None:
