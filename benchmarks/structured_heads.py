@@ -25,8 +25,10 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import torch
+from torch.utils.data import DataLoader
 
-from handuq.demo.layout import DemoLayout, load_predictions
+from handuq.demo.layout import DemoLayout, eval_dataset, load_predictions
 from handuq.demo.presets import Variant, get_demo_preset
 from handuq.demo.run import evaluate_stage, train_stage, variant_config
 from handuq.evaluation.correlation import FINGERTIPS
@@ -37,6 +39,7 @@ from handuq.evaluation.uncertainty import (
     pool,
     sparsification_curve,
 )
+from handuq.models.checkpoint import load_model
 from handuq.topology import JOINT_PARENTS, OUT_DIM
 from handuq.uncertainty.parameter_table import measured_count
 
@@ -48,6 +51,10 @@ CANDIDATES: tuple[Variant, ...] = (
     Variant("cand_tree_pose_stopped", "kinematic_tree", loss=STOP,
             label="Kinematic tree, pose grad. stopped"),
     Variant("kinematic_tree", "kinematic_tree", loss=(("nll", "exact"),), label="Kinematic tree"),
+    Variant("cand_mano_tangent", "mano_tangent", loss=(("nll", "exact"),),
+            label="MANO tangent, tree scale"),
+    Variant("cand_mano_tangent_full", "mano_tangent_full", loss=(("nll", "exact"),),
+            label="MANO tangent, dense scale"),
 )  # fmt: skip
 REFERENCES = ("deterministic", "diagonal", "full", "ours", "ours_exact_nll")
 
@@ -96,7 +103,7 @@ def row(name: str, label: str, head: str, metrics: dict, diagonal: dict) -> list
 
 HEADER = ("Head", "PA-MPJPE", "RR-MPJPE", "NLL full", "cov@95 joints", "cov@95 bones",
           "cov@95 tips", "bone sqrt det / Diagonal", "rho within joints", "AUSC", "AUSE",
-          "AUSC, AUSE (joints 1-20)", "params / Diagonal")  # fmt: skip
+          "AUSC, AUSE (joints 1-20)", "draws' bone spread (mm)", "params / Diagonal")  # fmt: skip
 
 
 SEEDED = (  # what --seed S retrains, as seedS_<name>: the references and the recommended head
@@ -104,7 +111,39 @@ SEEDED = (  # what --seed S retrains, as seedS_<name>: the references and the re
     Variant("diagonal", "diagonal"),
     Variant("full", "full"),
     Variant("kinematic_tree", "kinematic_tree", loss=(("nll", "exact"),)),
+    Variant("cand_mano_tangent", "mano_tangent", loss=(("nll", "exact"),)),
 )
+DRAWS = 32  # draws per held-out hand for the bone-length spread
+
+
+def _bone_lengths_mm(joints_m: torch.Tensor) -> torch.Tensor:
+    """``(..., 21, 3)`` -> ``(..., 20)`` bone lengths (mm)."""
+    bones = [(p, c) for c, p in enumerate(JOINT_PARENTS) if p >= 0]
+    return 1000 * torch.stack([(joints_m[..., c, :] - joints_m[..., p, :]).norm(dim=-1)
+                               for p, c in bones], dim=-1)  # fmt: skip
+
+
+def draw_bone_spread_mm(layout: DemoLayout, name: str) -> tuple[float, float]:
+    """The bone lengths' std over :data:`DRAWS` draws of one prediction (mm, mean over bones
+    and held-out hands) for ``name``'s checkpoint, and that of the true hands across the
+    held-out set: draws of the joints' Gaussian, or whole MANO hands for a head that has them
+    (:meth:`ManoTangentGaussian.hands`)."""
+    model = load_model(layout.checkpoint(name)).eval()
+    dataset = eval_dataset(layout.data, model.crop_size)
+    loader = DataLoader(dataset, batch_size=32)
+    spreads, truths = [], []
+    gen = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for batch in loader:
+            dist = model(batch["img"]).distribution
+            if hasattr(dist, "hands"):
+                draws = dist.hands((DRAWS,), generator=gen)[0]
+            else:
+                draws = dist.rsample((DRAWS,), generator=gen)
+            spreads.append(_bone_lengths_mm(draws.double()).std(0))
+            truths.append(_bone_lengths_mm(batch["joints_m"].double()))
+    truth = torch.cat(truths).std(0).mean()
+    return float(torch.cat(spreads).mean()), float(truth)
 
 
 def residual_correlations(layout: DemoLayout, name: str = "diagonal") -> tuple[float, float]:
@@ -132,6 +171,9 @@ def main() -> None:
         "seedS_<name> in OUT (the data and features stay the demo's)",
     )  # fmt: skip
     parser.add_argument("--train-only", action="store_true", help="train, do not evaluate")
+    parser.add_argument(
+        "--only", default="", help="comma-separated candidate names: train and print these only"
+    )
     args = parser.parse_args()
     preset = get_demo_preset("quick")
     layout = DemoLayout(args.out)
@@ -139,6 +181,9 @@ def main() -> None:
         variants = CANDIDATES
     else:
         variants = tuple(replace(v, name=f"seed{args.seed}_{v.name}") for v in SEEDED)
+    if args.only:
+        wanted = args.only.split(",")
+        variants = tuple(v for v in variants if v.name.removeprefix(f"seed{args.seed}_") in wanted)
     for variant in variants:
         config = variant_config(
             variant, preset, layout.data, layout.features, args.seed, None, False
@@ -161,7 +206,12 @@ def main() -> None:
         cells = row(name, labels[name], heads[name], values, diagonal)
         below = ausc_ause_below_wrist(layout, name)
         cells.insert(-1, "-" if below is None else f"{below[0]:.1f}, {below[1]:.1f}")
+        spread = None
+        if heads[name] != "deterministic":
+            spread, truth = draw_bone_spread_mm(layout, name)
+        cells.insert(-1, _cell(spread, 2))
         print("| " + " | ".join(cells) + " |")
+    print(f"The held-out hands' true bone lengths spread by {truth:.2f} mm")
     if args.seed == 0:
         bones, tips = residual_correlations(layout)
         print(f"Diagonal's residuals: joint and parent correlate {bones:.2f},"

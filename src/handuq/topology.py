@@ -46,6 +46,8 @@ MANO_FINGER_JOINTS: dict[str, tuple[int, int, int]] = {
     name: (1 + 3 * i, 2 + 3 * i, 3 + 3 * i)
     for i, name in enumerate(("index", "middle", "little", "ring", "thumb"))
 }
+# Parent of each of MANO's 16 joints (the wrist is the root: -1), parents before children.
+MANO_PARENTS: tuple[int, ...] = (-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14)
 # Fingertip vertex ids appended after them, in the order thumb, index, middle, ring, little.
 FINGERTIP_VERTEX_IDS: tuple[int, int, int, int, int] = (744, 320, 443, 554, 671)  # smplx / HaMeR
 FREIHAND_FINGERTIP_VERTEX_IDS: tuple[int, int, int, int, int] = (744, 320, 443, 555, 672)

@@ -140,3 +140,18 @@ def test_the_closed_form_joint_jacobian_is_the_autodiff_one(hands):
     fast = joint_jacobian(layer, orient, pose, betas)
     assert fast.shape == exact.shape == (3, 63, TANGENT_DIM)
     assert (fast - exact).abs().max() <= 1e-12 * exact.abs().max()
+
+
+def test_the_joints_alone_are_the_layers_joints(hands):
+    """``posed_joints`` skips 773 vertices; its tips still carry the skinning and the pose
+    correctives (random here), so a missed term shows."""
+    from handuq.hand.tangent import HandPose, posed_joints
+
+    layer, orient, pose, betas = hands
+    expected = layer(orient, pose, betas).joints_m
+    got = posed_joints(layer, orient, pose, betas)
+    assert (got - expected).abs().max() < 1e-14
+    delta = 0.2 * torch.randn(3, TANGENT_DIM, generator=torch.Generator().manual_seed(0),
+                              dtype=torch.float64)  # fmt: skip
+    hand = HandPose(layer, orient, pose, betas)
+    assert (hand.moved_joints(delta) - hand.posed(delta).joints_m).abs().max() < 1e-14

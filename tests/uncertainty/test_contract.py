@@ -9,6 +9,7 @@ checked against independent per-kind references in ``tests/uncertainty/test_dist
 
 import pytest
 import torch
+from head_helpers import read_out
 from torch.distributions import MultivariateNormal
 
 from handuq.uncertainty.gaussian import JointGaussian
@@ -30,7 +31,7 @@ def _distribution(kind: str, seed: int = 0) -> JointGaussian:
             if name.endswith("bias") and "log" in name:
                 parameter.add_(-6.0)  # variances of a few mm^2
     features = torch.randn(BATCH, FEATURES, generator=gen, dtype=F64)
-    _, dist = head(features)
+    _, dist = read_out(head, features)
     return dist
 
 

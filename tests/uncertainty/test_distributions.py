@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from head_helpers import read_out
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch.distributions import MultivariateNormal
@@ -15,6 +16,7 @@ from handuq.uncertainty.heads.diagonal import DiagonalGaussian
 from handuq.uncertainty.heads.full import FullGaussian
 from handuq.uncertainty.heads.kinematic_tree import KinematicTreeGaussian, tree_levels
 from handuq.uncertainty.heads.low_rank import LowRankGaussian
+from handuq.uncertainty.heads.mano_tangent import ManoTangentGaussian
 from handuq.uncertainty.heads.ours import SharedLinearGaussian
 
 F64 = torch.float64
@@ -111,9 +113,10 @@ def test_every_registered_distribution_has_an_independent_reference():
     for every registered head in ``tests/uncertainty/test_contract.py``)."""
     gen = torch.Generator().manual_seed(0)
     referenced = {type(_make(kind, 1, 21, gen)[0]) for kind in KINDS}
+    referenced.add(ManoTangentGaussian)  # its reference: tests/uncertainty/test_mano_tangent.py
     for kind in HEAD_KINDS:
         if HEADS[kind].predicts_uncertainty:
-            _, dist = make_head(kind, 4)(torch.randn(1, 4))
+            _, dist = read_out(make_head(kind, 4), torch.randn(1, 4))
             assert type(dist) in referenced, kind
 
 

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from head_helpers import read_out
 from torch import nn
 
 from handuq.uncertainty.gaussian import JointGaussian
@@ -52,13 +53,13 @@ def test_registry_lists_the_kinds_and_rejects_unknown_ones():
 @pytest.mark.parametrize("kind", HEAD_KINDS)
 @pytest.mark.parametrize("out_dim", [63, 9])
 def test_forward_shapes_and_distribution_type(kind, out_dim):
-    if kind == "kinematic_tree" and out_dim != 63:
+    if HEADS[kind].joints_only and out_dim != 63:
         with pytest.raises(ValueError, match="needs the 21 joints"):
             make_head(kind, IN_FEATURES, out_dim=out_dim)
         return
     head = make_head(kind, IN_FEATURES, out_dim=out_dim)
     assert isinstance(head, UncertaintyHead) and type(head) is HEADS[kind] and head.kind == kind
-    mean, dist = head(torch.randn(5, IN_FEATURES))
+    mean, dist = read_out(head, torch.randn(5, IN_FEATURES))
     assert head.predicts_uncertainty == (dist is not None)
     k = out_dim // 3
     assert mean.shape == (5, k, 3)
@@ -84,7 +85,7 @@ def test_supplied_mean_is_used_and_required(kind):
     head = make_head(kind, IN_FEATURES, regress_mean=False)
     assert head.mean_readout is None
     supplied = torch.randn(3, 21, 3)
-    mean, dist = head(torch.randn(3, IN_FEATURES), supplied)
+    mean, dist = read_out(head, torch.randn(3, IN_FEATURES), supplied)
     assert mean is supplied
     if dist is not None:
         torch.testing.assert_close(dist.mean, supplied)
@@ -169,7 +170,7 @@ class _ToyModel(nn.Module):
         supplied = None
         if not self.uncertainty_head.regress_mean:
             supplied = self.pose_head(features).reshape(-1, 21, 3)
-        return self.uncertainty_head(features, supplied)
+        return read_out(self.uncertainty_head, features, supplied)
 
 
 def _total_loss(model, loss_fn, gen):
@@ -230,6 +231,9 @@ PARAMETER_COUNTS = {
     "kinematic_tree": (D_F + 1) * (3 * D_O + 9 * 15),
     "low_rank": (D_F + 1) * (D_O * 6),
     "low_rank_16": (D_F + 1) * (D_O * 18),
+    # the mean readout, log_var, and the state's scale (247 outputs for the tree, 1891 dense)
+    "mano_tangent": (D_F + 1) * (2 * D_O + 48 + 48 + 9 * 15 + 10 + 6),
+    "mano_tangent_full": (D_F + 1) * (2 * D_O + 61 * 62 // 2),
 }
 
 

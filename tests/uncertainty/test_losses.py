@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from head_helpers import read_out
 from torch.distributions import MultivariateNormal
 
 from handuq.uncertainty.heads import HEAD_KINDS, make_head
@@ -251,7 +252,7 @@ def test_no_nan_or_inf_for_extreme_log_var_and_weight(kind, w_scale, autocast, m
     features = torch.randn(3, 16)
     target = 0.1 * torch.randn(3, 21, 3)
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):
-        mean, dist = head(features)
+        mean, dist = read_out(head, features)
         out = UncertaintyLoss(mse=mse, nll=nll)(dist, target)
         total = (mean.float() - target).abs().sum() + out["loss"]
     assert all(torch.isfinite(v) for v in out.values())

@@ -1,6 +1,6 @@
 """The paper's Table 1: its formulas, and our heads' counts measured without allocating."""
 
-from handuq.uncertainty.heads import HEAD_KINDS, make_head
+from handuq.uncertainty.heads import HEAD_KINDS, HEADS, make_head
 from handuq.uncertainty.parameter_table import measured_count, millions, paper_formula, table_rows
 
 
@@ -14,12 +14,13 @@ def test_paper_values_of_table_1():
 
 def test_measured_count_does_not_allocate_and_matches_real_heads():
     for kind in HEAD_KINDS:
-        out_dim = 63 if kind == "kinematic_tree" else 12  # the tree needs the 21 joints
+        out_dim = 63 if HEADS[kind].joints_only else 12
         real = sum(p.numel() for p in make_head(kind, 40, out_dim=out_dim).parameters())
         assert measured_count(kind, 40, out_dim) == real
     rows = {r.kind: r for r in table_rows(1024, 2334)}
     assert rows["full"].measured_count == 1025 * (2334 + 2334 * 2335 // 2)
-    assert "kinematic_tree" not in rows  # a head that cannot take 778 vertices is left out
+    for kind in HEAD_KINDS:  # a head that cannot take 778 vertices is left out
+        assert (kind in rows) == (not HEADS[kind].joints_only)
 
 
 def test_every_formula_counts_the_heads_weights():

@@ -102,12 +102,15 @@ def pearson(error: np.ndarray, uncertainty: np.ndarray) -> float:
     return float(stats.pearsonr(x, y).statistic)
 
 
-def pearson_within_joint(error: np.ndarray, uncertainty: np.ndarray) -> float:
-    """Mean over joints 1-20 of Pearson's rho across the samples of ``error (N, 21)`` and
-    ``uncertainty (N, 21)`` at that joint (ours). Joints where either input is constant are left
-    out; NaN when every joint is (a per-joint constant uncertainty, for one)."""
-    e = np.asarray(error, dtype=np.float64)[:, list(CORRELATION_JOINTS)]
-    u = np.asarray(uncertainty, dtype=np.float64)[:, list(CORRELATION_JOINTS)]
+def pearson_within_joint(
+    error: np.ndarray, uncertainty: np.ndarray, columns: tuple[int, ...] = CORRELATION_JOINTS
+) -> float:
+    """Mean over joints 1-20 (``columns``) of Pearson's rho across the samples of ``error (N,
+    21)`` and ``uncertainty (N, 21)`` at that joint (ours). Joints where either input is
+    constant are left out; NaN when every joint is (a per-joint constant uncertainty, for
+    one)."""
+    e = np.asarray(error, dtype=np.float64)[:, list(columns)]
+    u = np.asarray(uncertainty, dtype=np.float64)[:, list(columns)]
     defined = (np.ptp(e, axis=0) > 0) & (np.ptp(u, axis=0) > 0)
     if not defined.any():
         return float("nan")

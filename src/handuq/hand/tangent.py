@@ -30,11 +30,13 @@ from handuq.topology import NUM_BETAS, NUM_HAND_POSE_JOINTS
 
 __all__ = [
     "NUM_ROTATIONS",
+    "HandPose",
     "TANGENT_DIM",
     "joint_jacobian",
     "linearised_covariance",
     "monte_carlo_moments",
     "perturbed",
+    "posed_joints",
     "so3_exp",
     "tangent_jacobians",
 ]
@@ -60,6 +62,66 @@ def so3_exp(omega: Tensor) -> Tensor:
     skew = skew.reshape(*omega.shape[:-1], 3, 3)
     eye = torch.eye(3, dtype=omega.dtype, device=omega.device).expand_as(skew)
     return eye + a * skew + b * (skew @ skew)
+
+
+@dataclass(frozen=True)
+class HandPose:
+    """Where a tangent vector acts: MANO poses and the hand layer that poses them.
+
+    Attributes:
+        layer: the hand layer (MANO or the procedural hand).
+        global_orient: ``(B, 1, 3, 3)``; hand_pose: ``(B, 15, 3, 3)`` rotation matrices;
+            betas: ``(B, 10)``, as :meth:`HandLayer.forward` takes them.
+    """
+
+    layer: HandLayer
+    global_orient: Tensor
+    hand_pose: Tensor
+    betas: Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return self.betas.shape[0]
+
+    def to(self, dtype: torch.dtype) -> HandPose:
+        """The same poses in ``dtype`` (the layer is shared)."""
+        return HandPose(
+            self.layer, self.global_orient.to(dtype), self.hand_pose.to(dtype), self.betas.to(dtype)
+        )
+
+    def detach(self) -> HandPose:
+        """The same poses without their gradient."""
+        return HandPose(
+            self.layer, self.global_orient.detach(), self.hand_pose.detach(), self.betas.detach()
+        )
+
+    def index(self, hands: Tensor) -> HandPose:
+        """The poses of the hands ``hands`` (indices into the batch)."""
+        return HandPose(
+            self.layer, self.global_orient[hands], self.hand_pose[hands], self.betas[hands]
+        )
+
+    def posed(self, delta: Tensor | None = None) -> HandOutput:
+        """The hands ``delta (B, 58)`` moves these poses to (:func:`perturbed`); ``None``: the
+        poses themselves."""
+        if delta is None:
+            return self.layer(self.global_orient, self.hand_pose, self.betas)
+        return perturbed(self.layer, self.global_orient, self.hand_pose, self.betas, delta)
+
+    def moved_joints(self, delta: Tensor) -> Tensor:
+        """``(B, 21, 3)``: the joints of :meth:`posed` (``delta (B, 58)``) by
+        :func:`posed_joints`, without the other vertices."""
+        omega, dbeta = _split(delta)
+        rotations = torch.cat([self.global_orient, self.hand_pose], dim=1) @ so3_exp(omega)
+        return posed_joints(self.layer, rotations[:, :1], rotations[:, 1:], self.betas + dbeta)
+
+    def joint_jacobian(self) -> Tensor:
+        """``(B, 63, 58)``, :func:`joint_jacobian` at these poses."""
+        return joint_jacobian(self.layer, self.global_orient, self.hand_pose, self.betas)
+
+    def vertex_jacobian(self) -> Tensor:
+        """``(B, 2334, 58)``, the vertices' part of :func:`tangent_jacobians` at these poses."""
+        return tangent_jacobians(self.layer, self.global_orient, self.hand_pose, self.betas)[1]
 
 
 def _split(delta: Tensor) -> tuple[Tensor, Tensor]:
@@ -113,7 +175,7 @@ def _cross_matrix(x: Tensor) -> Tensor:
 class _Chain:
     """MANO's kinematic chain at a pose: local and world rotations ``(B, 16, 3, 3)``, the rest
     joints ``(B, 16, 3)`` and their rate in the shape ``(16, 3, 10)``, the posed joints
-    ``(B, 16, 3)`` and their rate in the shape ``(B, 16, 3, 10)``, the shaped template
+    ``(B, 16, 3)`` and their rate in the shape ``(B, 16, 3, 10)``, the shape ``(B, 10)``
     ``(B, 778, 3)``, and each joint's subtree (itself included)."""
 
     rotations: Tensor
@@ -122,7 +184,7 @@ class _Chain:
     rest_rate: Tensor
     posed: Tensor
     shape_rate: Tensor
-    shaped: Tensor
+    betas: Tensor
     subtrees: tuple[tuple[int, ...], ...]
 
 
@@ -132,9 +194,8 @@ def _chain(layer: HandLayer, global_orient: Tensor, hand_pose: Tensor, betas: Te
     rotations = torch.cat([global_orient, hand_pose], dim=1).to(dtype)
     betas = betas.to(dtype)
     batch, parents = betas.shape[0], mano.parents.tolist()
-    shaped = mano.v_template + torch.einsum("vcs,bs->bvc", mano.shapedirs, betas)
-    rest = torch.einsum("jv,bvc->bjc", mano.J_regressor, shaped)
     rest_rate = torch.einsum("jv,vcs->jcs", mano.J_regressor, mano.shapedirs)
+    rest = mano.J_regressor @ mano.v_template + torch.einsum("jcs,bs->bjc", rest_rate, betas)
     world, posed, shape_rate = [rotations[:, 0]], [rest[:, 0]], [rest_rate[0].expand(batch, 3, -1)]
     for k in range(1, NUM_ROTATIONS):
         up = parents[k]
@@ -146,7 +207,15 @@ def _chain(layer: HandLayer, global_orient: Tensor, hand_pose: Tensor, betas: Te
         for m in range(NUM_ROTATIONS)
     )
     return _Chain(rotations, torch.stack(world, 1), rest, rest_rate, torch.stack(posed, 1),
-                  torch.stack(shape_rate, 1), shaped, subtrees)  # fmt: skip
+                  torch.stack(shape_rate, 1), betas, subtrees)  # fmt: skip
+
+
+def _shaped(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> Tensor:
+    """``(B, n, 3)``: the shaped template's vertices ``vertex_ids``."""
+    mano = layer.mano
+    return mano.v_template[vertex_ids] + torch.einsum(
+        "vcs,bs->bvc", mano.shapedirs[vertex_ids], chain.betas
+    )
 
 
 def _skinned_jacobian(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> Tensor:
@@ -162,7 +231,7 @@ def _skinned_jacobian(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> Te
     eye = torch.eye(3, dtype=chain.rest.dtype, device=chain.rest.device)
     features = (chain.rotations[:, 1:] - eye).reshape(batch, -1)
     posedirs = mano.posedirs.reshape(-1, mano.v_template.shape[0], 3)[:, vertex_ids]
-    rest = chain.shaped[:, vertex_ids] + torch.einsum("bp,pvc->bvc", features, posedirs)
+    rest = _shaped(layer, chain, vertex_ids) + torch.einsum("bp,pvc->bvc", features, posedirs)
     # each skinning transform's image of the rest position: (B, n, 16, 3)
     images = torch.einsum("bkcd,bvkd->bvkc", chain.world, rest[:, :, None] - chain.rest[:, None])
     images = images + chain.posed[:, None]
@@ -186,6 +255,24 @@ def _skinned_jacobian(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> Te
         "vk,bvkcs->bvcs", weights, shape_images + chain.shape_rate[:, None]
     )
     return jac
+
+
+def posed_joints(
+    layer: HandLayer, global_orient: Tensor, hand_pose: Tensor, betas: Tensor
+) -> Tensor:
+    """The 21 joints ``(B, 21, 3)`` of :meth:`HandLayer.forward` (OpenPose order, m) without
+    skinning the other 773 vertices: MANO's 16 joints down the kinematic chain, the 5 tips by
+    their skinning transforms and pose correctives."""
+    chain = _chain(layer, global_orient, hand_pose, betas)
+    mano, tips = layer.mano, layer.tip_vertex_ids
+    batch = chain.rest.shape[0]
+    eye = torch.eye(3, dtype=chain.rest.dtype, device=chain.rest.device)
+    features = (chain.rotations[:, 1:] - eye).reshape(batch, -1)
+    posedirs = mano.posedirs.reshape(-1, mano.v_template.shape[0], 3)[:, tips]
+    rest = _shaped(layer, chain, tips) + torch.einsum("bp,pvc->bvc", features, posedirs)
+    images = torch.einsum("bkcd,bvkd->bvkc", chain.world, rest[:, :, None] - chain.rest[:, None])
+    skinned = torch.einsum("vk,bvkc->bvc", mano.lbs_weights[tips], images + chain.posed[:, None])
+    return torch.cat([chain.posed, skinned], dim=1)[:, layer.openpose_order]
 
 
 def joint_jacobian(

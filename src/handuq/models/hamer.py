@@ -8,7 +8,7 @@ Data flow for ``img (B, 3, crop, crop)``::
       -> mano_head               global_orient, hand_pose (rotmats), betas, cam (s, tx, ty)
       -> hand_layer (MANO)       joints_m (B, 21, 3), vertices_m (B, 778, 3)
       -> camera                  cam_t (B, 3), joints_2d_crop (B, 21, 2)
-    context -> uncertainty_head  decoder token (B, D) -> head(token, mean=joints_m)
+    context -> uncertainty_head  decoder token (B, D) -> head(token, mean=joints_m, pose)
 
 Convention (HaMeR's camera): the crop camera has focal length ``f = 5000 * crop / 256`` px and
 its principal point at the crop centre (:func:`handuq.geometry.focal_length_px`), and the
@@ -30,6 +30,7 @@ from torch import nn
 
 from handuq.geometry import crop_translation, focal_length_px
 from handuq.hand import HandLayer, build_hand_layer
+from handuq.hand.tangent import HandPose
 from handuq.models.config import ArchitectureConfig
 from handuq.models.convnet import ConvNet
 from handuq.models.decoder import TransformerDecoder
@@ -86,13 +87,16 @@ class UncertaintyDecoderHead(nn.Module):
         self.transformer = decoder
         self.readout = readout
 
-    def forward(self, context: torch.Tensor, mean: torch.Tensor) -> JointGaussian | None:
-        """``context (B, N, C)``, ``mean (B, 21, 3)`` -> the distribution around ``mean``."""
+    def forward(
+        self, context: torch.Tensor, mean: torch.Tensor, pose: HandPose
+    ) -> JointGaussian | None:
+        """``context (B, N, C)``, ``mean (B, 21, 3)`` and the MANO poses it came from -> the
+        distribution around ``mean``."""
         if self.transformer is None:
             return None
         token = self.transformer(context)
         with torch.autocast(device_type=mean.device.type, enabled=False):
-            _, distribution = self.readout(token.to(mean.dtype), mean)
+            _, distribution = self.readout(token.to(mean.dtype), mean, pose)
         return distribution
 
 
@@ -195,16 +199,22 @@ class HandPoseModel(nn.Module):
                 params.global_orient.to(dtype), params.hand_pose.to(dtype), params.betas.to(dtype)
             )
             cam_t, joints_2d_crop = self._camera(cam, hand.joints_m)
-        distribution = self.uncertainty_head(context, hand.joints_m)
+        pose = HandPose(
+            self.hand_layer,
+            params.global_orient.to(dtype),
+            params.hand_pose.to(dtype),
+            params.betas.to(dtype),
+        )
+        distribution = self.uncertainty_head(context, hand.joints_m, pose)
         return ModelOutput(
             joints_m=hand.joints_m,
             vertices_m=hand.vertices_m,
             joints_2d_crop=joints_2d_crop,
             cam=cam,
             cam_t=cam_t,
-            global_orient=params.global_orient.to(dtype),
-            hand_pose=params.hand_pose.to(dtype),
-            betas=params.betas.to(dtype),
+            global_orient=pose.global_orient,
+            hand_pose=pose.hand_pose,
+            betas=pose.betas,
             distribution=distribution,
         )
 

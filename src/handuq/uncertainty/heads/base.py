@@ -2,10 +2,13 @@
 :class:`~handuq.uncertainty.gaussian.JointGaussian`.
 
 A head is called as
-``head(features (B, F), mean (B, K, 3) | None) -> (mean (B, K, 3), JointGaussian | None)``.
+``head(features (B, F), mean (B, K, 3) | None, pose: HandPose | None) -> (mean (B, K, 3),
+JointGaussian | None)``.
 With ``regress_mean=True`` the head also regresses the mean (``mean_readout``, the layout the
 paper's Table 1 counts); with ``regress_mean=False`` the pose model supplies it (HaMeR does,
-through MANO) and the head adds only the uncertainty.
+through MANO) and the head adds only the uncertainty. A head with ``needs_pose`` (its Gaussian
+lives in MANO's tangent space) also takes the predicted MANO poses
+(:class:`~handuq.hand.tangent.HandPose`); the others ignore ``pose``.
 
 A head class declares itself with :func:`register_head` in its own module of
 :mod:`handuq.uncertainty.heads`; :data:`HEADS` maps each kind to its class, the paper's release
@@ -22,6 +25,7 @@ from collections.abc import Iterable
 
 from torch import Tensor, nn
 
+from handuq.hand.tangent import HandPose
 from handuq.registry import lookup
 from handuq.topology import JOINT_DIM, OUT_DIM
 from handuq.uncertainty.gaussian import JointGaussian
@@ -46,6 +50,8 @@ class UncertaintyHead(nn.Module):
     has_shared_weight: bool = False  # a W shared by every hand (``weight``), as the paper's
     recommended: bool = False  # the head the README recommends (exactly one)
     parameter_note: str = ""  # a remark beside its Table 1 row
+    needs_pose: bool = False  # its distribution needs the predicted MANO poses (forward's pose)
+    joints_only: bool = False  # it takes only the 21 joints (out_dim 63), not any K points
 
     @classmethod
     def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:
@@ -64,6 +70,11 @@ class UncertaintyHead(nn.Module):
             raise ValueError(f"in_features: expected a positive integer, got {in_features}")
         if out_dim < JOINT_DIM or out_dim % JOINT_DIM:
             raise ValueError(f"out_dim: expected a positive multiple of 3, got {out_dim}")
+        if self.joints_only and out_dim != OUT_DIM:
+            raise ValueError(
+                f"out_dim: the {self.kind} head needs the 21 joints ({OUT_DIM} outputs),"
+                f" got {out_dim}"
+            )
         self.in_features = in_features
         self.out_dim = out_dim
         self.regress_mean = regress_mean
@@ -74,9 +85,10 @@ class UncertaintyHead(nn.Module):
         return self.out_dim // JOINT_DIM
 
     def forward(
-        self, features: Tensor, mean: Tensor | None = None
+        self, features: Tensor, mean: Tensor | None = None, pose: HandPose | None = None
     ) -> tuple[Tensor, JointGaussian | None]:
-        """``features (B, F)``, ``mean (B, K, 3) | None`` -> ``(mean (B, K, 3), distribution)``."""
+        """``features (B, F)``, ``mean (B, K, 3) | None``, ``pose`` (``B`` MANO poses; read by
+        a head that ``needs_pose``) -> ``(mean (B, K, 3), distribution)``."""
         if features.dim() != 2 or features.shape[1] != self.in_features:
             raise ValueError(
                 f"features: expected shape (B, {self.in_features}), got {tuple(features.shape)}"
@@ -93,10 +105,18 @@ class UncertaintyHead(nn.Module):
                 f"mean: expected shape ({batch}, {self.num_joints}, {JOINT_DIM}),"
                 f" got {tuple(mean.shape)}"
             )
-        return mean, self.distribution(features, mean)
+        if not self.needs_pose:
+            return mean, self.distribution(features, mean)
+        if pose is None or pose.batch_size != batch:
+            got = "none" if pose is None else f"{pose.batch_size}"
+            raise ValueError(f"pose: the {self.kind} head needs {batch} MANO poses, got {got}")
+        return mean, self.distribution(features, mean, pose)
 
-    def distribution(self, features: Tensor, mean: Tensor) -> JointGaussian | None:
-        """The predicted distribution for ``features (B, F)`` around ``mean (B, K, 3)``."""
+    def distribution(
+        self, features: Tensor, mean: Tensor, pose: HandPose | None = None
+    ) -> JointGaussian | None:
+        """The predicted distribution for ``features (B, F)`` around ``mean (B, K, 3)`` (at the
+        MANO poses ``pose`` for a head that ``needs_pose``)."""
         raise NotImplementedError
 
     def extra_repr(self) -> str:

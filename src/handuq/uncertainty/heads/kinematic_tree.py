@@ -213,6 +213,7 @@ class KinematicTreeHead(UncertaintyHead):
 
     kind = "kinematic_tree"
     recommended = True
+    joints_only = True
     parameter_note = "beyond the paper: 2 d_o + 9 x 15 outputs, O(d_o) log-det and draws"
 
     @classmethod
@@ -222,12 +223,7 @@ class KinematicTreeHead(UncertaintyHead):
 
     def __init__(self, in_features: int, **kwargs) -> None:
         super().__init__(in_features, **kwargs)
-        k, d = self.num_joints, self.out_dim
-        if k != len(JOINT_PARENTS):
-            raise ValueError(
-                f"out_dim: the kinematic tree head needs the {len(JOINT_PARENTS)} joints"
-                f" ({3 * len(JOINT_PARENTS)} outputs), got {d}"
-            )
+        d = self.out_dim
         linked = linked_joints(JOINT_PARENTS)
         self.noise_log_std = nn.Linear(in_features, d)
         self.noise_offdiag = nn.Linear(in_features, d)
