@@ -39,8 +39,17 @@ from handuq.evaluation.uncertainty import (
     pool,
     sparsification_curve,
 )
+from handuq.evaluation.vertices import vertex_blocks, vertex_metrics, vertex_residual_m
+from handuq.hand.tangent import TANGENT_DIM
 from handuq.models.checkpoint import load_model
 from handuq.topology import JOINT_PARENTS, OUT_DIM
+from handuq.uncertainty.gaussian import diagonal_blocks
+from handuq.uncertainty.heads.mano_tangent import (
+    LINEAR_MAX_STD_RAD,
+    STATE_DIM,
+    ManoTangentGaussian,
+    state_factor,
+)
 from handuq.uncertainty.parameter_table import measured_count
 
 STOP = (("nll", "exact"), ("uncertainty_pose_gradient", False))
@@ -55,6 +64,8 @@ CANDIDATES: tuple[Variant, ...] = (
             label="MANO tangent, tree scale"),
     Variant("cand_mano_tangent_full", "mano_tangent_full", loss=(("nll", "exact"),),
             label="MANO tangent, dense scale"),
+    Variant("cand_mano_tangent_energy", "mano_tangent", loss=(("nll", "energy"),),
+            label="MANO tangent, tree scale, energy score"),
 )  # fmt: skip
 REFERENCES = ("deterministic", "diagonal", "full", "ours", "ours_exact_nll")
 
@@ -103,7 +114,8 @@ def row(name: str, label: str, head: str, metrics: dict, diagonal: dict) -> list
 
 HEADER = ("Head", "PA-MPJPE", "RR-MPJPE", "NLL full", "cov@95 joints", "cov@95 bones",
           "cov@95 tips", "bone sqrt det / Diagonal", "rho within joints", "AUSC", "AUSE",
-          "AUSC, AUSE (joints 1-20)", "draws' bone spread (mm)", "params / Diagonal")  # fmt: skip
+          "AUSC, AUSE (joints 1-20)", "draws' bone spread (mm)", "cov@95 vertices",
+          "NLL mesh", "params / Diagonal")  # fmt: skip
 
 
 SEEDED = (  # what --seed S retrains, as seedS_<name>: the references and the recommended head
@@ -114,6 +126,7 @@ SEEDED = (  # what --seed S retrains, as seedS_<name>: the references and the re
     Variant("cand_mano_tangent", "mano_tangent", loss=(("nll", "exact"),)),
 )
 DRAWS = 32  # draws per held-out hand for the bone-length spread
+CHI2_3_95 = 7.814727903251178  # chi2(3).ppf(0.95)
 
 
 def _bone_lengths_mm(joints_m: torch.Tensor) -> torch.Tensor:
@@ -123,27 +136,99 @@ def _bone_lengths_mm(joints_m: torch.Tensor) -> torch.Tensor:
                                for p, c in bones], dim=-1)  # fmt: skip
 
 
-def draw_bone_spread_mm(layout: DemoLayout, name: str) -> tuple[float, float]:
-    """The bone lengths' std over :data:`DRAWS` draws of one prediction (mm, mean over bones
-    and held-out hands) for ``name``'s checkpoint, and that of the true hands across the
-    held-out set: draws of the joints' Gaussian, or whole MANO hands for a head that has them
-    (:meth:`ManoTangentGaussian.hands`)."""
+def held_out_draws(layout: DemoLayout, name: str) -> dict[str, float]:
+    """One pass of ``name``'s checkpoint over the held-out hands: the bone lengths' std over
+    :data:`DRAWS` draws of one prediction (mm, mean over bones and hands; draws of the joints'
+    Gaussian, or whole MANO hands for a head that has them), the true hands' across the set,
+    and for a MANO tangent head its vertex metrics (:func:`vertex_metrics`) and the share of
+    hands whose moments are drawn (a rotation std above :data:`LINEAR_MAX_STD_RAD`)."""
     model = load_model(layout.checkpoint(name)).eval()
-    dataset = eval_dataset(layout.data, model.crop_size)
-    loader = DataLoader(dataset, batch_size=32)
-    spreads, truths = [], []
+    loader = DataLoader(eval_dataset(layout.data, model.crop_size), batch_size=32)
     gen = torch.Generator().manual_seed(0)
+    spreads, truths, residuals, blocks, factors, noises, stds = [], [], [], [], [], [], []
+    gaps: dict[str, float] = {}
     with torch.no_grad():
         for batch in loader:
-            dist = model(batch["img"]).distribution
-            if hasattr(dist, "hands"):
+            out = model(batch["img"])
+            dist = out.distribution
+            if isinstance(dist, ManoTangentGaussian):
                 draws = dist.hands((DRAWS,), generator=gen)[0]
+                mesh = dist.to(torch.float64).vertex_gaussian()
+                residuals.append(
+                    vertex_residual_m(
+                        batch["vertices_m"].numpy(),
+                        batch["joints_m"].numpy(),
+                        out.vertices_m.numpy(),
+                        out.joints_m.numpy(),
+                    )
+                )
+                factor, noise = mesh.cov_factor.numpy(), mesh.log_var[:, 0].exp().numpy()
+                blocks.append(vertex_blocks(factor, noise))
+                factors.append(factor)
+                noises.append(noise)
+                scale = dist.tangent_scale[:, :48]
+                stds.append(scale.square().sum(-1).amax(-1).sqrt())
+                if not gaps:
+                    gaps.update(moment_gaps(dist.to(torch.float64)))
             else:
                 draws = dist.rsample((DRAWS,), generator=gen)
             spreads.append(_bone_lengths_mm(draws.double()).std(0))
             truths.append(_bone_lengths_mm(batch["joints_m"].double()))
-    truth = torch.cat(truths).std(0).mean()
-    return float(torch.cat(spreads).mean()), float(truth)
+    result = {
+        "spread_mm": float(torch.cat(spreads).mean()),
+        "truth_mm": float(torch.cat(truths).std(0).mean()),
+    }
+    if residuals:
+        rank = max(f.shape[-1] for f in factors)
+        padded = [np.pad(f, ((0, 0), (0, 0), (0, rank - f.shape[-1]))) for f in factors]
+        vertices = vertex_metrics(np.concatenate(residuals), np.concatenate(blocks),
+                                  np.concatenate(padded), np.concatenate(noises))  # fmt: skip
+        rotation_std = torch.cat(stds)
+        result.update(
+            vertex_coverage=vertices["coverage"]["0.95"],
+            vertex_calibration=vertices["calibration_error"],
+            nll_mesh=vertices["nll_mesh"],
+            vertex_ausc=vertices["ausc"],
+            vertex_ause=vertices["ause"],
+            vertex_rho=vertices["pearson_within_vertex"],
+            drawn_share=float((rotation_std > LINEAR_MAX_STD_RAD).double().mean()),
+            rotation_std_deg=float(torch.rad2deg(rotation_std).median()),
+            **gaps,
+        )
+    return result
+
+
+def moment_gaps(dist: ManoTangentGaussian, draws: int = 2000) -> dict[str, float]:
+    """The moments the head uses and its linearisation against :data:`draws` fresh draws
+    through MANO, at the predicted levels of one batch of held-out hands: the median over
+    hands of each trace over the draws' (second moment about the predicted hand), and the
+    share of the draws (with the joint noise) inside each one's per-joint 95 % ellipsoid."""
+    pose, scale, batch = dist.pose.to(torch.float64), dist.tangent_scale, dist.batch_size
+    eps = torch.randn(draws, batch, STATE_DIM, generator=torch.Generator().manual_seed(1),
+                      dtype=torch.float64)  # fmt: skip
+    state = torch.einsum("bij,sbj->sbi", scale, eps).flatten(0, 1)
+    moved = pose.repeat(draws).moved_joints(state[:, :TANGENT_DIM]) + state[:, None, TANGENT_DIM:]
+    centre = pose.moved_joints(torch.zeros(batch, TANGENT_DIM, dtype=torch.float64))
+    offsets = moved.reshape(draws, batch, -1) - centre.flatten(1)  # (S, B, 63)
+    second = torch.einsum("sbi,sbj->bij", offsets, offsets) / draws
+    noise = dist.log_var.exp()
+    noisy = offsets + noise.sqrt() * torch.randn(
+        offsets.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(2)
+    )
+    linear = state_factor(pose, scale, linear_only=True)
+    result = {}
+    for label, factor in (("used", dist.joint_factor), ("linear", linear)):
+        cov = factor @ factor.mT
+        ratio = torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1) / torch.diagonal(
+            second, dim1=-2, dim2=-1).sum(-1)  # fmt: skip
+        result[f"trace_{label}_over_draws"] = float(ratio.median())
+        blocks = diagonal_blocks(cov + torch.diag_embed(noise))  # (B, 21, 3, 3)
+        chol = torch.linalg.cholesky(blocks)
+        per_joint = noisy.reshape(draws, batch, 21, 3, 1)
+        z = torch.linalg.solve_triangular(chol, per_joint, upper=False).squeeze(-1)
+        inside = z.square().sum(-1) <= CHI2_3_95
+        result[f"draws_in_{label}_95"] = float(inside[..., 1:].double().mean())
+    return result
 
 
 def residual_correlations(layout: DemoLayout, name: str = "diagonal") -> tuple[float, float]:
@@ -191,8 +276,9 @@ def main() -> None:
         train_stage(config, layout.run_dir(variant.name), layout.checkpoint(variant.name))
     if args.train_only:
         return
+    references = [r for r in REFERENCES if layout.checkpoint(r).is_file()]
     names = (
-        (*REFERENCES, *(v.name for v in variants)) if args.seed == 0 else [v.name for v in variants]
+        (*references, *(v.name for v in variants)) if args.seed == 0 else [v.name for v in variants]
     )
     metrics = {v: evaluate_stage(layout, v, preset, args.seed, False) for v in names}
     heads = {**{v: v for v in REFERENCES}, "ours_exact_nll": "ours"}
@@ -200,18 +286,25 @@ def main() -> None:
     for v in variants:
         heads[v.name], labels[v.name] = v.head, v.display if args.seed == 0 else v.name
     diagonal = metrics["diagonal" if args.seed == 0 else f"seed{args.seed}_diagonal"]
+    truth, mesh_notes = float("nan"), []
     print("| " + " | ".join(HEADER) + " |")
     print("|" + "---|" * len(HEADER))
     for name, values in metrics.items():
         cells = row(name, labels[name], heads[name], values, diagonal)
         below = ausc_ause_below_wrist(layout, name)
         cells.insert(-1, "-" if below is None else f"{below[0]:.1f}, {below[1]:.1f}")
-        spread = None
-        if heads[name] != "deterministic":
-            spread, truth = draw_bone_spread_mm(layout, name)
-        cells.insert(-1, _cell(spread, 2))
+        draws = {} if heads[name] == "deterministic" else held_out_draws(layout, name)
+        cells.insert(-1, _cell(draws.get("spread_mm"), 2))
+        cells.insert(-1, _cell(draws.get("vertex_coverage"), 3))
+        cells.insert(-1, _cell(draws.get("nll_mesh"), 0))
         print("| " + " | ".join(cells) + " |")
+        truth = draws.get("truth_mm", truth)
+        if "drawn_share" in draws:
+            mesh_notes.append(f"{labels[name]}: " + ", ".join(
+                f"{key} {value:.3f}" for key, value in draws.items()))  # fmt: skip
     print(f"The held-out hands' true bone lengths spread by {truth:.2f} mm")
+    for note in mesh_notes:
+        print(note)
     if args.seed == 0:
         bones, tips = residual_correlations(layout)
         print(f"Diagonal's residuals: joint and parent correlate {bones:.2f},"

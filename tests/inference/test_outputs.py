@@ -80,3 +80,55 @@ def test_mirrored_crop_geometry():
     seen_center, seen_K = mirrored_crop_geometry(center, K.repeat(2, 1, 1), width, [True, False])
     assert seen_center.tolist() == [[10.0, 5.0], [53.0, 5.0]]
     assert seen_K[0, 0, 2] == 30.0 and seen_K[1, 0, 2] == 33.0 and seen_K[1, 1, 2] == 20.0
+
+
+def test_a_mano_tangent_head_gives_the_mesh_its_uncertainty_on_both_sides(hands):
+    """The vertex blocks are the wrist-relative vertex Gaussian's, mirrored for a left hand
+    (``D B D``) as the joints' are; its factor's x rows change sign; ``predict`` writes each
+    vertex's sigma, and the evaluation scores the vertices."""
+    torch.manual_seed(0)
+    model = build_model("tiny", head="mano_tangent").eval()
+    img = HandDataset(list(hands), crop_size=model.config.crop_size)[0]["img"][None]
+    with torch.no_grad():
+        output = model(img.expand(2, -1, -1, -1))
+        arrays = hands_from_output(
+            output, torch.zeros(2, 2), torch.ones(2), torch.eye(3, dtype=torch.float64)
+            .expand(2, 3, 3), torch.tensor([True, False]), full_covariance=True,
+        )  # fmt: skip
+        mesh = output.distribution.to(torch.float64).vertex_gaussian()
+    blocks = mesh.joint_covariance
+    flip = torch.diag(torch.tensor([-1.0, 1.0, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(arrays.vertex_cov_m2[0], blocks[0])
+    torch.testing.assert_close(arrays.vertex_cov_m2[1], flip @ blocks[1] @ flip)
+    factor = mesh.cov_factor[1].reshape(778, 3, -1)
+    mirrored = arrays.vertex_factor_m[1].reshape(778, 3, -1)
+    torch.testing.assert_close(mirrored[:, 0], -factor[:, 0])
+    torch.testing.assert_close(mirrored[:, 1:], factor[:, 1:])
+    dense_block = (factor[5] @ factor[5].T) + mesh.log_var[1, 0].exp() * torch.eye(3).double()
+    torch.testing.assert_close(blocks[1, 5], dense_block)
+
+    raw = hands[0]
+    box = HandBox(tuple(box_from_points(project_points(raw.joints_m, raw.K))), True)
+    [[hand]] = Predictor(model, batch_size=1).predict([raw.image_path], boxes=[[box]], K=raw.K)
+    assert hand.vertex_sigma_m.shape == (778, 3) and hand.vertex_factor_m is None
+    assert np.isfinite(hand.vertex_sigma_m).all() and (hand.vertex_sigma_m > 0).all()
+    assert "vertex_sigma_m" in hand.to_json() and "vertex_factor_m" not in hand.to_json()
+
+    dataset = HandDataset(list(hands), crop_size=model.config.crop_size)
+    inferred = predict_dataset(model, dataset, batch_size=1, full_covariance=True)
+    assert inferred.vertex_cov_m2.shape == (2, 778, 3, 3)
+    np.testing.assert_allclose(
+        np.sqrt(np.diagonal(inferred.vertex_cov_m2[0], axis1=-2, axis2=-1)),
+        hand.vertex_sigma_m,
+        rtol=1e-6,
+    )
+    from handuq.demo.run import vertex_uncertainty
+    from handuq.evaluation.evaluate import evaluate_method
+
+    result = evaluate_method(
+        inferred.gt_joints_m, inferred.gt_vertices_m, inferred.joints_m, inferred.vertices_m,
+        inferred.joint_cov_m2, bootstrap=0, vertex_uncertainty=vertex_uncertainty(inferred),
+    )  # fmt: skip
+    vertices = result.metrics["vertices"]
+    assert set(vertices["coverage"]) == {"0.5", "0.68", "0.9", "0.95", "0.99"}
+    assert np.isfinite(vertices["nll_mesh"]) and vertices["mpvpe_mm"] > 0

@@ -347,3 +347,27 @@ def test_the_release_nll_refuses_a_head_the_release_has_not():
     _, dist = head(torch.randn(4, 16, dtype=torch.float32), None)
     with pytest.raises(ValueError, match="the paper's release has no such head"):
         UncertaintyLoss(nll="release")(dist, target.float())
+
+
+def test_energy_score_is_proper_lowest_at_the_true_spread():
+    """Targets drawn from N(mu, s^2 I): the mean energy score is lowest for the prediction
+    with the true s (the score is proper), and it is the loss nll='energy' sums."""
+    gen = torch.Generator().manual_seed(30)
+    mean = torch.zeros(400, 21, 3, dtype=F64)
+    target = 0.004 * torch.randn(400, 21, 3, generator=gen, dtype=F64)
+    scores = {}
+    for factor in (0.5, 1.0, 2.0):
+        log_var = torch.full((400, 63), 2 * math.log(0.004 * factor), dtype=F64)
+        dist = DiagonalGaussian(mean, log_var)
+        scores[factor] = dist.energy_score(target, None, 16, torch.Generator().manual_seed(1))
+    assert scores[1.0].mean() < scores[0.5].mean() and scores[1.0].mean() < scores[2.0].mean()
+    loss = UncertaintyLoss(nll="energy", num_samples=16, lambda_nll=1.0)
+    dist = DiagonalGaussian(mean, torch.full((400, 63), 2 * math.log(0.004), dtype=F64))
+    out = loss(dist, target, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(out["nll"], scores[1.0].sum())
+    mask = torch.ones(400, 21, dtype=F64)
+    mask[0, 3] = 0.0  # a hand with an unannotated joint does not count
+    masked = dist.energy_score(target, mask, 16, torch.Generator().manual_seed(1))
+    assert masked[0] == 0 and torch.equal(masked[1:], scores[1.0][1:])
+    with pytest.raises(ValueError, match="2 draws"):
+        dist.energy_score(target, None, 1)

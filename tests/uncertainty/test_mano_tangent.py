@@ -188,3 +188,21 @@ def test_tree_scale_follows_manos_kinematic_tree():
         torch.testing.assert_close(own[:, : 3 * k], torch.zeros(3, 3 * k, dtype=F64))
         assert (torch.diagonal(own[:, 3 * k : 3 * k + 3]) > 0).all()
     assert torch.equal(scale, torch.tril(scale))
+
+
+def test_the_energy_scores_draws_are_hands_with_the_gaussians_moments():
+    """Near the linear regime the score's draws (MANO hands plus the joint noise) have the
+    Gaussian's mean and covariance; they are not the Gaussian's own draws."""
+    scale = _scale(0.01, seed=9)
+    pose = random_pose(BATCH, F64, 9)
+    log_var = torch.full((BATCH, 63), 2 * math.log(0.002), dtype=F64)
+    dist = ManoTangentGaussian(pose.posed().joints_m, log_var, scale, pose)
+    n = 4000
+    draws = dist.score_draws(n, torch.Generator().manual_seed(3)).reshape(n, BATCH, 63)
+    centred = draws - draws.mean(0)
+    empirical = torch.einsum("nbi,nbj->bij", centred, centred) / (n - 1)
+    cov = dist.covariance
+    var = torch.diagonal(cov, dim1=-2, dim2=-1)
+    stderr = torch.sqrt((var.unsqueeze(-1) * var.unsqueeze(-2) + cov.square()) / n)
+    assert ((empirical - cov).abs() <= 6 * stderr).all()
+    assert ((draws.mean(0) - dist.flat_mean).abs() <= 6 * torch.sqrt(var / n)).all()

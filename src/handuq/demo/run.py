@@ -49,7 +49,7 @@ from handuq.demo.video import (
 )
 from handuq.errors import HandUQError
 from handuq.evaluation.baselines import constant_pose_baselines
-from handuq.evaluation.evaluate import evaluate_method
+from handuq.evaluation.evaluate import VertexUncertainty, evaluate_method
 from handuq.evaluation.table import format_number
 from handuq.evaluation.uncertainty import joint_errors_mm
 from handuq.fileio import (
@@ -216,6 +216,15 @@ def _uncertainty_input(predictions: DatasetPredictions) -> np.ndarray | None:
     return predictions.cov_m2 if predictions.cov_m2 is not None else predictions.joint_cov_m2
 
 
+def vertex_uncertainty(predictions: DatasetPredictions) -> VertexUncertainty | None:
+    """The predictions' vertex Gaussian for :func:`evaluate_method`, where the head has one."""
+    if predictions.vertex_cov_m2 is None:
+        return None
+    return VertexUncertainty(
+        predictions.vertex_cov_m2, predictions.vertex_factor_m, predictions.vertex_noise_m2
+    )
+
+
 def evaluate_stage(
     layout: DemoLayout, variant: str, preset: DemoPreset, seed: int, progress: bool
 ) -> dict:
@@ -234,6 +243,7 @@ def evaluate_stage(
         predictions.gt_joints_m, predictions.gt_vertices_m, predictions.joints_m,
         predictions.vertices_m, _uncertainty_input(predictions), dataset="freihand",
         bootstrap=preset.bootstrap, seed=seed, recalibrate_fraction=RECALIBRATION_FRACTION,
+        vertex_uncertainty=vertex_uncertainty(predictions),
     )  # fmt: skip
     arrays = {
         "joints_m": predictions.joints_m,

@@ -38,9 +38,17 @@ from handuq.evaluation.uncertainty import (
     joint_errors_mm,
     uncertainty_metrics,
 )
+from handuq.evaluation.vertices import vertex_metrics, vertex_residual_m
 from handuq.topology import JOINT_DIM, NUM_JOINTS, OUT_DIM
 
-__all__ = ["MethodResult", "as_uncertainty", "calibration_joints", "evaluate", "evaluate_method"]
+__all__ = [
+    "MethodResult",
+    "VertexUncertainty",
+    "as_uncertainty",
+    "calibration_joints",
+    "evaluate",
+    "evaluate_method",
+]
 
 CALIBRATION_CURVE_LEVELS = np.linspace(0.01, 0.99, 99)
 
@@ -51,6 +59,17 @@ class MethodResult:
 
     metrics: dict[str, object]
     curves: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class VertexUncertainty:
+    """A Gaussian over the 778 vertices relative to the wrist, per hand: its blocks
+    ``cov_m2 (N, 778, 3, 3)`` and, where kept, its factor ``factor_m (N, 2334, R)`` and
+    isotropic noise ``noise_m2 (N,)`` (``Sigma = F F^T + s^2 I``)."""
+
+    cov_m2: np.ndarray
+    factor_m: np.ndarray | None = None
+    noise_m2: np.ndarray | None = None
 
 
 def as_uncertainty(values: PredictedUncertainty | np.ndarray) -> PredictedUncertainty:
@@ -179,6 +198,7 @@ def evaluate_method(
     levels: tuple[float, ...] = COVERAGE_LEVELS,
     recalibrate_fraction: float | None = None,
     maps: dict[str, np.ndarray] | None = None,
+    vertex_uncertainty: VertexUncertainty | None = None,
 ) -> MethodResult:
     """All metrics of one method (see the module docstring) and the curves for the figures.
 
@@ -190,7 +210,9 @@ def evaluate_method(
     ``recalibrate_fraction`` (the share of hands used to fit the covariance scale), and so do
     the bone-length samples of ``correlation``. ``maps``: the user's own linear maps
     ``{name: (Q, g, 63)}``, evaluated in ``correlation["derived"]`` beside the built-in ones
-    (always in the root-relative frame, whatever ``alignment``).
+    (always in the root-relative frame, whatever ``alignment``). ``vertex_uncertainty``: the
+    wrist-relative vertex Gaussian of a head that has one; it adds the ``vertices`` block
+    (:func:`~handuq.evaluation.vertices.vertex_metrics`; needs the vertices).
     """
     if dataset not in DATASETS:
         raise ValueError(f"dataset must be one of {DATASETS}, got {dataset!r}")
@@ -238,6 +260,12 @@ def evaluate_method(
             metrics["recalibration"] = _recalibration(
                 error_mm, residual_m, u, joints, levels, recalibrate_fraction, seed
             )
+    if vertex_uncertainty is not None and gt_vertices_m is not None:
+        residual = vertex_residual_m(gt_vertices_m, gt_joints_m, pred_vertices_m, pred_joints_m)
+        metrics["vertices"] = vertex_metrics(
+            residual, vertex_uncertainty.cov_m2, vertex_uncertainty.factor_m,
+            vertex_uncertainty.noise_m2, levels, seed,
+        )  # fmt: skip
     if counts is not None:
         ci = bootstrap_intervals(counts, error_mm, u.scalar, nll, covered)
         if "coverage" in ci:

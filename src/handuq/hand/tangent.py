@@ -95,6 +95,15 @@ class HandPose:
             self.layer, self.global_orient.detach(), self.hand_pose.detach(), self.betas.detach()
         )
 
+    def repeat(self, count: int) -> HandPose:
+        """The ``B`` poses ``count`` times over, draw-major: ``(count B)`` poses."""
+        return HandPose(
+            self.layer,
+            self.global_orient.repeat(count, 1, 1, 1),
+            self.hand_pose.repeat(count, 1, 1, 1),
+            self.betas.repeat(count, 1),
+        )
+
     def index(self, hands: Tensor) -> HandPose:
         """The poses of the hands ``hands`` (indices into the batch)."""
         return HandPose(

@@ -39,6 +39,9 @@ class DatasetPredictions:
         index: ``(N,)`` the dataset's sample indices.
         extras: per-sample side labels the dataset provides (``visibility (N, 21)``,
             ``severity (N,)`` for synthetic data).
+        vertex_cov_m2: ``(N, 778, 3, 3)`` each vertex's covariance relative to the wrist
+            (a head with a vertex Gaussian), else ``None``; vertex_factor_m ``(N, 2334, R)``
+            and vertex_noise_m2 ``(N,)``: its factor and noise with the full covariance.
     """
 
     joints_m: np.ndarray
@@ -49,6 +52,9 @@ class DatasetPredictions:
     gt_vertices_m: np.ndarray
     index: np.ndarray
     extras: dict[str, np.ndarray]
+    vertex_cov_m2: np.ndarray | None = None
+    vertex_factor_m: np.ndarray | None = None
+    vertex_noise_m2: np.ndarray | None = None
 
     @property
     def uncertainty_m2(self) -> np.ndarray | None:
@@ -65,6 +71,8 @@ class DatasetPredictions:
             "vertices_m": self.vertices_m,
             "joint_cov_m2": self.joint_cov_m2,
             "cov_m2": self.cov_m2,
+            "vertex_cov_m2": self.vertex_cov_m2,
+            "vertex_factor_m": self.vertex_factor_m,
         }
         bad = {
             name: ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
@@ -118,8 +126,13 @@ def predict_dataset(
                 add(key, batch[key])
         if hands.joint_cov_m2 is not None:
             add("joint_cov_m2", hands.joint_cov_m2)
-        if hands.cov_m2 is not None:
-            add("cov_m2", hands.cov_m2)
+        for key in ("cov_m2", "vertex_cov_m2", "vertex_factor_m", "vertex_noise_m2"):
+            if getattr(hands, key) is not None:
+                add(key, getattr(hands, key))
+    if "vertex_factor_m" in parts:  # batches whose moments are drawn have more columns
+        rank = max(part.shape[-1] for part in parts["vertex_factor_m"])
+        parts["vertex_factor_m"] = [np.pad(part, ((0, 0), (0, 0), (0, rank - part.shape[-1])))
+                                    for part in parts["vertex_factor_m"]]  # fmt: skip
     arrays = {key: np.concatenate(values) for key, values in parts.items()}
     return DatasetPredictions(
         joints_m=arrays["joints_m"],
@@ -130,4 +143,7 @@ def predict_dataset(
         gt_vertices_m=arrays["gt_vertices_m"],
         index=arrays["index"],
         extras={key: arrays[key] for key in _EXTRA_KEYS if key in arrays},
+        vertex_cov_m2=arrays.get("vertex_cov_m2"),
+        vertex_factor_m=arrays.get("vertex_factor_m"),
+        vertex_noise_m2=arrays.get("vertex_noise_m2"),
     )

@@ -60,7 +60,7 @@ from handuq.inference.limits import (
     DEFAULT_MAX_PIXELS,
     MAX_DECODABLE_PIXELS,
 )
-from handuq.inference.outputs import hands_from_output, mirrored_crop_geometry
+from handuq.inference.outputs import HandArrays, hands_from_output, mirrored_crop_geometry
 from handuq.topology import ROOT_JOINT
 
 __all__ = [
@@ -86,6 +86,10 @@ class HandPrediction:
     camera-frame translation. ``box_xyxy_px (4,)``: the given box (or the whole image);
     ``crop_center_px (2,)``, ``crop_size_px``: the square crop the network saw.
     ``detector_score``: the hand detector's score of a detected hand, ``None`` for a given box.
+    For a head with a vertex Gaussian (the MANO tangent heads): ``vertex_sigma_m (778, 3)``,
+    each vertex coordinate's standard deviation relative to the wrist, and with the full
+    covariance its factor ``vertex_factor_m (2334, R)`` and noise ``vertex_noise_m2``
+    (``Sigma = F F^T + s^2 I``); ``None`` otherwise.
     """
 
     joints_m: np.ndarray
@@ -103,6 +107,9 @@ class HandPrediction:
     crop_size_px: float
     cov_m2: np.ndarray | None = None
     detector_score: float | None = None
+    vertex_sigma_m: np.ndarray | None = None
+    vertex_factor_m: np.ndarray | None = None
+    vertex_noise_m2: float | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict of nested lists (the schema of ``docs/predict.md``)."""
@@ -125,6 +132,11 @@ class HandPrediction:
         }
         if self.cov_m2 is not None:
             out["cov_m2"] = self.cov_m2.tolist()
+        if self.vertex_sigma_m is not None:
+            out["vertex_sigma_m"] = self.vertex_sigma_m.tolist()
+        if self.vertex_factor_m is not None:
+            out["vertex_factor_m"] = self.vertex_factor_m.tolist()
+            out["vertex_noise_m2"] = self.vertex_noise_m2
         return out
 
 
@@ -359,9 +371,24 @@ class Predictor:
                     crop_center_px=np.asarray(item.center_px, dtype=np.float64),
                     crop_size_px=float(item.size_px),
                     cov_m2=None if cov is None else cov[i].cpu().numpy(),
+                    **_vertex_fields(hands, i),
                 )
             )
         return predictions
+
+
+def _vertex_fields(hands: HandArrays, i: int) -> dict[str, Any]:
+    """Hand ``i``'s vertex uncertainty for :class:`HandPrediction`, where the head has one:
+    each vertex coordinate's sigma relative to the wrist, and the factor and noise with the
+    full covariance."""
+    if hands.vertex_cov_m2 is None:
+        return {}
+    variance = torch.diagonal(hands.vertex_cov_m2[i], dim1=-2, dim2=-1)
+    fields: dict[str, Any] = {"vertex_sigma_m": variance.sqrt().cpu().numpy()}
+    if hands.vertex_factor_m is not None:
+        fields["vertex_factor_m"] = hands.vertex_factor_m[i].cpu().numpy()
+        fields["vertex_noise_m2"] = float(hands.vertex_noise_m2[i])
+    return fields
 
 
 def _check_outputs(

@@ -42,6 +42,11 @@ class HandArrays:
             without an uncertainty head).
         uncertainty_m2: ``(B, 21)`` the trace of each block, or ``None``.
         cov_m2: ``(B, 63, 63)`` the full covariance when asked for, else ``None``.
+        vertex_cov_m2: ``(B, 778, 3, 3)`` each vertex's covariance relative to the wrist, for
+            a head with a vertex Gaussian (the MANO tangent heads), else ``None``.
+        vertex_factor_m: ``(B, 2334, R)`` that Gaussian's factor and vertex_noise_m2 ``(B,)``
+            its isotropic noise (``Sigma = F F^T + s^2 I``), when the full covariance is
+            asked for, else ``None``.
     """
 
     joints_m: torch.Tensor
@@ -50,6 +55,9 @@ class HandArrays:
     joint_cov_m2: torch.Tensor | None
     uncertainty_m2: torch.Tensor | None
     cov_m2: torch.Tensor | None
+    vertex_cov_m2: torch.Tensor | None = None
+    vertex_factor_m: torch.Tensor | None = None
+    vertex_noise_m2: torch.Tensor | None = None
 
 
 def hands_from_output(
@@ -82,13 +90,26 @@ def hands_from_output(
     vertices = mirror_points_x(output.vertices_m.to(**f64) + cam_t[:, None], left)
     cam_t = mirror_points_x(cam_t[:, None], left)[:, 0]
     joint_cov = uncertainty = cov = None
+    vertex_cov = vertex_factor = vertex_noise = None
     if output.distribution is not None:
         distribution = output.distribution.to(torch.float64)
         joint_cov = mirror_covariance_x(distribution.joint_covariance, left)
         uncertainty = torch.diagonal(joint_cov, dim1=-2, dim2=-1).sum(-1)
         if full_covariance:
             cov = mirror_covariance_x(distribution.covariance, left)
-    return HandArrays(joints, vertices, cam_t, joint_cov, uncertainty, cov)
+        mesh = distribution.vertex_gaussian()
+        if mesh is not None:
+            vertex_cov = mirror_covariance_x(mesh.joint_covariance, left)
+            if full_covariance:
+                flip = torch.ones(mesh.dim, **f64)
+                flip[::3] = -1.0  # D F: the x rows of a left hand change sign
+                factor = mesh.cov_factor
+                vertex_factor = torch.where(left[:, None, None], flip[:, None] * factor, factor)
+                vertex_noise = mesh.log_var[:, 0].exp()
+    return HandArrays(
+        joints, vertices, cam_t, joint_cov, uncertainty, cov, vertex_cov, vertex_factor,
+        vertex_noise,
+    )  # fmt: skip
 
 
 def mirrored_crop_geometry(

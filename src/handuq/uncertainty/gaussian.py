@@ -267,6 +267,40 @@ class JointGaussian:
             "use loss.nll paper or exact"
         )
 
+    def vertex_gaussian(self) -> JointGaussian | None:
+        """The Gaussian over the mesh's 778 vertices relative to the wrist joint, where the
+        parameterisation has one (the MANO tangent heads); ``None`` here."""
+        return None
+
+    def score_draws(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        """``(N, B, K, 3)``: the draws a sample-based score reads (:meth:`rsample` here; a
+        Gaussian whose draws go through a hand model overrides it)."""
+        return self.rsample((num_samples,), generator=generator)
+
+    def energy_score(
+        self,
+        target: Tensor,
+        joint_mask: Tensor | None,
+        num_samples: int,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """The energy score per hand ``(B,)`` in mm, a proper score of the draws
+        (:meth:`score_draws`): ``1/N sum_n ||x_n - y|| - 1/(2 N (N - 1)) sum_{n != m} ||x_n -
+        x_m||`` over the flat ``3 K`` coordinates, weighted like :meth:`exact_nll` (a hand
+        counts with ``min_j m_j``)."""
+        if num_samples < 2:
+            raise ValueError(
+                f"num_samples: the energy score needs 2 draws or more, got {num_samples}"
+            )
+        weight = hand_weight(check_target(target, self._mean, joint_mask))
+        draws = self.score_draws(num_samples, generator).flatten(2) * 1000.0  # (N, B, d) mm
+        truth = target.to(draws.dtype).flatten(1) * 1000.0
+        to_truth = (draws - truth).norm(dim=-1).mean(0)
+        first, second = torch.triu_indices(num_samples, num_samples, offset=1)
+        between = (draws[first] - draws[second]).norm(dim=-1).mean(0)
+        score = to_truth - 0.5 * between
+        return torch.where(weight > 0, weight * score, torch.zeros_like(score))
+
     def sample_mse(
         self,
         target: Tensor,

@@ -35,6 +35,10 @@ Full Eq. 4; ours and its ablation Eq. 2 on ``(mu, l)``, i.e. on the latent varia
 with its exact NLL. The sample MSE applies where the distribution says so
 (``trains_sample_mse``: ours and ours_wo_linear); for the other kinds ``mse`` is zero.
 
+``nll="energy"`` replaces the NLL by the energy score of ``num_samples`` draws (in mm; each
+distribution's ``energy_score``, its draws from ``score_draws``: whole MANO hands plus the
+joint-space noise for the MANO tangent heads), a proper score of the draws themselves.
+
 ``nll="release"`` is each distribution's ``release_nll``, the forms of the release's code that
 depart from the equations: Diagonal and ours add 1e-6 m^2 to each variance in the squared-error
 part, and Full is twice Eq. 4 and counts a hand only when its confidences sum to ``K``. The
@@ -187,6 +191,10 @@ class UncertaintyLoss(nn.Module):
             elif self.nll == "release":
                 check_target(target, distribution.mean, joint_mask)
                 nll = distribution.release_nll(target, joint_mask).sum()
+            elif self.nll == "energy":
+                nll = distribution.energy_score(
+                    target, joint_mask, self.num_samples, generator
+                ).sum()
             else:
                 nll = exact_nll(distribution, target, joint_mask).sum()
             if not distribution.trains_sample_mse:

@@ -24,6 +24,7 @@ import functools
 import torch
 from torch import Tensor, nn
 
+from handuq.topology import JOINT_DIM
 from handuq.uncertainty.gaussian import LOG_2PI, JointGaussian, check_shape, full_precision, promote
 from handuq.uncertainty.heads.base import UncertaintyHead, register_head
 
@@ -74,6 +75,16 @@ class LowRankGaussian(JointGaussian):
     @full_precision
     def variance(self) -> Tensor:
         return self.cov_factor.square().sum(-1) + self.log_var.exp()
+
+    @functools.cached_property
+    @full_precision
+    def joint_covariance(self) -> Tensor:
+        """``(B, K, 3, 3)`` from the factor, without forming the ``d x d`` covariance (778
+        vertices: 2334 x 2334 a hand)."""
+        b, k = self.batch_size, self.num_joints
+        per_point = self.cov_factor.reshape(b, k, JOINT_DIM, self.rank)
+        noise = self.log_var.exp().reshape(b, k, JOINT_DIM)
+        return per_point @ per_point.mT + torch.diag_embed(noise)
 
     @functools.cached_property
     @full_precision

@@ -94,12 +94,15 @@ def _moved(pose: HandPose, state: Tensor, vertices: bool) -> Tensor:
     return (points + state[:, None, TANGENT_DIM:]).flatten(1)
 
 
-def state_factor(pose: HandPose, tangent_scale: Tensor, vertices: bool = False) -> Tensor:
+def state_factor(
+    pose: HandPose, tangent_scale: Tensor, vertices: bool = False, linear_only: bool = False
+) -> Tensor:
     """``V (B, P, 61 | 128)`` (61 columns where no hand needs draws) with ``V V^T`` the
     moments of ``f(x)``, ``x = L eps``, about ``f(0)`` for the 63 joint coordinates (``P =
     63``) or, with ``vertices``, the 2,334 vertex coordinates: the linearisation ``J L`` where
     every rotation's std is at most :data:`LINEAR_MAX_STD_RAD`, else the second moment of
-    :data:`MOMENT_DRAWS` antithetic pairs of draws (see the module docstring)."""
+    :data:`MOMENT_DRAWS` antithetic pairs of draws (see the module docstring); with
+    ``linear_only`` the linearisation for every hand."""
     batch = pose.batch_size
     if vertices:
         jacobian = pose.vertex_jacobian()
@@ -112,7 +115,7 @@ def state_factor(pose: HandPose, tangent_scale: Tensor, vertices: bool = False) 
     linear = torch.cat([jacobian, translation], dim=-1) @ tangent_scale  # (B, P, 61)
     rotation_std = tangent_scale[:, :ROTATION_DIM].square().sum(-1).amax(-1).sqrt()
     wide = torch.nonzero(rotation_std > LINEAR_MAX_STD_RAD).flatten()
-    if len(wide) == 0:
+    if len(wide) == 0 or linear_only:
         return linear  # 61 columns where no hand needs draws
     padding = linear.new_zeros(batch, linear.shape[1], FACTOR_RANK - STATE_DIM)
     factor = torch.cat([linear, padding], dim=-1)
@@ -179,6 +182,16 @@ class ManoTangentGaussian(LowRankGaussian):
             self._mean.detach(), self.log_var, self.tangent_scale, self.pose.detach()
         )
 
+    @functools.cached_property
+    @full_precision
+    def _capacitance_tril(self) -> Tensor:
+        """``L (B, R, R)`` with ``L L^T = I + G^T G``, factorised in float64: the factor of a
+        confident hand is large against the noise floor and float32 rounding can make the
+        capacitance indefinite (the dense head's fine-tune hit it at 128 columns)."""
+        factor = self.factor.double()
+        eye = torch.eye(self.rank, device=self.device, dtype=torch.float64)
+        return torch.linalg.cholesky(eye + factor.mT @ factor).to(self.dtype)
+
     @property
     def joint_factor(self) -> Tensor:
         """``V (B, 63, 61 | 128)`` (m), the joints' factor beside the noise."""
@@ -204,11 +217,11 @@ class ManoTangentGaussian(LowRankGaussian):
         ``wrist_relative`` (the frame the evaluation scores) over ``v - wrist``: the factor
         ``V_v - V_wrist`` beside the wrist's own noise, which every vertex shares (3 more
         columns)."""
-        posed = self.pose.to(self.dtype).posed()
-        vertices, factor = posed.vertices_m, self.vertex_factor
+        posed = self.pose.to(self.dtype).posed()  # in the hand layer's dtype
+        vertices, factor = posed.vertices_m.to(self.dtype), self.vertex_factor
         if wrist_relative:
             points = vertices.shape[1]
-            vertices = vertices - posed.joints_m[:, :1]
+            vertices = vertices - posed.joints_m[:, :1].to(self.dtype)
             factor = factor - self.cov_factor[:, :JOINT_DIM].repeat(1, points, 1)
             wrist_std = torch.exp(0.5 * self.log_var[:, :JOINT_DIM])  # (B, 3)
             shared = -torch.diag_embed(wrist_std).repeat(1, points, 1)  # (B, 2334, 3)
@@ -229,18 +242,28 @@ class ManoTangentGaussian(LowRankGaussian):
             count, batch, STATE_DIM, generator=generator, device=self.device, dtype=self.dtype
         )
         state = torch.einsum("bij,sbj->sbi", self.tangent_scale, eps).flatten(0, 1)
-        pose = self.pose.to(self.dtype)
-        repeated = HandPose(
-            pose.layer,
-            pose.global_orient.repeat(count, 1, 1, 1),
-            pose.hand_pose.repeat(count, 1, 1, 1),
-            pose.betas.repeat(count, 1),
-        )
-        out = repeated.posed(state[:, :TANGENT_DIM])
+        out = self.pose.to(self.dtype).repeat(count).posed(state[:, :TANGENT_DIM])
         shift = state[:, None, TANGENT_DIM:]
-        joints = (out.joints_m + shift).reshape(*shape, batch, -1, JOINT_DIM)
-        vertices = (out.vertices_m + shift).reshape(*shape, batch, -1, JOINT_DIM)
+        joints = (out.joints_m.to(self.dtype) + shift).reshape(*shape, batch, -1, JOINT_DIM)
+        vertices = (out.vertices_m.to(self.dtype) + shift).reshape(*shape, batch, -1, JOINT_DIM)
         return joints, vertices
+
+    @full_precision
+    def score_draws(self, num_samples: int, generator: torch.Generator | None = None) -> Tensor:
+        """``(N, B, 21, 3)``: hands through MANO (joints only, :meth:`HandPose.moved_joints`)
+        around the mean, plus the joint-space noise: the draws the energy score reads."""
+        batch = self.batch_size
+        eps = torch.randn(num_samples, batch, STATE_DIM + self.dim, generator=generator,
+                          device=self.device, dtype=self.dtype)  # fmt: skip
+        state = torch.einsum("bij,sbj->sbi", self.tangent_scale, eps[..., :STATE_DIM])
+        pose = self.pose.to(self.dtype)
+        flat = state.flatten(0, 1)
+        moved = pose.repeat(num_samples).moved_joints(flat[:, :TANGENT_DIM])
+        moved = moved + flat[:, None, TANGENT_DIM:]
+        centre = pose.moved_joints(torch.zeros_like(state[0, :, :TANGENT_DIM]))
+        noise = torch.exp(0.5 * self.log_var) * eps[..., STATE_DIM:]  # (N, B, 63)
+        draws = moved.reshape(num_samples, batch, -1) - centre.flatten(1) + noise
+        return self.flat_mean + draws
 
 
 class _ManoTangentBase(UncertaintyHead):
