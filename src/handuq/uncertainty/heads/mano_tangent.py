@@ -272,6 +272,10 @@ class _ManoTangentBase(UncertaintyHead):
 
     needs_pose = True
     joints_only = True
+    export_blocker = (
+        "its moments choose per hand between the linearisation and draws through MANO, a"
+        " branch on the predicted values that the ONNX exporter cannot trace yet"
+    )
     noise_std_m = 0.003  # the joint-space noise a fresh head starts from
     rotation_std_rad = 0.03  # and the rotations' std (rad), inside the linear regime
     shape_std = 0.3
