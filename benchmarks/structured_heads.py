@@ -31,7 +31,8 @@ from torch.utils.data import DataLoader
 from handuq.demo.layout import DemoLayout, eval_dataset, load_predictions
 from handuq.demo.presets import Variant, get_demo_preset
 from handuq.demo.run import evaluate_stage, train_stage, variant_config
-from handuq.evaluation.correlation import FINGERTIPS
+from handuq.evaluation.correlation import FINGERTIPS, bone_lengths_m
+from handuq.evaluation.pose import M_TO_MM
 from handuq.evaluation.uncertainty import (
     CORRELATION_JOINTS,
     area_under,
@@ -129,13 +130,6 @@ DRAWS = 32  # draws per held-out hand for the bone-length spread
 CHI2_3_95 = 7.814727903251178  # chi2(3).ppf(0.95)
 
 
-def _bone_lengths_mm(joints_m: torch.Tensor) -> torch.Tensor:
-    """``(..., 21, 3)`` -> ``(..., 20)`` bone lengths (mm)."""
-    bones = [(p, c) for c, p in enumerate(JOINT_PARENTS) if p >= 0]
-    return 1000 * torch.stack([(joints_m[..., c, :] - joints_m[..., p, :]).norm(dim=-1)
-                               for p, c in bones], dim=-1)  # fmt: skip
-
-
 def held_out_draws(layout: DemoLayout, name: str) -> dict[str, float]:
     """One pass of ``name``'s checkpoint over the held-out hands: the bone lengths' std over
     :data:`DRAWS` draws of one prediction (mm, mean over bones and hands; draws of the joints'
@@ -172,11 +166,11 @@ def held_out_draws(layout: DemoLayout, name: str) -> dict[str, float]:
                     gaps.update(moment_gaps(dist.to(torch.float64)))
             else:
                 draws = dist.rsample((DRAWS,), generator=gen)
-            spreads.append(_bone_lengths_mm(draws.double()).std(0))
-            truths.append(_bone_lengths_mm(batch["joints_m"].double()))
+            spreads.append(M_TO_MM * bone_lengths_m(draws.double().numpy()).std(0, ddof=1))
+            truths.append(M_TO_MM * bone_lengths_m(batch["joints_m"].double().numpy()))
     result = {
-        "spread_mm": float(torch.cat(spreads).mean()),
-        "truth_mm": float(torch.cat(truths).std(0).mean()),
+        "spread_mm": float(np.concatenate(spreads).mean()),
+        "truth_mm": float(np.concatenate(truths).std(0, ddof=1).mean()),
     }
     if residuals:
         rank = max(f.shape[-1] for f in factors)

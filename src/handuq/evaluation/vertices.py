@@ -22,12 +22,11 @@ from handuq.evaluation.calibration import (
     coverage,
     joint_mahalanobis_sq,
 )
+from handuq.evaluation.pose import M_TO_MM
 from handuq.evaluation.uncertainty import pearson_within_joint, uncertainty_metrics
 from handuq.topology import JOINT_DIM, NUM_VERTICES, ROOT_JOINT
 
 __all__ = ["mesh_nll", "vertex_blocks", "vertex_metrics", "vertex_residual_m"]
-
-M_TO_MM = 1000.0
 
 
 def vertex_residual_m(

@@ -122,17 +122,11 @@ def state_factor(
     sub = pose.index(wide).to(tangent_scale.dtype)
     scale = tangent_scale[wide]
     normals = _moment_normals(scale.dtype, scale.device)
-    steps = torch.einsum("bij,mj->bmi", scale, normals)  # (n, M, 61)
-    steps = torch.cat([steps, -steps], dim=1).flatten(0, 1)  # (n 2M, 61)
-    repeated = HandPose(
-        sub.layer,
-        sub.global_orient.repeat_interleave(FACTOR_RANK, 0),
-        sub.hand_pose.repeat_interleave(FACTOR_RANK, 0),
-        sub.betas.repeat_interleave(FACTOR_RANK, 0),
-    )
+    steps = torch.einsum("bij,mj->mbi", scale, normals)  # (M, n, 61)
+    steps = torch.cat([steps, -steps]).flatten(0, 1)  # (2M n, 61), draw-major
     centre = _moved(sub, torch.zeros_like(scale[:, 0]), vertices)  # (n, P)
-    draws = _moved(repeated, steps, vertices).reshape(len(wide), FACTOR_RANK, -1)
-    moments = (draws - centre[:, None]).mT / math.sqrt(FACTOR_RANK)  # (n, P, 2M)
+    draws = _moved(sub.repeat(FACTOR_RANK), steps, vertices).reshape(FACTOR_RANK, len(wide), -1)
+    moments = (draws - centre).permute(1, 2, 0) / math.sqrt(FACTOR_RANK)  # (n, P, 2M)
     return factor.index_copy(0, wide, moments.to(factor.dtype))
 
 
@@ -414,12 +408,11 @@ class ManoTangentFullHead(_ManoTangentBase):
         self.register_buffer("_cols", cols, persistent=False)
         self.scale_tril = nn.Linear(in_features, len(rows))
         nn.init.zeros_(self.scale_tril.weight)
+        self.register_buffer("_diagonal", rows == cols, persistent=False)
         with torch.no_grad():
             bias = torch.zeros(len(rows))
-            diagonal = rows == cols
-            bias[diagonal] = _initial_log_std()
+            bias[self._diagonal] = _initial_log_std()
             self.scale_tril.bias.copy_(bias)
-        self.register_buffer("_diagonal", rows == cols, persistent=False)
 
     def tangent_scale(self, features: Tensor) -> Tensor:
         dtype = torch.promote_types(features.dtype, torch.float32)
