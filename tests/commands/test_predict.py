@@ -338,6 +338,44 @@ def test_the_overlay_writes_each_hands_side_below_its_wrist(image):
     assert np.abs(drawn[True] - drawn[False]).sum() > 0  # "right" and "left" differ
 
 
+def _mesh_colours(image, near_sigma_m, far_sigma_m):
+    """The overlay's pixel at the centre of two triangles drawn over each other, the near one
+    with ``near_sigma_m``, on a grey image (joints far off in a corner)."""
+    from io import BytesIO
+
+    from handuq.inference.overlay import OverlayMesh, render_overlay
+
+    grey = np.full_like(image, 128)
+    triangle = np.array([[20.0, 20.0], [80.0, 20.0], [50.0, 80.0]])
+    mesh = OverlayMesh(
+        vertices_2d_px=np.concatenate([triangle, triangle]),
+        depth_m=np.array([0.5, 0.5, 0.5, 0.6, 0.6, 0.6]),  # the first triangle is nearer
+        faces=np.array([[0, 1, 2], [3, 4, 5]]),
+        sigma_m=np.repeat([near_sigma_m, far_sigma_m], 3),
+    )
+    joints = np.tile([[2.0, 2.0]], (21, 1))
+    hand = OverlayHand(joints, np.tile(1e-4 * np.eye(2), (21, 1, 1)), np.full(21, 5e-3**2),
+                       mesh=mesh)  # fmt: skip
+    with Image.open(BytesIO(render_overlay(grey, [hand]))) as png:
+        drawn = np.asarray(png.convert("RGB"), dtype=np.float64)
+    scale = drawn.shape[0] / image.shape[0]
+    return drawn[round(scale * 40), round(scale * 50)]
+
+
+def test_the_overlay_colours_the_mesh_by_its_vertices_uncertainty_near_triangles_on_top(image):
+    """Viridis at 60 % over grey: the scale's low end (1 mm) dark purple, its high end (10 mm)
+    yellow; of two triangles over each other, the nearer one is drawn over the farther."""
+    from matplotlib import colormaps
+
+    def over(value, below):  # a triangle of colour value at 60 % over what lies below it
+        return 0.6 * 255 * np.asarray(colormaps["viridis"](value)[:3]) + 0.4 * below
+
+    yellow_on_top = over(1.0, over(0.0, 128.0))  # the near (10 mm) over the far (1 mm)
+    np.testing.assert_allclose(_mesh_colours(image, 1e-2, 1e-3), yellow_on_top, atol=6)
+    np.testing.assert_allclose(_mesh_colours(image, 1e-3, 1e-2), over(0.0, over(1.0, 128.0)),
+                               atol=6)  # fmt: skip
+
+
 # --- the command ------------------------------------------------------------------------
 
 
@@ -485,3 +523,42 @@ def test_cli_a_full_disk_leaves_neither_the_json_nor_the_png(
     assert lines[0].startswith("handuq predict: error: ") and f"{failed}: " in lines[0]
     assert "No space left on device" in lines[0] and "Traceback" not in err
     assert list(out.iterdir()) == []
+
+
+def test_cli_mesh_draws_the_mano_tangent_heads_mesh_and_is_refused_for_other_heads(
+    tmp_path, synth, checkpoint, capsys
+):
+    """``--mesh`` with a head that has a vertex Gaussian: the JSON carries each vertex's sigma
+    and projection (a fingertip vertex projects where its joint does) and the overlay changes;
+    with another head, or with ``--no-overlay``, one line and exit 2 before any output."""
+    from handuq.hand.layer import FINGERTIP_VERTEX_IDS
+
+    mano = tmp_path / "mano_tangent.ckpt"
+    save_model_checkpoint(_tiny_model("mano_tangent"), mano)
+    image_path = str(synth[0].image_path)
+    pngs = {}
+    for flags in ([], ["--mesh"]):
+        out = tmp_path / f"out{len(flags)}"
+        code = main(["predict", image_path, "--checkpoint", str(mano), "--out", str(out),
+                     "--whole-image", *flags])  # fmt: skip
+        assert code == 0, capsys.readouterr().err
+        pngs[len(flags)] = np.asarray(Image.open(out / f"{synth[0].image_path.stem}.png"))
+    [hand] = json.loads((out / f"{synth[0].image_path.stem}.json").read_text())
+    assert np.asarray(hand["vertex_sigma_m"]).shape == (778, 3)
+    vertices_2d = np.asarray(hand["vertices_2d_px"])
+    assert vertices_2d.shape == (778, 2)
+    tips = np.asarray(hand["joints_2d_px"])[[4, 8, 12, 16, 20]]
+    np.testing.assert_allclose(vertices_2d[list(FINGERTIP_VERTEX_IDS)], tips, atol=1e-6)
+    assert pngs[0].shape == pngs[1].shape and np.abs(pngs[0] - pngs[1].astype(int)).sum() > 0
+
+    capsys.readouterr()
+    refused = tmp_path / "refused"
+    for ckpt, flags, problem in (
+        (checkpoint, ["--mesh"], f"{checkpoint}: --mesh needs a head with vertex uncertainty"),
+        (mano, ["--mesh", "--no-overlay"], "--mesh draws the mesh in the overlay"),
+    ):
+        code = main(["predict", image_path, "--checkpoint", str(ckpt), "--out", str(refused),
+                     "--whole-image", *flags])  # fmt: skip
+        err = capsys.readouterr().err
+        assert code == 2 and problem in err and "Traceback" not in err, err
+        assert not refused.exists() or not list(refused.iterdir())

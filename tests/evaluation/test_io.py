@@ -475,3 +475,73 @@ def test_a_full_covariance_and_its_joint_blocks_must_agree(tmp_path):
     np.savez(tmp_path / "two.npz", cov=cov, cov_tril=np.linalg.cholesky(cov))
     _expect("holds both cov and cov_tril: give one distribution", None,
             lambda: load_uncertainty(tmp_path / "two.npz"))  # fmt: skip
+
+
+def _vertex_gaussian(count, rank, seed):
+    """Blocks ``(N, 778, 3, 3)`` of ``F F^T + s^2 I`` with their factor and noise."""
+    rng = np.random.default_rng(seed)
+    factor = 1e-3 * rng.standard_normal((count, 778 * 3, rank))
+    noise = 1e-6 * (1.0 + rng.random(count))
+    per_vertex = factor.reshape(count, 778, 3, rank)
+    blocks = per_vertex @ np.swapaxes(per_vertex, -1, -2) + noise[:, None, None, None] * np.eye(3)
+    return blocks, factor, noise
+
+
+def test_a_vertex_gaussian_is_read_beside_the_joints_and_turned_for_ho3d(tmp_path):
+    """``vertex_cov`` and its factor and noise come back as one wrist-relative vertex
+    Gaussian; in HO3D's frame y and z change sign, the vertices keep their order."""
+    blocks, factor, noise = _vertex_gaussian(2, 4, seed=0)
+    joints = random_joint_cov(2, seed=1)
+    arrays = {"joint_cov": joints, "vertex_cov": blocks, "vertex_factor": factor}
+    np.savez(tmp_path / "v.npz", **arrays, vertex_noise=noise)
+    u = load_uncertainty(tmp_path / "v.npz", "freihand", 2)
+    np.testing.assert_array_equal(u.vertices.cov_m2, blocks)
+    np.testing.assert_array_equal(u.vertices.factor_m, factor)
+    np.testing.assert_array_equal(u.vertices.noise_m2, noise)
+    np.savez(tmp_path / "blocks.npz", joint_cov=joints, vertex_cov=blocks)
+    alone = load_uncertainty(tmp_path / "blocks.npz", "freihand", 2).vertices
+    assert alone.factor_m is None and alone.noise_m2 is None
+    assert load_uncertainty(tmp_path / "blocks.npz").vertices.cov_m2.shape == (2, 778, 3, 3)
+    np.savez(tmp_path / "joints.npz", joint_cov=joints)
+    assert load_uncertainty(tmp_path / "joints.npz").vertices is None
+
+    ho3d = load_uncertainty(tmp_path / "v.npz", "ho3d", 2).vertices
+    sign = np.array([1.0, -1.0, -1.0])
+    np.testing.assert_allclose(ho3d.cov_m2[:, 7], blocks[:, 7] * np.outer(sign, sign))
+    np.testing.assert_allclose(ho3d.factor_m[:, 21:24], factor[:, 21:24] * sign[:, None])
+    per_vertex = ho3d.factor_m.reshape(2, 778, 3, -1)
+    implied = per_vertex @ np.swapaxes(per_vertex, -1, -2) + noise[:, None, None, None] * np.eye(3)
+    np.testing.assert_allclose(implied, ho3d.cov_m2)
+
+
+def test_a_bad_vertex_gaussian_is_refused_naming_the_sample_and_the_vertex(tmp_path):
+    blocks, factor, noise = _vertex_gaussian(3, 2, seed=2)
+    joints = random_joint_cov(3, seed=3)
+
+    def refused(match, sample, **arrays):
+        np.savez(tmp_path / "bad.npz", joint_cov=joints, **arrays)
+        _expect(match, sample, lambda: load_uncertainty(tmp_path / "bad.npz"))
+
+    indefinite = blocks.copy()
+    indefinite[1, 300] = -indefinite[1, 300]
+    refused(r"vertex_cov \(vertex 300\): variance of coordinate 0", 1, vertex_cov=indefinite)
+    singular = blocks.copy()
+    singular[2, 9] = np.ones((3, 3)) * 1e-6
+    refused(r"vertex_cov \(vertex 9\): covariance is not positive definite", 2,
+            vertex_cov=singular)  # fmt: skip
+    refused("vertex_factor without vertex_cov", None, vertex_factor=factor, vertex_noise=noise)
+    refused("vertex_factor and vertex_noise come together", None, vertex_cov=blocks,
+            vertex_factor=factor)  # fmt: skip
+    wrong = factor.copy()
+    wrong[2, 60] *= 3.0
+    refused(r"vertex_cov contradicts the 3x3 vertex blocks of vertex_factor", 2,
+            vertex_cov=blocks, vertex_factor=wrong, vertex_noise=noise)  # fmt: skip
+    refused(r"vertex_noise: \S+ is not > 0", 0, vertex_cov=blocks, vertex_factor=factor,
+            vertex_noise=np.array([-1.0, 1e-6, 1e-6]))  # fmt: skip
+    nan = factor.copy()
+    nan[1, 5, 0] = np.nan
+    refused("vertex_factor: NaN or infinite value", 1, vertex_cov=blocks, vertex_factor=nan,
+            vertex_noise=noise)  # fmt: skip
+    refused(r"vertex_factor: expected shape \(N, 2334, R\), got \(3, 2333, 2\)", None,
+            vertex_cov=blocks, vertex_factor=factor[:, 1:], vertex_noise=noise)  # fmt: skip
+    refused("vertex_cov has 2 samples but the joints 3", None, vertex_cov=blocks[:2])

@@ -68,3 +68,20 @@ def test_correlation_table():
     ]  # fmt: skip
     header, rows = correlation_table(by_label)
     assert len(header) == 9 and all(len(row) == 9 for row in rows)
+
+
+def test_a_head_with_a_mesh_adds_the_vertex_columns_in_millimetres():
+    """The mesh's 95 % coverage, calibration error and NLL; the NLL in metres becomes the one
+    in millimetres by 2334 ln 1000 (the density of 2334 coordinates in mm^-2334); "-" for a
+    head without a vertex Gaussian."""
+    mesh = _correlation_block(70.0, 50.0)
+    mesh["vertices"] = {"coverage": {"0.95": 0.9512}, "calibration_error": 0.0321,
+                        "nll_mesh": -15000.0}  # fmt: skip
+    by_label = {"mano": mesh, "diagonal": _correlation_block(None, 200.0, assumed=True)}
+    header, rows = correlation_table(by_label, "diagonal")
+    assert header[-3:] == ["vertices cov@95%", "vertices cal. error ↓", "NLL mesh (mm)"]
+    assert rows[0][-3:] == ["0.951", "0.032", f"{-15000.0 + 2334 * math.log(1000.0):.0f}"]
+    assert rows[0][-3:][2] == "1123"
+    assert rows[1][-3:] == ["-", "-", "-"]
+    header, _ = correlation_table({"diagonal": by_label["diagonal"]})
+    assert "NLL mesh (mm)" not in header

@@ -251,11 +251,7 @@ def test_export_functions_take_the_same_keyword_options():
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "head",
-    [
-        k
-        for k in HEAD_KINDS
-        if HEADS[k].predicts_uncertainty and k != "ours" and not HEADS[k].export_blocker
-    ],  # fmt: skip
+    [k for k in HEAD_KINDS if HEADS[k].predicts_uncertainty and k != "ours"],  # fmt: skip
 )
 def test_other_heads_export(tmp_path, head):
     report = export_model(_tiny(head), tmp_path / f"{head}.onnx", full_covariance=head == "full")
@@ -269,17 +265,3 @@ def test_mismatch_writes_nothing(tmp_path):
     with pytest.raises(OnnxMismatchError):
         export_model(_tiny("ours"), tmp_path / "never.onnx", rtol=-1.0)
     assert list(tmp_path.iterdir()) == []
-
-
-def test_a_head_the_exporter_cannot_trace_is_refused_in_one_line(tmp_path, capsys):
-    """The MANO tangent head's per-hand choice of moments is not traced: refused before any
-    export work, naming the checkpoint and the head, nothing written."""
-    checkpoint = tmp_path / "mano.ckpt"
-    torch.manual_seed(0)
-    save_model_checkpoint(build_model("tiny", head="mano_tangent"), checkpoint)
-    with pytest.raises(ValueError, match="mano_tangent head cannot be exported"):
-        export_model(load_model(checkpoint), tmp_path / "direct.onnx")
-    assert main(["export-onnx", str(checkpoint), str(tmp_path / "mano.onnx")]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and str(checkpoint) in err[0] and "mano_tangent" in err[0]
-    assert not list(tmp_path.glob("*.onnx"))

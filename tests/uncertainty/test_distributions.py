@@ -55,8 +55,9 @@ def _make(kind, b, k, gen, dtype=F64):
         link = 0.8 * torch.randn(b, k, 3, 3, generator=gen, dtype=dtype)
         dist = KinematicTreeGaussian(mean, noise, link, parents)
         cov = torch.stack([_tree_covariance_loop(noise[i], link[i], parents) for i in range(b)])
-    elif kind == "low_rank":
-        factor = torch.randn(b, d, 3, generator=gen, dtype=dtype)
+    elif kind in ("low_rank", "low_rank_wide"):  # wide: more columns than coordinates
+        rank = 3 if kind == "low_rank" else d + 5
+        factor = torch.randn(b, d, rank, generator=gen, dtype=dtype)
         dist = LowRankGaussian(mean, log_var, factor)
         cov = torch.stack(
             [
@@ -105,7 +106,8 @@ def _tree_covariance_loop(noise, link, parents):
 
 
 # the kinds with an independent reference in _make: every distribution class of the registry
-KINDS = ("diagonal", "full", "ours", "ours_wo_linear", "kinematic_tree", "low_rank")
+KINDS = ("diagonal", "full", "ours", "ours_wo_linear", "kinematic_tree", "low_rank",
+         "low_rank_wide")  # fmt: skip
 
 
 def test_every_registered_distribution_has_an_independent_reference():
@@ -308,8 +310,9 @@ def test_property_covariances_are_symmetric_psd(
         dist = KinematicTreeGaussian(
             mean, noise.reshape(batch, num_joints, 3, 3), link, _parents(num_joints)
         )
-    elif kind == "low_rank":
-        factor = weight_scale * torch.randn(batch, d, 2, generator=gen, dtype=F64)
+    elif kind in ("low_rank", "low_rank_wide"):
+        rank = 2 if kind == "low_rank" else d + 2
+        factor = weight_scale * torch.randn(batch, d, rank, generator=gen, dtype=F64)
         dist = LowRankGaussian(mean, log_var, factor)
     else:
         # any W, including rank-deficient ones: the covariance must still be PSD

@@ -206,3 +206,19 @@ def test_the_energy_scores_draws_are_hands_with_the_gaussians_moments():
     stderr = torch.sqrt((var.unsqueeze(-1) * var.unsqueeze(-2) + cov.square()) / n)
     assert ((empirical - cov).abs() <= 6 * stderr).all()
     assert ((draws.mean(0) - dist.flat_mean).abs() <= 6 * torch.sqrt(var / n)).all()
+
+
+def test_the_export_path_draws_every_hand_and_picks_the_same_factor(monkeypatch):
+    """Under ``torch.export`` no branch on the predicted values: every hand is drawn and
+    ``torch.where`` keeps each hand's own regime, so a batch of one linear and two wide hands
+    gets the eager factor (its 61 linear columns padded with zeros)."""
+    from handuq.uncertainty.heads.mano_tangent import state_factor
+
+    scale = _scale(2.0 * LINEAR_MAX_STD_RAD, seed=4)
+    scale[0, :48, :48] *= 0.2  # hand 0 in the linear regime
+    pose = random_pose(BATCH, F64, 4)
+    eager = state_factor(pose, scale)
+    assert eager.shape[-1] == 128 and (eager[0, :, STATE_DIM:] == 0).all()
+    assert (eager[1:, :, STATE_DIM:] != 0).any()
+    monkeypatch.setattr(torch.compiler, "is_exporting", lambda: True)
+    torch.testing.assert_close(state_factor(pose, scale), eager, rtol=0, atol=1e-15)

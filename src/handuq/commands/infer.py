@@ -5,7 +5,10 @@ dataset's own convention: FreiHAND's OpenPose order and OpenCV frame, or HO3D's 
 OpenGL frame) and ``OUT/uncertainty.npz`` with ``joint_cov (N, 21, 3, 3)`` (and ``cov
 (N, 63, 63)`` with ``--full-covariance``) in m^2, in the same convention, and ``pred_sha256``,
 the SHA-256 of the ``pred.json`` bytes it belongs to (``handuq evaluate`` refuses a pair whose
-digests differ); for HO3D also ``OUT/ho3d_submission.zip`` for the challenge server.
+digests differ). A head with a vertex Gaussian (the MANO tangent heads) adds ``vertex_cov (N,
+778, 3, 3)`` (wrist-relative), and with ``--full-covariance`` ``vertex_factor (N, 2334, R)`` and
+``vertex_noise (N,)``, which ``handuq evaluate`` scores on the mesh. For HO3D also
+``OUT/ho3d_submission.zip`` for the challenge server.
 
 The arguments and the output folder are checked before the model runs; predictions or
 covariances holding NaN or infinities are refused (nothing written). ``pred.json`` is written
@@ -31,6 +34,8 @@ from handuq.commands.arguments import add_flag, path_text
 from handuq.errors import HandUQError
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from handuq.inference.datasets import DatasetPredictions
 
 HELP = "predict a whole FreiHAND / HO3D / synthetic split for handuq evaluate"
@@ -126,7 +131,29 @@ def _write(out: Path, predictions: DatasetPredictions, ho3d: bool) -> None:
             arrays["cov"] = predictions.cov_m2
         if ho3d:
             arrays = {k: handuq_to_ho3d_covariance(v) for k, v in arrays.items()}
+        arrays.update(_vertex_arrays(predictions, ho3d))
         arrays["pred_sha256"] = np.array(hashlib.sha256(pred_bytes).hexdigest())
         write_npz(out / "uncertainty.npz", arrays)
     with atomic_open(out / "pred.json", "wb") as handle:
         handle.write(pred_bytes)
+
+
+def _vertex_arrays(predictions: DatasetPredictions, ho3d: bool) -> dict[str, np.ndarray]:
+    """The ``uncertainty.npz`` entries of a vertex Gaussian (``vertex_cov``, and with the full
+    covariance ``vertex_factor`` and ``vertex_noise``) in the dataset's frame; none without."""
+    import numpy as np
+
+    from handuq.geometry import OPENGL_TO_OPENCV, flip_covariance
+    from handuq.topology import NUM_VERTICES
+
+    if predictions.vertex_cov_m2 is None:
+        return {}
+    blocks, factor = predictions.vertex_cov_m2, predictions.vertex_factor_m
+    if ho3d:  # vertices keep their order; only the frame turns
+        blocks = flip_covariance(blocks, OPENGL_TO_OPENCV)
+        if factor is not None:
+            factor = factor * np.tile(OPENGL_TO_OPENCV, NUM_VERTICES)[:, None]
+    arrays = {"vertex_cov": blocks}
+    if factor is not None:
+        arrays |= {"vertex_factor": factor, "vertex_noise": predictions.vertex_noise_m2}
+    return arrays

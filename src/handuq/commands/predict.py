@@ -10,6 +10,8 @@ side, by :class:`handuq.inference.detect.HandDetector` (up to ``--max-hands``; a
 hands gives an empty list); ``--whole-image`` instead makes the whole image one right hand.
 For each image ``<stem>.json`` (a list of hands, schema in ``docs/predict.md``) and
 ``<stem>.png`` (skeleton, per-joint 2-D uncertainty ellipses, colourbar), both or neither.
+With ``--mesh`` (a head with a vertex Gaussian) the overlay draws each hand's mesh under its
+skeleton, each triangle coloured by its vertices' ``sqrt(trace Sigma_v)``.
 
 Before the checkpoint is read, one line and exit code 2 refuse: an unavailable ``--device``, an
 output folder that cannot be written, and a ``--boxes`` file with any problem (checked whole
@@ -161,6 +163,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="probability mass inside each overlay ellipse (default 0.95)",
     )
     add_flag(parser, "--no-overlay", "write the JSON files only")
+    add_flag(
+        parser,
+        "--mesh",
+        "draw each hand's mesh in the overlay, coloured by its vertices' uncertainty (a head "
+        "with a vertex Gaussian: mano_tangent, mano_tangent_full)",
+    )
     parser.add_argument(
         "--max-pixels",
         type=_int_type("_max_pixels", MIN_SIDE_PX**2, MAX_DECODABLE_PIXELS),
@@ -266,9 +274,11 @@ def _predict_image(
     hands ``detector`` finds, else the whole image) and write ``<stem>.json`` and (unless
     ``--no-overlay``) ``<stem>.png``, both or neither (:func:`handuq.fileio.write_together`);
     returns its number of hands."""
+    import numpy as np
+
     from handuq.fileio import check_finite, json_bytes, write_together
     from handuq.inference.inputs import HandBox
-    from handuq.inference.overlay import OverlayHand, render_overlay
+    from handuq.inference.overlay import OverlayHand, OverlayMesh, render_overlay
 
     found = None if entry is not None or detector is None else detector.detect(rgb)
     if entry is not None:
@@ -290,8 +300,22 @@ def _predict_image(
         raise type(error)(image, error.problem) from None
     png = None
     if not args.no_overlay:
+        faces = predictor.model.hand_layer.faces.cpu().numpy() if args.mesh else None
         drawn = [
-            OverlayHand(h.joints_2d_px, h.joint_cov_2d_px2, h.uncertainty_m2, h.is_right)
+            OverlayHand(
+                h.joints_2d_px,
+                h.joint_cov_2d_px2,
+                h.uncertainty_m2,
+                h.is_right,
+                None
+                if faces is None
+                else OverlayMesh(
+                    h.vertices_2d_px,
+                    h.vertices_m[:, 2],
+                    faces,
+                    np.linalg.norm(h.vertex_sigma_m, axis=-1),
+                ),
+            )  # fmt: skip
             for h in hands
         ]
         png = render_overlay(rgb, drawn, confidence=args.confidence)
@@ -316,6 +340,8 @@ def run(args: argparse.Namespace) -> int:
     from handuq.inference.inputs import load_image
 
     check_device(args.device)
+    if args.mesh and args.no_overlay:
+        raise HandUQError("--mesh draws the mesh in the overlay: it cannot go with --no-overlay")
     check_writable_folder(args.out)
     boxes = read_boxes(args.boxes, args.max_hands) if args.boxes else {}
     images, unlisted = collect_images(args.inputs)
@@ -351,6 +377,12 @@ def run(args: argparse.Namespace) -> int:
                 rescale_factor=args.rescale_factor,
                 max_pixels=args.max_pixels,
             )
+            if args.mesh and not predictor.covers_vertices:
+                raise InputError(
+                    args.checkpoint,
+                    f"--mesh needs a head with vertex uncertainty (mano_tangent, "
+                    f"mano_tangent_full); this checkpoint's head is {predictor.model.head_kind}",
+                )
         try:
             hands = _predict_image(predictor, detector, image, rgb, entry, out, args)
             hands_total += hands

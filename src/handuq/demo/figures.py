@@ -28,6 +28,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from matplotlib.collections import PolyCollection  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.patches import Polygon  # noqa: E402
 from PIL import Image  # noqa: E402
@@ -65,7 +66,9 @@ __all__ = [
 ]
 
 _LABELS = {v.name: v.display for v in VARIANTS}
-SAMPLED_VARIANTS = ("diagonal", RECOMMENDED)  # the sampled-skeleton figure's
+# the sampled-skeleton figure's: skeletons of Diagonal and the tree, whole hands of MANO's own
+SAMPLED_VARIANTS = ("diagonal", RECOMMENDED, "mano_tangent")
+_MESH_DRAW_ALPHA = 0.05  # each drawn mesh's fill: where many draws agree the colour is dense
 GIF_SECONDS = 3.0  # the overlay GIF's length
 GIF_WIDTH_PX = 320
 GIF_STEP = 2  # every second frame of the video
@@ -175,7 +178,8 @@ def sampled_skeletons(
 ) -> Path | None:
     """Draw ``count`` skeletons sampled from each of ``variants`` for held-out hand ``index``
     (orange), projected on its crop over the ground truth (white), with the mean prediction
-    (black) on top."""
+    (black) on top. A head whose draws are hands (``covers_vertices``) draws whole MANO hands:
+    each draw's mesh filled faintly (blue) under its skeleton."""
     layout = DemoLayout(out)
     names = [n for n in variants if layout.checkpoint(n).is_file()]
     if not names:
@@ -188,10 +192,19 @@ def sampled_skeletons(
         K = crop_intrinsics(crop)
         output = model(sample["img"][None])
         generator = torch.Generator().manual_seed(index)
-        draws = output.distribution.to(torch.float64).rsample((count,), generator=generator)
+        distribution = output.distribution.to(torch.float64)
         offset = output.cam_t[0].double()
         ax.imshow(_crop_rgb(sample["img"]))
         _draw_skeleton(ax, (sample["joints_2d_crop"].numpy() + 0.5) * crop - 0.5, "white")
+        hands = model.uncertainty_head.readout.covers_vertices
+        if hands:  # whole hands: every draw's mesh, far triangles first
+            draws, meshes = distribution.hands((count,), generator=generator)
+            faces = model.hand_layer.faces.cpu().numpy()
+            for mesh in meshes[:, 0]:
+                _draw_mesh(ax, project_points(mesh + offset, K).numpy(), (mesh + offset)[:, 2]
+                           .numpy(), faces)  # fmt: skip
+        else:
+            draws = distribution.rsample((count,), generator=generator)
         for draw in draws[:, 0]:
             joints_px = project_points(draw + offset, K).numpy()
             _draw_skeleton(ax, joints_px, "tab:orange", linewidth=0.6, alpha=0.5)
@@ -199,12 +212,22 @@ def sampled_skeletons(
         _draw_skeleton(ax, mean_px, "black", linewidth=2.2, zorder=4)
         ax.set_xlim(-0.5, crop - 0.5)
         ax.set_ylim(crop - 0.5, -0.5)
-        ax.set_title(f"{_LABELS.get(name, name)}: {count} draws", fontsize=8)
+        what = "hands (MANO)" if hands else "draws"
+        ax.set_title(f"{_LABELS.get(name, name)}: {count} {what}", fontsize=8)
         ax.set_axis_off()
     with atomic_path(path) as tmp:
         figure.savefig(tmp, format="png", dpi=150, bbox_inches="tight")
     plt.close(figure)
     return path
+
+
+def _draw_mesh(ax, vertices_px: np.ndarray, depth_m: np.ndarray, faces: np.ndarray) -> None:  # noqa: ANN001
+    """One drawn hand's mesh, filled faintly, far triangles first."""
+    far_first = np.argsort(-depth_m[faces].mean(axis=1))
+    ax.add_collection(PolyCollection(
+        vertices_px[faces[far_first]], facecolors="tab:blue", edgecolors="none",
+        alpha=_MESH_DRAW_ALPHA, zorder=1,
+    ))  # fmt: skip
 
 
 def _shade(ax, frames: np.ndarray, flags: np.ndarray, **style: object) -> None:  # noqa: ANN001

@@ -71,6 +71,7 @@ STUDY_HEADS: tuple[Variant, ...] = (
     Variant("ours", "ours", label="Ours (paper)"),
     Variant("ours_wo_linear", "ours_wo_linear", label="Ours w/o W", ablation=True),
     Variant("kinematic_tree", "kinematic_tree", loss=(("nll", "exact"),), label="Kinematic tree"),
+    Variant("mano_tangent", "mano_tangent", loss=(("nll", "exact"),), label="MANO tangent"),
 )
 # the paper's ablations of its head: the number of samples (Table 7), and its exact NLL
 ABLATIONS: tuple[Variant, ...] = (

@@ -31,7 +31,7 @@ from handuq.evaluation.calibration import (
     root_relative_covariance,
 )
 from handuq.evaluation.correlation import block_diagonal, correlation_metrics
-from handuq.evaluation.io import DATASETS, PredictedUncertainty
+from handuq.evaluation.io import DATASETS, PredictedUncertainty, VertexUncertainty
 from handuq.evaluation.pose import M_TO_MM, pose_metrics
 from handuq.evaluation.uncertainty import (
     CORRELATION_JOINTS,
@@ -59,17 +59,6 @@ class MethodResult:
 
     metrics: dict[str, object]
     curves: dict[str, np.ndarray] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
-class VertexUncertainty:
-    """A Gaussian over the 778 vertices relative to the wrist, per hand: its blocks
-    ``cov_m2 (N, 778, 3, 3)`` and, where kept, its factor ``factor_m (N, 2334, R)`` and
-    isotropic noise ``noise_m2 (N,)`` (``Sigma = F F^T + s^2 I``)."""
-
-    cov_m2: np.ndarray
-    factor_m: np.ndarray | None = None
-    noise_m2: np.ndarray | None = None
 
 
 def as_uncertainty(values: PredictedUncertainty | np.ndarray) -> PredictedUncertainty:
@@ -211,7 +200,8 @@ def evaluate_method(
     the bone-length samples of ``correlation``. ``maps``: the user's own linear maps
     ``{name: (Q, g, 63)}``, evaluated in ``correlation["derived"]`` beside the built-in ones
     (always in the root-relative frame, whatever ``alignment``). ``vertex_uncertainty``: the
-    wrist-relative vertex Gaussian of a head that has one; it adds the ``vertices`` block
+    wrist-relative vertex Gaussian of a head that has one (default: ``uncertainty.vertices``
+    of a file that holds one); it adds the ``vertices`` block
     (:func:`~handuq.evaluation.vertices.vertex_metrics`; needs the vertices).
     """
     if dataset not in DATASETS:
@@ -226,6 +216,8 @@ def evaluate_method(
     if uncertainty is None:
         return MethodResult(metrics, curves)
     u = as_uncertainty(uncertainty)
+    if vertex_uncertainty is None:
+        vertex_uncertainty = u.vertices
     error_mm = joint_errors_mm(gt_joints_m, pred_joints_m, alignment)
     sorting = uncertainty_metrics(error_mm, u.scalar, seed)
     metrics.update(sorting["metrics"])

@@ -17,7 +17,10 @@ Formats:
     blocks: they must agree, :func:`_check_agreement`), and ``pred_sha256``: the SHA-256 (hex)
     of the bytes of the ``pred.json`` the covariances belong to (``handuq infer`` writes it; a
     different prediction file is refused, and so is an archive without the entry unless
-    ``unpaired`` is given).
+    ``unpaired`` is given). A head with a vertex Gaussian adds its wrist-relative blocks
+    ``vertex_cov (N, 778, 3, 3)``, and with the full covariance its factor ``vertex_factor
+    (N, 2334, R)`` and isotropic noise ``vertex_noise (N,)`` (``Sigma = F F^T + s^2 I``; the
+    blocks must agree with them).
 
 Checked at read time, naming the file and the sample: JSON numbers only where numbers belong
 (``true``, strings and ``null`` are refused, not read as 1, a number or NaN), finite values,
@@ -44,7 +47,12 @@ from handuq import signals
 from handuq.errors import InputError
 from handuq.evaluation.calibration import joint_blocks
 from handuq.fileio import DATA_BYTES, open_npz, read_json, sha256_file
-from handuq.geometry import ho3d_to_handuq_covariance, ho3d_to_handuq_points
+from handuq.geometry import (
+    OPENGL_TO_OPENCV,
+    flip_covariance,
+    ho3d_to_handuq_covariance,
+    ho3d_to_handuq_points,
+)
 from handuq.topology import HO3D_TO_OPENPOSE, JOINT_DIM, NUM_JOINTS, NUM_VERTICES, OUT_DIM
 
 __all__ = [
@@ -55,6 +63,8 @@ __all__ = [
     "GT_VERTICES_FILE",
     "PRED_SHA256_KEY",
     "PredictedUncertainty",
+    "VERTEX_KEYS",
+    "VertexUncertainty",
     "load_ground_truth",
     "load_inputs",
     "load_predictions",
@@ -70,6 +80,17 @@ _AGREEMENT_RTOL = 1e-5
 # the .npz entries of a full distribution, (N, 63, 63) each, at most one in a file: the
 # covariance, its lower Cholesky factor, the lower Cholesky factor of the precision
 FULL_KEYS = ("cov", "cov_tril", "precision_tril")
+# the .npz entries of a vertex Gaussian (wrist-relative): its blocks (N, 778, 3, 3), and
+# optionally its factor (N, 2334, R) with its isotropic noise (N,), Sigma = F F^T + s^2 I
+VERTEX_KEYS = ("vertex_cov", "vertex_factor", "vertex_noise")
+# each entry's shape after N (None: any size)
+_ENTRY_SHAPES: dict[str, tuple[int | None, ...]] = {
+    **{key: (OUT_DIM, OUT_DIM) for key in FULL_KEYS},
+    "joint_cov": (NUM_JOINTS, JOINT_DIM, JOINT_DIM),
+    "vertex_cov": (NUM_VERTICES, JOINT_DIM, JOINT_DIM),
+    "vertex_factor": (JOINT_DIM * NUM_VERTICES, None),
+    "vertex_noise": (),
+}
 # the .npz entry naming, by its SHA-256, the pred.json file the covariances belong to
 PRED_SHA256_KEY = "pred_sha256"
 # no hand is this far from a camera, m: a larger coordinate is a unit mistake or garbage
@@ -80,16 +101,29 @@ _PLURALS = {"vertex": "vertices"}
 
 
 @dataclass(frozen=True)
+class VertexUncertainty:
+    """A Gaussian over the 778 vertices relative to the wrist, per hand: its blocks
+    ``cov_m2 (N, 778, 3, 3)`` and, where kept, its factor ``factor_m (N, 2334, R)`` and
+    isotropic noise ``noise_m2 (N,)`` (``Sigma = F F^T + s^2 I``)."""
+
+    cov_m2: np.ndarray
+    factor_m: np.ndarray | None = None
+    noise_m2: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
 class PredictedUncertainty:
     """One method's uncertainty. ``scalar (N, 21)`` always (the trace of each joint's block
     for a Gaussian, m^2); ``joint_cov (N, 21, 3, 3)`` when a distribution was given (the
     blocks of ``cov`` for a full one); ``cov (N, 63, 63)`` only for a full covariance.
-    ``paired``: the file's ``pred_sha256`` was checked against the prediction file."""
+    ``paired``: the file's ``pred_sha256`` was checked against the prediction file.
+    ``vertices``: the vertex Gaussian of a file that has one (``vertex_cov``)."""
 
     scalar: np.ndarray
     joint_cov: np.ndarray | None = None
     cov: np.ndarray | None = None
     paired: bool = False
+    vertices: VertexUncertainty | None = None
 
     @property
     def has_distribution(self) -> bool:
@@ -277,15 +311,18 @@ def _out_of_variance_range(variances: np.ndarray) -> tuple[int, int, str] | None
     return None
 
 
-def _check_covariance(cov: np.ndarray, path: Path, key: str, group: int = 1) -> np.ndarray:
+def _check_covariance(
+    cov: np.ndarray, path: Path, key: str, group: int = 1, point: str = "joint"
+) -> np.ndarray:
     """Validate ``cov (M, d, d)``: finite, symmetric, variances > 0 and at most
     :data:`VARIANCE_LIMIT_M2`, positive definite.
 
-    ``group`` matrices make one sample (21 for per-joint blocks); errors name sample and joint.
+    ``group`` matrices make one sample (21 for per-joint blocks, 778 for per-vertex ones);
+    errors name the sample and the ``point`` (joint or vertex).
     """
 
     def fail(index: int, problem: str) -> InputError:
-        where = f" (joint {index % group})" if group > 1 else ""
+        where = f" ({point} {index % group})" if group > 1 else ""
         return InputError(path, f"{key}{where}: {problem}", index // group)
 
     bad = ~np.isfinite(cov.reshape(len(cov), -1)).all(axis=1)
@@ -353,43 +390,89 @@ def _check_pairing(path: Path, recorded: np.ndarray, pred_path: Path) -> None:
 
 
 def _covariance_array(arrays: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:
-    """Entry ``key`` as float64 of its shape (``(N, 21, 3, 3)`` for ``joint_cov``, else
-    ``(N, 63, 63)``), real numbers only."""
-    expected = (NUM_JOINTS, JOINT_DIM, JOINT_DIM) if key == "joint_cov" else (OUT_DIM, OUT_DIM)
+    """Entry ``key`` as float64 of its shape (:data:`_ENTRY_SHAPES`), real numbers only."""
+    expected = _ENTRY_SHAPES[key]
     if arrays[key].dtype.kind not in "fiu":  # a bool, complex or string array is no covariance
         raise InputError(path, f"{key}: expected real numbers, got dtype {arrays[key].dtype}")
     values = np.asarray(arrays[key], dtype=np.float64)
-    if values.ndim != 1 + len(expected) or values.shape[1:] != expected:
-        shape = ", ".join(map(str, expected))
-        raise InputError(path, f"{key}: expected shape (N, {shape}), got {values.shape}")
+    fits = values.ndim == 1 + len(expected) and all(
+        size is None or size == got for size, got in zip(expected, values.shape[1:], strict=True)
+    )
+    if not fits:
+        shape = ", ".join(["N", *("R" if size is None else str(size) for size in expected)])
+        raise InputError(path, f"{key}: expected shape ({shape}), got {values.shape}")
     return values
 
 
-def _check_agreement(path: Path, key: str, blocks: np.ndarray, joint_cov: np.ndarray) -> None:
-    """A file giving both a full distribution (``key``, its 3x3 joint ``blocks (N, 21, 3, 3)``)
-    and ``joint_cov (N, 21, 3, 3)`` must give one: the two may differ by rounding
-    (:data:`_AGREEMENT_RTOL` of the sample's largest entry), not more."""
-    if len(blocks) != len(joint_cov):
+def _check_agreement(
+    path: Path, key: str, blocks: np.ndarray, other_key: str, other: np.ndarray, point: str
+) -> None:
+    """A file giving a distribution (``key``, its 3x3 blocks ``(N, P, 3, 3)``) and the blocks
+    ``other_key`` must give one: the two may differ by rounding (:data:`_AGREEMENT_RTOL` of the
+    sample's largest entry), not more."""
+    if len(blocks) != len(other):
         raise InputError(
-            path, f"{key} has {len(blocks)} samples but joint_cov {len(joint_cov)}: give one"
+            path, f"{key} has {len(blocks)} samples but {other_key} {len(other)}: give one"
         )
-    difference = np.abs(blocks - joint_cov).max(axis=(1, 2, 3))
-    scale = np.maximum(np.abs(blocks).max(axis=(1, 2, 3)), np.abs(joint_cov).max(axis=(1, 2, 3)))
+    difference = np.abs(blocks - other).max(axis=(1, 2, 3))
+    scale = np.maximum(np.abs(blocks).max(axis=(1, 2, 3)), np.abs(other).max(axis=(1, 2, 3)))
     bad = np.flatnonzero(difference > _AGREEMENT_RTOL * scale)
     if len(bad):
         i = int(bad[0])
         raise InputError(
             path,
-            f"joint_cov contradicts the 3x3 joint blocks of {key} (they differ by up to "
+            f"{other_key} contradicts the 3x3 {point} blocks of {key} (they differ by up to "
             f"{difference[i]:.3g} m^2): give one distribution",
             sample=i,
         )
 
 
+def _vertex_uncertainty(
+    arrays: dict[str, np.ndarray], path: Path, dataset: str
+) -> VertexUncertainty | None:
+    """The file's vertex Gaussian (:data:`VERTEX_KEYS`), checked, or ``None`` without one:
+    ``vertex_cov`` valid 3x3 blocks; ``vertex_factor`` and ``vertex_noise`` given together,
+    finite, the noise > 0 and at most :data:`VARIANCE_LIMIT_M2`, and agreeing with the blocks."""
+    given = [key for key in VERTEX_KEYS if key in arrays]
+    if not given:
+        return None
+    if "vertex_cov" not in given:
+        raise InputError(path, f"{given[0]} without vertex_cov (N, {NUM_VERTICES}, 3, 3)")
+    if ("vertex_factor" in given) != ("vertex_noise" in given):
+        raise InputError(path, "vertex_factor and vertex_noise come together: give both or neither")
+    values = _covariance_array(arrays, "vertex_cov", path)
+    count = len(values)
+    flat = values.reshape(count * NUM_VERTICES, JOINT_DIM, JOINT_DIM)
+    blocks = _check_covariance(flat, path, "vertex_cov", NUM_VERTICES, "vertex")
+    blocks = blocks.reshape(values.shape)
+    factor = noise = None
+    if "vertex_factor" in given:
+        factor = _covariance_array(arrays, "vertex_factor", path)
+        noise = _covariance_array(arrays, "vertex_noise", path)
+        _check_finite(factor, path, "vertex_factor")
+        if len(noise) != len(factor):
+            raise InputError(
+                path, f"vertex_factor has {len(factor)} samples but vertex_noise {len(noise)}"
+            )
+        if (found := _out_of_variance_range(noise[:, None])) is not None:
+            raise InputError(path, f"vertex_noise: {found[2]}", found[0])
+        per_vertex = factor.reshape(len(factor), NUM_VERTICES, JOINT_DIM, -1)
+        eye = np.eye(JOINT_DIM)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow disagrees below
+            implied = per_vertex @ np.swapaxes(per_vertex, -1, -2)
+            implied = implied + noise[:, None, None, None] * eye
+        _check_agreement(path, "vertex_factor", implied, "vertex_cov", blocks, "vertex")
+    if dataset == "ho3d":
+        blocks = flip_covariance(blocks, OPENGL_TO_OPENCV)
+        if factor is not None:
+            factor = factor * np.tile(OPENGL_TO_OPENCV, NUM_VERTICES)[:, None]
+    return VertexUncertainty(blocks, factor, noise)
+
+
 def _distribution_uncertainty(
     path: Path, dataset: str, pred_path: Path | None, unpaired: bool
 ) -> PredictedUncertainty:
-    keys = (*FULL_KEYS, "joint_cov", PRED_SHA256_KEY)
+    keys = (*FULL_KEYS, "joint_cov", *VERTEX_KEYS, PRED_SHA256_KEY)
     try:
         with open_npz(path, DATA_BYTES) as archive:
             arrays = {key: archive[key] for key in keys if key in archive.files}
@@ -431,12 +514,17 @@ def _distribution_uncertainty(
         if blocks is None:
             blocks = checked
         else:
-            _check_agreement(path, full[0], blocks, checked)
+            _check_agreement(path, full[0], blocks, "joint_cov", checked, "joint")
     if dataset == "ho3d":
         cov = None if cov is None else ho3d_to_handuq_covariance(cov)
         blocks = ho3d_to_handuq_covariance(blocks)
+    vertices = _vertex_uncertainty(arrays, path, dataset)
+    if vertices is not None and len(vertices.cov_m2) != len(blocks):
+        raise InputError(
+            path, f"vertex_cov has {len(vertices.cov_m2)} samples but the joints {len(blocks)}"
+        )
     scalar = np.trace(blocks, axis1=-2, axis2=-1)
-    return PredictedUncertainty(scalar=scalar, joint_cov=blocks, cov=cov, paired=paired)
+    return PredictedUncertainty(scalar, blocks, cov, paired, vertices)
 
 
 def load_uncertainty(

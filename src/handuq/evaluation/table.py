@@ -11,6 +11,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from handuq.evaluation.pose import M_TO_MM
+from handuq.topology import NUM_VERTICES
+
 __all__ = [
     "AUSE",
     "CALIBRATION_ERROR",
@@ -144,6 +147,18 @@ def _map_cells(block: dict | None, reference: dict | None, with_ratio: bool) -> 
     return cells
 
 
+def _vertex_cells(vertices: dict | None) -> list[str]:
+    """The mesh's cells of :func:`correlation_table`: 95 % coverage, calibration error, NLL."""
+    if vertices is None:
+        return ["-", "-", "-"]
+    nll = vertices.get("nll_mesh")
+    cells = [format_number(vertices["coverage"]["0.95"], COVERAGE_DIGITS),
+             format_number(vertices["calibration_error"], CALIBRATION_ERROR.digits)]  # fmt: skip
+    # nats in metres -> in millimetres: the density of 2334 coordinates is 1000^-2334 as large
+    in_mm = None if nll is None else nll + 3 * NUM_VERTICES * math.log(M_TO_MM)
+    return [*cells, "-" if in_mm is None else format_number(in_mm, 0)]
+
+
 def correlation_table(
     metrics_by_label: dict[str, dict], reference_label: str | None = None
 ) -> tuple[list[str], list[list[str]]]:
@@ -154,9 +169,11 @@ def correlation_table(
     under the full covariance and under its per-joint blocks (with bootstrap intervals where
     present), then for each derived map (in the order they first appear) the coverage at 68 %
     and 95 %, the calibration error, the mean ``sqrt det`` of a quantity's covariance
-    (``mm^g``) and, when ``reference_label`` has a block, its ratio to that method's; last the
-    bone-length std of samples from the prediction beside the ground truth's across hands.
-    Feed the result to :func:`markdown_table`.
+    (``mm^g``) and, when ``reference_label`` has a block, its ratio to that method's; then the
+    bone-length std of samples from the prediction beside the ground truth's across hands;
+    last, where any method has a ``vertices`` block (a head with a vertex Gaussian), the
+    per-vertex coverage at 95 %, its calibration error and the NLL of the whole mesh (nats per
+    hand, mm; "-" for the others). Feed the result to :func:`markdown_table`.
     """
     blocks = {
         label: m["correlation"] for label, m in metrics_by_label.items() if "correlation" in m
@@ -173,6 +190,9 @@ def correlation_table(
         header += [f"{name} {CALIBRATION_ERROR.header}", f"{name} √det (mm^{group})"]
         header += [f"{name} √det / {reference_label}"] if with_ratio else []
     header += ["bone-length std, samples (mm)", "bone-length std, GT (mm)"]
+    meshes = any("vertices" in metrics_by_label[label] for label in blocks)
+    if meshes:
+        header += ["vertices cov@95%", f"vertices {CALIBRATION_ERROR.header}", "NLL mesh (mm)"]
     rows = []
     for label, block in blocks.items():
         assumed = block["cross_covariance"] == "assumed zero"
@@ -186,5 +206,7 @@ def correlation_table(
             format_number(samples[key], _BONE_DIGITS)
             for key in ("sample_bone_length_std_mm", "gt_bone_length_std_mm")
         ]
+        if meshes:
+            row += _vertex_cells(metrics_by_label[label].get("vertices"))
         rows.append(row)
     return header, rows

@@ -19,6 +19,7 @@ moments (:func:`monte_carlo_moments`) grows with the rotations' size:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -56,12 +57,10 @@ def so3_exp(omega: Tensor) -> Tensor:
     theta = safe_sq.sqrt()
     a = torch.where(small, 1.0 - theta_sq / 6.0, torch.sin(theta) / theta)
     b = torch.where(small, 0.5 - theta_sq / 24.0, (1.0 - torch.cos(theta)) / safe_sq)
-    x, y, z = omega.unbind(-1)
-    zero = torch.zeros_like(x)
-    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1)
-    skew = skew.reshape(*omega.shape[:-1], 3, 3)
+    skew = _cross_matrix(omega)
     eye = torch.eye(3, dtype=omega.dtype, device=omega.device).expand_as(skew)
-    return eye + a * skew + b * (skew @ skew)
+    squared = omega[..., :, None] * omega[..., None, :] - theta_sq * eye  # [w]_x^2
+    return eye + a * skew + b * squared
 
 
 @dataclass(frozen=True)
@@ -184,39 +183,75 @@ def _cross_matrix(x: Tensor) -> Tensor:
 class _Chain:
     """MANO's kinematic chain at a pose: local and world rotations ``(B, 16, 3, 3)``, the rest
     joints ``(B, 16, 3)`` and their rate in the shape ``(16, 3, 10)``, the posed joints
-    ``(B, 16, 3)`` and their rate in the shape ``(B, 16, 3, 10)``, the shape ``(B, 10)``
-    ``(B, 778, 3)``, and each joint's subtree (itself included)."""
+    ``(B, 16, 3)`` and (for a Jacobian) their rate in the shape ``(B, 16, 3, 10)``, the shape
+    ``(B, 10)``, and each joint's subtree (itself included)."""
 
     rotations: Tensor
     world: Tensor
     rest: Tensor
     rest_rate: Tensor
     posed: Tensor
-    shape_rate: Tensor
+    shape_rate: Tensor | None
     betas: Tensor
     subtrees: tuple[tuple[int, ...], ...]
 
 
-def _chain(layer: HandLayer, global_orient: Tensor, hand_pose: Tensor, betas: Tensor) -> _Chain:
+@functools.cache
+def _tree(parents: tuple[int, ...]) -> tuple[tuple[tuple[int, ...], ...], tuple[int, ...],
+                                             tuple[tuple[int, ...], ...]]:  # fmt: skip
+    """The joints by depth below the root (each level's parents in the levels above), the
+    permutation from level order back to joint order, and each joint's subtree."""
+    depth = [0] * len(parents)
+    for joint, parent in enumerate(parents):
+        if parent >= 0:  # MANO lists a parent before its children
+            depth[joint] = depth[parent] + 1
+    levels = tuple(
+        tuple(j for j in range(len(parents)) if depth[j] == d) for d in range(max(depth) + 1)
+    )
+    order = [j for level in levels for j in level]
+    back = tuple(order.index(j) for j in range(len(parents)))
+    subtrees = tuple(
+        tuple(j for j in range(len(parents)) if _is_below(j, m, list(parents)))
+        for m in range(len(parents))
+    )
+    return levels, back, subtrees
+
+
+def _chain(
+    layer: HandLayer,
+    global_orient: Tensor,
+    hand_pose: Tensor,
+    betas: Tensor,
+    shape_rates: bool = True,
+) -> _Chain:
+    """The chain of these poses, one batched step per depth (3 for MANO's fingers) rather than
+    one per joint; ``shape_rates`` adds what the shape's Jacobian needs."""
     mano = layer.mano
     dtype = mano.shapedirs.dtype
     rotations = torch.cat([global_orient, hand_pose], dim=1).to(dtype)
     betas = betas.to(dtype)
-    batch, parents = betas.shape[0], mano.parents.tolist()
+    parents = tuple(mano.parents.tolist())
+    levels, back, subtrees = _tree(parents)
     rest_rate = torch.einsum("jv,vcs->jcs", mano.J_regressor, mano.shapedirs)
     rest = mano.J_regressor @ mano.v_template + torch.einsum("jcs,bs->bjc", rest_rate, betas)
-    world, posed, shape_rate = [rotations[:, 0]], [rest[:, 0]], [rest_rate[0].expand(batch, 3, -1)]
-    for k in range(1, NUM_ROTATIONS):
-        up = parents[k]
-        world.append(world[up] @ rotations[:, k])
-        posed.append(posed[up] + (world[up] @ (rest[:, k] - rest[:, up])[..., None])[..., 0])
-        shape_rate.append(shape_rate[up] + world[up] @ (rest_rate[k] - rest_rate[up]))
-    subtrees = tuple(
-        tuple(j for j in range(NUM_ROTATIONS) if _is_below(j, m, parents))
-        for m in range(NUM_ROTATIONS)
-    )
-    return _Chain(rotations, torch.stack(world, 1), rest, rest_rate, torch.stack(posed, 1),
-                  torch.stack(shape_rate, 1), betas, subtrees)  # fmt: skip
+    world, posed = [rotations[:, :1]], [rest[:, :1]]
+    shape_rate = [rest_rate[None, :1].expand(betas.shape[0], -1, -1, -1)]
+    position = {0: 0}  # a joint's place in the level order
+    for level in levels[1:]:
+        joints, ups = list(level), [parents[k] for k in level]
+        at = [position[up] for up in ups]
+        upper = torch.cat(world, 1)[:, at]  # (B, n, 3, 3)
+        bone = (rest[:, joints] - rest[:, ups])[..., None]
+        world.append(upper @ rotations[:, joints])
+        posed.append(torch.cat(posed, 1)[:, at] + (upper @ bone)[..., 0])
+        if shape_rates:
+            bone_rate = rest_rate[joints] - rest_rate[ups]
+            shape_rate.append(torch.cat(shape_rate, 1)[:, at] + upper @ bone_rate)
+        position.update({k: len(position) + i for i, k in enumerate(level)})
+    index = list(back)
+    rates = torch.cat(shape_rate, 1)[:, index] if shape_rates else None
+    return _Chain(rotations, torch.cat(world, 1)[:, index], rest, rest_rate,
+                  torch.cat(posed, 1)[:, index], rates, betas, subtrees)  # fmt: skip
 
 
 def _shaped(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> Tensor:
@@ -272,15 +307,19 @@ def posed_joints(
     """The 21 joints ``(B, 21, 3)`` of :meth:`HandLayer.forward` (OpenPose order, m) without
     skinning the other 773 vertices: MANO's 16 joints down the kinematic chain, the 5 tips by
     their skinning transforms and pose correctives."""
-    chain = _chain(layer, global_orient, hand_pose, betas)
+    chain = _chain(layer, global_orient, hand_pose, betas, shape_rates=False)
     mano, tips = layer.mano, layer.tip_vertex_ids
     batch = chain.rest.shape[0]
     eye = torch.eye(3, dtype=chain.rest.dtype, device=chain.rest.device)
     features = (chain.rotations[:, 1:] - eye).reshape(batch, -1)
     posedirs = mano.posedirs.reshape(-1, mano.v_template.shape[0], 3)[:, tips]
     rest = _shaped(layer, chain, tips) + torch.einsum("bp,pvc->bvc", features, posedirs)
-    images = torch.einsum("bkcd,bvkd->bvkc", chain.world, rest[:, :, None] - chain.rest[:, None])
-    skinned = torch.einsum("vk,bvkc->bvc", mano.lbs_weights[tips], images + chain.posed[:, None])
+    # the tips' blended transforms x -> A x + t, A = sum_k w_k G_k, t = sum_k w_k (p_k - G_k J_k)
+    weights = mano.lbs_weights[tips]  # (5, 16)
+    turned = (chain.world @ chain.rest[..., None])[..., 0]  # (B, 16, 3)
+    blend = torch.einsum("vk,bkcd->bvcd", weights, chain.world)
+    shift = torch.einsum("vk,bkc->bvc", weights, chain.posed - turned)
+    skinned = (blend @ rest[..., None])[..., 0] + shift
     return torch.cat([chain.posed, skinned], dim=1)[:, layer.openpose_order]
 
 
@@ -336,7 +375,8 @@ def monte_carlo_moments(
     generator: torch.Generator | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The mean ``(B, 63)`` and covariance ``(B, 63, 63)`` of the joints of ``num_draws``
-    hands drawn per hand with ``delta ~ N(0, cov_delta (B, 58, 58))`` (unbiased, ``N - 1``)."""
+    hands drawn per hand with ``delta ~ N(0, cov_delta (B, 58, 58))`` (unbiased, ``N - 1``;
+    the joints by :func:`posed_joints`)."""
     if num_draws < 2:
         raise ValueError(f"num_draws: at least 2, got {num_draws}")
     batch = betas.shape[0]
@@ -349,9 +389,8 @@ def monte_carlo_moments(
     def repeat(tensor: Tensor) -> Tensor:
         return tensor.repeat_interleave(num_draws, dim=0)
 
-    joints = perturbed(
-        layer, repeat(global_orient), repeat(hand_pose), repeat(betas), delta
-    ).joints_m.reshape(batch, num_draws, -1)
+    pose = HandPose(layer, repeat(global_orient), repeat(hand_pose), repeat(betas))
+    joints = pose.moved_joints(delta).reshape(batch, num_draws, -1)
     mean = joints.mean(1)
     centred = joints - mean[:, None]
     return mean, centred.mT @ centred / (num_draws - 1)

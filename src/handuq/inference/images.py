@@ -89,7 +89,8 @@ class HandPrediction:
     For a head with a vertex Gaussian (the MANO tangent heads): ``vertex_sigma_m (778, 3)``,
     each vertex coordinate's standard deviation relative to the wrist, and with the full
     covariance its factor ``vertex_factor_m (2334, R)`` and noise ``vertex_noise_m2``
-    (``Sigma = F F^T + s^2 I``); ``None`` otherwise.
+    (``Sigma = F F^T + s^2 I``), and ``vertices_2d_px (778, 2)``, the vertices' projections
+    through ``K`` (for the overlay's mesh); ``None`` otherwise.
     """
 
     joints_m: np.ndarray
@@ -110,6 +111,7 @@ class HandPrediction:
     vertex_sigma_m: np.ndarray | None = None
     vertex_factor_m: np.ndarray | None = None
     vertex_noise_m2: float | None = None
+    vertices_2d_px: np.ndarray | None = None
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict of nested lists (the schema of ``docs/predict.md``)."""
@@ -134,6 +136,7 @@ class HandPrediction:
             out["cov_m2"] = self.cov_m2.tolist()
         if self.vertex_sigma_m is not None:
             out["vertex_sigma_m"] = self.vertex_sigma_m.tolist()
+            out["vertices_2d_px"] = self.vertices_2d_px.tolist()
         if self.vertex_factor_m is not None:
             out["vertex_factor_m"] = self.vertex_factor_m.tolist()
             out["vertex_noise_m2"] = self.vertex_noise_m2
@@ -194,6 +197,12 @@ class Predictor:
         self.rescale_factor = float(rescale_factor)
         self.batch_size = int(batch_size)
         self.max_pixels = int(max_pixels)
+
+    @property
+    def covers_vertices(self) -> bool:
+        """Whether the head gives the mesh its uncertainty (``vertex_sigma_m``, the overlay's
+        coloured mesh): the MANO tangent heads."""
+        return self.model.uncertainty_head.readout.covers_vertices
 
     @classmethod
     def from_checkpoint(
@@ -344,6 +353,7 @@ class Predictor:
         joint_cov, uncertainty, cov = hands.joint_cov_m2, hands.uncertainty_m2, hands.cov_m2
         _check_outputs(chunk, joints_cam, vertices_cam, joint_cov, cov)
         joints_2d = project_points(joints_cam, K)
+        vertices_2d = None if hands.vertex_cov_m2 is None else project_points(vertices_cam, K)
         joint_cov_2d = project_covariance(joints_cam, joint_cov, K)
         # without a known K the 3-D outputs are root-relative (the depth is only HaMeR's guess)
         shift = torch.where(
@@ -371,20 +381,23 @@ class Predictor:
                     crop_center_px=np.asarray(item.center_px, dtype=np.float64),
                     crop_size_px=float(item.size_px),
                     cov_m2=None if cov is None else cov[i].cpu().numpy(),
-                    **_vertex_fields(hands, i),
+                    **_vertex_fields(hands, i, vertices_2d),
                 )
             )
         return predictions
 
 
-def _vertex_fields(hands: HandArrays, i: int) -> dict[str, Any]:
+def _vertex_fields(hands: HandArrays, i: int, vertices_2d: torch.Tensor | None) -> dict[str, Any]:
     """Hand ``i``'s vertex uncertainty for :class:`HandPrediction`, where the head has one:
     each vertex coordinate's sigma relative to the wrist, and the factor and noise with the
     full covariance."""
     if hands.vertex_cov_m2 is None:
         return {}
     variance = torch.diagonal(hands.vertex_cov_m2[i], dim1=-2, dim2=-1)
-    fields: dict[str, Any] = {"vertex_sigma_m": variance.sqrt().cpu().numpy()}
+    fields: dict[str, Any] = {
+        "vertex_sigma_m": variance.sqrt().cpu().numpy(),
+        "vertices_2d_px": vertices_2d[i].cpu().numpy(),
+    }
     if hands.vertex_factor_m is not None:
         fields["vertex_factor_m"] = hands.vertex_factor_m[i].cpu().numpy()
         fields["vertex_noise_m2"] = float(hands.vertex_noise_m2[i])

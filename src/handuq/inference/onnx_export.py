@@ -55,7 +55,7 @@ from torch import Tensor, nn
 from torch.onnx._constants import ONNX_MAX_OPSET
 from torch.onnx._internal.exporter._constants import TORCHLIB_OPSET
 
-from handuq.errors import HandUQError, InputError, quiet_loggers
+from handuq.errors import HandUQError, quiet_loggers
 from handuq.uncertainty.linalg import tril_inverse_blocked
 
 __all__ = [
@@ -229,8 +229,6 @@ def export_model(
     graphs over 2 GB) only if it matches. ``opset`` must lie in :data:`SUPPORTED_OPSETS`."""
     if not model.predicts_uncertainty:
         raise ValueError("the model has no uncertainty head (deterministic): nothing to export")
-    if not_exportable(model):
-        raise ValueError(not_exportable(model))
     if opset not in SUPPORTED_OPSETS:
         raise ValueError(f"opset {opset}: {supported_opsets_text()}")
     module = OnnxExport(model.eval().float().cpu(), full_covariance=full_covariance)
@@ -271,15 +269,6 @@ def export_model(
     return OnnxReport(out_path, module.output_names, diffs, scales, atol, rtol, opset)
 
 
-def not_exportable(model: nn.Module) -> str:
-    """Why ``model``'s uncertainty head cannot be exported yet (its ``export_blocker``), or
-    ``""``."""
-    head = model.uncertainty_head.readout
-    if not head.export_blocker:
-        return ""
-    return f"the {head.kind} head cannot be exported to ONNX: {head.export_blocker}"
-
-
 def supported_opsets_text() -> str:
     """``"the installed torch exporter writes opsets 18 to 23"`` (:data:`SUPPORTED_OPSETS`)."""
     first, last = SUPPORTED_OPSETS[0], SUPPORTED_OPSETS[-1]
@@ -301,8 +290,6 @@ def export_onnx(
     from handuq.inference.loading import load_uncertainty_model
 
     model = load_uncertainty_model(checkpoint)
-    if not_exportable(model):
-        raise InputError(checkpoint, not_exportable(model))
     return export_model(
         model, out_path, opset=opset, full_covariance=full_covariance, atol=atol, rtol=rtol
     )

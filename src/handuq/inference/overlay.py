@@ -1,10 +1,13 @@
-"""PNG overlays of predicted hands: skeleton, per-joint 2-D uncertainty ellipses, legend.
+"""PNG overlays of predicted hands: skeleton, per-joint 2-D uncertainty ellipses, legend, and
+optionally the mesh, each triangle coloured by its vertices' uncertainty.
 
 Each joint's ellipse is the ``confidence`` region of its projected Gaussian
 (:func:`handuq.geometry.project_covariance`, :func:`handuq.geometry.covariance_to_ellipse`).
 Joints and ellipses are coloured by the joint's uncertainty, shown as ``sqrt(trace Sigma_j)`` in
 millimetres (the square root of the paper's per-joint uncertainty); one colour scale is shared by
-all hands in the image and explained by a colourbar. Drawing uses matplotlib's Agg canvas
+all hands in the image and explained by a colourbar. A hand with an :class:`OverlayMesh` has its
+mesh drawn under the skeleton (far triangles first), each triangle coloured by the mean over its
+three vertices of ``sqrt(trace Sigma_v)`` on the same scale. Drawing uses matplotlib's Agg canvas
 directly (no pyplot state), so it is safe to call from any thread. The canvas is bounded
 whatever the image's size and aspect: the image is drawn at most ``_MAX_SIDE_PX`` on its longer
 side (Agg and the PNG encoder take about 100 bytes per canvas pixel).
@@ -22,6 +25,7 @@ import numpy as np
 import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.cm import ScalarMappable
+from matplotlib.collections import PolyCollection
 from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from matplotlib.patches import Polygon
@@ -31,7 +35,7 @@ from handuq.fileio import atomic_open
 from handuq.geometry import covariance_to_ellipse
 from handuq.topology import BONES, NUM_JOINTS, ROOT_JOINT
 
-__all__ = ["OverlayHand", "ellipse_polygon", "render_overlay", "save_overlay"]
+__all__ = ["OverlayHand", "OverlayMesh", "ellipse_polygon", "render_overlay", "save_overlay"]
 
 _ELLIPSE_POINTS = 64
 _COLORMAP = "viridis"
@@ -40,6 +44,19 @@ _DPI = 100
 _MIN_HEIGHT_PX = 480
 _MAX_SIDE_PX = 2048
 _MIN_CANVAS_HEIGHT_PX = 120  # room for the colourbar; a flatter image is centred vertically
+_MESH_ALPHA = 0.6
+
+
+@dataclass
+class OverlayMesh:
+    """A hand's mesh for the overlay: ``vertices_2d_px (V, 2)`` projections, ``depth_m (V,)``
+    their depth along the camera axis (any offset), ``faces (F, 3)`` vertex ids and
+    ``sigma_m (V,)`` each vertex's ``sqrt(trace Sigma_v)`` (m)."""
+
+    vertices_2d_px: np.ndarray
+    depth_m: np.ndarray
+    faces: np.ndarray
+    sigma_m: np.ndarray
 
 
 @dataclass
@@ -48,13 +65,15 @@ class OverlayHand:
 
     ``joints_2d_px (21, 2)`` pixels; ``joint_cov_2d_px2 (21, 2, 2)`` projected covariances
     (px^2); ``uncertainty_m2 (21,)`` per-joint trace of the 3-D covariance (m^2);
-    ``is_right``: its side, written beside its wrist (``None``: not written).
+    ``is_right``: its side, written beside its wrist (``None``: not written); ``mesh``: its
+    mesh coloured by uncertainty (``None``: not drawn).
     """
 
     joints_2d_px: np.ndarray
     joint_cov_2d_px2: np.ndarray
     uncertainty_m2: np.ndarray
     is_right: bool | None = None
+    mesh: OverlayMesh | None = None
 
 
 def ellipse_polygon(
@@ -113,7 +132,8 @@ def render_overlay(
         raise ValueError(f"image_rgb must have shape (H, W, 3), got {image_rgb.shape}")
     height, width = image_rgb.shape[:2]
     values_mm = [_uncertainty_mm(hand) for hand in hands]
-    pooled = np.concatenate(values_mm) if values_mm else np.zeros(1)
+    meshes_mm = [_mesh_mm(hand.mesh) for hand in hands if hand.mesh is not None]
+    pooled = np.concatenate([*values_mm, *meshes_mm]) if values_mm else np.zeros(1)
     norm = Normalize(
         vmin=float(pooled.min()), vmax=max(float(pooled.max()), float(pooled.min()) + 1e-6)
     )
@@ -137,6 +157,9 @@ def render_overlay(
     axes.set_ylim(height - 0.5, -0.5)
     axes.set_axis_off()
     line_width = max(1.0, min(image_w, image_h) / 250)
+    for hand in hands:
+        if hand.mesh is not None:
+            axes.add_collection(_mesh_collection(hand.mesh, mappable))
     for hand, hand_mm in zip(hands, values_mm, strict=True):
         joints = np.asarray(hand.joints_2d_px, dtype=np.float64)
         if joints.shape != (NUM_JOINTS, 2):
@@ -170,11 +193,37 @@ def render_overlay(
         ((image_w + 0.1 * bar_px) / total_w, 0.1, 0.15 * bar_px / total_w, 0.8)
     )
     colorbar = figure.colorbar(mappable, cax=bar_axes)
-    colorbar.set_label(f"sqrt(trace) per joint, mm  ({confidence:.0%} ellipses)", fontsize=8)
+    points = "joint and vertex" if meshes_mm else "joint"
+    colorbar.set_label(f"sqrt(trace) per {points}, mm  ({confidence:.0%} ellipses)", fontsize=8)
     colorbar.ax.tick_params(labelsize=7)
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=_DPI)
     return buffer.getvalue()
+
+
+def _mesh_mm(mesh: OverlayMesh) -> np.ndarray:
+    """``(F,)`` each triangle's colour value: its vertices' mean sigma (mm)."""
+    sigma = np.asarray(mesh.sigma_m, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.min() < 0 or faces.max() >= len(sigma):
+        raise ValueError(f"faces must be (F, 3) ids below {len(sigma)}, got shape {faces.shape}")
+    return 1e3 * np.clip(sigma, 0.0, None)[faces].mean(axis=1)
+
+
+def _mesh_collection(mesh: OverlayMesh, mappable: ScalarMappable) -> PolyCollection:
+    """The mesh's triangles, far ones first, filled by their colour value."""
+    vertices = np.asarray(mesh.vertices_2d_px, dtype=np.float64)
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    if vertices.shape != (len(mesh.sigma_m), 2) or len(mesh.depth_m) != len(vertices):
+        raise ValueError(
+            f"vertices_2d_px, depth_m and sigma_m must describe the same {len(mesh.sigma_m)} "
+            f"vertices, got {vertices.shape} and {np.shape(mesh.depth_m)}"
+        )
+    far_first = np.argsort(-np.asarray(mesh.depth_m, dtype=np.float64)[faces].mean(axis=1))
+    colors = mappable.to_rgba(_mesh_mm(mesh)[far_first], alpha=_MESH_ALPHA)
+    return PolyCollection(
+        vertices[faces[far_first]], facecolors=colors, edgecolors="none", zorder=1
+    )
 
 
 def _reduced(image_rgb: np.ndarray, scale: float) -> np.ndarray:

@@ -52,7 +52,7 @@ class UncertaintyHead(nn.Module):
     parameter_note: str = ""  # a remark beside its Table 1 row
     needs_pose: bool = False  # its distribution needs the predicted MANO poses (forward's pose)
     joints_only: bool = False  # it takes only the 21 joints (out_dim 63), not any K points
-    export_blocker: str = ""  # why the ONNX export cannot carry it yet ("": it can)
+    covers_vertices: bool = False  # its Gaussian covers the 778 vertices too (vertex_gaussian)
 
     @classmethod
     def formula(cls, d_f: int, d_o: int) -> tuple[str, int]:

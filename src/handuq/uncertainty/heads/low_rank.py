@@ -8,6 +8,9 @@ the whitened residual ``w = S^-1 r`` and the capacitance ``C = I_R + G^T G`` (Wo
 
     r^T Sigma^-1 r = ||w||^2 - ||L^-1 G^T w||^2,     C = L L^T        O(d R + R^3)
     log det Sigma  = sum l + 2 sum log diag(L)
+
+(with more columns than coordinates, ``R > d``, the same with ``C = I_d + G G^T`` and
+``r^T Sigma^-1 r = ||L^-1 w||^2``: ``det C`` is the same, and ``C`` the smaller)
     a draw         = S (G eps_R + eps_d)                               R + d normals
 
 ==================  ==============================================  ===================
@@ -39,6 +42,8 @@ class LowRankGaussian(JointGaussian):
         log_var: ``(B, d)`` log-variances of the diagonal part (log m^2).
         factor: ``(B, d, R)`` the dimensionless ``G``.
     """
+
+    capacitance_dtype: torch.dtype | None = None  # the capacitance's own dtype, if not the mean's
 
     def __init__(self, mean: Tensor, log_var: Tensor, factor: Tensor) -> None:
         super().__init__(mean)
@@ -86,19 +91,32 @@ class LowRankGaussian(JointGaussian):
         noise = self.log_var.exp().reshape(b, k, JOINT_DIM)
         return per_point @ per_point.mT + torch.diag_embed(noise)
 
+    @property
+    def _wide(self) -> bool:
+        """More columns than coordinates: the ``d x d`` capacitance is the smaller."""
+        return self.rank > self.dim
+
     @functools.cached_property
     @full_precision
     def _capacitance_tril(self) -> Tensor:
-        """``L (B, R, R)`` with ``L L^T = I + G^T G``."""
-        eye = torch.eye(self.rank, device=self.device, dtype=self.dtype)
-        return torch.linalg.cholesky(eye + self.factor.mT @ self.factor)
+        """``L`` with ``L L^T`` the smaller of ``I_R + G^T G`` and ``I_d + G G^T`` (whose
+        determinants are equal), factorised in :attr:`capacitance_dtype` where set."""
+        dtype = self.capacitance_dtype or self.dtype
+        factor = self.factor.to(dtype)
+        gram = factor @ factor.mT if self._wide else factor.mT @ factor
+        eye = torch.eye(gram.shape[-1], device=self.device, dtype=dtype)
+        return torch.linalg.cholesky(eye + gram).to(self.dtype)
 
     @full_precision
     def log_prob(self, value: Tensor) -> Tensor:
         w = self._flat_residual(value) / self._std
-        projected = self.factor.mT @ w.unsqueeze(-1)  # (B, R, 1)
-        v = torch.linalg.solve_triangular(self._capacitance_tril, projected, upper=False)
-        maha = w.square().sum(-1) - v.squeeze(-1).square().sum(-1)
+        if self._wide:  # r^T Sigma^-1 r = ||L^-1 w||^2, L L^T = I_d + G G^T
+            v = torch.linalg.solve_triangular(self._capacitance_tril, w.unsqueeze(-1), upper=False)
+            maha = v.squeeze(-1).square().sum(-1)
+        else:
+            projected = self.factor.mT @ w.unsqueeze(-1)  # (B, R, 1)
+            v = torch.linalg.solve_triangular(self._capacitance_tril, projected, upper=False)
+            maha = w.square().sum(-1) - v.squeeze(-1).square().sum(-1)
         log_det = self.log_var.sum(-1) + 2.0 * torch.diagonal(
             self._capacitance_tril, dim1=-2, dim2=-1
         ).log().sum(-1)

@@ -73,16 +73,18 @@ NOISE_MIN_LOG_VAR = 2.0 * math.log(1e-4)
 _MOMENT_SEED = 0  # the moments' draws are fixed: the same hand always gets the same Gaussian
 
 
-@functools.cache
-def _moment_normals(dtype: torch.dtype, device: torch.device) -> Tensor:
-    """``(M, 61)`` the moments' fixed directions ``e_m``: Gaussian draws made orthogonal, so
-    that ``sum_m e_m e_m^T = M I`` exactly and the draws' second moment holds the
-    linearisation's ``J L L^T J^T`` without sampling error (and, by the antithetic pairs, no
-    odd-order term)."""
+def _moment_directions() -> Tensor:
+    """``(M, 61)`` float64, the moments' fixed directions ``e_m``: Gaussian draws made
+    orthogonal, so that ``sum_m e_m e_m^T = M I`` exactly and the draws' second moment holds
+    the linearisation's ``J L L^T J^T`` without sampling error (and, by the antithetic pairs,
+    no odd-order term). Made once, at import: an exported graph holds them as a constant."""
     gen = torch.Generator().manual_seed(_MOMENT_SEED)
     normals = torch.randn(MOMENT_DRAWS, STATE_DIM, generator=gen, dtype=torch.float64)
     orthonormal, _ = torch.linalg.qr(normals)  # (M, 61), orthonormal columns
-    return (math.sqrt(MOMENT_DRAWS) * orthonormal).to(dtype=dtype, device=device)
+    return math.sqrt(MOMENT_DRAWS) * orthonormal
+
+
+_MOMENT_DIRECTIONS = _moment_directions()
 
 
 def _moved(pose: HandPose, state: Tensor, vertices: bool) -> Tensor:
@@ -94,6 +96,19 @@ def _moved(pose: HandPose, state: Tensor, vertices: bool) -> Tensor:
     return (points + state[:, None, TANGENT_DIM:]).flatten(1)
 
 
+def _drawn_moments(pose: HandPose, tangent_scale: Tensor, vertices: bool) -> Tensor:
+    """``(n, P, 2M)``: the factor of the second moment about ``f(0)`` of the
+    :data:`MOMENT_DRAWS` antithetic pairs ``x = +-L e_m`` for the ``n`` hands of ``pose``."""
+    pose = pose.to(tangent_scale.dtype)
+    count = tangent_scale.shape[0]
+    normals = _MOMENT_DIRECTIONS.to(dtype=tangent_scale.dtype, device=tangent_scale.device)
+    steps = torch.einsum("bij,mj->mbi", tangent_scale, normals)  # (M, n, 61)
+    steps = torch.cat([steps, -steps]).flatten(0, 1)  # (2M n, 61), draw-major
+    centre = _moved(pose, torch.zeros_like(tangent_scale[:, 0]), vertices)  # (n, P)
+    draws = _moved(pose.repeat(FACTOR_RANK), steps, vertices).reshape(FACTOR_RANK, count, -1)
+    return (draws - centre).permute(1, 2, 0) / math.sqrt(FACTOR_RANK)
+
+
 def state_factor(
     pose: HandPose, tangent_scale: Tensor, vertices: bool = False, linear_only: bool = False
 ) -> Tensor:
@@ -102,7 +117,11 @@ def state_factor(
     63``) or, with ``vertices``, the 2,334 vertex coordinates: the linearisation ``J L`` where
     every rotation's std is at most :data:`LINEAR_MAX_STD_RAD`, else the second moment of
     :data:`MOMENT_DRAWS` antithetic pairs of draws (see the module docstring); with
-    ``linear_only`` the linearisation for every hand."""
+    ``linear_only`` the linearisation for every hand.
+
+    Eagerly only the hands that need draws are drawn. Under ``torch.export`` (the ONNX export)
+    every hand is drawn and ``torch.where`` picks each hand's factor: the same numbers, without
+    a branch on the predicted values."""
     batch = pose.batch_size
     if vertices:
         jacobian = pose.vertex_jacobian()
@@ -114,19 +133,16 @@ def state_factor(
     translation = eye.repeat(points, 1).expand(batch, -1, -1)
     linear = torch.cat([jacobian, translation], dim=-1) @ tangent_scale  # (B, P, 61)
     rotation_std = tangent_scale[:, :ROTATION_DIM].square().sum(-1).amax(-1).sqrt()
-    wide = torch.nonzero(rotation_std > LINEAR_MAX_STD_RAD).flatten()
+    is_wide = rotation_std > LINEAR_MAX_STD_RAD
+    padding = linear.new_zeros(batch, linear.shape[1], FACTOR_RANK - STATE_DIM)
+    if torch.compiler.is_exporting() and not linear_only:
+        drawn = _drawn_moments(pose, tangent_scale, vertices).to(linear.dtype)
+        return torch.where(is_wide[:, None, None], drawn, torch.cat([linear, padding], dim=-1))
+    wide = torch.nonzero(is_wide).flatten()
     if len(wide) == 0 or linear_only:
         return linear  # 61 columns where no hand needs draws
-    padding = linear.new_zeros(batch, linear.shape[1], FACTOR_RANK - STATE_DIM)
+    moments = _drawn_moments(pose.index(wide), tangent_scale[wide], vertices)
     factor = torch.cat([linear, padding], dim=-1)
-    sub = pose.index(wide).to(tangent_scale.dtype)
-    scale = tangent_scale[wide]
-    normals = _moment_normals(scale.dtype, scale.device)
-    steps = torch.einsum("bij,mj->mbi", scale, normals)  # (M, n, 61)
-    steps = torch.cat([steps, -steps]).flatten(0, 1)  # (2M n, 61), draw-major
-    centre = _moved(sub, torch.zeros_like(scale[:, 0]), vertices)  # (n, P)
-    draws = _moved(sub.repeat(FACTOR_RANK), steps, vertices).reshape(FACTOR_RANK, len(wide), -1)
-    moments = (draws - centre).permute(1, 2, 0) / math.sqrt(FACTOR_RANK)  # (n, P, 2M)
     return factor.index_copy(0, wide, moments.to(factor.dtype))
 
 
@@ -140,7 +156,13 @@ class ManoTangentGaussian(LowRankGaussian):
         tangent_scale: ``(B, 61, 61)`` ``L``; rows and columns: 48 rotation (rad), 10 shape,
             3 translation (m) coordinates.
         pose: the ``B`` predicted MANO poses ``x`` moves.
+
+    The capacitance is factorised in float64: the factor of a confident hand is large against
+    the noise floor and float32 rounding can make it indefinite (the dense head's fine-tune hit
+    it at 128 columns).
     """
+
+    capacitance_dtype = torch.float64
 
     def __init__(
         self, mean: Tensor, log_var: Tensor, tangent_scale: Tensor, pose: HandPose
@@ -175,16 +197,6 @@ class ManoTangentGaussian(LowRankGaussian):
         return ManoTangentGaussian(
             self._mean.detach(), self.log_var, self.tangent_scale, self.pose.detach()
         )
-
-    @functools.cached_property
-    @full_precision
-    def _capacitance_tril(self) -> Tensor:
-        """``L (B, R, R)`` with ``L L^T = I + G^T G``, factorised in float64: the factor of a
-        confident hand is large against the noise floor and float32 rounding can make the
-        capacitance indefinite (the dense head's fine-tune hit it at 128 columns)."""
-        factor = self.factor.double()
-        eye = torch.eye(self.rank, device=self.device, dtype=torch.float64)
-        return torch.linalg.cholesky(eye + factor.mT @ factor).to(self.dtype)
 
     @property
     def joint_factor(self) -> Tensor:
@@ -266,10 +278,7 @@ class _ManoTangentBase(UncertaintyHead):
 
     needs_pose = True
     joints_only = True
-    export_blocker = (
-        "its moments choose per hand between the linearisation and draws through MANO, a"
-        " branch on the predicted values that the ONNX exporter cannot trace yet"
-    )
+    covers_vertices = True
     noise_std_m = 0.003  # the joint-space noise a fresh head starts from
     rotation_std_rad = 0.03  # and the rotations' std (rad), inside the linear regime
     shape_std = 0.3
