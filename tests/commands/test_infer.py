@@ -61,12 +61,10 @@ def test_infer_then_evaluate_matches_the_library_path(setup):
         assert metrics[key] == pytest.approx(expected[key], rel=1e-6, abs=1e-7), key
 
 
-@pytest.mark.parametrize("full_covariance", [False, True])
-def test_a_mano_tangent_heads_mesh_uncertainty_goes_through_infer_to_evaluate(
-    setup, tmp_path, full_covariance
-):
-    """``uncertainty.npz`` carries the vertex blocks (and with the full covariance the factor
-    and noise) of ``predict_dataset``; ``handuq evaluate`` scores them as the library does."""
+def test_a_mano_tangent_heads_mesh_uncertainty_goes_through_infer_to_evaluate(setup, tmp_path):
+    """``uncertainty.npz`` carries the vertex blocks, factor and noise of ``predict_dataset``;
+    ``handuq evaluate`` scores them as the library does, and without the factor (the blocks
+    alone) everything but the mesh's NLL."""
     from handuq.demo.run import vertex_uncertainty
     from handuq.evaluation.evaluate import VertexUncertainty
 
@@ -76,33 +74,38 @@ def test_a_mano_tangent_heads_mesh_uncertainty_goes_through_infer_to_evaluate(
     ckpt = tmp_path / "mano_tangent.ckpt"
     save_model_checkpoint(model, ckpt)
     out = tmp_path / "pred"
-    flags = ["--full-covariance"] if full_covariance else []
     assert main(["infer", "--checkpoint", str(ckpt), "--dataset", "synthetic", "--root",
-                 str(data), "--out", str(out), *flags]) == 0  # fmt: skip
+                 str(data), "--out", str(out), "--full-covariance"]) == 0  # fmt: skip
     reference = predict_dataset(
         model, HandDataset(FreiHAND(data, "evaluation"), crop_size=model.crop_size),
-        full_covariance=full_covariance,
+        full_covariance=True,
     )  # fmt: skip
     with np.load(out / "uncertainty.npz") as arrays:
-        np.testing.assert_allclose(arrays["vertex_cov"], reference.vertex_cov_m2, rtol=1e-6)
-        assert ("vertex_factor" in arrays) == ("vertex_noise" in arrays) == full_covariance
-    eval_out = tmp_path / "eval"
-    assert main(["evaluate", "--gt", str(data), "--pred", str(out / "pred.json"),
-                 "--uncertainty", str(out / "uncertainty.npz"), "--bootstrap", "0",
-                 "--out", str(eval_out)]) == 0  # fmt: skip
-    vertices = json.loads((eval_out / "metrics.json").read_text())["vertices"]
+        entries = dict(arrays)
+    np.testing.assert_allclose(entries["vertex_cov"], reference.vertex_cov_m2, rtol=1e-6)
+    np.testing.assert_allclose(entries["vertex_noise"], reference.vertex_noise_m2, rtol=1e-6)
+    blocks_only = tmp_path / "blocks_only.npz"
+    np.savez(
+        blocks_only,
+        **{k: v for k, v in entries.items() if k not in ("vertex_factor", "vertex_noise")},
+    )
     given = vertex_uncertainty(reference)
-    if not full_covariance:
-        given = VertexUncertainty(given.cov_m2)
-    expected = evaluate(
-        reference.gt_joints_m, reference.gt_vertices_m, reference.joints_m,
-        reference.vertices_m, reference.joint_cov_m2, bootstrap=0, vertex_uncertainty=given,
-    )["vertices"]  # fmt: skip
-    assert ("nll_mesh" in vertices) == full_covariance
-    for key, value in expected.items():
-        if isinstance(value, float):
-            assert vertices[key] == pytest.approx(value, rel=1e-5, abs=1e-6), key
-    assert vertices["coverage"] == pytest.approx(expected["coverage"], rel=1e-5)
+    for path, vertex in ((out / "uncertainty.npz", given), (blocks_only,
+                         VertexUncertainty(given.cov_m2))):  # fmt: skip
+        eval_out = tmp_path / f"eval_{path.stem}"
+        assert main(["evaluate", "--gt", str(data), "--pred", str(out / "pred.json"),
+                     "--uncertainty", str(path), "--bootstrap", "0",
+                     "--out", str(eval_out)]) == 0  # fmt: skip
+        vertices = json.loads((eval_out / "metrics.json").read_text())["vertices"]
+        expected = evaluate(
+            reference.gt_joints_m, reference.gt_vertices_m, reference.joints_m,
+            reference.vertices_m, reference.joint_cov_m2, bootstrap=0, vertex_uncertainty=vertex,
+        )["vertices"]  # fmt: skip
+        assert ("nll_mesh" in vertices) == (vertex.factor_m is not None)
+        for key, value in expected.items():
+            if isinstance(value, float):
+                assert vertices[key] == pytest.approx(value, rel=1e-5, abs=1e-6), key
+        assert vertices["coverage"] == pytest.approx(expected["coverage"], rel=1e-5)
 
 
 def test_predictions_are_in_the_camera_frame(setup):

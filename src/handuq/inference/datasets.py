@@ -131,8 +131,11 @@ def predict_dataset(
                 add(key, getattr(hands, key))
     if "vertex_factor_m" in parts:  # batches whose moments are drawn have more columns
         rank = max(part.shape[-1] for part in parts["vertex_factor_m"])
-        parts["vertex_factor_m"] = [np.pad(part, ((0, 0), (0, 0), (0, rank - part.shape[-1])))
-                                    for part in parts["vertex_factor_m"]]  # fmt: skip
+        parts["vertex_factor_m"] = [
+            part if part.shape[-1] == rank
+            else np.pad(part, ((0, 0), (0, 0), (0, rank - part.shape[-1])))
+            for part in parts["vertex_factor_m"]
+        ]  # fmt: skip
     arrays = {key: np.concatenate(values) for key, values in parts.items()}
     return DatasetPredictions(
         joints_m=arrays["joints_m"],

@@ -109,6 +109,17 @@ def _drawn_moments(pose: HandPose, tangent_scale: Tensor, vertices: bool) -> Ten
     return (draws - centre).permute(1, 2, 0) / math.sqrt(FACTOR_RANK)
 
 
+def _linear_factor(pose: HandPose, tangent_scale: Tensor, vertices: bool) -> Tensor:
+    """``J L (B, P, 61)``: the linearisation through MANO's exact Jacobian (closed form for the
+    joints, forward-mode autodiff for the vertices) and the translation's identity."""
+    jacobian = pose.vertex_jacobian() if vertices else pose.joint_jacobian()
+    jacobian = jacobian.to(tangent_scale.dtype)
+    points = jacobian.shape[1] // JOINT_DIM
+    eye = torch.eye(JOINT_DIM, dtype=jacobian.dtype, device=jacobian.device)
+    translation = eye.repeat(points, 1).expand(pose.batch_size, -1, -1)
+    return torch.cat([jacobian, translation], dim=-1) @ tangent_scale
+
+
 def state_factor(
     pose: HandPose, tangent_scale: Tensor, vertices: bool = False, linear_only: bool = False
 ) -> Tensor:
@@ -119,31 +130,28 @@ def state_factor(
     :data:`MOMENT_DRAWS` antithetic pairs of draws (see the module docstring); with
     ``linear_only`` the linearisation for every hand.
 
-    Eagerly only the hands that need draws are drawn. Under ``torch.export`` (the ONNX export)
-    every hand is drawn and ``torch.where`` picks each hand's factor: the same numbers, without
-    a branch on the predicted values."""
-    batch = pose.batch_size
-    if vertices:
-        jacobian = pose.vertex_jacobian()
-    else:
-        jacobian = pose.joint_jacobian()
-    jacobian = jacobian.to(tangent_scale.dtype)
-    points = jacobian.shape[1] // JOINT_DIM
-    eye = torch.eye(JOINT_DIM, dtype=jacobian.dtype, device=jacobian.device)
-    translation = eye.repeat(points, 1).expand(batch, -1, -1)
-    linear = torch.cat([jacobian, translation], dim=-1) @ tangent_scale  # (B, P, 61)
+    Eagerly each hand gets only its own regime's work (no Jacobian for a hand that is drawn).
+    Under ``torch.export`` (the ONNX export) every hand gets both and ``torch.where`` picks
+    each hand's factor: the same numbers, without a branch on the predicted values."""
     rotation_std = tangent_scale[:, :ROTATION_DIM].square().sum(-1).amax(-1).sqrt()
     is_wide = rotation_std > LINEAR_MAX_STD_RAD
-    padding = linear.new_zeros(batch, linear.shape[1], FACTOR_RANK - STATE_DIM)
-    if torch.compiler.is_exporting() and not linear_only:
+    if linear_only or not (torch.compiler.is_exporting() or is_wide.any()):
+        return _linear_factor(pose, tangent_scale, vertices)  # 61 columns: no hand is drawn
+
+    def padded(linear: Tensor) -> Tensor:
+        return torch.cat([linear, linear.new_zeros(*linear.shape[:2], FACTOR_RANK - STATE_DIM)], -1)
+
+    if torch.compiler.is_exporting():
+        linear = padded(_linear_factor(pose, tangent_scale, vertices))
         drawn = _drawn_moments(pose, tangent_scale, vertices).to(linear.dtype)
-        return torch.where(is_wide[:, None, None], drawn, torch.cat([linear, padding], dim=-1))
-    wide = torch.nonzero(is_wide).flatten()
-    if len(wide) == 0 or linear_only:
-        return linear  # 61 columns where no hand needs draws
+        return torch.where(is_wide[:, None, None], drawn, linear)
+    wide, narrow = torch.nonzero(is_wide).flatten(), torch.nonzero(~is_wide).flatten()
     moments = _drawn_moments(pose.index(wide), tangent_scale[wide], vertices)
-    factor = torch.cat([linear, padding], dim=-1)
-    return factor.index_copy(0, wide, moments.to(factor.dtype))
+    factor = moments.new_zeros(pose.batch_size, *moments.shape[1:]).index_copy(0, wide, moments)
+    if len(narrow) == 0:
+        return factor
+    linear = _linear_factor(pose.index(narrow), tangent_scale[narrow], vertices)
+    return factor.index_copy(0, narrow, padded(linear).to(factor.dtype))
 
 
 class ManoTangentGaussian(LowRankGaussian):
