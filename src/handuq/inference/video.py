@@ -115,7 +115,9 @@ class FrameSource:
             self.close()
             raise InputError(self.path, "holds no video stream")
         stream = streams[0]
-        stream.thread_type = "AUTO"
+        # slice threads only: with frame threads a damaged frame may come back as a copy of the
+        # one before it, depending on the threads' timing (1 in 20 reads of a cut file, loaded)
+        stream.thread_type = "SLICE"
         self._stream = stream
         self.width, self.height = int(stream.codec_context.width), int(stream.codec_context.height)
         if self.width * self.height > self.max_pixels:
