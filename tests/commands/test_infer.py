@@ -84,6 +84,7 @@ def test_a_mano_tangent_heads_mesh_uncertainty_goes_through_infer_to_evaluate(se
         entries = dict(arrays)
     np.testing.assert_allclose(entries["vertex_cov"], reference.vertex_cov_m2, rtol=1e-6)
     np.testing.assert_allclose(entries["vertex_noise"], reference.vertex_noise_m2, rtol=1e-6)
+    assert entries["vertex_factor"].dtype == np.float32  # 1.2 MB a hand, not 2.4
     blocks_only = tmp_path / "blocks_only.npz"
     np.savez(
         blocks_only,

@@ -6,8 +6,9 @@ OpenGL frame) and ``OUT/uncertainty.npz`` with ``joint_cov (N, 21, 3, 3)`` (and 
 (N, 63, 63)`` with ``--full-covariance``) in m^2, in the same convention, and ``pred_sha256``,
 the SHA-256 of the ``pred.json`` bytes it belongs to (``handuq evaluate`` refuses a pair whose
 digests differ). A head with a vertex Gaussian (the MANO tangent heads) adds ``vertex_cov (N,
-778, 3, 3)`` (wrist-relative), and with ``--full-covariance`` ``vertex_factor (N, 2334, R)`` and
-``vertex_noise (N,)``, which ``handuq evaluate`` scores on the mesh. For HO3D also
+778, 3, 3)`` (wrist-relative), and with ``--full-covariance`` ``vertex_factor (N, 2334, R)``
+(float32, about 1.2 MB a hand) and ``vertex_noise (N,)``, which ``handuq evaluate`` scores on
+the mesh. For HO3D also
 ``OUT/ho3d_submission.zip`` for the challenge server.
 
 The arguments and the output folder are checked before the model runs; predictions or
@@ -155,5 +156,7 @@ def _vertex_arrays(predictions: DatasetPredictions, ho3d: bool) -> dict[str, np.
             factor = factor * np.tile(OPENGL_TO_OPENCV, NUM_VERTICES)[:, None]
     arrays = {"vertex_cov": blocks}
     if factor is not None:
-        arrays |= {"vertex_factor": factor, "vertex_noise": predictions.vertex_noise_m2}
+        # float32: the factor is 2334 x R a hand (1.2 MB at R = 131 in float32, twice in float64)
+        arrays |= {"vertex_factor": factor.astype(np.float32),
+                   "vertex_noise": predictions.vertex_noise_m2}  # fmt: skip
     return arrays
