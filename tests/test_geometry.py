@@ -17,12 +17,14 @@ from handuq.geometry import (
     crop_translation,
     default_intrinsics,
     flip_covariance,
+    flip_factor,
     focal_length_px,
     handuq_to_ho3d_covariance,
     handuq_to_ho3d_points,
     ho3d_to_handuq_covariance,
     ho3d_to_handuq_points,
     mirror_covariance_x,
+    mirror_factor_x,
     mirror_points_x,
     project_covariance,
     project_points,
@@ -434,3 +436,19 @@ def test_ho3d_covariance_is_the_linear_map_of_the_points():
     points = rng.normal(size=(4, 21, 3))
     converted = handuq_to_ho3d_points(points).reshape(4, 63)
     np.testing.assert_allclose(converted, points.reshape(4, 63) @ A.T, rtol=1e-15)
+
+
+def test_a_flipped_factor_gives_the_flipped_covariance():
+    """``(D F)(D F)^T = D F F^T D``; a left hand's factor changes the sign of its x rows only."""
+    rng = np.random.default_rng(4)
+    factor = rng.standard_normal((2, 12, 5))
+    cov = factor @ np.swapaxes(factor, -1, -2)
+    for sign in ((1.0, -1.0, -1.0), (-1.0, 1.0, 1.0)):
+        flipped = flip_factor(factor, sign)
+        np.testing.assert_allclose(flipped @ np.swapaxes(flipped, -1, -2),
+                                   flip_covariance(cov, sign), rtol=1e-14)  # fmt: skip
+    left = torch.tensor([False, True])
+    mirrored = mirror_factor_x(torch.from_numpy(factor), left).numpy()
+    np.testing.assert_array_equal(mirrored[0], factor[0])
+    np.testing.assert_array_equal(mirrored[1, 0::3], -factor[1, 0::3])
+    np.testing.assert_array_equal(mirrored[1, 1::3], factor[1, 1::3])

@@ -63,12 +63,14 @@ __all__ = [
     "crop_translation",
     "default_intrinsics",
     "flip_covariance",
+    "flip_factor",
     "focal_length_px",
     "handuq_to_ho3d_covariance",
     "handuq_to_ho3d_points",
     "ho3d_to_handuq_covariance",
     "ho3d_to_handuq_points",
     "mirror_covariance_x",
+    "mirror_factor_x",
     "mirror_points_x",
     "project_covariance",
     "project_points",
@@ -329,6 +331,23 @@ def mirror_points_x(points: Array, left: Array | None = None) -> Array:
     """``x -> -x`` on ``points (*, N, 3)``; with a boolean ``left (*,)``, only where it is set."""
     mirrored = points * _like(MIRROR_X, points)
     return mirrored if left is None else _where(left, mirrored, points)
+
+
+def flip_factor(factor: Array, sign: Sequence[float]) -> Array:
+    """``D F`` for a factor ``F (*, 3N, R)`` of a point-major covariance ``F F^T`` whose
+    points' axes are scaled by ``sign`` (so ``(D F) (D F)^T`` is :func:`flip_covariance` of
+    ``F F^T``)."""
+    size = factor.shape[-2]
+    if factor.ndim < 2 or size % JOINT_DIM:
+        raise ValueError(f"factor must have shape (*, 3N, R), got {tuple(factor.shape)}")
+    return factor * _like(tuple(sign) * (size // JOINT_DIM), factor)[:, None]
+
+
+def mirror_factor_x(factor: Array, left: Array | None = None) -> Array:
+    """:func:`flip_factor` by ``diag(-1, 1, 1)`` per point; with a boolean ``left (*,)``, only
+    where it is set."""
+    mirrored = flip_factor(factor, MIRROR_X)
+    return mirrored if left is None else _where(left, mirrored, factor)
 
 
 def mirror_covariance_x(cov: Array, left: Array | None = None) -> Array:

@@ -144,8 +144,7 @@ def _vertex_arrays(predictions: DatasetPredictions, ho3d: bool) -> dict[str, np.
     covariance ``vertex_factor`` and ``vertex_noise``) in the dataset's frame; none without."""
     import numpy as np
 
-    from handuq.geometry import OPENGL_TO_OPENCV, flip_covariance
-    from handuq.topology import NUM_VERTICES
+    from handuq.geometry import OPENGL_TO_OPENCV, flip_covariance, flip_factor
 
     if predictions.vertex_cov_m2 is None:
         return {}
@@ -153,7 +152,7 @@ def _vertex_arrays(predictions: DatasetPredictions, ho3d: bool) -> dict[str, np.
     if ho3d:  # vertices keep their order; only the frame turns
         blocks = flip_covariance(blocks, OPENGL_TO_OPENCV)
         if factor is not None:
-            factor = factor * np.tile(OPENGL_TO_OPENCV, NUM_VERTICES)[:, None]
+            factor = flip_factor(factor, OPENGL_TO_OPENCV)
     arrays = {"vertex_cov": blocks}
     if factor is not None:
         # float32: the factor is 2334 x R a hand (1.2 MB at R = 131 in float32, twice in float64)

@@ -49,7 +49,7 @@ from handuq.geometry import (  # noqa: E402
     project_covariance,
     project_points,
 )
-from handuq.inference.overlay import ellipse_polygon  # noqa: E402
+from handuq.inference.overlay import ellipse_polygon, far_first_triangles  # noqa: E402
 from handuq.inference.track_output import draw_frame  # noqa: E402
 from handuq.inference.tracker import TrackedHand  # noqa: E402
 from handuq.inference.video import open_frames  # noqa: E402
@@ -223,10 +223,9 @@ def sampled_skeletons(
 
 def _draw_mesh(ax, vertices_px: np.ndarray, depth_m: np.ndarray, faces: np.ndarray) -> None:  # noqa: ANN001
     """One drawn hand's mesh, filled faintly, far triangles first."""
-    far_first = np.argsort(-depth_m[faces].mean(axis=1))
+    triangles, _ = far_first_triangles(vertices_px, depth_m, faces)
     ax.add_collection(PolyCollection(
-        vertices_px[faces[far_first]], facecolors="tab:blue", edgecolors="none",
-        alpha=_MESH_DRAW_ALPHA, zorder=1,
+        triangles, facecolors="tab:blue", edgecolors="none", alpha=_MESH_DRAW_ALPHA, zorder=1
     ))  # fmt: skip
 
 

@@ -50,6 +50,7 @@ from handuq.fileio import DATA_BYTES, open_npz, read_json, sha256_file
 from handuq.geometry import (
     OPENGL_TO_OPENCV,
     flip_covariance,
+    flip_factor,
     ho3d_to_handuq_covariance,
     ho3d_to_handuq_points,
 )
@@ -465,7 +466,7 @@ def _vertex_uncertainty(
     if dataset == "ho3d":
         blocks = flip_covariance(blocks, OPENGL_TO_OPENCV)
         if factor is not None:
-            factor = factor * np.tile(OPENGL_TO_OPENCV, NUM_VERTICES)[:, None]
+            factor = flip_factor(factor, OPENGL_TO_OPENCV)
     return VertexUncertainty(blocks, factor, noise)
 
 

@@ -25,7 +25,12 @@ from dataclasses import dataclass
 
 import torch
 
-from handuq.geometry import cam_crop_to_full, mirror_covariance_x, mirror_points_x
+from handuq.geometry import (
+    cam_crop_to_full,
+    mirror_covariance_x,
+    mirror_factor_x,
+    mirror_points_x,
+)
 from handuq.models.hamer import ModelOutput
 
 __all__ = ["HandArrays", "hands_from_output", "mirrored_crop_geometry"]
@@ -101,10 +106,7 @@ def hands_from_output(
         if mesh is not None:
             vertex_cov = mirror_covariance_x(mesh.joint_covariance, left)
             if full_covariance:
-                flip = torch.ones(mesh.dim, **f64)
-                flip[::3] = -1.0  # D F: the x rows of a left hand change sign
-                factor = mesh.cov_factor
-                vertex_factor = torch.where(left[:, None, None], flip[:, None] * factor, factor)
+                vertex_factor = mirror_factor_x(mesh.cov_factor, left)
                 vertex_noise = mesh.log_var[:, 0].exp()
     return HandArrays(
         joints, vertices, cam_t, joint_cov, uncertainty, cov, vertex_cov, vertex_factor,

@@ -35,7 +35,14 @@ from handuq.fileio import atomic_open
 from handuq.geometry import covariance_to_ellipse
 from handuq.topology import BONES, NUM_JOINTS, ROOT_JOINT
 
-__all__ = ["OverlayHand", "OverlayMesh", "ellipse_polygon", "render_overlay", "save_overlay"]
+__all__ = [
+    "OverlayHand",
+    "OverlayMesh",
+    "ellipse_polygon",
+    "far_first_triangles",
+    "render_overlay",
+    "save_overlay",
+]
 
 _ELLIPSE_POINTS = 64
 _COLORMAP = "viridis"
@@ -219,11 +226,19 @@ def _mesh_collection(mesh: OverlayMesh, mappable: ScalarMappable) -> PolyCollect
             f"vertices_2d_px, depth_m and sigma_m must describe the same {len(mesh.sigma_m)} "
             f"vertices, got {vertices.shape} and {np.shape(mesh.depth_m)}"
         )
-    far_first = np.argsort(-np.asarray(mesh.depth_m, dtype=np.float64)[faces].mean(axis=1))
+    triangles, far_first = far_first_triangles(vertices, mesh.depth_m, faces)
     colors = mappable.to_rgba(_mesh_mm(mesh)[far_first], alpha=_MESH_ALPHA)
-    return PolyCollection(
-        vertices[faces[far_first]], facecolors=colors, edgecolors="none", zorder=1
-    )
+    return PolyCollection(triangles, facecolors=colors, edgecolors="none", zorder=1)
+
+
+def far_first_triangles(
+    vertices_px: np.ndarray, depth_m: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh's triangles ``(F, 3, 2)`` in the order a painter draws them, the farthest (by
+    the mean depth of its three vertices) first, and that order ``(F,)`` of the faces."""
+    faces = np.asarray(faces, dtype=np.int64)
+    order = np.argsort(-np.asarray(depth_m, dtype=np.float64)[faces].mean(axis=1))
+    return np.asarray(vertices_px, dtype=np.float64)[faces[order]], order
 
 
 def _reduced(image_rgb: np.ndarray, scale: float) -> np.ndarray:
