@@ -254,12 +254,17 @@ def _chain(
                   torch.cat(posed, 1)[:, index], rates, betas, subtrees)  # fmt: skip
 
 
-def _shaped(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> Tensor:
-    """``(B, n, 3)``: the shaped template's vertices ``vertex_ids``."""
+def _rest_vertices(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> tuple[Tensor, Tensor]:
+    """The rest positions ``(B, n, 3)`` of the vertices ``vertex_ids``: the shaped template
+    moved by MANO's pose correctives, and those correctives' ``posedirs (135, n, 3)``."""
     mano = layer.mano
-    return mano.v_template[vertex_ids] + torch.einsum(
+    eye = torch.eye(3, dtype=chain.rest.dtype, device=chain.rest.device)
+    features = (chain.rotations[:, 1:] - eye).flatten(1)
+    posedirs = mano.posedirs.reshape(-1, mano.v_template.shape[0], 3)[:, vertex_ids]
+    shaped = mano.v_template[vertex_ids] + torch.einsum(
         "vcs,bs->bvc", mano.shapedirs[vertex_ids], chain.betas
     )
+    return shaped + torch.einsum("bp,pvc->bvc", features, posedirs), posedirs
 
 
 def _skinned_jacobian(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> Tensor:
@@ -273,9 +278,7 @@ def _skinned_jacobian(layer: HandLayer, chain: _Chain, vertex_ids: Tensor) -> Te
     batch, count = chain.rest.shape[0], len(vertex_ids)
     weights = mano.lbs_weights[vertex_ids]  # (n, 16)
     eye = torch.eye(3, dtype=chain.rest.dtype, device=chain.rest.device)
-    features = (chain.rotations[:, 1:] - eye).reshape(batch, -1)
-    posedirs = mano.posedirs.reshape(-1, mano.v_template.shape[0], 3)[:, vertex_ids]
-    rest = _shaped(layer, chain, vertex_ids) + torch.einsum("bp,pvc->bvc", features, posedirs)
+    rest, posedirs = _rest_vertices(layer, chain, vertex_ids)
     # each skinning transform's image of the rest position: (B, n, 16, 3)
     images = torch.einsum("bkcd,bvkd->bvkc", chain.world, rest[:, :, None] - chain.rest[:, None])
     images = images + chain.posed[:, None]
@@ -309,11 +312,7 @@ def posed_joints(
     their skinning transforms and pose correctives."""
     chain = _chain(layer, global_orient, hand_pose, betas, shape_rates=False)
     mano, tips = layer.mano, layer.tip_vertex_ids
-    batch = chain.rest.shape[0]
-    eye = torch.eye(3, dtype=chain.rest.dtype, device=chain.rest.device)
-    features = (chain.rotations[:, 1:] - eye).reshape(batch, -1)
-    posedirs = mano.posedirs.reshape(-1, mano.v_template.shape[0], 3)[:, tips]
-    rest = _shaped(layer, chain, tips) + torch.einsum("bp,pvc->bvc", features, posedirs)
+    rest, _ = _rest_vertices(layer, chain, tips)
     # the tips' blended transforms x -> A x + t, A = sum_k w_k G_k, t = sum_k w_k (p_k - G_k J_k)
     weights = mano.lbs_weights[tips]  # (5, 16)
     turned = (chain.world @ chain.rest[..., None])[..., 0]  # (B, 16, 3)

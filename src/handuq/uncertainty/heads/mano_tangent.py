@@ -271,12 +271,10 @@ class ManoTangentGaussian(LowRankGaussian):
                           device=self.device, dtype=self.dtype)  # fmt: skip
         state = torch.einsum("bij,sbj->sbi", self.tangent_scale, eps[..., :STATE_DIM])
         pose = self.pose.to(self.dtype)
-        flat = state.flatten(0, 1)
-        moved = pose.repeat(num_samples).moved_joints(flat[:, :TANGENT_DIM])
-        moved = moved + flat[:, None, TANGENT_DIM:]
-        centre = pose.moved_joints(torch.zeros_like(state[0, :, :TANGENT_DIM]))
+        moved = _moved(pose.repeat(num_samples), state.flatten(0, 1), vertices=False)
+        centre = _moved(pose, torch.zeros_like(state[0]), vertices=False)  # (B, 63)
         noise = torch.exp(0.5 * self.log_var) * eps[..., STATE_DIM:]  # (N, B, 63)
-        draws = moved.reshape(num_samples, batch, -1) - centre.flatten(1) + noise
+        draws = moved.reshape(num_samples, batch, -1) - centre + noise
         return self.flat_mean + draws
 
 
